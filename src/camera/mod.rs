@@ -1,0 +1,177 @@
+//! The camera abstraction between backends (Aravis, V4L2, simulated) and the
+//! capture engine.
+//!
+//! A backend implements the blocking [`Camera`] trait; it is driven from one
+//! thread that owns it (see `worker`), so SDK calls never block the async
+//! runtime. Every frame carries its metadata, as areaDetector drivers do.
+
+use crate::image::Rect;
+use serde::{Deserialize, Serialize};
+
+/// Colour filter layout of a Bayer sensor, named by its top-left 2x2 block.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BayerPattern {
+    Rggb,
+    Bggr,
+    Grbg,
+    Gbrg,
+}
+
+/// Pixel formats the scan understands. Samples always arrive as `u16`,
+/// right-aligned (a Mono12 sample is 0..=4095).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum PixelFormat {
+    Mono { bits: u8 },
+    Bayer { pattern: BayerPattern, bits: u8 },
+}
+
+impl PixelFormat {
+    pub fn bits(&self) -> u8 {
+        match *self {
+            PixelFormat::Mono { bits } | PixelFormat::Bayer { bits, .. } => bits,
+        }
+    }
+
+    /// Largest sample value the format can hold.
+    pub fn max_value(&self) -> u16 {
+        ((1u32 << self.bits()) - 1) as u16
+    }
+}
+
+/// What happened to the buffer that delivered a frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameStatus {
+    /// Delivered complete on the first try.
+    Ok,
+    /// Delivered complete after `failed_attempts` bad buffers were discarded.
+    Retried { failed_attempts: u32 },
+}
+
+/// Metadata that travels with every frame and is recorded in the session.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FrameMeta {
+    /// Device frame counter (GenICam block id, V4L2 sequence, simulator count).
+    pub frame_id: u64,
+    pub exposure_requested_s: f64,
+    /// Exposure read back from the device after it was set.
+    pub exposure_s: f64,
+    /// Linear analog gain factor (1.0 = unity); backends convert from dB.
+    pub gain: f64,
+    /// Device clock, nanoseconds (0 where the device has none).
+    pub device_timestamp_ns: u64,
+    /// Host wall clock when the frame arrived.
+    pub host_time: chrono::DateTime<chrono::Utc>,
+    pub status: FrameStatus,
+}
+
+/// One frame as the camera delivered it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RawFrame {
+    pub width: usize,
+    pub height: usize,
+    pub format: PixelFormat,
+    /// Row-major samples, `width * height` of them.
+    pub pixels: Vec<u16>,
+    pub meta: FrameMeta,
+}
+
+/// Static description of an opened camera.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraInfo {
+    pub id: String,
+    pub vendor: String,
+    pub model: String,
+    pub serial: String,
+    pub backend: String,
+    pub sensor_width: usize,
+    pub sensor_height: usize,
+    pub pixel_formats: Vec<PixelFormat>,
+    /// Seconds.
+    pub exposure_range: (f64, f64),
+    pub gain_range: (f64, f64),
+}
+
+/// Settings applied before capture.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraSettings {
+    /// Sensor region read out; `None` is the full sensor.
+    pub roi: Option<Rect>,
+    pub binning: u32,
+    pub pixel_format: PixelFormat,
+    pub gain: f64,
+    /// Device black level (DN) where the device lets it be set.
+    pub black_level: Option<f64>,
+}
+
+/// A camera found by a backend, before it is opened.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraListing {
+    pub id: String,
+    pub vendor: String,
+    pub model: String,
+    pub serial: String,
+    pub backend: String,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CameraError {
+    #[error("no camera with id or serial {0:?} (run `scatterscan cameras` to list them)")]
+    NotFound(String),
+    #[error("camera {camera}: {what} = {value} is outside the supported range {range}")]
+    OutOfRange {
+        camera: String,
+        what: &'static str,
+        value: String,
+        range: String,
+    },
+    #[error("camera {camera}: pixel format {format} is not supported: {why}")]
+    UnsupportedFormat {
+        camera: String,
+        format: String,
+        why: String,
+    },
+    #[error("camera {camera} was lost: {why}")]
+    Disconnected { camera: String, why: String },
+    #[error("camera {camera}: no complete frame after {attempts} attempts: {why}")]
+    NoFrame {
+        camera: String,
+        attempts: u32,
+        why: String,
+    },
+    #[error("camera {camera}: {why}")]
+    Device { camera: String, why: String },
+}
+
+/// A camera opened for capture. Implementations may block; they are owned
+/// by one thread.
+pub trait Camera: Send {
+    fn info(&self) -> &CameraInfo;
+
+    fn configure(&mut self, settings: &CameraSettings) -> Result<(), CameraError>;
+
+    /// Expose one frame for `exposure_s` by software trigger and return it.
+    ///
+    /// Invariant (no stale frames): the returned frame was exposed entirely
+    /// after this call began, so it shows whatever the projector showed when
+    /// the call was made.
+    fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, CameraError>;
+}
+
+/// A family of cameras (one SDK).
+pub trait CameraBackend: Send + Sync {
+    fn name(&self) -> &'static str;
+    fn enumerate(&self) -> Result<Vec<CameraListing>, CameraError>;
+    /// Open by id or serial number.
+    fn open(&self, id_or_serial: &str) -> Result<Box<dyn Camera>, CameraError>;
+}
+
+#[cfg(feature = "aravis")]
+pub mod aravis;
+pub mod sim;
+#[cfg(feature = "v4l")]
+pub mod v4l2;
+pub mod v4l2_formats;
+pub mod worker;

@@ -1,0 +1,13 @@
+//! scatterscan: structured-light acquisition and separable-kernel estimation
+//! of heterogeneous subsurface scattering. See `docs/architecture.md`.
+
+pub mod camera;
+pub mod clock;
+pub mod cli;
+pub mod estimator;
+pub mod hdr;
+pub mod image;
+pub mod patterns;
+pub mod projector;
+pub mod separation;
+pub mod session;
