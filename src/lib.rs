@@ -7,6 +7,7 @@ pub mod cli;
 pub mod estimator;
 pub mod hdr;
 pub mod image;
+pub mod notify;
 pub mod patterns;
 pub mod projector;
 pub mod separation;
