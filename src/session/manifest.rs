@@ -1,0 +1,509 @@
+//! The session manifest (`manifest.json`): what the session is, on which rig
+//! it was taken, what it planned to capture and how each attempt ended. It is
+//! the run's start document and stop record in one small file, rewritten
+//! atomically only when a run starts or ends (a handful of times per
+//! session); the per-frame record lives in the journal (see `journal`).
+
+use super::atomic::write_atomic;
+use super::error::{Result, SessionError};
+use super::names::validate_component;
+use crate::camera::PixelFormat;
+use crate::image::Rect;
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use std::collections::HashSet;
+use std::path::Path;
+
+/// The manifest format this build writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+pub const MANIFEST_FILE: &str = "manifest.json";
+
+/// Most patterns a plan may hold (the paper's material scan has 129).
+pub const MAX_PLAN_LEN: usize = 10_000;
+/// Most exposures in one bracket.
+pub const MAX_BRACKET_LEN: usize = 64;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SessionKind {
+    /// The white plate under the estimation patterns: measures irradiance.
+    Reference,
+    /// A material under the estimation x separation patterns; names the
+    /// reference session it is estimated against.
+    Material,
+}
+
+/// How a run (or the session as a whole) stands or ended.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "state", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Status {
+    /// Being captured now, or the process died without a stop record (then
+    /// no process holds the session's lock; see `Session::writer_alive`).
+    Running,
+    Completed,
+    Cancelled,
+    Failed {
+        reason: String,
+    },
+    /// Stopped from outside (SIGTERM, power cut, daemon restart); resumable.
+    Interrupted {
+        reason: String,
+    },
+}
+
+impl Status {
+    pub fn is_running(&self) -> bool {
+        matches!(self, Status::Running)
+    }
+}
+
+/// One attempt at capturing the session: the first run, then one per resume.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Run {
+    pub started: DateTime<Utc>,
+    #[serde(default)]
+    pub ended: Option<DateTime<Utc>>,
+    /// `None` while the run is going on.
+    #[serde(default)]
+    pub exit: Option<Status>,
+}
+
+/// Which level of data replay starts from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReplayFrom {
+    /// Raw frames listed in `frames.jsonl` (a captured session).
+    #[default]
+    Raw,
+    /// `hdr/<pattern>.exr` for every planned pattern.
+    Hdr,
+    /// `separated/<estimation pattern>.exr` (material) or `hdr/<pattern>.exr`
+    /// (reference) for every estimation pattern.
+    Separated,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraRecord {
+    #[serde(default)]
+    pub vendor: String,
+    #[serde(default)]
+    pub model: String,
+    #[serde(default)]
+    pub serial: String,
+    /// "aravis", "v4l2", "sim", "renderer", ...
+    #[serde(default)]
+    pub backend: String,
+    pub sensor_width: usize,
+    pub sensor_height: usize,
+    pub pixel_format: PixelFormat,
+    /// Device black level (DN), where set.
+    #[serde(default)]
+    pub black_level: Option<f64>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProjectorRecord {
+    /// Monitor or backend name ("DUMMY1", "offscreen", "memory").
+    #[serde(default)]
+    pub output: String,
+    pub width: usize,
+    pub height: usize,
+}
+
+/// Everything about the rig that the images depend on.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Rig {
+    pub camera: CameraRecord,
+    pub projector: ProjectorRecord,
+    /// Where the patterns are drawn, in projector pixels.
+    pub pattern_region: Rect,
+    /// Sensor region read out, in sensor pixels; every raw frame has its size.
+    pub roi: Rect,
+    /// Exposure times of one bracket, seconds; exposure index k is entry k.
+    pub exposure_bracket_s: Vec<f64>,
+    /// Linear analog gain (1.0 = unity).
+    #[serde(default = "one")]
+    pub gain: f64,
+    /// Albedo of the white reference plate, in (0, 1].
+    pub plate_albedo: f64,
+    /// Size of one camera pixel on the object, millimetres.
+    pub pixel_pitch_mm: f64,
+    /// Projector black level relative to white (β), in [0, 1).
+    #[serde(default)]
+    pub projector_black_leakage: f64,
+    /// Sensor noise/response model, owned by the HDR merge (opaque here).
+    #[serde(default)]
+    pub sensor_model: serde_json::Value,
+    /// scatterscan version (or the tool) that wrote the session.
+    pub software_version: String,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+impl Rig {
+    /// `sensor_model` as the HDR merge's type; the error names the field.
+    pub fn sensor_model_as<T: serde::de::DeserializeOwned>(
+        &self,
+        manifest_path: &Path,
+    ) -> Result<T> {
+        serde_path_to_error::deserialize(self.sensor_model.clone()).map_err(|e| {
+            SessionError::field(
+                manifest_path,
+                format!("rig.sensor_model.{}", e.path()),
+                e.inner().to_string(),
+            )
+        })
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub format_version: u32,
+    pub id: String,
+    pub kind: SessionKind,
+    /// Id of the reference session (material sessions only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference: Option<String>,
+    pub created: DateTime<Utc>,
+    /// When the last run ended; `None` while running.
+    #[serde(default)]
+    pub finished: Option<DateTime<Utc>>,
+    pub status: Status,
+    #[serde(default)]
+    pub runs: Vec<Run>,
+    #[serde(default)]
+    pub replay_from: ReplayFrom,
+    pub rig: Rig,
+    /// Pattern ids in capture order; each is taken at every exposure of the
+    /// bracket.
+    pub plan: Vec<String>,
+    /// Free-form annotations (operator, sample name, renderer settings).
+    #[serde(default, skip_serializing_if = "serde_json::Map::is_empty")]
+    pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+fn check(path: &Path, field: &str, ok: bool, problem: impl FnOnce() -> String) -> Result<()> {
+    if ok {
+        Ok(())
+    } else {
+        Err(SessionError::field(path, field, problem()))
+    }
+}
+
+fn name_field(path: &Path, field: &str, value: &str, what: &'static str) -> Result<()> {
+    validate_component(value, what).map_err(|e| SessionError::field(path, field, e.to_string()))
+}
+
+fn finite_in(
+    path: &Path,
+    field: &str,
+    v: f64,
+    lo: f64,
+    lo_incl: bool,
+    hi: f64,
+    hi_incl: bool,
+) -> Result<()> {
+    let ok = v.is_finite()
+        && (if lo_incl { v >= lo } else { v > lo })
+        && (if hi_incl { v <= hi } else { v < hi });
+    check(path, field, ok, || {
+        format!(
+            "{v} is outside {}{lo}, {hi}{}",
+            if lo_incl { "[" } else { "(" },
+            if hi_incl { "]" } else { ")" }
+        )
+    })
+}
+
+impl Rig {
+    pub fn validate(&self, path: &Path) -> Result<()> {
+        let cam = &self.camera;
+        let bits = cam.pixel_format.bits();
+        check(
+            path,
+            "rig.camera.pixel_format.bits",
+            (1..=16).contains(&bits),
+            || format!("{bits} is outside 1..=16"),
+        )?;
+        check(
+            path,
+            "rig.roi",
+            self.roi.fits_in(cam.sensor_width, cam.sensor_height),
+            || {
+                format!(
+                    "{:?} is empty or does not fit the {}x{} sensor",
+                    self.roi, cam.sensor_width, cam.sensor_height
+                )
+            },
+        )?;
+        if let Some(b) = cam.black_level {
+            finite_in(
+                path,
+                "rig.camera.black_level",
+                b,
+                0.0,
+                true,
+                f64::from(cam.pixel_format.max_value()),
+                true,
+            )?;
+        }
+        let pj = &self.projector;
+        check(
+            path,
+            "rig.pattern_region",
+            self.pattern_region.fits_in(pj.width, pj.height),
+            || {
+                format!(
+                    "{:?} is empty or does not fit the {}x{} projector raster",
+                    self.pattern_region, pj.width, pj.height
+                )
+            },
+        )?;
+        let n = self.exposure_bracket_s.len();
+        check(
+            path,
+            "rig.exposure_bracket_s",
+            (1..=MAX_BRACKET_LEN).contains(&n),
+            || format!("has {n} exposures; 1 to {MAX_BRACKET_LEN} are allowed"),
+        )?;
+        for (i, &e) in self.exposure_bracket_s.iter().enumerate() {
+            finite_in(
+                path,
+                &format!("rig.exposure_bracket_s[{i}]"),
+                e,
+                0.0,
+                false,
+                3600.0,
+                true,
+            )?;
+        }
+        finite_in(path, "rig.gain", self.gain, 0.0, false, 1e6, true)?;
+        finite_in(
+            path,
+            "rig.plate_albedo",
+            self.plate_albedo,
+            0.0,
+            false,
+            1.0,
+            true,
+        )?;
+        finite_in(
+            path,
+            "rig.pixel_pitch_mm",
+            self.pixel_pitch_mm,
+            0.0,
+            false,
+            1e3,
+            true,
+        )?;
+        finite_in(
+            path,
+            "rig.projector_black_leakage",
+            self.projector_black_leakage,
+            0.0,
+            true,
+            1.0,
+            false,
+        )?;
+        Ok(())
+    }
+}
+
+impl Manifest {
+    /// Checks every value that serde cannot: ranges, names, consistency.
+    /// `dir_name` is the session directory's name, which must equal `id`.
+    pub fn validate(&self, path: &Path, dir_name: Option<&str>) -> Result<()> {
+        if self.format_version != FORMAT_VERSION {
+            return Err(SessionError::UnsupportedVersion {
+                path: path.to_path_buf(),
+                found: self.format_version.to_string(),
+                supported: FORMAT_VERSION,
+            });
+        }
+        name_field(path, "id", &self.id, "session id")?;
+        if let Some(dir) = dir_name {
+            check(path, "id", dir == self.id, || {
+                format!("{:?} differs from the directory name {dir:?}", self.id)
+            })?;
+        }
+        match (self.kind, &self.reference) {
+            (SessionKind::Reference, None) => {}
+            (SessionKind::Reference, Some(_)) => {
+                return Err(SessionError::field(
+                    path,
+                    "reference",
+                    "only material sessions name a reference",
+                ))
+            }
+            (SessionKind::Material, None) => {
+                return Err(SessionError::field(
+                    path,
+                    "reference",
+                    "a material session must name its reference session",
+                ))
+            }
+            (SessionKind::Material, Some(r)) => {
+                name_field(path, "reference", r, "session id")?;
+                check(path, "reference", r != &self.id, || {
+                    "names the session itself".into()
+                })?;
+            }
+        }
+        match (&self.status, self.finished) {
+            (Status::Running, Some(_)) => {
+                return Err(SessionError::field(
+                    path,
+                    "finished",
+                    "is set but status is running",
+                ))
+            }
+            (s, None) if !s.is_running() => {
+                return Err(SessionError::field(
+                    path,
+                    "finished",
+                    "is missing but the session has ended",
+                ))
+            }
+            (_, Some(f)) => check(path, "finished", f >= self.created, || {
+                format!("{f} is before created {}", self.created)
+            })?,
+            _ => {}
+        }
+        for (i, run) in self.runs.iter().enumerate() {
+            check(
+                path,
+                &format!("runs[{i}].started"),
+                run.started >= self.created,
+                || format!("{} is before created {}", run.started, self.created),
+            )?;
+            if let Some(end) = run.ended {
+                check(
+                    path,
+                    &format!("runs[{i}].ended"),
+                    end >= run.started,
+                    || format!("{end} is before the run started ({})", run.started),
+                )?;
+            }
+            check(
+                path,
+                &format!("runs[{i}].exit"),
+                run.exit.as_ref().is_none_or(|s| !s.is_running()),
+                || "a run cannot end as running".into(),
+            )?;
+        }
+        self.rig.validate(path)?;
+        let n = self.plan.len();
+        check(path, "plan", (1..=MAX_PLAN_LEN).contains(&n), || {
+            format!("has {n} patterns; 1 to {MAX_PLAN_LEN} are allowed")
+        })?;
+        let mut seen = HashSet::with_capacity(n);
+        for (i, id) in self.plan.iter().enumerate() {
+            name_field(path, &format!("plan[{i}]"), id, "pattern id")?;
+            check(
+                path,
+                &format!("plan[{i}]"),
+                seen.insert(id.as_str()),
+                || format!("pattern {id:?} is planned twice"),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Position of a pattern in the plan.
+    pub fn plan_index(&self, pattern_id: &str) -> Option<usize> {
+        self.plan.iter().position(|p| p == pattern_id)
+    }
+}
+
+/// Turns a serde_json error at `path` into [`SessionError::Json`].
+pub(crate) fn json_error(
+    path: &Path,
+    e: &serde_json::Error,
+    field: Option<String>,
+) -> SessionError {
+    SessionError::Json {
+        path: path.to_path_buf(),
+        line: e.line(),
+        column: e.column(),
+        field,
+        message: json_message(e),
+    }
+}
+
+/// serde_json's message without the " at line L column C" it appends (we
+/// report those as separate fields).
+pub(crate) fn json_message(e: &serde_json::Error) -> String {
+    let msg = e.to_string();
+    match msg.rfind(" at line ") {
+        Some(i) => msg[..i].to_string(),
+        None => msg.to_string(),
+    }
+}
+
+/// Parses manifest bytes read from `path` (not validated).
+pub(crate) fn parse_manifest(path: &Path, bytes: &[u8]) -> Result<Manifest> {
+    // Syntax first (line and column of broken JSON), then the version, so an
+    // unknown version is reported as such rather than as a missing field.
+    let value: serde_json::Value =
+        serde_json::from_slice(bytes).map_err(|e| json_error(path, &e, None))?;
+    let Some(obj) = value.as_object() else {
+        return Err(SessionError::field(
+            path,
+            "(top level)",
+            "must be a JSON object",
+        ));
+    };
+    match obj.get("format_version") {
+        None => return Err(SessionError::field(path, "format_version", "is missing")),
+        Some(v) if v.as_u64() == Some(u64::from(FORMAT_VERSION)) => {}
+        Some(v) => {
+            return Err(SessionError::UnsupportedVersion {
+                path: path.to_path_buf(),
+                found: v.to_string(),
+                supported: FORMAT_VERSION,
+            })
+        }
+    }
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    serde_path_to_error::deserialize(&mut de).map_err(|e| {
+        let field = e.path().to_string();
+        json_error(path, e.inner(), Some(field))
+    })
+}
+
+/// Reads and validates `dir/manifest.json`; `id` must equal the directory name.
+pub fn read_manifest(dir: &Path) -> Result<Manifest> {
+    let path = dir.join(MANIFEST_FILE);
+    let bytes = std::fs::read(&path).map_err(|e| {
+        if e.kind() == std::io::ErrorKind::NotFound {
+            SessionError::Missing {
+                path: path.clone(),
+                what: "session manifest".into(),
+            }
+        } else {
+            SessionError::io(&path, "read", e)
+        }
+    })?;
+    let manifest = parse_manifest(&path, &bytes)?;
+    let dir_name = dir.file_name().and_then(|n| n.to_str());
+    manifest.validate(&path, dir_name)?;
+    Ok(manifest)
+}
+
+/// Validates and atomically writes `dir/manifest.json`.
+pub(crate) fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<()> {
+    let path = dir.join(MANIFEST_FILE);
+    // Validation also catches non-finite floats, which serde_json would
+    // silently write as `null`.
+    manifest.validate(&path, None)?;
+    let mut bytes = serde_json::to_vec_pretty(manifest).map_err(|e| json_error(&path, &e, None))?;
+    bytes.push(b'\n');
+    write_atomic(&path, &bytes)
+}
