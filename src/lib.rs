@@ -4,9 +4,11 @@
 pub mod camera;
 pub mod clock;
 pub mod cli;
+pub mod config;
 pub mod estimator;
 pub mod hdr;
 pub mod image;
+pub mod metrics;
 pub mod notify;
 pub mod patterns;
 pub mod projector;

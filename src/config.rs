@@ -1,0 +1,592 @@
+//! The service's TOML configuration. Every field has a default, so an empty
+//! file (or no file at all) describes the simulated rig on loopback; the
+//! field-by-field reference is `docs/configuration.md`, the commented example
+//! `systemd/scatterscan.toml`.
+
+use crate::image::Rect;
+use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+/// The port `serve` listens on unless told otherwise ("7878" has no meaning
+/// beyond being unassigned and easy to type).
+pub const DEFAULT_PORT: u16 = 7878;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("config file {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("config field `{field}` = {value}: {why}")]
+    Invalid {
+        field: &'static str,
+        value: String,
+        why: String,
+    },
+}
+
+fn invalid(
+    field: &'static str,
+    value: impl std::fmt::Display,
+    why: impl Into<String>,
+) -> ConfigError {
+    ConfigError::Invalid {
+        field,
+        value: value.to_string(),
+        why: why.into(),
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    pub server: ServerConfig,
+    pub capture: CaptureConfig,
+    pub estimator: EstimatorConfig,
+    pub camera: CameraConfig,
+    pub projector: ProjectorConfig,
+    pub sim: SimConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerConfig {
+    /// Address and port the HTTP API listens on.
+    pub listen: SocketAddr,
+    /// Bearer token every request must carry. Required when `listen` is not
+    /// a loopback address: the lab network must not drive the rig anonymously.
+    pub bearer_token: Option<String>,
+    /// File holding the bearer token (first line), so it need not sit in the
+    /// config; used when `bearer_token` is unset.
+    pub bearer_token_file: Option<PathBuf>,
+    /// Where sessions are written. Empty: `$STATE_DIRECTORY` (set by systemd's
+    /// `StateDirectory=`) or else `./sessions`.
+    pub state_dir: PathBuf,
+    /// Largest request body accepted, bytes.
+    pub max_body_bytes: usize,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            listen: SocketAddr::from(([127, 0, 0, 1], DEFAULT_PORT)),
+            bearer_token: None,
+            bearer_token_file: None,
+            state_dir: PathBuf::new(),
+            max_body_bytes: 64 * 1024,
+        }
+    }
+}
+
+/// How frames are taken; a request may override the bracket and settle time.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CaptureConfig {
+    /// Exposure bracket, seconds, shortest first.
+    pub exposures_s: Vec<f64>,
+    /// Extra wait after the projector reports a pattern on screen, seconds.
+    pub settle_s: f64,
+    /// A frame that fails is taken again this many times before the scan fails.
+    pub frame_retries: u32,
+    /// Brackets waiting for HDR merge / separation before capture waits
+    /// (the back-pressure bound).
+    pub queue_depth: usize,
+    /// Albedo of the white reference plate (0 < albedo <= 1).
+    pub plate_albedo: f64,
+    /// Camera region processed (the paper's 256x256 crop). `None`: the centred
+    /// `default_roi_size` square of the sensor.
+    pub roi: Option<Rect>,
+    /// Side of the default centred ROI, pixels.
+    pub default_roi_size: usize,
+    /// Pixels of margin around the ROI whose irradiance is fitted but not
+    /// reported (light from outside the region scatters in).
+    pub margin_px: usize,
+}
+
+/// The paper's bracket: 5 exposures spaced geometrically from 0.16 s to 3.0 s.
+pub fn paper_bracket() -> Vec<f64> {
+    geometric_bracket(0.16, 3.0, 5)
+}
+
+/// `n` exposures spaced geometrically from `shortest` to `longest`.
+pub fn geometric_bracket(shortest: f64, longest: f64, n: usize) -> Vec<f64> {
+    if n <= 1 {
+        return vec![shortest];
+    }
+    let ratio = (longest / shortest).powf(1.0 / (n - 1) as f64);
+    (0..n)
+        .map(|k| {
+            if k == n - 1 {
+                longest
+            } else {
+                shortest * ratio.powi(k as i32)
+            }
+        })
+        .collect()
+}
+
+impl Default for CaptureConfig {
+    fn default() -> Self {
+        CaptureConfig {
+            exposures_s: paper_bracket(),
+            settle_s: 0.1,
+            frame_retries: 3,
+            queue_depth: 2,
+            plate_albedo: 0.99,
+            roi: None,
+            default_roi_size: 256,
+            margin_px: 0,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EstimatorConfig {
+    /// Number of Gaussians per profile (the paper's NG).
+    pub gaussians: usize,
+    /// Patterns held out of the fit to report a prediction error, then used.
+    pub heldout: usize,
+    /// Upper bound on outer iterations.
+    pub max_iterations: usize,
+    /// Relative objective decrease below which the fit stops.
+    pub tolerance: f64,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        EstimatorConfig {
+            gaussians: 8,
+            heldout: 4,
+            max_iterations: 200,
+            tolerance: 1e-7,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraBackendKind {
+    /// hw-sim's simulated camera looking at the simulated scene.
+    Sim,
+    /// A GenICam camera through Aravis (feature `aravis`).
+    Aravis,
+    /// A V4L2 camera (feature `v4l`).
+    V4l2,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraConfig {
+    pub backend: CameraBackendKind,
+    /// Camera id or serial (`scatterscan cameras` lists them); empty: the
+    /// first one found.
+    pub id: String,
+    /// Linear analog gain (1.0 = unity).
+    pub gain: f64,
+    /// Bits per sample requested (8, 10, 12, 16), where the camera offers it.
+    pub bits: u8,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        CameraConfig {
+            backend: CameraBackendKind::Sim,
+            id: String::new(),
+            gain: 1.0,
+            bits: 12,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ProjectorBackendKind {
+    /// An in-memory raster (the simulated rig reads it back).
+    Memory,
+    /// Off-screen wgpu rendering with read-back.
+    Offscreen,
+    /// A full-screen winit + wgpu window on a real monitor.
+    Window,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ProjectorConfig {
+    pub backend: ProjectorBackendKind,
+    /// Window backend: monitor by name ("DP-1"), index ("1"), or
+    /// "non-primary". Empty: the non-primary monitor.
+    pub monitor: String,
+    /// Raster size for the memory and offscreen backends (a window takes the
+    /// monitor's native size).
+    pub width: usize,
+    pub height: usize,
+    /// Where patterns are drawn, projector pixels; `None`: the whole raster.
+    pub pattern_rect: Option<Rect>,
+}
+
+impl Default for ProjectorConfig {
+    fn default() -> Self {
+        ProjectorConfig {
+            backend: ProjectorBackendKind::Memory,
+            monitor: String::new(),
+            width: 1280,
+            height: 800,
+            pattern_rect: None,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClockKind {
+    /// Exposures and settle times pass instantly (tests, demo).
+    Virtual,
+    /// Exposures and settle times take their real duration.
+    Realtime,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SimScene {
+    /// The white reference plate is in place.
+    Plate,
+    /// The heterogeneous translucent material is in place.
+    Material,
+    /// Plate for reference captures, material for scans: the simulated
+    /// operator swaps them as asked.
+    Auto,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimConfig {
+    pub clock: ClockKind,
+    /// Seed of every random draw (noise, material); equal seeds, equal frames.
+    pub seed: u64,
+    /// Simulated sensor size, pixels.
+    pub sensor_width: usize,
+    pub sensor_height: usize,
+    pub scene: SimScene,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            clock: ClockKind::Virtual,
+            seed: 1,
+            sensor_width: 320,
+            sensor_height: 320,
+            scene: SimScene::Auto,
+        }
+    }
+}
+
+impl Config {
+    /// Parse TOML text; `origin` names the source in errors.
+    pub fn from_toml(text: &str, origin: &Path) -> Result<Config, ConfigError> {
+        let config: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Config::from_toml(&text, path)
+    }
+
+    /// Check every field's range, naming the first one that is wrong.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        validate_bracket("capture.exposures_s", &self.capture.exposures_s)?;
+        validate_settle("capture.settle_s", self.capture.settle_s)?;
+        let c = &self.capture;
+        if c.frame_retries > 100 {
+            return Err(invalid(
+                "capture.frame_retries",
+                c.frame_retries,
+                "at most 100",
+            ));
+        }
+        if c.queue_depth == 0 || c.queue_depth > 64 {
+            return Err(invalid(
+                "capture.queue_depth",
+                c.queue_depth,
+                "must be 1..=64",
+            ));
+        }
+        validate_albedo("capture.plate_albedo", c.plate_albedo)?;
+        if c.default_roi_size == 0 {
+            return Err(invalid("capture.default_roi_size", 0, "must be positive"));
+        }
+        if let Some(r) = c.roi {
+            if r.width == 0 || r.height == 0 {
+                return Err(invalid(
+                    "capture.roi",
+                    format!("{r:?}"),
+                    "width and height must be positive",
+                ));
+            }
+        }
+        let e = &self.estimator;
+        validate_gaussians("estimator.gaussians", e.gaussians)?;
+        if e.heldout > 16 {
+            return Err(invalid(
+                "estimator.heldout",
+                e.heldout,
+                "at most 16 of the 32 patterns",
+            ));
+        }
+        if e.max_iterations == 0 || e.max_iterations > 100_000 {
+            return Err(invalid(
+                "estimator.max_iterations",
+                e.max_iterations,
+                "must be 1..=100000",
+            ));
+        }
+        if !(e.tolerance.is_finite() && e.tolerance > 0.0) {
+            return Err(invalid(
+                "estimator.tolerance",
+                e.tolerance,
+                "must be a positive number",
+            ));
+        }
+        if !(self.camera.gain.is_finite() && self.camera.gain > 0.0) {
+            return Err(invalid(
+                "camera.gain",
+                self.camera.gain,
+                "must be a positive number",
+            ));
+        }
+        if ![8, 10, 12, 14, 16].contains(&self.camera.bits) {
+            return Err(invalid(
+                "camera.bits",
+                self.camera.bits,
+                "must be 8, 10, 12, 14 or 16",
+            ));
+        }
+        let p = &self.projector;
+        if p.width == 0 || p.height == 0 || p.width > 16384 || p.height > 16384 {
+            return Err(invalid(
+                "projector.width/height",
+                format!("{}x{}", p.width, p.height),
+                "must be 1..=16384 each",
+            ));
+        }
+        if let Some(r) = p.pattern_rect {
+            if p.backend != ProjectorBackendKind::Window && !r.fits_in(p.width, p.height) {
+                return Err(invalid(
+                    "projector.pattern_rect",
+                    format!("{r:?}"),
+                    format!("must lie inside the {}x{} raster", p.width, p.height),
+                ));
+            }
+        }
+        let s = &self.sim;
+        if s.sensor_width < 8
+            || s.sensor_height < 8
+            || s.sensor_width > 8192
+            || s.sensor_height > 8192
+        {
+            return Err(invalid(
+                "sim.sensor_width/height",
+                format!("{}x{}", s.sensor_width, s.sensor_height),
+                "must be 8..=8192 each",
+            ));
+        }
+        if self.server.max_body_bytes < 1024 {
+            return Err(invalid(
+                "server.max_body_bytes",
+                self.server.max_body_bytes,
+                "at least 1024",
+            ));
+        }
+        Ok(())
+    }
+
+    /// The sessions directory this config resolves to.
+    pub fn state_dir(&self) -> PathBuf {
+        if !self.server.state_dir.as_os_str().is_empty() {
+            return self.server.state_dir.clone();
+        }
+        // systemd may list several colon-separated directories; the first is ours.
+        if let Some(dir) = std::env::var_os("STATE_DIRECTORY") {
+            if let Some(first) = dir.to_string_lossy().split(':').next() {
+                if !first.is_empty() {
+                    return PathBuf::from(first);
+                }
+            }
+        }
+        PathBuf::from("sessions")
+    }
+
+    /// The bearer token, read from `bearer_token` or `bearer_token_file`.
+    pub fn bearer_token(&self) -> Result<Option<String>, ConfigError> {
+        if let Some(t) = &self.server.bearer_token {
+            return check_token("server.bearer_token", t.clone()).map(Some);
+        }
+        if let Some(path) = &self.server.bearer_token_file {
+            let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+                path: path.clone(),
+                source,
+            })?;
+            let first = text.lines().next().unwrap_or("").trim().to_string();
+            return check_token("server.bearer_token_file", first).map(Some);
+        }
+        Ok(None)
+    }
+
+    /// Whether this is the simulated rig (camera and projector simulated).
+    pub fn is_simulated(&self) -> bool {
+        self.camera.backend == CameraBackendKind::Sim
+    }
+}
+
+fn check_token(field: &'static str, token: String) -> Result<String, ConfigError> {
+    if token.len() < 16 {
+        return Err(invalid(
+            field,
+            "(hidden)",
+            "a bearer token needs at least 16 characters",
+        ));
+    }
+    if !token.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err(invalid(
+            field,
+            "(hidden)",
+            "a bearer token may hold only visible ASCII characters",
+        ));
+    }
+    Ok(token)
+}
+
+/// Longest single exposure accepted, seconds (a 30-minute scan has 800
+/// frames; anything near this is a typo in milliseconds).
+pub const MAX_EXPOSURE_S: f64 = 60.0;
+/// Most exposures in one bracket.
+pub const MAX_BRACKET_LEN: usize = 16;
+/// Longest settle time accepted, seconds.
+pub const MAX_SETTLE_S: f64 = 10.0;
+/// Most Gaussians per profile.
+pub const MAX_GAUSSIANS: usize = 32;
+
+pub fn validate_bracket(field: &'static str, bracket: &[f64]) -> Result<(), ConfigError> {
+    if bracket.is_empty() || bracket.len() > MAX_BRACKET_LEN {
+        return Err(invalid(
+            field,
+            format!("{} exposures", bracket.len()),
+            format!("a bracket holds 1..={MAX_BRACKET_LEN} exposures"),
+        ));
+    }
+    for &e in bracket {
+        if !(e.is_finite() && e > 0.0 && e <= MAX_EXPOSURE_S) {
+            return Err(invalid(
+                field,
+                e,
+                format!("every exposure must be in (0, {MAX_EXPOSURE_S}] seconds"),
+            ));
+        }
+    }
+    if bracket.windows(2).any(|w| w[0] >= w[1]) {
+        return Err(invalid(
+            field,
+            format!("{bracket:?}"),
+            "exposures must be strictly increasing",
+        ));
+    }
+    Ok(())
+}
+
+pub fn validate_settle(field: &'static str, settle_s: f64) -> Result<(), ConfigError> {
+    if !(settle_s.is_finite() && (0.0..=MAX_SETTLE_S).contains(&settle_s)) {
+        return Err(invalid(
+            field,
+            settle_s,
+            format!("must be in [0, {MAX_SETTLE_S}] seconds"),
+        ));
+    }
+    Ok(())
+}
+
+pub fn validate_albedo(field: &'static str, albedo: f64) -> Result<(), ConfigError> {
+    if !(albedo.is_finite() && albedo > 0.0 && albedo <= 1.0) {
+        return Err(invalid(field, albedo, "must be in (0, 1]"));
+    }
+    Ok(())
+}
+
+pub fn validate_gaussians(field: &'static str, n: usize) -> Result<(), ConfigError> {
+    if n == 0 || n > MAX_GAUSSIANS {
+        return Err(invalid(field, n, format!("must be 1..={MAX_GAUSSIANS}")));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_config_is_the_simulated_rig_on_loopback() {
+        let c = Config::from_toml("", Path::new("x.toml")).unwrap();
+        assert!(c.is_simulated());
+        assert_eq!(c.server.listen.to_string(), "127.0.0.1:7878");
+        assert_eq!(c.capture.exposures_s.len(), 5);
+        assert_eq!(c.estimator.gaussians, 8);
+    }
+
+    #[test]
+    fn paper_bracket_spans_0_16_to_3_0_geometrically() {
+        let b = paper_bracket();
+        assert_eq!(b.first(), Some(&0.16));
+        assert_eq!(b.last(), Some(&3.0));
+        let r0 = b[1] / b[0];
+        for w in b.windows(2) {
+            assert!((w[1] / w[0] - r0).abs() < 1e-12);
+        }
+        // (3.0 / 0.16)^(1/4), worked by hand.
+        assert!((r0 - 2.080_894).abs() < 1e-5);
+    }
+
+    #[test]
+    fn unknown_field_and_bad_values_name_the_field() {
+        let e = Config::from_toml("[capture]\nexposure_s = [1.0]\n", Path::new("lab.toml"))
+            .unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains("lab.toml") && msg.contains("exposure_s"),
+            "{msg}"
+        );
+
+        let e = Config::from_toml("[capture]\nexposures_s = [-0.1, 1.0]\n", Path::new("x"))
+            .unwrap_err();
+        assert!(e.to_string().contains("capture.exposures_s"), "{e}");
+
+        let e =
+            Config::from_toml("[capture]\nexposures_s = [1.0, 0.5]\n", Path::new("x")).unwrap_err();
+        assert!(e.to_string().contains("increasing"), "{e}");
+
+        let e = Config::from_toml("[estimator]\ngaussians = 0\n", Path::new("x")).unwrap_err();
+        assert!(e.to_string().contains("estimator.gaussians"), "{e}");
+    }
+
+    #[test]
+    fn short_tokens_are_refused() {
+        let c = Config::from_toml("[server]\nbearer_token = \"abc\"\n", Path::new("x")).unwrap();
+        let e = c.bearer_token().unwrap_err();
+        assert!(e.to_string().contains("16 characters"), "{e}");
+        assert!(
+            !e.to_string().contains("abc"),
+            "the token must not be echoed: {e}"
+        );
+    }
+}
