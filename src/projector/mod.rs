@@ -3,6 +3,13 @@
 
 use serde::{Deserialize, Serialize};
 
+pub mod gpu;
+pub mod memory;
+pub mod monitor;
+pub mod offscreen;
+pub mod window;
+pub mod x11_screen;
+
 /// An 8-bit grey raster the size of the projector, row-major. The same value
 /// drives the red, green and blue sub-pixels.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -10,6 +17,40 @@ pub struct ProjectorImage {
     pub width: usize,
     pub height: usize,
     pub data: Vec<u8>,
+}
+
+impl ProjectorImage {
+    /// Every pixel `value`.
+    pub fn filled(width: usize, height: usize, value: u8) -> Self {
+        ProjectorImage {
+            width,
+            height,
+            data: vec![value; width * height],
+        }
+    }
+
+    /// `Ok` when this image has exactly the projector's size and a
+    /// consistent buffer; projectors never scale.
+    pub fn check_size(&self, info: &ProjectorInfo) -> Result<(), ProjectorError> {
+        if self.width != info.width || self.height != info.height {
+            return Err(ProjectorError::SizeMismatch {
+                got_w: self.width,
+                got_h: self.height,
+                want_w: info.width,
+                want_h: info.height,
+            });
+        }
+        if self.data.len() != self.width * self.height {
+            return Err(ProjectorError::Backend(format!(
+                "pattern image {}x{} has {} bytes, expected {}",
+                self.width,
+                self.height,
+                self.data.len(),
+                self.width * self.height
+            )));
+        }
+        Ok(())
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
