@@ -12,10 +12,17 @@
 //! [`Watchdog::alive`] once per frame, and the engine's idle loop calls it on
 //! every [`Watchdog::idle_tick`] while no capture runs. If either loop hangs,
 //! the pings stop and systemd restarts the service after `WatchdogSec=`.
+//!
+//! Logs: under systemd, stderr is a stream to the journal, which keeps each
+//! line as one opaque MESSAGE. [`journald_layer`] instead sends every event
+//! natively, with its fields and those of the spans around it (scan id,
+//! pattern, frame) as journal fields, so `journalctl SCAN=...` finds them.
 
 use std::ffi::{OsStr, OsString};
+use std::os::fd::AsFd;
 use std::os::linux::net::SocketAddrExt;
 use std::os::unix::ffi::OsStrExt;
+use std::os::unix::fs::MetadataExt;
 use std::os::unix::net::{SocketAddr, UnixDatagram};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -271,6 +278,55 @@ fn micros(d: Duration) -> u64 {
     u64::try_from(d.as_micros()).unwrap_or(u64::MAX - 1)
 }
 
+/// Whether stderr is the service manager's journal stream: systemd sets
+/// `JOURNAL_STREAM=DEVICE:INODE` for it, and a child that inherited the
+/// variable but has its stderr elsewhere must not log to the journal.
+pub fn stderr_is_journal() -> bool {
+    match std::env::var("JOURNAL_STREAM") {
+        Ok(value) => is_same_stream(&value, &std::io::stderr()),
+        Err(_) => false,
+    }
+}
+
+/// Whether `stream` is the file `JOURNAL_STREAM` names (`DEVICE:INODE`).
+pub fn is_same_stream(journal_stream: &str, stream: &impl AsFd) -> bool {
+    let Some((dev, ino)) = journal_stream.trim().split_once(':') else {
+        return false;
+    };
+    let (Ok(dev), Ok(ino)) = (dev.parse::<u64>(), ino.parse::<u64>()) else {
+        return false;
+    };
+    let Ok(fd) = stream.as_fd().try_clone_to_owned() else {
+        return false;
+    };
+    match std::fs::File::from(fd).metadata() {
+        Ok(m) => m.dev() == dev && m.ino() == ino,
+        Err(_) => false,
+    }
+}
+
+/// A `tracing` layer that writes to journald natively, when stderr is the
+/// journal stream (else `None`: log as text to stderr). Field names are
+/// upper-cased and not prefixed: a `scan` span field becomes `SCAN=`,
+/// `pattern` becomes `PATTERN=`; `SYSLOG_IDENTIFIER=scatterscan`.
+pub fn journald_layer() -> Option<tracing_journald::Layer> {
+    if !stderr_is_journal() {
+        return None;
+    }
+    match tracing_journald::layer() {
+        Ok(layer) => Some(
+            layer
+                .with_field_prefix(None)
+                .with_syslog_identifier("scatterscan".to_string()),
+        ),
+        Err(e) => {
+            // Logging is not up yet: say it the only way there is.
+            eprintln!("journald socket unusable ({e}); logging to stderr as text");
+            None
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -328,6 +384,22 @@ mod tests {
             err.to_string().contains("/nonexistent/scatterscan.sock"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn journal_stream_must_name_the_very_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = std::fs::File::create(dir.path().join("stderr")).unwrap();
+        let other = std::fs::File::create(dir.path().join("other")).unwrap();
+        let m = file.metadata().unwrap();
+        let value = format!("{}:{}", m.dev(), m.ino());
+        assert!(is_same_stream(&value, &file));
+        assert!(
+            !is_same_stream(&value, &other),
+            "an inherited JOURNAL_STREAM for another file"
+        );
+        assert!(!is_same_stream("garbage", &file));
+        assert!(!is_same_stream(&format!("{}:x", m.dev()), &file));
     }
 
     #[test]
