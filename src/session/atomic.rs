@@ -51,6 +51,18 @@ pub fn write_atomic_with(
     path: &Path,
     fill: impl FnOnce(&mut File) -> io::Result<()>,
 ) -> Result<()> {
+    write_atomic_durable(path, true, fill)
+}
+
+/// [`write_atomic_with`], flushing to the disk only when `sync` is true.
+/// Without the flushes the replacement is still atomic for every process
+/// (a killed writer leaves the old or the new version), but a power cut may
+/// lose the new version or, on some filesystems, leave it empty.
+pub fn write_atomic_durable(
+    path: &Path,
+    sync: bool,
+    fill: impl FnOnce(&mut File) -> io::Result<()>,
+) -> Result<()> {
     let temp = temp_path_for(path)?;
     let dir = parent_dir(path);
     let written = (|| -> io::Result<()> {
@@ -62,7 +74,9 @@ pub fn write_atomic_with(
         fill(&mut file)?;
         // The data must be on disk before the rename makes it visible, or a
         // power cut could leave the final name pointing at an empty inode.
-        file.sync_data()?;
+        if sync {
+            file.sync_data()?;
+        }
         Ok(())
     })();
     if let Err(e) = written {
@@ -75,7 +89,10 @@ pub fn write_atomic_with(
         let _ = fs::remove_file(&temp);
         return Err(SessionError::io(path, "rename into place", e));
     }
-    sync_dir(dir)
+    if sync {
+        sync_dir(dir)?;
+    }
+    Ok(())
 }
 
 fn parent_dir(path: &Path) -> &Path {

@@ -6,18 +6,19 @@
 //! HDR image (`hdr/<pattern>.exr`):
 //! - radiance: `Y` (mono) or `R`, `G`, `B` (colour); linear, per second at
 //!   unit gain, dark subtracted. Required.
-//! - `valid`: 1 where the radiance is usable, 0 where not (no usable
-//!   exposure, saturated even at the shortest one). Optional; absent means
-//!   every pixel is valid.
-//! - `count`: number of exposures merged into the pixel (0..bracket length),
-//!   optional.
+//! - `valid` (or per colour `valid.Y`, `valid.R`, ...): 1 where the
+//!   radiance is usable, 0 where not (no usable exposure, saturated even at
+//!   the shortest one). Optional; absent means every pixel is valid.
+//! - `count` (or `count.Y`, ...): number of exposures merged into the pixel
+//!   (0..=bracket length), optional.
 //! - anything else (e.g. `variance.Y`, `saturated`) is kept and not checked.
 //!
 //! Separated image (`separated/<estimation pattern>.exr`):
 //! - `global.Y` or `global.R`, `global.G`, `global.B`: the subsurface
 //!   (global) component, required.
 //! - `direct.Y` / `direct.R,G,B`: optional.
-//! - `valid`: as above, optional.
+//! - `valid` / `valid.Y` ...: as above, optional (`valid.Y` covers both
+//!   `global.Y` and `direct.Y`).
 
 use super::error::{Result, SessionError};
 use super::exr_io::Planes;
@@ -32,6 +33,7 @@ pub const RGB: [&str; 3] = ["R", "G", "B"];
 /// A view of planes being written or read: names and planes, any order.
 pub(crate) trait PlaneSet {
     fn plane(&self, name: &str) -> Option<&Plane<f32>>;
+    fn plane_names(&self) -> Vec<&str>;
     fn has(&self, name: &str) -> bool {
         self.plane(name).is_some()
     }
@@ -41,12 +43,27 @@ impl PlaneSet for Planes {
     fn plane(&self, name: &str) -> Option<&Plane<f32>> {
         self.get(name)
     }
+    fn plane_names(&self) -> Vec<&str> {
+        self.names().collect()
+    }
 }
 
 impl PlaneSet for [(&str, &Plane<f32>)] {
     fn plane(&self, name: &str) -> Option<&Plane<f32>> {
         self.iter().find(|(n, _)| *n == name).map(|(_, p)| *p)
     }
+    fn plane_names(&self) -> Vec<&str> {
+        self.iter().map(|(n, _)| *n).collect()
+    }
+}
+
+/// `base` itself or `base.<colour>`: a flag given once for all colours or
+/// per colour.
+fn is_flag(name: &str, base: &str) -> bool {
+    name == base
+        || name
+            .strip_prefix(base)
+            .is_some_and(|rest| rest.starts_with('.'))
 }
 
 fn channel_err(path: &Path, channel: &str, problem: String) -> SessionError {
@@ -103,43 +120,49 @@ fn check_flags_and_finite(
     finite: &[String],
     max_count: Option<usize>,
 ) -> Result<()> {
-    let valid = set.plane(VALID);
-    if let Some(v) = valid {
-        if let Some(i) = v.data.iter().position(|&f| f != 0.0 && f != 1.0) {
-            return Err(channel_err(
-                path,
-                VALID,
-                format!(
-                    "{} at x={}, y={}: must be 0 or 1",
-                    v.data[i],
-                    i % v.width,
-                    i / v.width
-                ),
-            ));
-        }
-    }
-    if let Some(c) = set.plane(COUNT) {
-        let max = max_count.map_or(f32::MAX, |m| m as f32);
-        if let Some(i) = c
-            .data
-            .iter()
-            .position(|&f| !(f.is_finite() && f >= 0.0 && f.fract() == 0.0 && f <= max))
-        {
-            return Err(channel_err(
-                path,
-                COUNT,
-                format!(
-                    "{} at x={}, y={}: must be a whole number of exposures{}",
-                    c.data[i],
-                    i % c.width,
-                    i / c.width,
-                    max_count.map_or(String::new(), |m| format!(" in 0..={m}"))
-                ),
-            ));
+    for name in set.plane_names() {
+        let Some(p) = set.plane(name) else { continue };
+        if is_flag(name, VALID) {
+            if let Some(i) = p.data.iter().position(|&f| f != 0.0 && f != 1.0) {
+                return Err(channel_err(
+                    path,
+                    name,
+                    format!(
+                        "{} at x={}, y={}: must be 0 or 1",
+                        p.data[i],
+                        i % p.width,
+                        i / p.width
+                    ),
+                ));
+            }
+        } else if is_flag(name, COUNT) {
+            let max = max_count.map_or(f32::MAX, |m| m as f32);
+            let bad = |f: f32| !(f.is_finite() && f >= 0.0 && f.fract() == 0.0 && f <= max);
+            if let Some(i) = p.data.iter().position(|&f| bad(f)) {
+                return Err(channel_err(
+                    path,
+                    name,
+                    format!(
+                        "{} at x={}, y={}: must be a whole number of exposures{}",
+                        p.data[i],
+                        i % p.width,
+                        i / p.width,
+                        max_count.map_or(String::new(), |m| format!(" in 0..={m}"))
+                    ),
+                ));
+            }
         }
     }
     for name in finite {
         let Some(p) = set.plane(name) else { continue };
+        // The flag for this colour (`valid.Y` for `global.Y`), else the
+        // shared one, else every pixel counts as valid.
+        let colour = name.rsplit('.').next().unwrap_or(name);
+        let per_colour = format!("{VALID}.{colour}");
+        let (valid_name, valid) = match set.plane(&per_colour) {
+            Some(v) => (per_colour.as_str(), Some(v)),
+            None => (VALID, set.plane(VALID)),
+        };
         let bad = p
             .data
             .iter()
@@ -150,7 +173,8 @@ fn check_flags_and_finite(
                 path,
                 name,
                 format!(
-                    "{} at x={}, y={} where the pixel is valid (set `valid` to 0 there, or give a finite value)",
+                    "{} at x={}, y={} where the pixel is valid (set `{valid_name}` to 0 there, \
+                     or give a finite value)",
                     p.data[i],
                     i % p.width,
                     i / p.width
@@ -213,6 +237,36 @@ mod tests {
         assert!(check_hdr(p(), &[("Y", &y), ("valid", &half)][..], 5).is_err());
         assert!(check_hdr(p(), &[("Y", &y), ("count", &half)][..], 5).is_err());
         assert!(check_hdr(p(), &[("Y", &y), ("count", &count)][..], 4).is_err());
+    }
+
+    #[test]
+    fn per_colour_flags() {
+        let y = Plane::filled(2, 1, 1.0f32);
+        let nan_r = Plane::from_fn(2, 1, |x, _| if x == 0 { f32::NAN } else { 1.0 });
+        let v_r = Plane::from_fn(2, 1, |x, _| if x == 0 { 0.0 } else { 1.0 });
+        let ones = Plane::filled(2, 1, 1.0f32);
+        let rgb = |v: &'static str, p: &Plane<f32>| {
+            check_hdr(
+                Path::new("x.exr"),
+                &[
+                    ("R", &nan_r),
+                    ("G", &y),
+                    ("B", &y),
+                    (v, p),
+                    ("valid.G", &ones),
+                ][..],
+                5,
+            )
+        };
+        rgb("valid.R", &v_r).unwrap();
+        // The shared flag does not cover R when it says valid.
+        let e = rgb("valid", &ones).unwrap_err();
+        assert!(e.to_string().contains("`valid`"), "{e}");
+        let two = Plane::filled(2, 1, 2.0f32);
+        assert!(check_hdr(Path::new("x.exr"), &[("Y", &y), ("valid.Y", &two)][..], 5).is_err());
+        assert!(check_hdr(Path::new("x.exr"), &[("Y", &y), ("count.Y", &two)][..], 1).is_err());
+        // Names that merely start like a flag are not flags.
+        check_hdr(Path::new("x.exr"), &[("Y", &y), ("validity", &two)][..], 5).unwrap();
     }
 
     #[test]

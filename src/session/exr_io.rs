@@ -37,11 +37,34 @@ const MAX_SIDE: usize = 1 << 15;
 /// some older readers do not support.
 const MAX_CHANNEL_NAME: usize = 31;
 
-/// Lossless and, on noisy 12-bit sensor data, both smaller and faster to
-/// write than ZIP (measured: see docs/session-format.md).
-const RAW_COMPRESSION: Compression = Compression::PIZ;
 /// Lossless for f32 (PXR24 would round to 24 bits, B44 is f16 only).
 const PLANE_COMPRESSION: Compression = Compression::ZIP16;
+
+/// Images at least this many pixels are compressed on several threads: the
+/// exr crate builds a thread pool per file, which costs a few ms and only
+/// pays off on large images (measured by `examples/session_write_bench`).
+const PARALLEL_FROM_PIXELS: usize = 1 << 20;
+
+/// How raw frames are compressed. Both are lossless and standard; a reader
+/// needs no setting. See `docs/session-format.md` for measured costs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum RawCompression {
+    /// ZIP in blocks of 16 rows: about 55% of the uncompressed size on noisy
+    /// 12-bit data, ~10 ms for 256x256 on one core.
+    #[default]
+    Zip,
+    /// Stored as is: twice the bytes of the samples (U32), well under 1 ms.
+    None,
+}
+
+impl RawCompression {
+    fn exr(self) -> Compression {
+        match self {
+            RawCompression::Zip => Compression::ZIP16,
+            RawCompression::None => Compression::Uncompressed,
+        }
+    }
+}
 
 /// Named f32 planes of one image, all the same size, sorted by channel name
 /// (the order EXR stores them in).
@@ -94,23 +117,31 @@ fn encode(
     );
     let image = Image::from_layer(layer);
     let mut bytes = Cursor::new(Vec::new());
-    // One thread: the exr crate builds a fresh thread pool per parallel write,
-    // which costs more than it saves on frame-sized images (measured).
-    image.write().non_parallel().to_buffered(&mut bytes)?;
+    if w * h >= PARALLEL_FROM_PIXELS {
+        image.write().to_buffered(&mut bytes)?;
+    } else {
+        image.write().non_parallel().to_buffered(&mut bytes)?;
+    }
     Ok(bytes.into_inner())
 }
 
 /// Encodes a raw frame (row-major `u16` samples) as EXR bytes.
-pub fn encode_raw(path: &Path, width: usize, height: usize, pixels: &[u16]) -> Result<Vec<u8>> {
+pub fn encode_raw(
+    path: &Path,
+    width: usize,
+    height: usize,
+    pixels: &[u16],
+    compression: RawCompression,
+) -> Result<Vec<u8>> {
     check_size_field(path, width, height, pixels.len())?;
     let samples: Vec<u32> = pixels.iter().map(|&v| u32::from(v)).collect();
     let channel = AnyChannel::new(RAW_CHANNEL, FlatSamples::U32(samples));
-    encode(vec![channel], width, height, RAW_COMPRESSION).map_err(|e| exr_error(path, e))
+    encode(vec![channel], width, height, compression.exr()).map_err(|e| exr_error(path, e))
 }
 
-/// Writes a raw frame atomically to `path`.
+/// Writes a raw frame atomically to `path` (ZIP compressed).
 pub fn write_raw_file(path: &Path, width: usize, height: usize, pixels: &[u16]) -> Result<()> {
-    let bytes = encode_raw(path, width, height, pixels)?;
+    let bytes = encode_raw(path, width, height, pixels, RawCompression::Zip)?;
     write_atomic_with(path, |f| f.write_all(&bytes))
 }
 
@@ -451,11 +482,29 @@ mod tests {
         Path::new("test.exr")
     }
 
+    fn encode_raw_zip(path: &Path, w: usize, h: usize, px: &[u16]) -> Result<Vec<u8>> {
+        encode_raw(path, w, h, px, RawCompression::Zip)
+    }
+
+    #[test]
+    fn both_raw_compressions_round_trip() {
+        let (w, h) = (64, 33);
+        let px: Vec<u16> = (0..w * h).map(|i| (i * 31 % 4096) as u16).collect();
+        for c in [RawCompression::Zip, RawCompression::None] {
+            let bytes = encode_raw(p(), w, h, &px, c).unwrap();
+            assert_eq!(
+                decode_raw(p(), &bytes, (w, h), "test", 4095).unwrap(),
+                px,
+                "{c:?}"
+            );
+        }
+    }
+
     #[test]
     fn raw_roundtrip_full_range() {
         let (w, h) = (37, 23);
         let pixels: Vec<u16> = (0..w * h).map(|i| (i * 7919 % 65536) as u16).collect();
-        let bytes = encode_raw(p(), w, h, &pixels).unwrap();
+        let bytes = encode_raw_zip(p(), w, h, &pixels).unwrap();
         assert_eq!(bytes[..4], EXR_MAGIC);
         assert_eq!(
             decode_raw(p(), &bytes, (w, h), "test", u16::MAX).unwrap(),
@@ -465,14 +514,14 @@ mod tests {
 
     #[test]
     fn raw_sample_over_bit_depth_is_refused() {
-        let bytes = encode_raw(p(), 2, 1, &[4095, 4096]).unwrap();
+        let bytes = encode_raw_zip(p(), 2, 1, &[4095, 4096]).unwrap();
         let err = decode_raw(p(), &bytes, (2, 1), "test", 4095).unwrap_err();
         assert!(err.to_string().contains("x=1, y=0"), "{err}");
     }
 
     #[test]
     fn raw_size_mismatch_names_both_sizes() {
-        let bytes = encode_raw(p(), 4, 3, &[0; 12]).unwrap();
+        let bytes = encode_raw_zip(p(), 4, 3, &[0; 12]).unwrap();
         let err = decode_raw(p(), &bytes, (3, 4), "the ROI", 4095).unwrap_err();
         let msg = err.to_string();
         assert!(
@@ -513,7 +562,7 @@ mod tests {
 
     #[test]
     fn raw_file_read_as_planes_is_refused() {
-        let bytes = encode_raw(p(), 2, 2, &[1, 2, 3, 4]).unwrap();
+        let bytes = encode_raw_zip(p(), 2, 2, &[1, 2, 3, 4]).unwrap();
         let err = decode_planes(p(), &bytes, None).unwrap_err();
         assert!(matches!(err, SessionError::Channel { .. }), "{err:?}");
     }

@@ -15,6 +15,7 @@ use super::manifest::{json_error, json_message, Manifest};
 use super::names::raw_frame_name;
 use crate::camera::FrameMeta;
 use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -152,6 +153,29 @@ pub(crate) fn check_record(
     Ok(())
 }
 
+/// Each frame is recorded once: its image file is named by pattern and
+/// exposure, so a second record would describe an image that the first no
+/// longer matches.
+fn check_unique(
+    path: &Path,
+    line: usize,
+    r: &FrameRecord,
+    seen: &mut HashMap<(String, usize), usize>,
+) -> Result<()> {
+    match seen.insert((r.pattern.clone(), r.exposure_index), line) {
+        None => Ok(()),
+        Some(first) => Err(line_error(
+            path,
+            line,
+            "pattern",
+            format!(
+                "{:?} at exposure {} was already recorded on line {first}",
+                r.pattern, r.exposure_index
+            ),
+        )),
+    }
+}
+
 /// Parses and checks journal bytes read from `path`.
 pub(crate) fn parse_journal(
     path: &Path,
@@ -164,6 +188,7 @@ pub(crate) fn parse_journal(
     };
     let mut records = Vec::new();
     let mut lines = Vec::new();
+    let mut seen = HashMap::new();
     let mut line_no = 0;
     for line in body.split_inclusive(|&b| b == b'\n') {
         line_no += 1;
@@ -173,6 +198,7 @@ pub(crate) fn parse_journal(
         }
         let record = parse_line(path, line_no, text)?;
         check_record(path, line_no, records.len(), &record, manifest)?;
+        check_unique(path, line_no, &record, &mut seen)?;
         records.push(record);
         lines.push(line_no);
     }
@@ -202,6 +228,7 @@ pub(crate) fn parse_journal(
     match parse_line(path, line_no + 1, tail) {
         Ok(record) => {
             check_record(path, line_no + 1, parsed.records.len(), &record, manifest)?;
+            check_unique(path, line_no + 1, &record, &mut seen)?;
             parsed.records.push(record);
             parsed.lines.push(line_no + 1);
             parsed.good_len = bytes.len() as u64;
@@ -218,6 +245,8 @@ pub(crate) struct JournalWriter {
     file: File,
     path: PathBuf,
     len: u64,
+    /// Flush each line to the disk (see `Durability`).
+    pub sync: bool,
 }
 
 impl JournalWriter {
@@ -238,6 +267,7 @@ impl JournalWriter {
             file,
             path: path.to_path_buf(),
             len: parsed.good_len,
+            sync: true,
         };
         if on_disk != parsed.good_len {
             w.file
@@ -259,10 +289,11 @@ impl JournalWriter {
     }
 
     fn append_bytes(&mut self, bytes: &[u8]) -> Result<()> {
-        let written = self
-            .file
-            .write_all(bytes)
-            .and_then(|()| self.file.sync_data());
+        let sync = self.sync;
+        let written =
+            self.file
+                .write_all(bytes)
+                .and_then(|()| if sync { self.file.sync_data() } else { Ok(()) });
         if let Err(e) = written {
             // Leave no partial line behind (ENOSPC mid-write): cut back to the
             // last whole record. If even that fails, the next open drops it.

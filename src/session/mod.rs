@@ -25,7 +25,7 @@ pub mod names;
 pub mod store;
 
 pub use error::SessionError;
-pub use exr_io::{read_planes_file, write_planes_file, Planes, EXR_MAGIC};
+pub use exr_io::{read_planes_file, write_planes_file, Planes, RawCompression, EXR_MAGIC};
 pub use journal::{FrameRecord, TornTail, JOURNAL_FILE};
 pub use manifest::{
     CameraRecord, Manifest, ProjectorRecord, ReplayFrom, Rig, Run, SessionKind, Status,
@@ -33,6 +33,6 @@ pub use manifest::{
 };
 pub use names::{validate_component, validate_relative_path};
 pub use store::{
-    interrupt_orphaned_runs, list_sessions, new_session_id, ImageWriter, PlannedFrame, Recovery,
-    Session, SessionList, SessionStart, SessionSummary, SessionWriter,
+    interrupt_orphaned_runs, list_sessions, new_session_id, Durability, ImageWriter, PlannedFrame,
+    Recovery, Session, SessionList, SessionStart, SessionSummary, SessionWriter,
 };

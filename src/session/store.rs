@@ -8,11 +8,13 @@
 //! every file they can see under its final name is complete.
 
 use super::atomic::{
-    create_dir_durable, orphan_temps, remove_orphan_temps, sync_dir, write_atomic,
+    create_dir_durable, orphan_temps, remove_orphan_temps, sync_dir, write_atomic_durable,
 };
 use super::channels::{check_hdr, check_separated};
 use super::error::{Result, SessionError};
-use super::exr_io::{decode_planes, encode_planes, encode_raw, read_raw_file, Planes};
+use super::exr_io::{
+    decode_planes, encode_planes, encode_raw, read_raw_file, Planes, RawCompression,
+};
 use super::journal::{
     check_record, parse_journal, FrameRecord, JournalWriter, ParsedJournal, TornTail, JOURNAL_FILE,
 };
@@ -34,10 +36,29 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 const LOCK_FILE: &str = ".lock";
+/// Space held back so the stop record can still be written when captured
+/// images fill the disk (a manifest is a few KB; 10 000 patterns ~300 KB).
+const RESERVE_FILE: &str = ".reserve";
+const RESERVE_BYTES: usize = 512 * 1024;
 /// Subdirectories made at creation.
 const SUBDIRS: [&str; 4] = ["raw", "hdr", "separated", "results"];
 /// How deep temp-file scans and file listings go below the session root.
 const MAX_SCAN_DEPTH: usize = 4;
+
+/// What the per-frame writes survive. Every write is atomic either way; the
+/// difference is the flushes (about 3 per frame), which cost milliseconds on
+/// slow or virtual disks (see `docs/session-format.md` for measurements).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Durability {
+    /// Flush image, directory and journal line before `record_frame`
+    /// returns: a recorded frame survives a power cut.
+    #[default]
+    PowerLoss,
+    /// No flushes: a recorded frame survives the process being killed (the
+    /// kernel still holds the data), not a power cut or kernel crash. For
+    /// simulated rigs and tests.
+    ProcessCrash,
+}
 
 /// What a new session is.
 #[derive(Clone, Debug, PartialEq)]
@@ -112,6 +133,37 @@ fn lock_exclusive(path: &Path) -> Result<File> {
         });
     }
     Ok(file)
+}
+
+fn make_reserve(dir: &Path) -> Result<()> {
+    let path = dir.join(RESERVE_FILE);
+    if path
+        .metadata()
+        .is_ok_and(|m| m.len() >= RESERVE_BYTES as u64)
+    {
+        return Ok(());
+    }
+    let made = File::create(&path)
+        .and_then(|mut f| std::io::Write::write_all(&mut f, &vec![0u8; RESERVE_BYTES]));
+    if let Err(e) = made {
+        let _ = fs::remove_file(&path);
+        return Err(SessionError::io(&path, "write space reserve", e));
+    }
+    Ok(())
+}
+
+/// Writes the manifest; if the disk is full, gives up the reserve and tries
+/// once more, so a scan that filled the disk can still record that it failed.
+fn write_manifest_reserved(dir: &Path, manifest: &Manifest) -> Result<()> {
+    match write_manifest(dir, manifest) {
+        Err(SessionError::NoSpace { .. }) if dir.join(RESERVE_FILE).exists() => {
+            let reserve = dir.join(RESERVE_FILE);
+            fs::remove_file(&reserve).map_err(|e| SessionError::io(&reserve, "remove", e))?;
+            tracing::warn!(dir = %dir.display(), "disk full: released the space reserve to write the manifest");
+            write_manifest(dir, manifest)
+        }
+        other => other,
+    }
 }
 
 /// Renames `from` to `to`, failing if `to` exists (even as an empty dir).
@@ -200,8 +252,8 @@ pub struct Session {
     dir: PathBuf,
     manifest: Manifest,
     records: Vec<FrameRecord>,
-    /// (pattern, exposure index) -> index into `records` of the latest one.
-    latest: HashMap<(String, usize), usize>,
+    /// (pattern, exposure index) -> index into `records`.
+    by_frame: HashMap<(String, usize), usize>,
     recovery: Recovery,
     journal: ParsedJournal,
 }
@@ -246,7 +298,7 @@ impl Session {
         let mut temps = Vec::new();
         walk_temps(dir, MAX_SCAN_DEPTH, &mut temps)?;
         let records = journal.records.clone();
-        let latest = records
+        let by_frame = records
             .iter()
             .enumerate()
             .map(|(i, r)| ((r.pattern.clone(), r.exposure_index), i))
@@ -255,7 +307,7 @@ impl Session {
             dir: dir.to_path_buf(),
             manifest,
             records,
-            latest,
+            by_frame,
             recovery: Recovery {
                 torn_tail: journal.torn.clone(),
                 orphan_temp_files: temps,
@@ -290,15 +342,14 @@ impl Session {
         &self.manifest.rig
     }
 
-    /// Every journal record, in the order taken (a frame taken again appears
-    /// twice; the later one is current).
+    /// Every journal record, in the order taken.
     pub fn journal(&self) -> &[FrameRecord] {
         &self.records
     }
 
-    /// The current record of one frame, if taken.
+    /// The record of one frame, if taken.
     pub fn frame(&self, pattern: &str, exposure_index: usize) -> Option<&FrameRecord> {
-        self.latest
+        self.by_frame
             .get(&(pattern.to_string(), exposure_index))
             .map(|&i| &self.records[i])
     }
@@ -366,7 +417,7 @@ impl Session {
         })
     }
 
-    /// Reads the current frame of `pattern` at `exposure_index`.
+    /// Reads the recorded frame of `pattern` at `exposure_index`.
     pub fn read_raw(&self, pattern: &str, exposure_index: usize) -> Result<RawFrame> {
         let record = self.frame(pattern, exposure_index).ok_or_else(|| SessionError::Missing {
             path: self.dir.join(raw_frame_name(pattern, exposure_index)),
@@ -509,9 +560,14 @@ fn read_existing(path: &Path, what: &str) -> Result<Vec<u8>> {
 pub struct ImageWriter {
     dir: PathBuf,
     rig: Rig,
+    sync: bool,
 }
 
 impl ImageWriter {
+    fn write_bytes(&self, path: &Path, bytes: &[u8]) -> Result<()> {
+        write_atomic_durable(path, self.sync, |f| std::io::Write::write_all(f, bytes))
+    }
+
     fn ensure_parent(&self, path: &Path) -> Result<()> {
         match path.parent() {
             Some(p) => create_dir_durable(p),
@@ -534,7 +590,7 @@ impl ImageWriter {
         }
         let bytes = encode_planes(&path, planes)?;
         self.ensure_parent(&path)?;
-        write_atomic(&path, &bytes)?;
+        self.write_bytes(&path, &bytes)?;
         Ok(path)
     }
 
@@ -581,7 +637,7 @@ impl ImageWriter {
             .map_err(|e| super::manifest::json_error(&path, &e, None))?;
         bytes.push(b'\n');
         self.ensure_parent(&path)?;
-        write_atomic(&path, &bytes)
+        self.write_bytes(&path, &bytes)
     }
 }
 
@@ -591,6 +647,7 @@ pub struct SessionWriter {
     session: Session,
     journal: JournalWriter,
     images: ImageWriter,
+    raw_compression: RawCompression,
     _lock: File,
 }
 
@@ -642,6 +699,7 @@ impl SessionWriter {
                 fs::create_dir(&d).map_err(|e| SessionError::io(&d, "create directory", e))?;
             }
             write_manifest(&staging, &manifest)?;
+            make_reserve(&staging)?;
             let journal = staging.join(JOURNAL_FILE);
             File::create(&journal)
                 .and_then(|f| f.sync_all())
@@ -684,9 +742,11 @@ impl SessionWriter {
             images: ImageWriter {
                 dir: final_dir,
                 rig: session.manifest.rig.clone(),
+                sync: true,
             },
             session,
             journal,
+            raw_compression: RawCompression::default(),
             _lock: lock,
         })
     }
@@ -717,15 +777,31 @@ impl SessionWriter {
             images: ImageWriter {
                 dir: dir.to_path_buf(),
                 rig: session.manifest.rig.clone(),
+                sync: true,
             },
             session,
             journal,
+            raw_compression: RawCompression::default(),
             _lock: lock,
         })
     }
 
     pub fn session(&self) -> &Session {
         &self.session
+    }
+
+    /// Whether frames, images and journal lines written from now on are
+    /// flushed to the disk (default [`Durability::PowerLoss`]). Manifest
+    /// writes (start and end of runs) are always flushed.
+    pub fn set_durability(&mut self, durability: Durability) {
+        let sync = durability == Durability::PowerLoss;
+        self.images.sync = sync;
+        self.journal.sync = sync;
+    }
+
+    /// How raw frames written from now on are compressed (default ZIP).
+    pub fn set_raw_compression(&mut self, compression: RawCompression) {
+        self.raw_compression = compression;
     }
 
     /// A handle for writing HDR, separated and result images from other threads.
@@ -753,7 +829,11 @@ impl SessionWriter {
         });
         next.status = Status::Running;
         next.finished = None;
-        write_manifest(&self.session.dir, &next)?;
+        write_manifest_reserved(&self.session.dir, &next)?;
+        // A run needs its reserve back (an earlier one may have used it).
+        if let Err(e) = make_reserve(&self.session.dir) {
+            tracing::warn!(error = %e, "could not restore the space reserve");
+        }
         *m = next;
         Ok(())
     }
@@ -807,14 +887,15 @@ impl SessionWriter {
         }
         next.finished = Some(at);
         next.status = status;
-        write_manifest(&self.session.dir, &next)?;
+        write_manifest_reserved(&self.session.dir, &next)?;
         self.session.manifest = next;
         Ok(())
     }
 
     /// Stores one frame: its image `raw/<pattern>.e<k>.exr` (atomically),
-    /// then its journal line (flushed). Returns the record. Taking a frame
-    /// again replaces the image; the later record is current.
+    /// then its journal line (flushed). Returns the record. A frame is
+    /// recorded once; recording it again is refused (an image left by a
+    /// write whose journal line was lost to a crash is simply replaced).
     pub fn record_frame(
         &mut self,
         pattern: &str,
@@ -847,6 +928,11 @@ impl SessionWriter {
             return Err(invalid(format!(
                 "exposure index {exposure_index} is out of range: the bracket has {}",
                 rig.exposure_bracket_s.len()
+            )));
+        }
+        if s.frame(pattern, exposure_index).is_some() {
+            return Err(invalid(format!(
+                "pattern {pattern:?} at exposure {exposure_index} is already recorded"
             )));
         }
         if (frame.width, frame.height) != (rig.roi.width, rig.roi.height)
@@ -895,13 +981,21 @@ impl SessionWriter {
             &s.manifest,
         )?;
         let path = s.dir.join(&file);
-        let bytes = encode_raw(&path, frame.width, frame.height, &frame.pixels)?;
-        write_atomic(&path, &bytes)?;
+        let bytes = encode_raw(
+            &path,
+            frame.width,
+            frame.height,
+            &frame.pixels,
+            self.raw_compression,
+        )?;
+        write_atomic_durable(&path, self.images.sync, |f| {
+            std::io::Write::write_all(f, &bytes)
+        })?;
         self.journal.append(&record)?;
         let s = &mut self.session;
         let line = s.journal.lines.last().map_or(1, |l| l + 1);
         s.journal.lines.push(line);
-        s.latest
+        s.by_frame
             .insert((record.pattern.clone(), exposure_index), s.records.len());
         s.records.push(record);
         Ok(&s.records[s.records.len() - 1])
