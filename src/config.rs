@@ -95,16 +95,18 @@ pub struct CaptureConfig {
     /// Brackets waiting for HDR merge / separation before capture waits
     /// (the back-pressure bound).
     pub queue_depth: usize,
-    /// Albedo of the white reference plate (0 < albedo <= 1).
-    pub plate_albedo: f64,
+    /// Albedo of the white reference plate (0 < albedo <= 1). `None`: the
+    /// rig's own value (the simulated plate's albedo; 0.99 on a real rig, a
+    /// typical sintered-PTFE reflectance standard).
+    pub plate_albedo: Option<f64>,
     /// Camera region processed (the paper's 256x256 crop). `None`: the centred
     /// `default_roi_size` square of the sensor.
     pub roi: Option<Rect>,
     /// Side of the default centred ROI, pixels.
     pub default_roi_size: usize,
-    /// Pixels of margin around the ROI whose irradiance is fitted but not
-    /// reported (light from outside the region scatters in).
-    pub margin_px: usize,
+    /// Size of one camera pixel on the object, millimetres (widths are
+    /// reported in pixels and in millimetres).
+    pub pixel_pitch_mm: f64,
 }
 
 /// The paper's bracket: 5 exposures spaced geometrically from 0.16 s to 3.0 s.
@@ -136,10 +138,10 @@ impl Default for CaptureConfig {
             settle_s: 0.1,
             frame_retries: 3,
             queue_depth: 2,
-            plate_albedo: 0.99,
+            plate_albedo: None,
             roi: None,
             default_roi_size: 256,
-            margin_px: 0,
+            pixel_pitch_mm: 0.05,
         }
     }
 }
@@ -151,10 +153,13 @@ pub struct EstimatorConfig {
     pub gaussians: usize,
     /// Patterns held out of the fit to report a prediction error, then used.
     pub heldout: usize,
-    /// Upper bound on outer iterations.
-    pub max_iterations: usize,
-    /// Relative objective decrease below which the fit stops.
-    pub tolerance: f64,
+    /// Cap on outer iterations (each: weight steps, then a width step).
+    pub max_outer_iterations: usize,
+    /// Stop once the fit's relative residual falls to this.
+    pub target_rel_residual: f64,
+    /// Stop once an outer iteration lowers the objective by less than this
+    /// fraction.
+    pub min_progress: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -162,8 +167,9 @@ impl Default for EstimatorConfig {
         EstimatorConfig {
             gaussians: 8,
             heldout: 4,
-            max_iterations: 200,
-            tolerance: 1e-7,
+            max_outer_iterations: 60,
+            target_rel_residual: 2e-4,
+            min_progress: 1e-3,
         }
     }
 }
@@ -190,6 +196,13 @@ pub struct CameraConfig {
     pub gain: f64,
     /// Bits per sample requested (8, 10, 12, 16), where the camera offers it.
     pub bits: u8,
+    /// Device black level, DN (real cameras; `None`: leave the device's).
+    pub black_level_dn: Option<f64>,
+    /// Electrons per DN at unit gain (real cameras: from the data sheet or
+    /// a photon-transfer measurement); drives the HDR merge's weights.
+    pub conversion_gain_e_per_dn: f64,
+    /// Read noise, electrons RMS (real cameras).
+    pub read_noise_e: f64,
 }
 
 impl Default for CameraConfig {
@@ -199,6 +212,9 @@ impl Default for CameraConfig {
             id: String::new(),
             gain: 1.0,
             bits: 12,
+            black_level_dn: None,
+            conversion_gain_e_per_dn: 1.0,
+            read_noise_e: 2.0,
         }
     }
 }
@@ -225,8 +241,13 @@ pub struct ProjectorConfig {
     /// monitor's native size).
     pub width: usize,
     pub height: usize,
-    /// Where patterns are drawn, projector pixels; `None`: the whole raster.
+    /// Where patterns are drawn, projector pixels. `None`: on the simulated
+    /// rig the region that lights the ROI, else the largest centred square
+    /// whose side is a multiple of 256 (see `docs/patterns.md`).
     pub pattern_rect: Option<Rect>,
+    /// Projector black relative to white (β, in [0, 1)), for separation;
+    /// measured by `scatterscan calibrate`. The simulated rig knows its own.
+    pub black_leakage: f64,
 }
 
 impl Default for ProjectorConfig {
@@ -237,6 +258,7 @@ impl Default for ProjectorConfig {
             width: 1280,
             height: 800,
             pattern_rect: None,
+            black_leakage: 0.0,
         }
     }
 }
@@ -268,10 +290,10 @@ pub struct SimConfig {
     pub clock: ClockKind,
     /// Seed of every random draw (noise, material); equal seeds, equal frames.
     pub seed: u64,
-    /// Simulated sensor size, pixels.
-    pub sensor_width: usize,
-    pub sensor_height: usize,
     pub scene: SimScene,
+    /// Faults to inject (hw-sim's fault plan: disconnect after N triggers,
+    /// corrupt, missing or slow buffers); none by default.
+    pub faults: Option<hw_sim::FaultPlan>,
 }
 
 impl Default for SimConfig {
@@ -279,9 +301,8 @@ impl Default for SimConfig {
         SimConfig {
             clock: ClockKind::Virtual,
             seed: 1,
-            sensor_width: 320,
-            sensor_height: 320,
             scene: SimScene::Auto,
+            faults: None,
         }
     }
 }
@@ -324,7 +345,9 @@ impl Config {
                 "must be 1..=64",
             ));
         }
-        validate_albedo("capture.plate_albedo", c.plate_albedo)?;
+        if let Some(a) = c.plate_albedo {
+            validate_albedo("capture.plate_albedo", a)?;
+        }
         if c.default_roi_size == 0 {
             return Err(invalid("capture.default_roi_size", 0, "must be positive"));
         }
@@ -346,19 +369,20 @@ impl Config {
                 "at most 16 of the 32 patterns",
             ));
         }
-        if e.max_iterations == 0 || e.max_iterations > 100_000 {
+        if e.max_outer_iterations == 0 || e.max_outer_iterations > 10_000 {
             return Err(invalid(
-                "estimator.max_iterations",
-                e.max_iterations,
-                "must be 1..=100000",
+                "estimator.max_outer_iterations",
+                e.max_outer_iterations,
+                "must be 1..=10000",
             ));
         }
-        if !(e.tolerance.is_finite() && e.tolerance > 0.0) {
-            return Err(invalid(
-                "estimator.tolerance",
-                e.tolerance,
-                "must be a positive number",
-            ));
+        for (field, v) in [
+            ("estimator.target_rel_residual", e.target_rel_residual),
+            ("estimator.min_progress", e.min_progress),
+        ] {
+            if !(v.is_finite() && (0.0..1.0).contains(&v)) {
+                return Err(invalid(field, v, "must be in [0, 1)"));
+            }
         }
         if !(self.camera.gain.is_finite() && self.camera.gain > 0.0) {
             return Err(invalid(
@@ -391,17 +415,43 @@ impl Config {
                 ));
             }
         }
-        let s = &self.sim;
-        if s.sensor_width < 8
-            || s.sensor_height < 8
-            || s.sensor_width > 8192
-            || s.sensor_height > 8192
-        {
+        if !(c.pixel_pitch_mm.is_finite() && c.pixel_pitch_mm > 0.0 && c.pixel_pitch_mm <= 1000.0) {
             return Err(invalid(
-                "sim.sensor_width/height",
-                format!("{}x{}", s.sensor_width, s.sensor_height),
-                "must be 8..=8192 each",
+                "capture.pixel_pitch_mm",
+                c.pixel_pitch_mm,
+                "must be in (0, 1000] mm",
             ));
+        }
+        if !(p.black_leakage.is_finite() && (0.0..1.0).contains(&p.black_leakage)) {
+            return Err(invalid(
+                "projector.black_leakage",
+                p.black_leakage,
+                "must be in [0, 1)",
+            ));
+        }
+        let cam = &self.camera;
+        if !(cam.conversion_gain_e_per_dn.is_finite() && cam.conversion_gain_e_per_dn > 0.0) {
+            return Err(invalid(
+                "camera.conversion_gain_e_per_dn",
+                cam.conversion_gain_e_per_dn,
+                "must be a positive number",
+            ));
+        }
+        if !(cam.read_noise_e.is_finite() && cam.read_noise_e >= 0.0) {
+            return Err(invalid(
+                "camera.read_noise_e",
+                cam.read_noise_e,
+                "must be >= 0",
+            ));
+        }
+        if let Some(b) = cam.black_level_dn {
+            if !(b.is_finite() && b >= 0.0 && b < f64::from(1u32 << cam.bits)) {
+                return Err(invalid(
+                    "camera.black_level_dn",
+                    b,
+                    "must be in [0, 2^bits)",
+                ));
+            }
         }
         if self.server.max_body_bytes < 1024 {
             return Err(invalid(

@@ -3,7 +3,11 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod demo;
 pub mod patterns;
+pub mod replay;
+pub mod scan;
+pub mod serve;
 
 #[derive(Parser, Debug)]
 #[command(name = "scatterscan", version, about = "Measure heterogeneous subsurface scattering with structured light")]
@@ -16,10 +20,22 @@ pub struct Cli {
 pub enum Command {
     /// Write every projector pattern as a PNG plus an index JSON.
     Patterns(patterns::Args),
+    /// Reference capture and material scan on the simulated rig, with a summary.
+    Demo(demo::Args),
+    /// Run the capture service (HTTP API); no config: the simulated rig.
+    Serve(serve::Args),
+    /// Start a scan on a running service and follow it with a progress bar.
+    Scan(scan::Args),
+    /// Re-run HDR, separation and estimation offline from a recorded session.
+    Replay(replay::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Patterns(args) => patterns::run(args),
+        Command::Demo(args) => demo::run(args),
+        Command::Serve(args) => serve::run(args),
+        Command::Scan(args) => scan::run(args),
+        Command::Replay(args) => replay::run(args),
     }
 }

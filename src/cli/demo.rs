@@ -1,0 +1,252 @@
+//! `scatterscan demo`: a reference capture and a material scan on the
+//! simulated rig (virtual clock), through the same service and engine as
+//! `serve`, at the paper's settings (256x256 ROI, 8 Gaussians); then the
+//! estimate relit and compared with the simulation's ground truth.
+//!
+//! The last output line is one JSON object: `seconds`, `frames`,
+//! `relit_rel_rmse` (uniform light), `session` (the material session's
+//! directory), and the other figures printed above it.
+
+use crate::config::{ClockKind, Config};
+use crate::engine::job::{JobState, JobStatus};
+use crate::engine::process;
+use crate::engine::request::{ReferenceRequest, ScanRequest};
+use crate::engine::Service;
+use crate::estimator::{relight, ScatteringModel};
+use crate::image::{Plane, Rect};
+use crate::session::Session;
+use anyhow::{bail, Context};
+use serde_json::{json, Value};
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+use std::time::Instant;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Sessions directory the demo writes.
+    #[arg(long, default_value = "demo-sessions")]
+    pub out: PathBuf,
+    /// Side of the square ROI, pixels (the paper: 256).
+    #[arg(long, default_value_t = 256)]
+    pub roi: usize,
+    /// Gaussians per profile (the paper: 8).
+    #[arg(long, default_value_t = 8)]
+    pub gaussians: usize,
+    /// Seed of the simulated rig.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// Relative RMSE of `pred` against `truth`: RMS of the difference over the
+/// RMS of the truth.
+pub fn rel_rmse(pred: &[f32], truth: &[f32]) -> f64 {
+    let (mut d2, mut t2) = (0.0f64, 0.0f64);
+    for (&p, &t) in pred.iter().zip(truth) {
+        let (p, t) = (f64::from(p), f64::from(t));
+        d2 += (p - t) * (p - t);
+        t2 += t * t;
+    }
+    if t2 > 0.0 {
+        (d2 / t2).sqrt()
+    } else {
+        f64::INFINITY
+    }
+}
+
+/// The estimate stored in a material session, as a model to relight
+/// (channel `Y`).
+pub fn stored_model(material: &Session) -> anyhow::Result<ScatteringModel> {
+    let summary: Value = material
+        .read_json(process::SUMMARY_FILE)
+        .context("reading the estimate summary")?;
+    let chan = &summary["channels"][0];
+    let c = chan["channel"]
+        .as_str()
+        .context("summary names no channel")?;
+    let sigmas: Vec<f64> =
+        serde_json::from_value(chan["sigmas_px"].clone()).context("summary sigmas_px")?;
+    let planes = material.read_planes(process::WEIGHTS_FILE)?;
+    let weights = (0..sigmas.len())
+        .map(|h| {
+            planes
+                .get(&format!("w{h}.{c}"))
+                .cloned()
+                .with_context(|| format!("{} lacks w{h}.{c}", process::WEIGHTS_FILE))
+        })
+        .collect::<anyhow::Result<Vec<Plane<f32>>>>()?;
+    Ok(ScatteringModel {
+        sigmas_px: sigmas,
+        weights,
+    })
+}
+
+/// Relit error of `model` against the simulation under three lights that
+/// lie inside the ROI (uniform, a vertical line, a disc).
+pub fn relit_errors(
+    model: &ScatteringModel,
+    sim: &hw_sim::Rig,
+    roi: Rect,
+) -> anyhow::Result<Value> {
+    let (w, h) = (roi.width, roi.height);
+    let inside = |x: f64, y: f64| {
+        let (i, j) = (
+            x.floor() as i64 - roi.x as i64,
+            y.floor() as i64 - roi.y as i64,
+        );
+        i >= 0 && j >= 0 && (i as usize) < w && (j as usize) < h
+    };
+    let cx = (w / 2) as i64;
+    let cy = (h / 2) as i64;
+    let r = (w.min(h) / 8) as f64;
+    let line = move |i: i64, _j: i64| i == cx;
+    let disc = move |i: i64, j: i64| {
+        let (dx, dy) = ((i - cx) as f64, (j - cy) as f64);
+        dx * dx + dy * dy <= r * r
+    };
+    let mut out = serde_json::Map::new();
+    let uniform = sim.truth_uniform();
+    let pred = relight(model, &Plane::filled(w, h, 1.0f32))?;
+    out.insert(
+        "uniform".into(),
+        json!(rel_rmse(&pred.data, &uniform.bands[0])),
+    );
+    for (name, f) in [
+        ("line", &line as &(dyn Fn(i64, i64) -> bool + Sync)),
+        ("disc", &disc as &(dyn Fn(i64, i64) -> bool + Sync)),
+    ] {
+        let e = |x: f64, y: f64| {
+            let (i, j) = (
+                x.floor() as i64 - roi.x as i64,
+                y.floor() as i64 - roi.y as i64,
+            );
+            if inside(x, y) && f(i, j) {
+                1.0
+            } else {
+                0.0
+            }
+        };
+        let truth = sim.truth_under(&e);
+        let light = Plane::from_fn(
+            w,
+            h,
+            |i, j| if f(i as i64, j as i64) { 1.0f32 } else { 0.0 },
+        );
+        let pred = relight(model, &light)?;
+        out.insert(name.into(), json!(rel_rmse(&pred.data, &truth.bands[0])));
+    }
+    Ok(Value::Object(out))
+}
+
+async fn wait_ok(
+    service: &std::sync::Arc<Service>,
+    status: JobStatus,
+    what: &str,
+) -> anyhow::Result<JobStatus> {
+    let job = service.job(&status.id)?;
+    let done = job.wait().await;
+    if done.state != JobState::Completed {
+        bail!(
+            "{what} {} ended {:?}: {}",
+            done.id,
+            done.state,
+            done.error.as_deref().unwrap_or("no reason given")
+        );
+    }
+    Ok(done)
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    crate::cli::serve::init_logging(false);
+    let mut config = Config::default();
+    config.sim.clock = ClockKind::Virtual;
+    config.sim.seed = args.seed;
+    config.capture.default_roi_size = args.roi;
+    config.estimator.gaussians = args.gaussians;
+    config.server.state_dir = args.out.clone();
+    config.validate()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(demo(config))
+}
+
+async fn demo(config: Config) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    let service = Service::start(config)
+        .await
+        .context("starting the simulated rig")?;
+    println!(
+        "rig: {}",
+        service.health()["rig"]["description"]
+            .as_str()
+            .unwrap_or("?")
+    );
+
+    let t = Instant::now();
+    let reference = service.start_reference(ReferenceRequest::default())?;
+    let reference = wait_ok(&service, reference, "reference capture").await?;
+    let reference_s = t.elapsed().as_secs_f64();
+    println!(
+        "reference {}: {} frames in {:.1} s (the rig's clock: {:.0} s)",
+        reference.session,
+        reference.progress.frames_done,
+        reference_s,
+        service.rig_seconds()
+    );
+
+    let t = Instant::now();
+    let rig_before = service.rig_seconds();
+    let scan = service.start_scan(ScanRequest::default())?;
+    let scan = wait_ok(&service, scan, "material scan").await?;
+    let scan_s = t.elapsed().as_secs_f64();
+    let rig_scan = service.rig_seconds() - rig_before;
+    let result = scan.result.clone().unwrap_or(Value::Null);
+    let chan = &result["channels"][0];
+    let estimator_s = result["estimator_seconds"].as_f64().unwrap_or(f64::NAN);
+    println!(
+        "material {}: {} frames, capture and estimation in {:.1} s (the rig's clock: {:.0} s; estimator {:.1} s)",
+        scan.session, scan.progress.frames_done, scan_s, rig_scan, estimator_s
+    );
+    println!(
+        "fit: rel. residual {:.3e}, held-out rel. RMSE {}, {} iterations ({}), sigmas (px) {}",
+        chan["rel_residual"].as_f64().unwrap_or(f64::NAN),
+        chan["heldout_rel_rmse"]
+            .as_f64()
+            .map_or("-".into(), |v| format!("{v:.3e}")),
+        chan["iterations"],
+        chan["stop"].as_str().unwrap_or("?"),
+        chan["sigmas_px"]
+    );
+
+    let material = Session::open_in(service.state_dir(), &scan.session)?;
+    let model = stored_model(&material)?;
+    let sim = service.sim_rig().context("the demo rig is not simulated")?;
+    let relit = relit_errors(&model, &sim, material.rig().roi)?;
+    println!(
+        "relit vs ground truth (rel. RMSE): uniform {:.3e}, line {:.3e}, disc {:.3e}",
+        relit["uniform"].as_f64().unwrap_or(f64::NAN),
+        relit["line"].as_f64().unwrap_or(f64::NAN),
+        relit["disc"].as_f64().unwrap_or(f64::NAN)
+    );
+    let frames = service.metrics().frames_captured.load(Ordering::Relaxed);
+    let seconds = t0.elapsed().as_secs_f64();
+    println!(
+        "{}",
+        json!({
+            "seconds": seconds,
+            "frames": frames,
+            "relit_rel_rmse": relit["uniform"],
+            "relit_line_rel_rmse": relit["line"],
+            "relit_disc_rel_rmse": relit["disc"],
+            "rel_residual": chan["rel_residual"],
+            "heldout_rel_rmse": chan["heldout_rel_rmse"],
+            "reference_seconds": reference_s,
+            "scan_seconds": scan_s,
+            "estimator_seconds": estimator_s,
+            "session": material.dir(),
+            "reference": Session::open_in(service.state_dir(), &reference.session)?.dir(),
+        })
+    );
+    Ok(())
+}

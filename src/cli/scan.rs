@@ -1,0 +1,278 @@
+//! `scatterscan scan --server URL ...`: start a capture on a running service
+//! and follow its event stream with a progress bar.
+
+use anyhow::{bail, Context};
+use futures::StreamExt;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::{json, Value};
+use std::time::Duration;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Base URL of the service.
+    #[arg(long, default_value = "http://127.0.0.1:7878")]
+    pub server: String,
+    /// Bearer token (default: the SCATTERSCAN_TOKEN environment variable,
+    /// which keeps it out of the process list).
+    #[arg(long)]
+    pub token: Option<String>,
+    /// Capture a reference (white plate) instead of a material scan.
+    #[arg(long)]
+    pub reference_capture: bool,
+    /// Reference session the material scan uses (default: latest compatible).
+    #[arg(long)]
+    pub reference: Option<String>,
+    /// Exposure bracket, seconds, comma-separated (default: the service's).
+    #[arg(long, value_delimiter = ',')]
+    pub exposures: Option<Vec<f64>>,
+    /// Settle time after each pattern change, seconds.
+    #[arg(long)]
+    pub settle: Option<f64>,
+    /// Skip estimation after a material scan.
+    #[arg(long)]
+    pub no_estimate: bool,
+    /// Gaussians per profile.
+    #[arg(long)]
+    pub gaussians: Option<usize>,
+    /// Label recorded in the session.
+    #[arg(long)]
+    pub label: Option<String>,
+    /// Follow an existing job instead of starting one.
+    #[arg(long)]
+    pub follow: Option<String>,
+}
+
+/// One parsed Server-Sent Event.
+#[derive(Debug, PartialEq)]
+pub struct SseEvent {
+    pub event: String,
+    pub data: String,
+}
+
+/// Incremental SSE parser (the subset axum emits: `event:`, `data:`,
+/// comments; events end at a blank line).
+#[derive(Default)]
+pub struct SseParser {
+    buf: String,
+}
+
+impl SseParser {
+    pub fn push(&mut self, chunk: &str) -> Vec<SseEvent> {
+        self.buf.push_str(&chunk.replace("\r\n", "\n"));
+        let mut out = Vec::new();
+        while let Some(end) = self.buf.find("\n\n") {
+            let block: String = self.buf.drain(..end + 2).collect();
+            let mut event = String::from("message");
+            let mut data: Vec<&str> = Vec::new();
+            for line in block.lines() {
+                if let Some(v) = line.strip_prefix("event:") {
+                    event = v.trim_start().to_string();
+                } else if let Some(v) = line.strip_prefix("data:") {
+                    data.push(v.strip_prefix(' ').unwrap_or(v));
+                }
+            }
+            if !data.is_empty() {
+                out.push(SseEvent {
+                    event,
+                    data: data.join("\n"),
+                });
+            }
+        }
+        out
+    }
+}
+
+fn body(args: &Args) -> Value {
+    let mut b = json!({});
+    if let Some(e) = &args.exposures {
+        b["exposures_s"] = json!(e);
+    }
+    if let Some(s) = args.settle {
+        b["settle_s"] = json!(s);
+    }
+    if let Some(l) = &args.label {
+        b["label"] = json!(l);
+    }
+    if !args.reference_capture {
+        if let Some(r) = &args.reference {
+            b["reference"] = json!(r);
+        }
+        if args.no_estimate {
+            b["estimate"] = json!(false);
+        }
+        if let Some(g) = args.gaussians {
+            b["estimator"] = json!({ "gaussians": g });
+        }
+    }
+    b
+}
+
+fn authed(req: reqwest::RequestBuilder, token: &Option<String>) -> reqwest::RequestBuilder {
+    match token {
+        Some(t) => req.bearer_auth(t),
+        None => req,
+    }
+}
+
+async fn error_text(resp: reqwest::Response) -> String {
+    let status = resp.status();
+    let text = resp.text().await.unwrap_or_default();
+    match serde_json::from_str::<Value>(&text) {
+        Ok(v) => format!(
+            "{status}: {} ({})",
+            v["error"]["message"].as_str().unwrap_or(&text),
+            v["error"]["code"].as_str().unwrap_or("?")
+        ),
+        Err(_) => format!("{status}: {text}"),
+    }
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(run_async(args))
+}
+
+async fn run_async(mut args: Args) -> anyhow::Result<()> {
+    if args.token.is_none() {
+        args.token = std::env::var("SCATTERSCAN_TOKEN")
+            .ok()
+            .filter(|t| !t.is_empty());
+    }
+    let base = args.server.trim_end_matches('/').to_string();
+    let client = reqwest::Client::builder()
+        .connect_timeout(Duration::from_secs(10))
+        .build()
+        .context("building the HTTP client")?;
+    let id = match &args.follow {
+        Some(id) => id.clone(),
+        None => {
+            let path = if args.reference_capture {
+                "/v1/references"
+            } else {
+                "/v1/scans"
+            };
+            let resp = authed(
+                client.post(format!("{base}{path}")).json(&body(&args)),
+                &args.token,
+            )
+            .send()
+            .await
+            .with_context(|| format!("cannot reach the service at {base}"))?;
+            if !resp.status().is_success() {
+                bail!("the service refused the scan: {}", error_text(resp).await);
+            }
+            let status: Value = resp.json().await.context("reading the service's answer")?;
+            let id = status["id"]
+                .as_str()
+                .context("the service's answer has no job id")?
+                .to_string();
+            eprintln!(
+                "started {} {id} (session {})",
+                status["kind"].as_str().unwrap_or("job"),
+                status["session"].as_str().unwrap_or("?")
+            );
+            id
+        }
+    };
+    let resp = authed(
+        client.get(format!("{base}/v1/scans/{id}/events")),
+        &args.token,
+    )
+    .send()
+    .await
+    .with_context(|| format!("cannot follow job {id}"))?;
+    if !resp.status().is_success() {
+        bail!("cannot follow job {id}: {}", error_text(resp).await);
+    }
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames  {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut parser = SseParser::default();
+    let mut stream = resp.bytes_stream();
+    let mut last: Option<Value> = None;
+    'outer: while let Some(chunk) = stream.next().await {
+        let chunk = chunk.context("the event stream broke off")?;
+        for ev in parser.push(&String::from_utf8_lossy(&chunk)) {
+            let data: Value = serde_json::from_str(&ev.data).unwrap_or(Value::Null);
+            match ev.event.as_str() {
+                "status" => {
+                    let p = &data["progress"];
+                    bar.set_length(p["frames_total"].as_u64().unwrap_or(0));
+                    bar.set_position(p["frames_done"].as_u64().unwrap_or(0));
+                    bar.set_message(data["state"].as_str().unwrap_or("").to_string());
+                }
+                "frame" => {
+                    bar.set_length(data["frames_total"].as_u64().unwrap_or(0));
+                    bar.set_position(data["frames_done"].as_u64().unwrap_or(0));
+                    let eta = data["eta_s"]
+                        .as_f64()
+                        .map(|e| format!(", ETA {e:.0} s"))
+                        .unwrap_or_default();
+                    bar.set_message(format!(
+                        "pattern {}/{} {} @ {} s{eta}",
+                        data["pattern_index"],
+                        data["patterns_total"],
+                        data["pattern"].as_str().unwrap_or(""),
+                        data["exposure_s"]
+                    ));
+                }
+                "retry" => bar.println(format!(
+                    "retrying {} @ {} s (attempt {}): {}",
+                    data["pattern"].as_str().unwrap_or(""),
+                    data["exposure_s"],
+                    data["attempt"],
+                    data["why"].as_str().unwrap_or("")
+                )),
+                "state" => bar.set_message(data["state"].as_str().unwrap_or("").to_string()),
+                "end" => {
+                    last = Some(data);
+                    break 'outer;
+                }
+                _ => {}
+            }
+        }
+    }
+    bar.finish_and_clear();
+    let status = last.context("the event stream ended without a final status")?;
+    println!("{}", serde_json::to_string_pretty(&status)?);
+    match status["state"].as_str() {
+        Some("completed") => Ok(()),
+        Some(state) => bail!(
+            "job {id} ended {state}: {}",
+            status["error"].as_str().unwrap_or("no reason given")
+        ),
+        None => bail!("job {id} ended without a state"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parser_reassembles_events_split_across_chunks() {
+        let mut p = SseParser::default();
+        assert!(p.push("event: frame\ndata: {\"a\"").is_empty());
+        let evs = p.push(":1}\n\n: keep-alive\n\nevent: end\r\ndata: {}\r\n\r\n");
+        assert_eq!(
+            evs,
+            vec![
+                SseEvent {
+                    event: "frame".into(),
+                    data: "{\"a\":1}".into()
+                },
+                SseEvent {
+                    event: "end".into(),
+                    data: "{}".into()
+                },
+            ]
+        );
+    }
+}

@@ -1,0 +1,321 @@
+//! What a client sees of a capture or estimation job: its state, progress and
+//! the events it emits. Pure data and bookkeeping: the engine drives it, the
+//! HTTP layer serialises it.
+
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::Mutex;
+use tokio::sync::broadcast;
+
+/// Events kept for a subscriber that falls behind before it must resync from
+/// a status snapshot.
+const EVENT_BUFFER: usize = 1024;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobKind {
+    /// White plate under the 32 estimation patterns.
+    Reference,
+    /// Material under the 128 products, then separation and estimation.
+    Material,
+    /// Estimation again on a recorded session.
+    Estimate,
+}
+
+impl JobKind {
+    /// Whether the job needs the rig (one such job at a time).
+    pub fn captures(self) -> bool {
+        matches!(self, JobKind::Reference | JobKind::Material)
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobState {
+    Queued,
+    Capturing,
+    /// Capture is over; the last HDR merges and separations are finishing.
+    Processing,
+    Estimating,
+    Completed,
+    Failed,
+    /// Stopped on request (`POST .../cancel`).
+    Cancelled,
+    /// Stopped because the service shut down (SIGTERM); resumable.
+    Interrupted,
+}
+
+impl JobState {
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            JobState::Completed | JobState::Failed | JobState::Cancelled | JobState::Interrupted
+        )
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    pub frames_done: usize,
+    pub frames_total: usize,
+    /// Patterns whose whole bracket is captured (the dark bracket counts).
+    pub patterns_done: usize,
+    pub patterns_total: usize,
+    pub current_pattern: Option<String>,
+    pub current_exposure_s: Option<f64>,
+    pub frames_retried: usize,
+    /// Estimated seconds of capture left, from the rig's timing so far.
+    pub eta_s: Option<f64>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct JobStatus {
+    pub id: String,
+    pub kind: JobKind,
+    pub state: JobState,
+    /// The session the job writes (for `estimate`: the one it reads).
+    pub session: String,
+    /// The reference session a material scan or estimate uses.
+    pub reference: Option<String>,
+    pub created_at: DateTime<Utc>,
+    pub finished_at: Option<DateTime<Utc>>,
+    pub progress: Progress,
+    /// Why the job failed or was cancelled.
+    pub error: Option<String>,
+    /// Estimation summary once there is one (figures as the estimator reports them).
+    pub result: Option<serde_json::Value>,
+}
+
+/// One thing that happened in a job, as sent over Server-Sent Events (the
+/// SSE event name is `type`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum JobEvent {
+    State {
+        state: JobState,
+        at: DateTime<Utc>,
+    },
+    /// A frame was taken and recorded.
+    Frame {
+        pattern: String,
+        /// 1-based, of `patterns_total`.
+        pattern_index: usize,
+        patterns_total: usize,
+        /// 1-based, of `exposures`.
+        exposure_index: usize,
+        exposures: usize,
+        exposure_s: f64,
+        frames_done: usize,
+        frames_total: usize,
+        eta_s: Option<f64>,
+    },
+    /// A frame failed and is taken again.
+    Retry {
+        pattern: String,
+        exposure_s: f64,
+        attempt: u32,
+        why: String,
+    },
+    /// A pattern's HDR image (and, when its four shifts are in, its
+    /// separated image) is in the session.
+    Processed {
+        pattern: String,
+        stage: String,
+    },
+    /// The last event of every job: its final status.
+    End {
+        status: Box<JobStatus>,
+    },
+}
+
+/// A live job: its status, its event stream and its cancel flag.
+pub struct JobHandle {
+    status: Mutex<JobStatus>,
+    events: broadcast::Sender<JobEvent>,
+    /// 0: run on; otherwise the [`StopReason`] asked for.
+    stop: AtomicU8,
+}
+
+/// Why a job is asked to stop before it is done.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StopReason {
+    /// A client asked (`POST .../cancel`): the job ends `cancelled`.
+    Cancel,
+    /// The service is shutting down: the job ends `interrupted`.
+    Shutdown,
+}
+
+impl JobHandle {
+    pub fn new(status: JobStatus) -> JobHandle {
+        let (events, _) = broadcast::channel(EVENT_BUFFER);
+        JobHandle {
+            status: Mutex::new(status),
+            events,
+            stop: AtomicU8::new(0),
+        }
+    }
+
+    pub fn id(&self) -> String {
+        self.lock().id.clone()
+    }
+
+    pub fn snapshot(&self) -> JobStatus {
+        self.lock().clone()
+    }
+
+    /// Subscribe, then take a snapshot: every change after the snapshot
+    /// reaches the receiver (some may be older than it; they are idempotent).
+    pub fn follow(&self) -> (broadcast::Receiver<JobEvent>, JobStatus) {
+        let rx = self.events.subscribe();
+        (rx, self.snapshot())
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, JobStatus> {
+        // A panic while holding the lock only ever happens between whole
+        // field updates, so the status stays meaningful: keep serving it.
+        self.status.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Apply `f` to the status, then emit `event` (if any) to subscribers.
+    pub fn update(&self, f: impl FnOnce(&mut JobStatus), event: Option<JobEvent>) {
+        f(&mut self.lock());
+        if let Some(e) = event {
+            // No subscriber is not an error.
+            let _ = self.events.send(e);
+        }
+    }
+
+    pub fn set_state(&self, state: JobState) {
+        self.update(
+            |s| s.state = state,
+            Some(JobEvent::State {
+                state,
+                at: Utc::now(),
+            }),
+        );
+    }
+
+    pub fn emit(&self, event: JobEvent) {
+        let _ = self.events.send(event);
+    }
+
+    /// Enter a terminal state and send the `end` event.
+    pub fn finish(&self, state: JobState, error: Option<String>) {
+        debug_assert!(state.is_terminal());
+        let status = {
+            let mut s = self.lock();
+            s.state = state;
+            s.error = error;
+            s.finished_at = Some(Utc::now());
+            s.progress.current_pattern = None;
+            s.progress.current_exposure_s = None;
+            s.progress.eta_s = None;
+            s.clone()
+        };
+        let _ = self.events.send(JobEvent::State {
+            state,
+            at: Utc::now(),
+        });
+        let _ = self.events.send(JobEvent::End {
+            status: Box::new(status),
+        });
+    }
+
+    /// Ask the job to stop after the frame in progress. The first reason
+    /// asked for sticks.
+    pub fn request_stop(&self, reason: StopReason) {
+        let code = match reason {
+            StopReason::Cancel => 1,
+            StopReason::Shutdown => 2,
+        };
+        let _ = self
+            .stop
+            .compare_exchange(0, code, Ordering::SeqCst, Ordering::SeqCst);
+    }
+
+    pub fn stop_requested(&self) -> Option<StopReason> {
+        match self.stop.load(Ordering::SeqCst) {
+            1 => Some(StopReason::Cancel),
+            2 => Some(StopReason::Shutdown),
+            _ => None,
+        }
+    }
+
+    /// Wait until the job is in a terminal state; returns its final status.
+    pub async fn wait(&self) -> JobStatus {
+        let (mut rx, snap) = self.follow();
+        if snap.state.is_terminal() {
+            return snap;
+        }
+        loop {
+            match rx.recv().await {
+                Ok(JobEvent::End { status }) => return *status,
+                Ok(_) => {}
+                Err(broadcast::error::RecvError::Lagged(_)) => {
+                    let snap = self.snapshot();
+                    if snap.state.is_terminal() {
+                        return snap;
+                    }
+                }
+                Err(broadcast::error::RecvError::Closed) => return self.snapshot(),
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn status() -> JobStatus {
+        JobStatus {
+            id: "s1".into(),
+            kind: JobKind::Reference,
+            state: JobState::Queued,
+            session: "s1".into(),
+            reference: None,
+            created_at: Utc::now(),
+            finished_at: None,
+            progress: Progress::default(),
+            error: None,
+            result: None,
+        }
+    }
+
+    #[test]
+    fn a_follower_sees_every_change_after_its_snapshot_and_the_end() {
+        let job = JobHandle::new(status());
+        job.set_state(JobState::Capturing);
+        let (mut rx, snap) = job.follow();
+        assert_eq!(snap.state, JobState::Capturing);
+        job.finish(JobState::Cancelled, Some("asked".into()));
+        let first = rx.try_recv().unwrap();
+        assert!(matches!(
+            first,
+            JobEvent::State {
+                state: JobState::Cancelled,
+                ..
+            }
+        ));
+        match rx.try_recv().unwrap() {
+            JobEvent::End { status } => {
+                assert_eq!(status.state, JobState::Cancelled);
+                assert_eq!(status.error.as_deref(), Some("asked"));
+                assert!(status.finished_at.is_some());
+            }
+            other => panic!("expected end, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn events_serialise_with_a_type_tag() {
+        let e = JobEvent::Processed {
+            pattern: "est-x-04-000".into(),
+            stage: "hdr".into(),
+        };
+        let v = serde_json::to_value(&e).unwrap();
+        assert_eq!(v["type"], "processed");
+        assert_eq!(v["stage"], "hdr");
+    }
+}

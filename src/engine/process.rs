@@ -1,0 +1,602 @@
+//! From recorded frames to results: HDR merge, separation and estimation,
+//! and how their outputs are stored in a session.
+//!
+//! The live pipeline ([`super::capture`]) and `scatterscan replay` both go
+//! through [`Processor`] and [`estimate_into`], so an unchanged session
+//! replays to bit-identical images and figures: the HDR merge, separation
+//! and estimator are deterministic, raw frames are stored losslessly, and
+//! f32 planes round-trip through OpenEXR exactly.
+
+use super::plan::Plan;
+use super::request::EstimatorParams;
+use crate::camera::RawFrame;
+use crate::estimator::{self, ChannelData, EstimateError, HeldOut};
+use crate::hdr::{self, Channel, HdrChannel, HdrError, HdrImage, PixelState, SensorModel};
+use crate::image::{Plane, Rect};
+use crate::separation::{self, Separated, SeparationError};
+use crate::session::{self, ImageWriter, Planes, Session, SessionError, SessionKind};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+/// Deterministic estimation figures (replay compares these).
+pub const SUMMARY_FILE: &str = "results/estimate.json";
+/// Per-Gaussian weight maps, channels `w<h>.<C>` (h from 0, widest first).
+pub const WEIGHTS_FILE: &str = "results/weights.exr";
+/// Wall times of the run that produced the results (differs between runs).
+pub const TIMING_FILE: &str = "results/timing.json";
+
+#[derive(Debug, thiserror::Error)]
+pub enum ProcessError {
+    #[error("HDR merge of {pattern:?}: {source}")]
+    Hdr { pattern: String, source: HdrError },
+    #[error("separation of {pattern:?}: {source}")]
+    Separation {
+        pattern: String,
+        source: SeparationError,
+    },
+    #[error("estimation: {0}")]
+    Estimate(#[from] EstimateError),
+    #[error(transparent)]
+    Session(#[from] SessionError),
+    #[error("session {session}: {why}")]
+    Input { session: String, why: String },
+}
+
+/// The colour channels of a pixel format, as HDR and separated images name them.
+fn channel_by_name(name: &str) -> Option<Channel> {
+    match name {
+        "Y" => Some(Channel::Y),
+        "R" => Some(Channel::R),
+        "G" => Some(Channel::G),
+        "B" => Some(Channel::B),
+        _ => None,
+    }
+}
+
+/// An HDR image as session planes: radiance (`Y` or `R,G,B`), `valid`,
+/// `count` and `variance.<C>` (infinite where invalid).
+pub fn hdr_planes(img: &HdrImage) -> Vec<(String, Plane<f32>)> {
+    let mut out = Vec::new();
+    let first = img.channels.first();
+    for c in &img.channels {
+        out.push((c.channel.name().to_string(), c.radiance.clone()));
+    }
+    if let Some(first) = first {
+        // A pixel is valid when every channel is.
+        let valid = Plane::from_fn(img.width, img.height, |x, y| {
+            if img.channels.iter().all(|c| c.is_valid(x, y)) {
+                1.0
+            } else {
+                0.0
+            }
+        });
+        out.push((session::channels::VALID.to_string(), valid));
+        out.push((
+            session::channels::COUNT.to_string(),
+            first.usable.map(f32::from),
+        ));
+    }
+    for c in &img.channels {
+        out.push((format!("variance.{}", c.channel.name()), c.variance.clone()));
+    }
+    out
+}
+
+/// An HDR image read from a session (captured or built by hand): radiance
+/// channels, `valid` (absent: all valid), `count` and `variance.*` where
+/// present.
+pub fn hdr_from_planes(planes: &Planes, bracket_len: usize) -> HdrImage {
+    let names: Vec<String> = planes.names().map(str::to_string).collect();
+    let colour: Vec<Channel> = if names.iter().any(|n| n == "R") {
+        vec![Channel::R, Channel::G, Channel::B]
+    } else {
+        vec![Channel::Y]
+    };
+    let mut width = 0;
+    let mut height = 0;
+    let channels = colour
+        .into_iter()
+        .filter_map(|ch| {
+            let radiance = planes.get(ch.name())?.clone();
+            width = radiance.width;
+            height = radiance.height;
+            let valid = planes.get(session::channels::VALID);
+            let state = Plane::from_fn(radiance.width, radiance.height, |x, y| match valid {
+                Some(v) if v.get(x, y) != 1.0 => PixelState::Saturated,
+                _ => PixelState::Ok,
+            });
+            let usable = match planes.get(session::channels::COUNT) {
+                Some(c) => c.map(|v| v as u8),
+                None => Plane::filled(radiance.width, radiance.height, bracket_len.min(255) as u8),
+            };
+            let variance = planes
+                .get(&format!("variance.{}", ch.name()))
+                .cloned()
+                .unwrap_or_else(|| Plane::filled(radiance.width, radiance.height, 1.0));
+            Some(HdrChannel {
+                channel: ch,
+                radiance,
+                variance,
+                usable,
+                state,
+            })
+        })
+        .collect();
+    HdrImage {
+        width,
+        height,
+        channels,
+    }
+}
+
+/// A separation as session planes: `global.<C>`, `direct.<C>`, `valid`.
+pub fn separated_planes(sep: &Separated) -> Vec<(String, Plane<f32>)> {
+    let mut out = Vec::new();
+    for c in &sep.channels {
+        out.push((format!("global.{}", c.channel.name()), c.global.clone()));
+        out.push((format!("direct.{}", c.channel.name()), c.direct.clone()));
+    }
+    let valid = Plane::from_fn(sep.width, sep.height, |x, y| {
+        if sep.channels.iter().all(|c| c.valid.get(x, y)) {
+            1.0
+        } else {
+            0.0
+        }
+    });
+    out.push((session::channels::VALID.to_string(), valid));
+    out
+}
+
+fn as_refs(planes: &[(String, Plane<f32>)]) -> Vec<(&str, &Plane<f32>)> {
+    planes.iter().map(|(n, p)| (n.as_str(), p)).collect()
+}
+
+/// The sensor model a session's frames are merged with.
+pub fn sensor_model(session: &Session) -> Result<SensorModel, ProcessError> {
+    Ok(session
+        .rig()
+        .sensor_model_as::<SensorModel>(&session.dir().join(session::MANIFEST_FILE))?)
+}
+
+/// Turns brackets into HDR images and, group by group, separated images,
+/// storing each as it is made. Holds the dark bracket and the HDR images of
+/// separation groups that are not complete yet.
+pub struct Processor {
+    plan: Plan,
+    images: ImageWriter,
+    dir: PathBuf,
+    sensor: SensorModel,
+    beta: f64,
+    dark: Option<Vec<RawFrame>>,
+    pending: HashMap<String, HdrImage>,
+}
+
+impl Processor {
+    /// `session` is the session being written (read for what earlier runs
+    /// left: the dark bracket, HDR images of partly captured groups).
+    pub fn new(
+        plan: Plan,
+        images: ImageWriter,
+        session: &Session,
+    ) -> Result<Processor, ProcessError> {
+        Ok(Processor {
+            sensor: sensor_model(session)?,
+            beta: session.rig().projector_black_leakage,
+            plan,
+            images,
+            dir: session.dir().to_path_buf(),
+            dark: None,
+            pending: HashMap::new(),
+        })
+    }
+
+    fn reopen(&self) -> Result<Session, ProcessError> {
+        Ok(Session::open(&self.dir)?)
+    }
+
+    fn dark(&mut self) -> Result<&[RawFrame], ProcessError> {
+        if self.dark.is_none() {
+            let s = self.reopen()?;
+            let frames = (0..self.plan.exposures_s.len())
+                .map(|k| s.read_raw(&self.plan.dark, k))
+                .collect::<Result<Vec<_>, _>>()?;
+            self.dark = Some(frames);
+        }
+        Ok(self.dark.as_deref().unwrap_or(&[]))
+    }
+
+    /// Merge the full bracket of `pattern` (and separate its group when it
+    /// completes one). Returns what was stored: `(pattern, "hdr")`,
+    /// `(estimation pattern, "separation")`.
+    pub fn add(
+        &mut self,
+        pattern: &str,
+        frames: Vec<RawFrame>,
+    ) -> Result<Vec<(String, &'static str)>, ProcessError> {
+        if pattern == self.plan.dark {
+            self.dark = Some(frames);
+            return Ok(Vec::new());
+        }
+        let sensor = self.sensor.clone();
+        let dark = self.dark()?.to_vec();
+        let img =
+            hdr::merge(&frames, Some(&dark), &sensor).map_err(|source| ProcessError::Hdr {
+                pattern: pattern.to_string(),
+                source,
+            })?;
+        self.add_hdr(pattern, img, true)
+    }
+
+    /// Take an HDR image (merged here, or read from a hand-built session),
+    /// store it when `store`, and separate its group when complete.
+    pub fn add_hdr(
+        &mut self,
+        pattern: &str,
+        img: HdrImage,
+        store: bool,
+    ) -> Result<Vec<(String, &'static str)>, ProcessError> {
+        let mut done = Vec::new();
+        if store {
+            let planes = hdr_planes(&img);
+            self.images.write_hdr(pattern, &as_refs(&planes))?;
+            done.push((pattern.to_string(), "hdr"));
+        }
+        let Some(group) = self.plan.group_of(pattern).cloned() else {
+            return Ok(done);
+        };
+        self.pending.insert(pattern.to_string(), img);
+        let have = group
+            .shifts
+            .iter()
+            .filter(|s| self.pending.contains_key(*s))
+            .count();
+        let on_disk = |s: &str| {
+            Session::open(&self.dir)
+                .map(|sess| sess.has_hdr(s))
+                .unwrap_or(false)
+        };
+        let complete = have == 4
+            || group
+                .shifts
+                .iter()
+                .all(|s| self.pending.contains_key(s) || on_disk(s));
+        if !complete {
+            return Ok(done);
+        }
+        let mut four = Vec::with_capacity(4);
+        for s in &group.shifts {
+            match self.pending.remove(s) {
+                Some(img) => four.push(img),
+                None => {
+                    let sess = self.reopen()?;
+                    four.push(hdr_from_planes(
+                        &sess.read_hdr(s)?,
+                        self.plan.exposures_s.len(),
+                    ));
+                }
+            }
+        }
+        let sep =
+            separation::separate(&four, self.beta).map_err(|source| ProcessError::Separation {
+                pattern: group.estimation.clone(),
+                source,
+            })?;
+        let planes = separated_planes(&sep);
+        self.images
+            .write_separated(&group.estimation, &as_refs(&planes))?;
+        done.push((group.estimation.clone(), "separation"));
+        Ok(done)
+    }
+}
+
+/// Why a reference and a material session cannot be estimated together.
+pub fn check_pair(reference: &Session, material: &Session) -> Result<(), String> {
+    let (r, m) = (reference.rig(), material.rig());
+    if reference.manifest().kind != SessionKind::Reference {
+        return Err(format!("{} is not a reference session", reference.id()));
+    }
+    if r.roi != m.roi {
+        return Err(format!(
+            "reference ROI {:?} differs from the scan's {:?}",
+            r.roi, m.roi
+        ));
+    }
+    if r.pattern_region != m.pattern_region {
+        return Err(format!(
+            "reference pattern region {:?} differs from the scan's {:?}",
+            r.pattern_region, m.pattern_region
+        ));
+    }
+    if r.camera.pixel_format != m.camera.pixel_format {
+        return Err(format!(
+            "reference pixel format {:?} differs from the scan's {:?}",
+            r.camera.pixel_format, m.camera.pixel_format
+        ));
+    }
+    Ok(())
+}
+
+/// Estimation figures as stored in [`SUMMARY_FILE`] (deterministic).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ChannelSummary {
+    pub channel: String,
+    pub sigmas_px: Vec<f64>,
+    pub sigmas_mm: Vec<f64>,
+    pub rel_residual: f64,
+    pub per_pattern_rel_residual: Vec<f64>,
+    pub heldout_rel_rmse: Option<f64>,
+    pub heldout_patterns: Vec<String>,
+    pub iterations: usize,
+    pub weight_steps: usize,
+    pub stop: String,
+    pub pattern_rank: usize,
+    /// Objective after each outer iteration (stage, iteration, objective,
+    /// relative residual); times are in [`TIMING_FILE`].
+    pub trace: Vec<Value>,
+}
+
+/// The estimator's settings for `params` on an ROI-sized frame.
+pub fn estimator_config(params: &EstimatorParams) -> estimator::EstimatorConfig {
+    estimator::EstimatorConfig {
+        gaussians: params.gaussians,
+        heldout: if params.heldout == 0 {
+            HeldOut::None
+        } else {
+            HeldOut::Spread(params.heldout)
+        },
+        target_rel_residual: params.target_rel_residual,
+        min_progress: params.min_progress,
+        max_outer_iterations: params.max_outer_iterations,
+        ..estimator::EstimatorConfig::default()
+    }
+}
+
+/// The estimator's input from a reference and a material session:
+/// `Ê_l` = reference HDR / plate albedo, `I_l` = separated global light, per
+/// colour channel, over the 32 estimation patterns; a pixel counts where
+/// every input is valid.
+pub struct EstimationInput {
+    pub patterns: Vec<String>,
+    pub channels: Vec<String>,
+    /// Per channel, per pattern.
+    pub irradiance: Vec<Vec<Plane<f32>>>,
+    pub observed: Vec<Vec<Plane<f32>>>,
+    pub valid: Plane<bool>,
+}
+
+pub fn load_input(
+    reference: &Session,
+    material: &Session,
+) -> Result<EstimationInput, ProcessError> {
+    let patterns: Vec<String> = crate::patterns::reference_sequence()
+        .iter()
+        .map(|p| p.to_string())
+        .collect();
+    let albedo = reference.rig().plate_albedo as f32;
+    let input_err = |s: &Session, why: String| ProcessError::Input {
+        session: s.id().to_string(),
+        why,
+    };
+    let mut channels: Option<Vec<String>> = None;
+    let mut irradiance: Vec<Vec<Plane<f32>>> = Vec::new();
+    let mut observed: Vec<Vec<Plane<f32>>> = Vec::new();
+    let mut valid: Option<Plane<bool>> = None;
+    for p in &patterns {
+        let hdr = reference.read_hdr(p)?;
+        let sep = material.read_separated(p)?;
+        let names: Vec<String> = if hdr.get("R").is_some() {
+            vec!["R".into(), "G".into(), "B".into()]
+        } else {
+            vec!["Y".into()]
+        };
+        let chans = channels.get_or_insert_with(|| {
+            irradiance = vec![Vec::new(); names.len()];
+            observed = vec![Vec::new(); names.len()];
+            names.clone()
+        });
+        if *chans != names {
+            return Err(input_err(
+                reference,
+                format!("hdr/{p}.exr has channels {names:?}, earlier images {chans:?}"),
+            ));
+        }
+        for (ci, c) in names.iter().enumerate() {
+            let e = hdr
+                .get(c)
+                .ok_or_else(|| input_err(reference, format!("hdr/{p}.exr lacks channel {c}")))?;
+            let g = sep.get(&format!("global.{c}")).ok_or_else(|| {
+                input_err(
+                    material,
+                    format!("separated/{p}.exr lacks channel global.{c}"),
+                )
+            })?;
+            if (e.width, e.height) != (g.width, g.height) {
+                return Err(input_err(
+                    material,
+                    format!(
+                        "separated/{p}.exr is {}x{}, the reference's hdr/{p}.exr {}x{}",
+                        g.width, g.height, e.width, e.height
+                    ),
+                ));
+            }
+            irradiance[ci].push(e.map(|v| v / albedo));
+            observed[ci].push(g.clone());
+        }
+        let (w, h) = (hdr_width(&hdr), hdr_height(&hdr));
+        let v = valid.get_or_insert_with(|| Plane::filled(w, h, true));
+        for planes in [&hdr, &sep] {
+            if let Some(m) = planes.get(session::channels::VALID) {
+                if (m.width, m.height) != (v.width, v.height) {
+                    continue;
+                }
+                for (o, &f) in v.data.iter_mut().zip(&m.data) {
+                    *o &= f == 1.0;
+                }
+            }
+        }
+    }
+    Ok(EstimationInput {
+        patterns,
+        channels: channels.unwrap_or_default(),
+        irradiance,
+        observed,
+        valid: valid.unwrap_or_else(|| Plane::filled(0, 0, false)),
+    })
+}
+
+fn hdr_width(p: &Planes) -> usize {
+    p.get("Y").or_else(|| p.get("R")).map_or(0, |x| x.width)
+}
+
+fn hdr_height(p: &Planes) -> usize {
+    p.get("Y").or_else(|| p.get("R")).map_or(0, |x| x.height)
+}
+
+/// The result of one estimation, before it is stored.
+pub struct EstimationOutput {
+    pub summary: Value,
+    pub estimates: Vec<estimator::Estimate>,
+    pub seconds: f64,
+}
+
+/// Estimate from `reference` and `material` with `params` (pure apart from
+/// reading the two sessions).
+pub fn estimate(
+    reference: &Session,
+    material: &Session,
+    params: &EstimatorParams,
+) -> Result<EstimationOutput, ProcessError> {
+    check_pair(reference, material).map_err(|why| ProcessError::Input {
+        session: material.id().to_string(),
+        why,
+    })?;
+    let input = load_input(reference, material)?;
+    let (w, h) = (input.valid.width, input.valid.height);
+    let roi = Rect::new(0, 0, w, h);
+    let cfg = estimator_config(params);
+    let data: Vec<ChannelData> = (0..input.channels.len())
+        .map(|c| ChannelData {
+            irradiance: &input.irradiance[c],
+            observed: &input.observed[c],
+            valid: Some(&input.valid),
+        })
+        .collect();
+    let started = std::time::Instant::now();
+    let estimates = estimator::estimate_channels(&data, roi, &cfg)?;
+    let seconds = started.elapsed().as_secs_f64();
+    let pitch = material.rig().pixel_pitch_mm;
+    let channels: Vec<ChannelSummary> = estimates
+        .iter()
+        .zip(&input.channels)
+        .map(|(e, c)| ChannelSummary {
+            channel: c.clone(),
+            sigmas_px: e.sigmas_px.clone(),
+            sigmas_mm: e.sigmas_px.iter().map(|s| s * pitch).collect(),
+            rel_residual: e.rel_residual,
+            per_pattern_rel_residual: e.per_pattern_rel_residual.clone(),
+            heldout_rel_rmse: e.heldout.as_ref().map(|h| h.rel_rmse),
+            heldout_patterns: e
+                .heldout
+                .as_ref()
+                .map(|h| {
+                    h.indices
+                        .iter()
+                        .filter_map(|&i| input.patterns.get(i).cloned())
+                        .collect()
+                })
+                .unwrap_or_default(),
+            iterations: e.iterations,
+            weight_steps: e.weight_steps,
+            stop: format!("{:?}", e.stop),
+            pattern_rank: e.pattern_rank,
+            trace: e
+                .trace
+                .iter()
+                .map(|t| {
+                    json!({
+                        "stage": t.stage, "iteration": t.iteration, "objective": t.objective,
+                        "rel_residual": t.rel_residual, "sigmas_px": t.sigmas_px,
+                    })
+                })
+                .collect(),
+        })
+        .collect();
+    let summary = json!({
+        "reference": reference.id(),
+        "material": material.id(),
+        "roi": material.rig().roi,
+        "pixel_pitch_mm": pitch,
+        "gaussians": params.gaussians,
+        "settings": params,
+        "patterns": input.patterns,
+        "weights_file": WEIGHTS_FILE,
+        "weights_channels": "w<h>.<C>: weight of Gaussian h (0 = widest) for colour channel C",
+        "channels": channels,
+    });
+    Ok(EstimationOutput {
+        summary,
+        estimates,
+        seconds,
+    })
+}
+
+/// Store an estimation in `images` (the material session's, or a replay's).
+pub fn store_estimate(
+    images: &ImageWriter,
+    out: &EstimationOutput,
+    channels: &[String],
+) -> Result<(), ProcessError> {
+    let mut planes: Vec<(String, Plane<f32>)> = Vec::new();
+    for (e, c) in out.estimates.iter().zip(channels) {
+        for (h, w) in e.weights.iter().enumerate() {
+            planes.push((format!("w{h}.{c}"), w.clone()));
+        }
+    }
+    images.write_planes(WEIGHTS_FILE, &as_refs(&planes))?;
+    images.write_json(SUMMARY_FILE, &out.summary)?;
+    let timing = json!({
+        "estimator_seconds": out.seconds,
+        "trace_seconds": out.estimates.iter().map(|e| e.trace.iter().map(|t| t.seconds).collect::<Vec<_>>()).collect::<Vec<_>>(),
+    });
+    images.write_json(TIMING_FILE, &timing)?;
+    Ok(())
+}
+
+/// Estimate and store the results in the material session; returns the
+/// summary with the wall time added (what a job reports).
+pub fn estimate_into(
+    reference: &Session,
+    material: &Session,
+    params: &EstimatorParams,
+) -> Result<Value, ProcessError> {
+    let out = estimate(reference, material, params)?;
+    let channels: Vec<String> = out.summary["channels"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|c| c["channel"].as_str().map(str::to_string))
+                .collect()
+        })
+        .unwrap_or_default();
+    let writer = crate::session::SessionWriter::reopen(material.dir())?;
+    let images = writer.images();
+    store_estimate(&images, &out, &channels)?;
+    let mut summary = out.summary.clone();
+    summary["estimator_seconds"] = json!(out.seconds);
+    Ok(summary)
+}
+
+/// The radiance channel names an HDR image of this session has.
+pub fn colour_names(img: &HdrImage) -> Vec<String> {
+    img.channels
+        .iter()
+        .map(|c| c.channel.name().to_string())
+        .collect()
+}
+
+/// The channel, if `name` is one of `Y`, `R`, `G`, `B`.
+pub fn parse_channel(name: &str) -> Option<Channel> {
+    channel_by_name(name)
+}

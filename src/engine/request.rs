@@ -1,0 +1,207 @@
+//! What a client may ask for, and how it resolves against the configuration.
+//! Every field is optional with the configured value as default, so `{}` is
+//! always a valid request; values are range-checked here, before any job
+//! starts, with messages that name the field.
+
+use crate::config::{self, Config, ConfigError};
+use serde::{Deserialize, Serialize};
+
+/// Body of `POST /v1/references`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReferenceRequest {
+    /// Exposure bracket, seconds, strictly increasing. Default `capture.exposures_s`.
+    pub exposures_s: Option<Vec<f64>>,
+    /// Default `capture.settle_s`.
+    pub settle_s: Option<f64>,
+    /// Albedo of the plate in place. Default `capture.plate_albedo`.
+    pub plate_albedo: Option<f64>,
+    /// Free text recorded in the session.
+    pub label: Option<String>,
+}
+
+/// Estimator settings; each defaults to the `[estimator]` config section.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EstimatorSettings {
+    pub gaussians: Option<usize>,
+    pub heldout: Option<usize>,
+    pub max_outer_iterations: Option<usize>,
+    pub target_rel_residual: Option<f64>,
+}
+
+/// Body of `POST /v1/scans`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ScanRequest {
+    /// Reference session to use. Default: the latest completed reference
+    /// compatible with this scan.
+    pub reference: Option<String>,
+    /// Default: the reference's bracket (a different one is refused).
+    pub exposures_s: Option<Vec<f64>>,
+    /// Default `capture.settle_s`.
+    pub settle_s: Option<f64>,
+    /// Run the estimator after capture. Default true.
+    pub estimate: Option<bool>,
+    pub estimator: EstimatorSettings,
+    pub label: Option<String>,
+}
+
+/// Body of `POST /v1/sessions/{id}/estimate`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EstimateRequest {
+    /// Reference session. Default: the one the material scan used.
+    pub reference: Option<String>,
+    pub gaussians: Option<usize>,
+    pub heldout: Option<usize>,
+    pub max_outer_iterations: Option<usize>,
+    pub target_rel_residual: Option<f64>,
+}
+
+impl EstimateRequest {
+    pub fn settings(&self) -> EstimatorSettings {
+        EstimatorSettings {
+            gaussians: self.gaussians,
+            heldout: self.heldout,
+            max_outer_iterations: self.max_outer_iterations,
+            target_rel_residual: self.target_rel_residual,
+        }
+    }
+}
+
+/// Fully resolved estimator settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EstimatorParams {
+    pub gaussians: usize,
+    pub heldout: usize,
+    pub max_outer_iterations: usize,
+    pub target_rel_residual: f64,
+    pub min_progress: f64,
+}
+
+pub const MAX_LABEL_LEN: usize = 200;
+
+fn invalid(
+    field: &'static str,
+    value: impl std::fmt::Display,
+    why: impl Into<String>,
+) -> ConfigError {
+    ConfigError::Invalid {
+        field,
+        value: value.to_string(),
+        why: why.into(),
+    }
+}
+
+pub fn check_label(label: &Option<String>) -> Result<(), ConfigError> {
+    if let Some(l) = label {
+        if l.len() > MAX_LABEL_LEN {
+            return Err(invalid(
+                "label",
+                format!("{} bytes", l.len()),
+                format!("at most {MAX_LABEL_LEN} bytes"),
+            ));
+        }
+        if l.chars().any(char::is_control) {
+            return Err(invalid(
+                "label",
+                format!("{l:?}"),
+                "control characters are not allowed",
+            ));
+        }
+    }
+    Ok(())
+}
+
+impl EstimatorSettings {
+    pub fn resolve(&self, config: &Config) -> Result<EstimatorParams, ConfigError> {
+        let d = &config.estimator;
+        let p = EstimatorParams {
+            gaussians: self.gaussians.unwrap_or(d.gaussians),
+            heldout: self.heldout.unwrap_or(d.heldout),
+            max_outer_iterations: self.max_outer_iterations.unwrap_or(d.max_outer_iterations),
+            target_rel_residual: self.target_rel_residual.unwrap_or(d.target_rel_residual),
+            min_progress: d.min_progress,
+        };
+        config::validate_gaussians("estimator.gaussians", p.gaussians)?;
+        if p.heldout > 16 {
+            return Err(invalid(
+                "estimator.heldout",
+                p.heldout,
+                "at most 16 of the 32 patterns",
+            ));
+        }
+        if p.max_outer_iterations == 0 || p.max_outer_iterations > 10_000 {
+            return Err(invalid(
+                "estimator.max_outer_iterations",
+                p.max_outer_iterations,
+                "must be 1..=10000",
+            ));
+        }
+        if !(p.target_rel_residual.is_finite() && (0.0..1.0).contains(&p.target_rel_residual)) {
+            return Err(invalid(
+                "estimator.target_rel_residual",
+                p.target_rel_residual,
+                "must be in [0, 1)",
+            ));
+        }
+        Ok(p)
+    }
+}
+
+/// Resolve a bracket and settle time, defaulting to the config's.
+pub fn resolve_timing(
+    exposures_s: &Option<Vec<f64>>,
+    settle_s: Option<f64>,
+    config: &Config,
+) -> Result<(Vec<f64>, f64), ConfigError> {
+    let bracket = exposures_s
+        .clone()
+        .unwrap_or_else(|| config.capture.exposures_s.clone());
+    config::validate_bracket("exposures_s", &bracket)?;
+    let settle = settle_s.unwrap_or(config.capture.settle_s);
+    config::validate_settle("settle_s", settle)?;
+    Ok((bracket, settle))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_requests_take_the_configured_defaults() {
+        let c = Config::default();
+        let (b, s) = resolve_timing(&None, None, &c).unwrap();
+        assert_eq!(b, c.capture.exposures_s);
+        assert_eq!(s, c.capture.settle_s);
+        let p = EstimatorSettings::default().resolve(&c).unwrap();
+        assert_eq!(p.gaussians, 8);
+        let r: ScanRequest = serde_json::from_str("{}").unwrap();
+        assert_eq!(r, ScanRequest::default());
+        let e: EstimateRequest = serde_json::from_str("{\"gaussians\": 4}").unwrap();
+        assert_eq!(e.settings().gaussians, Some(4));
+        assert!(serde_json::from_str::<EstimateRequest>("{\"gauss\": 4}").is_err());
+    }
+
+    #[test]
+    fn out_of_range_values_name_their_field() {
+        let c = Config::default();
+        let e = resolve_timing(&Some(vec![-1.0]), None, &c).unwrap_err();
+        assert!(e.to_string().contains("exposures_s"), "{e}");
+        let e = resolve_timing(&Some(vec![1e9]), None, &c).unwrap_err();
+        assert!(e.to_string().contains("exposures_s"), "{e}");
+        let e = resolve_timing(&None, Some(f64::INFINITY), &c).unwrap_err();
+        assert!(e.to_string().contains("settle_s"), "{e}");
+        let s = EstimatorSettings {
+            gaussians: Some(1_000_000_000),
+            ..Default::default()
+        };
+        assert!(s
+            .resolve(&c)
+            .unwrap_err()
+            .to_string()
+            .contains("estimator.gaussians"));
+        assert!(check_label(&Some("a\nb".into())).is_err());
+    }
+}

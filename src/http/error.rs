@@ -1,0 +1,72 @@
+//! JSON errors: every failure the API reports is
+//! `{"error": {"code": "...", "message": "..."}}` with a 4xx status for
+//! anything the client can fix and a 5xx only for faults of the service.
+
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde_json::json;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ApiError {
+    pub status: StatusCode,
+    /// Stable, machine-readable: `invalid_json`, `invalid_field`, `not_found`, ...
+    pub code: &'static str,
+    pub message: String,
+}
+
+impl ApiError {
+    pub fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> Self {
+        ApiError {
+            status,
+            code,
+            message: message.into(),
+        }
+    }
+
+    pub fn bad_request(code: &'static str, message: impl Into<String>) -> Self {
+        ApiError::new(StatusCode::BAD_REQUEST, code, message)
+    }
+
+    pub fn invalid_field(message: impl Into<String>) -> Self {
+        ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_field", message)
+    }
+
+    pub fn not_found(message: impl Into<String>) -> Self {
+        ApiError::new(StatusCode::NOT_FOUND, "not_found", message)
+    }
+
+    pub fn internal(message: impl Into<String>) -> Self {
+        ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", message)
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        if self.status.is_server_error() {
+            tracing::error!(code = self.code, message = %self.message, "request failed");
+        }
+        let body = json!({"error": {"code": self.code, "message": self.message}});
+        (self.status, Json(body)).into_response()
+    }
+}
+
+impl From<crate::engine::ServiceError> for ApiError {
+    fn from(e: crate::engine::ServiceError) -> Self {
+        use crate::engine::ServiceError as E;
+        let message = e.to_string();
+        match e {
+            E::Busy { .. } => ApiError::new(StatusCode::CONFLICT, "busy", message),
+            E::NoReference => ApiError::new(StatusCode::CONFLICT, "no_reference", message),
+            E::NotFinished { .. } => ApiError::new(StatusCode::CONFLICT, "not_finished", message),
+            E::Incompatible { .. } => ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "incompatible_reference",
+                message,
+            ),
+            E::Invalid(_) => ApiError::invalid_field(message),
+            E::NotFound { .. } => ApiError::not_found(message),
+            E::Internal(_) => ApiError::internal(message),
+        }
+    }
+}

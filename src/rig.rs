@@ -1,0 +1,590 @@
+//! The rig the service drives, built from the configuration: a camera
+//! (driven from a thread of its own), a projector and the clock they share.
+//! With the default configuration it is the simulated rig (hw-sim): a
+//! simulated camera looking, through hw-sim's optics, at whatever the
+//! in-memory projector shows, on a virtual clock.
+
+use crate::camera::{
+    Camera, CameraBackend, CameraError, CameraInfo, CameraSettings, FrameMeta, FrameStatus,
+    PixelFormat, RawFrame,
+};
+use crate::clock::{Clock, SystemClock};
+use crate::config::{CameraBackendKind, ClockKind, Config, ProjectorBackendKind, SimScene};
+use crate::engine::job::JobKind;
+use crate::hdr::SensorModel;
+use crate::image::Rect;
+use crate::patterns::PatternId;
+use crate::projector::memory::{MemoryProjector, MemoryTiming};
+use crate::projector::{Projector, ProjectorImage, Screen};
+use crate::session::{self, CameraRecord, ProjectorRecord};
+use serde_json::{json, Value};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::oneshot;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RigError {
+    #[error("camera: {0}")]
+    Camera(#[from] CameraError),
+    #[error("projector: {0}")]
+    Projector(#[from] crate::projector::ProjectorError),
+    #[error("simulated rig: {0}")]
+    Sim(String),
+    #[error("config: {0}")]
+    Config(String),
+    #[error("the {0} camera backend is not compiled in (build with --features {0})")]
+    NotCompiled(&'static str),
+    #[error("the camera thread stopped")]
+    CameraThread,
+}
+
+/// hw-sim's clock as the engine's [`Clock`].
+struct SimClockAdapter(hw_sim::SimClock);
+
+impl Clock for SimClockAdapter {
+    fn now(&self) -> Duration {
+        self.0.now()
+    }
+
+    fn sleep(&self, d: Duration) {
+        self.0.sleep(d)
+    }
+}
+
+/// Longest wait for a simulated buffer beyond its exposure.
+const SIM_FRAME_TIMEOUT_S: f64 = 5.0;
+
+/// hw-sim's camera behind the [`Camera`] trait, seeing the projector through
+/// `screen`.
+struct SimCamera {
+    rig: hw_sim::Rig,
+    screen: Arc<dyn Screen>,
+    info: CameraInfo,
+    format: PixelFormat,
+}
+
+impl SimCamera {
+    fn error(&self, e: hw_sim::RigError) -> CameraError {
+        let camera = self.info.id.clone();
+        match e {
+            hw_sim::RigError::Disconnected { .. } => CameraError::Disconnected {
+                camera,
+                why: e.to_string(),
+            },
+            hw_sim::RigError::Timeout { .. } => CameraError::NoFrame {
+                camera,
+                attempts: 1,
+                why: e.to_string(),
+            },
+            hw_sim::RigError::Exposure { .. } => CameraError::OutOfRange {
+                camera,
+                what: "exposure",
+                value: e.to_string(),
+                range: format!("{:?}", self.info.exposure_range),
+            },
+            other => CameraError::Device {
+                camera,
+                why: other.to_string(),
+            },
+        }
+    }
+}
+
+impl Camera for SimCamera {
+    fn info(&self) -> &CameraInfo {
+        &self.info
+    }
+
+    fn configure(&mut self, settings: &CameraSettings) -> Result<(), CameraError> {
+        let sensor = &self.rig.config().sensor;
+        let roi = settings
+            .roi
+            .unwrap_or(Rect::new(0, 0, sensor.width, sensor.height));
+        let bits = settings.pixel_format.bits();
+        let s = hw_sim::SensorSettings {
+            roi: hw_sim::Rect::new(roi.x, roi.y, roi.width, roi.height),
+            binning: settings.binning.max(1) as usize,
+            bits,
+            gain: settings.gain,
+            black_level_dn: settings
+                .black_level
+                .unwrap_or(f64::from((1u32 << bits) / 64)),
+        };
+        self.rig.configure(s).map_err(|e| self.error(e))?;
+        self.format = settings.pixel_format;
+        Ok(())
+    }
+
+    fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, CameraError> {
+        let screen = self.screen.clone();
+        let view = move || {
+            screen
+                .capture_screen()
+                .map(|img| hw_sim::GreyRaster {
+                    width: img.width,
+                    height: img.height,
+                    data: img.data,
+                })
+                .map_err(|e| e.to_string())
+        };
+        let f = self
+            .rig
+            .capture(&view, exposure_s, exposure_s + SIM_FRAME_TIMEOUT_S)
+            .map_err(|e| self.error(e))?;
+        if f.status != hw_sim::BufferStatus::Complete {
+            return Err(CameraError::NoFrame {
+                camera: self.info.id.clone(),
+                attempts: 1,
+                why: format!("frame {} arrived incomplete ({:?})", f.frame_id, f.status),
+            });
+        }
+        Ok(RawFrame {
+            width: f.width,
+            height: f.height,
+            format: self.format,
+            pixels: f.pixels,
+            meta: FrameMeta {
+                frame_id: f.frame_id,
+                exposure_requested_s: f.exposure_requested_s,
+                exposure_s: f.exposure_s,
+                gain: f.gain,
+                device_timestamp_ns: f.timestamp_ns,
+                host_time: chrono::Utc::now(),
+                status: FrameStatus::Ok,
+            },
+        })
+    }
+}
+
+type CameraJob = Box<dyn FnOnce(&mut dyn Camera) + Send>;
+
+/// A camera owned by a thread of its own, so blocking SDK calls never hold
+/// an async worker thread.
+struct CameraThread {
+    tx: std::sync::mpsc::Sender<CameraJob>,
+}
+
+impl CameraThread {
+    fn spawn(mut camera: Box<dyn Camera>) -> Result<CameraThread, RigError> {
+        let (tx, rx) = std::sync::mpsc::channel::<CameraJob>();
+        std::thread::Builder::new()
+            .name("camera".into())
+            .spawn(move || {
+                while let Ok(job) = rx.recv() {
+                    job(camera.as_mut());
+                }
+            })
+            .map_err(|_| RigError::CameraThread)?;
+        Ok(CameraThread { tx })
+    }
+
+    async fn call<T: Send + 'static>(
+        &self,
+        f: impl FnOnce(&mut dyn Camera) -> T + Send + 'static,
+    ) -> Result<T, RigError> {
+        let (reply, answer) = oneshot::channel();
+        self.tx
+            .send(Box::new(move |cam| {
+                let _ = reply.send(f(cam));
+            }))
+            .map_err(|_| RigError::CameraThread)?;
+        answer.await.map_err(|_| RigError::CameraThread)
+    }
+}
+
+#[cfg(feature = "aravis")]
+fn aravis_backend() -> Result<Box<dyn CameraBackend>, RigError> {
+    Ok(Box::new(crate::camera::aravis::AravisBackend::new()))
+}
+
+#[cfg(not(feature = "aravis"))]
+fn aravis_backend() -> Result<Box<dyn CameraBackend>, RigError> {
+    Err(RigError::NotCompiled("aravis"))
+}
+
+#[cfg(feature = "v4l")]
+fn v4l2_backend() -> Result<Box<dyn CameraBackend>, RigError> {
+    Ok(Box::new(crate::camera::v4l2::V4l2Backend::new()))
+}
+
+#[cfg(not(feature = "v4l"))]
+fn v4l2_backend() -> Result<Box<dyn CameraBackend>, RigError> {
+    Err(RigError::NotCompiled("v4l"))
+}
+
+/// The rig in use.
+pub struct Rig {
+    camera: CameraThread,
+    projector: Arc<Mutex<Box<dyn Projector>>>,
+    clock: Arc<dyn Clock>,
+    template: session::Rig,
+    description: String,
+    sim: Option<(hw_sim::Rig, SimScene)>,
+}
+
+/// Bits per sample the simulated camera uses for a configured depth (it
+/// offers 8, 12 and 16).
+fn sim_bits(bits: u8) -> u8 {
+    match bits {
+        0..=8 => 8,
+        9..=12 => 12,
+        _ => 16,
+    }
+}
+
+/// The centred `size` square of a `w x h` sensor (clipped to it).
+fn centred(size: usize, w: usize, h: usize) -> Rect {
+    let s = size.min(w).min(h);
+    Rect::new((w - s) / 2, (h - s) / 2, s, s)
+}
+
+impl Rig {
+    /// Build the rig `config` describes (blocking: cameras take a while to open).
+    pub fn open(config: &Config) -> Result<Rig, RigError> {
+        match config.camera.backend {
+            CameraBackendKind::Sim => Self::open_sim(config),
+            CameraBackendKind::Aravis => Self::open_real(config, aravis_backend()?),
+            CameraBackendKind::V4l2 => Self::open_real(config, v4l2_backend()?),
+        }
+    }
+
+    fn open_sim(config: &Config) -> Result<Rig, RigError> {
+        let sim_clock = match config.sim.clock {
+            ClockKind::Virtual => hw_sim::SimClock::virtual_time(),
+            ClockKind::Realtime => hw_sim::SimClock::real_time(),
+        };
+        let clock: Arc<dyn Clock> = Arc::new(SimClockAdapter(sim_clock.clone()));
+        let mut cfg = hw_sim::RigConfig {
+            seed: config.sim.seed,
+            ..hw_sim::RigConfig::default()
+        };
+        if let Some(f) = &config.sim.faults {
+            cfg.faults = f.clone();
+        }
+        let (sw, sh) = (cfg.sensor.width, cfg.sensor.height);
+        let roi = config
+            .capture
+            .roi
+            .unwrap_or_else(|| centred(config.capture.default_roi_size, sw, sh));
+        if !roi.fits_in(sw, sh) {
+            return Err(RigError::Config(format!(
+                "capture.roi {roi:?} does not fit the simulated {sw}x{sh} sensor"
+            )));
+        }
+        let (pw, ph) = (cfg.projector.width, cfg.projector.height);
+        // The projector region that lights the ROI: the simulated rig's
+        // magnification (1.25 projector pixels per camera pixel), centred.
+        let region = config.projector.pattern_rect.unwrap_or_else(|| {
+            let w = ((roi.width as f64) * 1.25).round() as usize;
+            let h = ((roi.height as f64) * 1.25).round() as usize;
+            Rect::new(
+                (pw - w.min(pw)) / 2,
+                (ph - h.min(ph)) / 2,
+                w.min(pw),
+                h.min(ph),
+            )
+        });
+        if !region.fits_in(pw, ph) {
+            return Err(RigError::Config(format!(
+                "projector.pattern_rect {region:?} does not fit the simulated {pw}x{ph} projector"
+            )));
+        }
+        cfg.map_pattern_region(
+            hw_sim::Rect::new(roi.x, roi.y, roi.width, roi.height),
+            hw_sim::Rect::new(region.x, region.y, region.width, region.height),
+            0.4,
+        );
+        let sim = hw_sim::Rig::new(cfg, sim_clock).map_err(|e| RigError::Sim(e.to_string()))?;
+        let projector =
+            MemoryProjector::with_timing(pw, ph, MemoryTiming::default(), clock.clone());
+        let screen = projector.screen();
+        let bits = sim_bits(config.camera.bits);
+        let sc = &sim.config().sensor;
+        let info = CameraInfo {
+            id: format!("sim:{}", sim.config().serial),
+            vendor: "hw-sim".into(),
+            model: sim.config().model.clone(),
+            serial: sim.config().serial.clone(),
+            backend: "sim".into(),
+            sensor_width: sw,
+            sensor_height: sh,
+            pixel_formats: sc
+                .bit_depths
+                .iter()
+                .map(|&b| PixelFormat::Mono { bits: b })
+                .collect(),
+            exposure_range: sc.exposure_range_s,
+            gain_range: sc.gain_range,
+        };
+        let black = f64::from((1u32 << bits) / 64);
+        let max = f64::from(hw_sim::SensorConfig::max_dn(bits));
+        let sensor_model = SensorModel {
+            black_level_dn: black,
+            saturation_dn: max,
+            conversion_gain_e_per_dn: sc.full_well_e / max,
+            read_noise_e: sc.read_noise_e,
+        };
+        let leakage = sim.config().projector.black_leakage;
+        let plate_albedo = config
+            .capture
+            .plate_albedo
+            .unwrap_or(sim.config().scene.plate.albedo);
+        let mut camera = SimCamera {
+            rig: sim.clone(),
+            screen,
+            info,
+            format: PixelFormat::Mono { bits },
+        };
+        let settings = CameraSettings {
+            roi: Some(roi),
+            binning: 1,
+            pixel_format: PixelFormat::Mono { bits },
+            gain: config.camera.gain,
+            black_level: Some(black),
+        };
+        camera.configure(&settings)?;
+        let template = session::Rig {
+            camera: CameraRecord {
+                vendor: camera.info.vendor.clone(),
+                model: camera.info.model.clone(),
+                serial: camera.info.serial.clone(),
+                backend: "sim".into(),
+                sensor_width: sw,
+                sensor_height: sh,
+                pixel_format: PixelFormat::Mono { bits },
+                black_level: Some(black),
+            },
+            projector: ProjectorRecord {
+                output: "memory".into(),
+                width: pw,
+                height: ph,
+            },
+            pattern_region: region,
+            roi,
+            exposure_bracket_s: config.capture.exposures_s.clone(),
+            gain: config.camera.gain,
+            plate_albedo,
+            pixel_pitch_mm: config.capture.pixel_pitch_mm,
+            projector_black_leakage: leakage,
+            sensor_model: serde_json::to_value(&sensor_model).unwrap_or(Value::Null),
+            software_version: format!("scatterscan {}", env!("CARGO_PKG_VERSION")),
+        };
+        let description = format!(
+            "simulated (hw-sim {}, {} clock, seed {}, ROI {}x{})",
+            sim.config().serial,
+            match config.sim.clock {
+                ClockKind::Virtual => "virtual",
+                ClockKind::Realtime => "real-time",
+            },
+            config.sim.seed,
+            roi.width,
+            roi.height
+        );
+        Ok(Rig {
+            camera: CameraThread::spawn(Box::new(camera))?,
+            projector: Arc::new(Mutex::new(Box::new(projector))),
+            clock,
+            template,
+            description,
+            sim: Some((sim, config.sim.scene)),
+        })
+    }
+
+    fn open_real(config: &Config, backend: Box<dyn CameraBackend>) -> Result<Rig, RigError> {
+        let id = if config.camera.id.is_empty() {
+            backend
+                .enumerate()?
+                .first()
+                .map(|l| l.id.clone())
+                .ok_or_else(|| CameraError::NotFound("(any)".into()))?
+        } else {
+            config.camera.id.clone()
+        };
+        let mut camera = backend.open(&id)?;
+        let info = camera.info().clone();
+        let format = info
+            .pixel_formats
+            .iter()
+            .copied()
+            .filter(|f| f.bits() <= config.camera.bits)
+            .max_by_key(|f| f.bits())
+            .or_else(|| info.pixel_formats.first().copied())
+            .ok_or_else(|| {
+                RigError::Config(format!("camera {} offers no pixel format", info.id))
+            })?;
+        let roi = config.capture.roi.unwrap_or_else(|| {
+            centred(
+                config.capture.default_roi_size,
+                info.sensor_width,
+                info.sensor_height,
+            )
+        });
+        camera.configure(&CameraSettings {
+            roi: Some(roi),
+            binning: 1,
+            pixel_format: format,
+            gain: config.camera.gain,
+            black_level: config.camera.black_level_dn,
+        })?;
+        let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
+        let projector: Box<dyn Projector> = match config.projector.backend {
+            ProjectorBackendKind::Memory => Box::new(MemoryProjector::new(
+                config.projector.width,
+                config.projector.height,
+            )),
+            ProjectorBackendKind::Offscreen => {
+                Box::new(crate::projector::offscreen::OffscreenProjector::new(
+                    config.projector.width,
+                    config.projector.height,
+                )?)
+            }
+            ProjectorBackendKind::Window => {
+                let monitor = if config.projector.monitor.is_empty() {
+                    crate::projector::monitor::MonitorChoice::default()
+                } else {
+                    config.projector.monitor.parse()?
+                };
+                let wc = crate::projector::window::WindowConfig {
+                    monitor,
+                    settle: Duration::ZERO,
+                    ..Default::default()
+                };
+                Box::new(crate::projector::window::WindowProjector::open(
+                    wc,
+                    clock.clone(),
+                )?)
+            }
+        };
+        let pinfo = projector.info().clone();
+        let region = config
+            .projector
+            .pattern_rect
+            .unwrap_or_else(|| crate::patterns::default_region(pinfo.width, pinfo.height));
+        let sensor_model = SensorModel {
+            black_level_dn: config.camera.black_level_dn.unwrap_or(0.0),
+            saturation_dn: f64::from(format.max_value()),
+            conversion_gain_e_per_dn: config.camera.conversion_gain_e_per_dn,
+            read_noise_e: config.camera.read_noise_e,
+        };
+        let template = session::Rig {
+            camera: CameraRecord {
+                vendor: info.vendor.clone(),
+                model: info.model.clone(),
+                serial: info.serial.clone(),
+                backend: info.backend.clone(),
+                sensor_width: info.sensor_width,
+                sensor_height: info.sensor_height,
+                pixel_format: format,
+                black_level: config.camera.black_level_dn,
+            },
+            projector: ProjectorRecord {
+                output: pinfo.name.clone(),
+                width: pinfo.width,
+                height: pinfo.height,
+            },
+            pattern_region: region,
+            roi,
+            exposure_bracket_s: config.capture.exposures_s.clone(),
+            gain: config.camera.gain,
+            plate_albedo: config.capture.plate_albedo.unwrap_or(0.99),
+            pixel_pitch_mm: config.capture.pixel_pitch_mm,
+            projector_black_leakage: config.projector.black_leakage,
+            sensor_model: serde_json::to_value(&sensor_model).unwrap_or(Value::Null),
+            software_version: format!("scatterscan {}", env!("CARGO_PKG_VERSION")),
+        };
+        let description = format!(
+            "{} {} ({}) with projector {}",
+            info.vendor, info.model, info.backend, pinfo.name
+        );
+        Ok(Rig {
+            camera: CameraThread::spawn(camera)?,
+            projector: Arc::new(Mutex::new(projector)),
+            clock,
+            template,
+            description,
+            sim: None,
+        })
+    }
+
+    /// What every session taken on this rig records about it (the bracket
+    /// and the plate albedo are set per capture).
+    pub fn template(&self) -> &session::Rig {
+        &self.template
+    }
+
+    pub fn description(&self) -> &str {
+        &self.description
+    }
+
+    pub fn summary(&self) -> Value {
+        json!({
+            "description": self.description,
+            "simulated": self.sim.is_some(),
+            "camera": self.template.camera,
+            "projector": self.template.projector,
+            "roi": self.template.roi,
+            "pattern_region": self.template.pattern_region,
+        })
+    }
+
+    pub fn clock(&self) -> Arc<dyn Clock> {
+        self.clock.clone()
+    }
+
+    /// The simulator behind a simulated rig (its ground truth, its faults).
+    pub fn sim(&self) -> Option<&hw_sim::Rig> {
+        self.sim.as_ref().map(|(r, _)| r)
+    }
+
+    /// Get the rig ready for a capture of `kind`: on the simulated rig the
+    /// operator puts the plate or the material in place.
+    pub async fn prepare(&mut self, kind: JobKind) -> Result<(), RigError> {
+        if let Some((sim, scene)) = &self.sim {
+            let target = match (scene, kind) {
+                (SimScene::Plate, _) => hw_sim::Target::Plate,
+                (SimScene::Material, _) => hw_sim::Target::Material,
+                (SimScene::Auto, JobKind::Reference) => hw_sim::Target::Plate,
+                (SimScene::Auto, _) => hw_sim::Target::Material,
+            };
+            sim.set_target(target);
+        }
+        Ok(())
+    }
+
+    /// Put `pattern` on the projector, then wait `settle_s` on the rig's clock.
+    pub async fn show(&mut self, pattern: &str, settle_s: f64) -> Result<(), String> {
+        let id: PatternId = pattern
+            .parse()
+            .map_err(|e: crate::patterns::PatternIdError| e.to_string())?;
+        let (w, h) = (
+            self.template.projector.width,
+            self.template.projector.height,
+        );
+        let region = self.template.pattern_region;
+        let projector = self.projector.clone();
+        let clock = self.clock.clone();
+        tokio::task::spawn_blocking(move || {
+            let image: ProjectorImage = id.render(w, h, region).map_err(|e| e.to_string())?;
+            let mut p = projector
+                .lock()
+                .map_err(|_| "projector lock poisoned".to_string())?;
+            p.show(&image).map_err(|e| e.to_string())?;
+            drop(p);
+            clock.sleep(Duration::from_secs_f64(settle_s));
+            Ok::<(), String>(())
+        })
+        .await
+        .map_err(|e| format!("projector thread stopped: {e}"))?
+    }
+
+    /// One frame at `exposure_s`.
+    pub async fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, CameraError> {
+        match self.camera.call(move |cam| cam.capture(exposure_s)).await {
+            Ok(r) => r,
+            Err(e) => Err(CameraError::Disconnected {
+                camera: self.template.camera.serial.clone(),
+                why: e.to_string(),
+            }),
+        }
+    }
+}
