@@ -42,7 +42,10 @@ fn unique_serial(tag: &str) -> String {
     format!("S{}{n}{tag}", std::process::id() % 100_000)
 }
 
-struct LoopbackLock(File);
+/// Holds the `flock` until dropped (closing the file releases it).
+struct LoopbackLock {
+    _file: File,
+}
 
 impl LoopbackLock {
     fn acquire() -> LoopbackLock {
@@ -63,7 +66,7 @@ impl LoopbackLock {
             );
             std::thread::sleep(Duration::from_millis(100));
         }
-        LoopbackLock(file)
+        LoopbackLock { _file: file }
     }
 }
 
@@ -162,6 +165,17 @@ impl Drop for FakeGv {
     }
 }
 
+/// Frames from `from` to `to`, counting GigE Vision 1.x block ids, which
+/// wrap from 65535 to 1 (the fake camera starts near 65400, so every run
+/// crosses the wrap).
+fn frames_between(from: u64, to: u64) -> u64 {
+    if to >= from {
+        to - from
+    } else {
+        to + 65535 - from
+    }
+}
+
 fn settings(format: PixelFormat, roi: Rect) -> CameraSettings {
     CameraSettings {
         roi: Some(roi),
@@ -197,7 +211,7 @@ fn open_describe_configure_and_capture_mono8_and_mono16() {
     assert_eq!(cam.feature_value("TriggerSource").unwrap(), "Software");
 
     let roi = Rect::new(16, 8, 64, 48);
-    let mut last_id = 0;
+    let mut last_id = None;
     for (format, exposures) in [
         (PixelFormat::Mono { bits: 8 }, [0.001, 0.005, 0.02]),
         (PixelFormat::Mono { bits: 16 }, [0.002, 0.0125, 0.04]),
@@ -226,10 +240,19 @@ fn open_describe_configure_and_capture_mono8_and_mono16() {
             assert!(frame.meta.device_timestamp_ns > 0);
             ids.push(frame.meta.frame_id);
         }
-        assert!(ids.windows(2).all(|w| w[1] > w[0]), "frame ids {ids:?}");
+        // One trigger, one frame; a retried trigger (bounded at 3) may use up
+        // an id.
+        assert!(
+            ids.windows(2)
+                .all(|w| (1..=3).contains(&frames_between(w[0], w[1]))),
+            "frame ids {ids:?}"
+        );
         // The fake keeps counting across stream restarts.
-        assert!(ids[0] > last_id, "frame ids {ids:?} after {last_id}");
-        last_id = ids[2];
+        if let Some(last) = last_id {
+            let n = frames_between(last, ids[0]);
+            assert!((1..=3).contains(&n), "frame ids {ids:?} after {last}");
+        }
+        last_id = Some(ids[2]);
     }
     // The ramp pattern in Mono16 spans more than one byte: proves the
     // samples are decoded as 16-bit words, not bytes.
@@ -385,10 +408,12 @@ fn stale_frames_are_never_returned() {
     let a = cam.capture(0.01).unwrap().meta.frame_id;
     // Same exposure: no dummy frames, the next trigger's frame.
     let b = cam.capture(0.01).unwrap();
-    assert!(b.meta.frame_id > a, "{} after {a}", b.meta.frame_id);
+    let n = frames_between(a, b.meta.frame_id);
+    assert!((1..=3).contains(&n), "{} after {a}", b.meta.frame_id);
     // Exposure change: two dummy frames are triggered and dropped first.
     let c = cam.capture(0.02).unwrap().meta.frame_id;
-    assert!(c >= b.meta.frame_id + 3, "{c} after {}", b.meta.frame_id);
+    let n = frames_between(b.meta.frame_id, c);
+    assert!((3..=9).contains(&n), "{c} after {}", b.meta.frame_id);
 
     // Let the camera free-run so the stream queue fills with frames exposed
     // before the next capture starts, then re-arm the trigger.
@@ -405,7 +430,8 @@ fn stale_frames_are_never_returned() {
     );
     // About 15 free-run frames went by: the returned one is newer than all
     // queued ones, not the first free-run frame after `c`.
-    assert!(d.meta.frame_id > c + 5, "{} after {c}", d.meta.frame_id);
+    let n = frames_between(c, d.meta.frame_id);
+    assert!((6..1000).contains(&n), "{} after {c}", d.meta.frame_id);
 }
 
 #[test]
@@ -448,6 +474,10 @@ fn killing_the_camera_mid_capture_is_a_clean_error() {
         .expect("capture hung after the camera was killed");
     worker.join().unwrap();
     let latency = failed_at.saturating_duration_since(killed_at);
+    eprintln!(
+        "disconnect reported {latency:?} after the kill ({ok} frames before), \
+         next capture {second_took:?}, drop {drop_took:?}: {err}"
+    );
     assert!(ok > 0, "captures before the kill succeeded");
     assert!(
         matches!(err, CameraError::Disconnected { .. }),
@@ -462,8 +492,7 @@ fn killing_the_camera_mid_capture_is_a_clean_error() {
         "{second}"
     );
     assert!(second_took < Duration::from_secs(1), "{second_took:?}");
-    assert!(drop_took < Duration::from_secs(5), "{drop_took:?}");
-    eprintln!("disconnect reported {latency:?} after kill ({ok} frames before): {err}");
+    assert!(drop_took < Duration::from_secs(1), "{drop_took:?}");
     drop(fake);
 }
 
@@ -515,5 +544,9 @@ fn in_process_fake_interface() {
         ));
         ids.push(frame.meta.frame_id);
     }
-    assert!(ids.windows(2).all(|w| w[1] > w[0]), "{ids:?}");
+    assert!(
+        ids.windows(2)
+            .all(|w| (1..=3).contains(&frames_between(w[0], w[1]))),
+        "{ids:?}"
+    );
 }

@@ -673,9 +673,14 @@ impl AravisCamera {
             .create_stream()
             .map_err(|e| self.err("create stream", e))?;
         if let Some(gv) = stream.downcast_ref::<aravis::GvStream>() {
-            // A fixed socket buffer is smaller than one frame on loopback:
-            // about half the frames then arrive with missing packets.
-            gv.set_socket_buffer(aravis::GvStreamSocketBuffer::Auto);
+            // The kernel's default receive buffer (~200 KiB) is smaller than
+            // a large frame: about half of them then arrive with missing
+            // packets. `Auto` sizes it to the payload, which for a small ROI
+            // is far *smaller* than the default and times out every other
+            // frame on loopback. So: at least one payload, at least 1 MiB
+            // (the kernel caps it at net.core.rmem_max).
+            gv.set_socket_buffer(aravis::GvStreamSocketBuffer::Fixed);
+            gv.set_socket_buffer_size(i32::try_from(payload).unwrap_or(i32::MAX).max(1 << 20));
         }
         for _ in 0..self.options.n_buffers.max(2) {
             stream.push_buffer(aravis::Buffer::new_allocate(payload as usize));
@@ -1110,9 +1115,27 @@ impl Camera for AravisCamera {
 
 impl Drop for AravisCamera {
     fn drop(&mut self) {
-        self.stop_stream();
         if let Some(handler) = self.lost_handler.take() {
             self.device.disconnect(handler);
+        }
+        if self.lost.load(Ordering::SeqCst) {
+            // Finalising a lost GigE device waits out its heartbeat and
+            // control-channel timeouts (~7 s). Hand the last references to a
+            // thread so the owner can report the loss (and reconnect) now.
+            let (stream, camera, device) =
+                (self.stream.take(), self.camera.clone(), self.device.clone());
+            let spawned = std::thread::Builder::new()
+                .name("aravis-teardown".into())
+                .spawn(move || {
+                    drop(stream);
+                    drop(camera);
+                    drop(device);
+                });
+            if let Err(e) = spawned {
+                tracing::warn!(camera = %self.info.id, "teardown thread: {e}");
+            }
+        } else {
+            self.stop_stream();
         }
     }
 }
