@@ -842,7 +842,9 @@ mod tests {
 
     #[test]
     fn dev_null_opens_but_is_not_a_camera() {
-        let err = probe_node(Path::new("/dev/null")).unwrap_err();
+        let Err(err) = probe_node(Path::new("/dev/null")) else {
+            panic!("/dev/null accepted as a camera");
+        };
         assert!(err.contains("VIDIOC_QUERYCAP"), "{err}");
     }
 
