@@ -149,9 +149,9 @@ fn main() {
     println!("\nPer frame, through the store:");
     let mut records: Vec<FrameRecord> = Vec::new();
     for (compression, durability) in [
-        (RawCompression::Zip, Durability::PowerLoss),
+        (RawCompression::Auto, Durability::PowerLoss),
         (RawCompression::None, Durability::PowerLoss),
-        (RawCompression::Zip, Durability::ProcessCrash),
+        (RawCompression::Auto, Durability::ProcessCrash),
         (RawCompression::None, Durability::ProcessCrash),
     ] {
         let start = SessionStart {

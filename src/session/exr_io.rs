@@ -45,22 +45,35 @@ const PLANE_COMPRESSION: Compression = Compression::ZIP16;
 /// pays off on large images (measured by `examples/session_write_bench`).
 const PARALLEL_FROM_PIXELS: usize = 1 << 20;
 
-/// How raw frames are compressed. Both are lossless and standard; a reader
+/// How raw frames are compressed. All are lossless and standard; a reader
 /// needs no setting. See `docs/session-format.md` for measured costs.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum RawCompression {
-    /// ZIP in blocks of 16 rows: about 55% of the uncompressed size on noisy
-    /// 12-bit data, ~10 ms for 256x256 on one core.
+    /// ZIP below [`PIZ_FROM_PIXELS`], PIZ from there: whichever encoded
+    /// faster at that size on noisy 12-bit data.
     #[default]
+    Auto,
+    /// ZIP in blocks of 16 rows: ~55% of the uncompressed size; ~9 ms at
+    /// 256x256 but ~100 ms at 1024x1024 on one core.
     Zip,
-    /// Stored as is: twice the bytes of the samples (U32), well under 1 ms.
+    /// Wavelet + Huffman: ~33% of the uncompressed size; ~20-40 ms at
+    /// 256x256, ~50 ms at 1024x1024.
+    Piz,
+    /// Stored as is: twice the bytes of the samples (U32); ~0.1 ms at
+    /// 256x256.
     None,
 }
 
+/// Frame size from which [`RawCompression::Auto`] picks PIZ over ZIP (the
+/// measured crossover lies between 512x512 and 768x768).
+pub const PIZ_FROM_PIXELS: usize = 640 * 640;
+
 impl RawCompression {
-    fn exr(self) -> Compression {
+    fn exr(self, pixels: usize) -> Compression {
         match self {
-            RawCompression::Zip => Compression::ZIP16,
+            RawCompression::Auto if pixels >= PIZ_FROM_PIXELS => Compression::PIZ,
+            RawCompression::Auto | RawCompression::Zip => Compression::ZIP16,
+            RawCompression::Piz => Compression::PIZ,
             RawCompression::None => Compression::Uncompressed,
         }
     }
@@ -136,12 +149,18 @@ pub fn encode_raw(
     check_size_field(path, width, height, pixels.len())?;
     let samples: Vec<u32> = pixels.iter().map(|&v| u32::from(v)).collect();
     let channel = AnyChannel::new(RAW_CHANNEL, FlatSamples::U32(samples));
-    encode(vec![channel], width, height, compression.exr()).map_err(|e| exr_error(path, e))
+    encode(
+        vec![channel],
+        width,
+        height,
+        compression.exr(width * height),
+    )
+    .map_err(|e| exr_error(path, e))
 }
 
-/// Writes a raw frame atomically to `path` (ZIP compressed).
+/// Writes a raw frame atomically to `path` ([`RawCompression::Auto`]).
 pub fn write_raw_file(path: &Path, width: usize, height: usize, pixels: &[u16]) -> Result<()> {
-    let bytes = encode_raw(path, width, height, pixels, RawCompression::Zip)?;
+    let bytes = encode_raw(path, width, height, pixels, RawCompression::Auto)?;
     write_atomic_with(path, |f| f.write_all(&bytes))
 }
 
@@ -490,7 +509,12 @@ mod tests {
     fn both_raw_compressions_round_trip() {
         let (w, h) = (64, 33);
         let px: Vec<u16> = (0..w * h).map(|i| (i * 31 % 4096) as u16).collect();
-        for c in [RawCompression::Zip, RawCompression::None] {
+        for c in [
+            RawCompression::Auto,
+            RawCompression::Zip,
+            RawCompression::Piz,
+            RawCompression::None,
+        ] {
             let bytes = encode_raw(p(), w, h, &px, c).unwrap();
             assert_eq!(
                 decode_raw(p(), &bytes, (w, h), "test", 4095).unwrap(),

@@ -92,9 +92,10 @@ pub struct Recovery {
     pub orphan_temp_files: Vec<PathBuf>,
 }
 
-/// A new session id: `ref-` or `mat-`, the UTC time to the second, and a
-/// suffix from the clock's nanoseconds and the process id so that two
-/// sessions started in the same second differ.
+/// A new session id: `ref-` or `mat-`, the UTC time to the second and 8 hex
+/// digits: 24 bits hashed from the clock's nanoseconds and the process id
+/// (apart across processes), then a per-process counter byte (so 256
+/// consecutive ids of one process always differ).
 pub fn new_session_id(kind: SessionKind, at: DateTime<Utc>) -> String {
     static N: AtomicU64 = AtomicU64::new(0);
     let prefix = match kind {
@@ -104,12 +105,12 @@ pub fn new_session_id(kind: SessionKind, at: DateTime<Utc>) -> String {
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.subsec_nanos());
-    let mix = u64::from(nanos)
-        ^ (u64::from(std::process::id()) << 32)
-        ^ N.fetch_add(1, Ordering::Relaxed)
-            .wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    let suffix = (mix ^ (mix >> 29)).wrapping_mul(0xbf58_476d_1ce4_e5b9) >> 48;
-    format!("{prefix}-{}-{suffix:04x}", at.format("%Y%m%dT%H%M%SZ"))
+    let n = N.fetch_add(1, Ordering::Relaxed);
+    let mut z = u64::from(nanos) ^ (u64::from(std::process::id()) << 32) ^ ((n >> 8) << 56);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    let suffix = ((z >> 40) << 8) | (n & 0xff);
+    format!("{prefix}-{}-{suffix:08x}", at.format("%Y%m%dT%H%M%SZ"))
 }
 
 fn lock_exclusive(path: &Path) -> Result<File> {
@@ -799,7 +800,8 @@ impl SessionWriter {
         self.journal.sync = sync;
     }
 
-    /// How raw frames written from now on are compressed (default ZIP).
+    /// How raw frames written from now on are compressed (default
+    /// [`RawCompression::Auto`]).
     pub fn set_raw_compression(&mut self, compression: RawCompression) {
         self.raw_compression = compression;
     }
@@ -1074,6 +1076,8 @@ pub fn list_sessions(root: &Path) -> Result<SessionList> {
 /// For a daemon starting up: marks every session under `root` whose status
 /// is `running` but that no live process is writing as
 /// `interrupted { reason }`, so it shows as resumable. Returns their ids.
+/// A session that cannot be reopened (corrupt files) is left as it is and
+/// logged; opening it reports the fault.
 pub fn interrupt_orphaned_runs(
     root: &Path,
     reason: &str,
@@ -1087,16 +1091,43 @@ pub fn interrupt_orphaned_runs(
         let mut writer = match SessionWriter::reopen(&summary.dir) {
             Ok(w) => w,
             Err(SessionError::Locked { .. }) => continue,
-            Err(e) => return Err(e),
+            Err(e) => {
+                tracing::warn!(session = %summary.manifest.id, error = %e, "cannot mark an orphaned run as interrupted");
+                continue;
+            }
         };
-        // The real end is unknown; `at` is when the interruption was noticed.
+        // The real end is unknown; `at` is when the interruption was noticed
+        // (not earlier than the run's start, whatever the clocks say).
+        let started = summary.manifest.runs.last().map(|r| r.started);
+        let ended = at.max(summary.manifest.created).max(started.unwrap_or(at));
         writer.finish(
             Status::Interrupted {
                 reason: reason.to_string(),
             },
-            at.max(summary.manifest.created),
+            ended,
         )?;
         marked.push(summary.manifest.id);
     }
     Ok(marked)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn session_ids_are_valid_names_and_distinct_within_a_second() {
+        let at = DateTime::parse_from_rfc3339("2025-03-04T05:06:07Z")
+            .unwrap()
+            .with_timezone(&Utc);
+        let ids: std::collections::HashSet<String> = (0..200)
+            .map(|_| new_session_id(SessionKind::Material, at))
+            .collect();
+        assert_eq!(ids.len(), 200);
+        for id in &ids {
+            validate_component(id, "session id").unwrap();
+            assert!(id.starts_with("mat-20250304T050607Z-"), "{id}");
+        }
+        assert!(new_session_id(SessionKind::Reference, at).starts_with("ref-"));
+    }
 }
