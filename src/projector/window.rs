@@ -17,7 +17,7 @@
 
 use std::collections::HashMap;
 use std::sync::mpsc;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use winit::application::ApplicationHandler;
@@ -25,7 +25,9 @@ use winit::dpi::{PhysicalPosition, PhysicalSize};
 use winit::event::WindowEvent;
 use winit::event_loop::{ActiveEventLoop, ControlFlow, EventLoop, EventLoopProxy};
 use winit::monitor::MonitorHandle;
-use winit::raw_window_handle::{HasWindowHandle, RawWindowHandle};
+use winit::raw_window_handle::{
+    HasDisplayHandle, HasWindowHandle, RawDisplayHandle, RawWindowHandle,
+};
 use winit::window::{Fullscreen, Window, WindowId};
 
 use super::gpu::{GpuContext, PatternRenderer};
@@ -202,7 +204,7 @@ impl WindowProjector {
     /// display connection ended), once it is; `show` then fails with it.
     pub fn lost(&self) -> Option<String> {
         self.lost_reason()
-            .or_else(|| self.thread.ended.lock().ok().and_then(|e| e.clone()))
+            .or_else(|| display_ended().map(|why| format!("display connection ended: {why}")))
     }
 
     fn lost_reason(&self) -> Option<String> {
@@ -216,7 +218,7 @@ impl WindowProjector {
     /// Present `image` and confirm it is on screen; no settle wait.
     fn show_frame(&mut self, image: &ProjectorImage) -> Result<(), ProjectorError> {
         image.check_size(&self.info)?;
-        if let Some(reason) = self.lost_reason() {
+        if let Some(reason) = self.lost() {
             return Err(ProjectorError::Lost(reason));
         }
         let id = self.id;
@@ -242,7 +244,7 @@ impl WindowProjector {
                 );
                 return Ok(());
             };
-            if let Some(reason) = self.lost_reason() {
+            if let Some(reason) = self.lost() {
                 return Err(ProjectorError::Lost(reason));
             }
             if start.elapsed() >= timeout {
@@ -351,8 +353,28 @@ enum Request {
 struct DisplayThread {
     proxy: EventLoopProxy<Request>,
     backend: DisplayBackend,
-    /// Why the event loop stopped, once it has.
-    ended: Arc<Mutex<Option<String>>>,
+}
+
+/// Why the display thread's connection ended, once it has. One per
+/// process, like the display thread.
+static DISPLAY_ENDED: Mutex<Option<String>> = Mutex::new(None);
+
+/// The display thread, for the Xlib I/O error handler.
+static DISPLAY_THREAD_ID: OnceLock<std::thread::ThreadId> = OnceLock::new();
+
+fn display_ended() -> Option<String> {
+    DISPLAY_ENDED
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .clone()
+}
+
+fn set_display_ended(why: String) {
+    let mut ended = DISPLAY_ENDED.lock().unwrap_or_else(|p| p.into_inner());
+    if ended.is_none() {
+        tracing::error!(reason = %why, "projector display connection ended");
+        *ended = Some(why);
+    }
 }
 
 /// The display thread, or why it could not start (winit cannot make a
@@ -409,20 +431,14 @@ impl DisplayThread {
 
     fn spawn(backend: DisplayBackend) -> Result<Arc<DisplayThread>, ProjectorError> {
         let (tx, rx) = mpsc::channel();
-        let ended = Arc::new(Mutex::new(None));
-        let ended_in_thread = ended.clone();
         std::thread::Builder::new()
             .name("projector-display".into())
-            .spawn(move || display_thread_main(backend, tx, ended_in_thread))
+            .spawn(move || display_thread_main(backend, tx))
             .map_err(|e| ProjectorError::Backend(format!("spawning the display thread: {e}")))?;
         let proxy = rx.recv().map_err(|_| {
             ProjectorError::Backend("the display thread stopped before it started".into())
         })??;
-        Ok(Arc::new(DisplayThread {
-            proxy,
-            backend,
-            ended,
-        }))
+        Ok(Arc::new(DisplayThread { proxy, backend }))
     }
 
     /// Send the request `make(reply)` and wait up to `timeout` for its
@@ -436,18 +452,29 @@ impl DisplayThread {
         if self.proxy.send_event(make(tx)).is_err() {
             return Err(self.stopped());
         }
-        match rx.recv_timeout(timeout) {
-            Ok(v) => Ok(v),
-            Err(mpsc::RecvTimeoutError::Disconnected) => Err(self.stopped()),
-            Err(mpsc::RecvTimeoutError::Timeout) => Err(ProjectorError::Backend(format!(
-                "the display thread did not answer within {:.0} s",
-                timeout.as_secs_f64()
-            ))),
+        let start = Instant::now();
+        // In slices: a display thread whose X connection died never
+        // answers, and says so only through DISPLAY_ENDED.
+        loop {
+            match rx.recv_timeout(Duration::from_millis(20)) {
+                Ok(v) => return Ok(v),
+                Err(mpsc::RecvTimeoutError::Disconnected) => return Err(self.stopped()),
+                Err(mpsc::RecvTimeoutError::Timeout) => {}
+            }
+            if display_ended().is_some() {
+                return Err(self.stopped());
+            }
+            if start.elapsed() >= timeout {
+                return Err(ProjectorError::Backend(format!(
+                    "the display thread did not answer within {:.0} s",
+                    timeout.as_secs_f64()
+                )));
+            }
         }
     }
 
     fn stopped(&self) -> ProjectorError {
-        let why = self.ended.lock().map(|e| e.clone()).unwrap_or_default();
+        let why = display_ended();
         ProjectorError::Lost(format!(
             "the display thread has stopped: {}",
             why.unwrap_or_else(|| "the display connection closed".into())
@@ -458,8 +485,9 @@ impl DisplayThread {
 fn display_thread_main(
     backend: DisplayBackend,
     started: mpsc::Sender<Result<EventLoopProxy<Request>, ProjectorError>>,
-    ended: Arc<Mutex<Option<String>>>,
 ) {
+    // Set before any Xlib call on this thread can fail.
+    let _ = DISPLAY_THREAD_ID.set(std::thread::current().id());
     let mut builder = EventLoop::<Request>::with_user_event();
     {
         use winit::platform::x11::EventLoopBuilderExtX11;
@@ -484,6 +512,17 @@ fn display_thread_main(
         }
     };
     event_loop.set_control_flow(ControlFlow::Wait);
+    let on_x11 = matches!(
+        event_loop.display_handle().map(|h| h.as_raw()),
+        Ok(RawDisplayHandle::Xlib(_) | RawDisplayHandle::Xcb(_))
+    );
+    if on_x11 {
+        if let Err(e) = xlib_io::install() {
+            // Then a lost X connection ends the process, as Xlib does by
+            // default; everything else still works.
+            tracing::warn!(error = %e, "cannot install the Xlib I/O error handler");
+        }
+    }
     let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_with_display_handle_from_env(
         Box::new(event_loop.owned_display_handle()),
     ));
@@ -506,7 +545,55 @@ fn display_thread_main(
         w.shared
             .mark_lost(format!("display connection ended ({why})"));
     }
-    *ended.lock().unwrap_or_else(|p| p.into_inner()) = Some(why);
+    set_display_ended(why);
+}
+
+/// Xlib's default I/O error handler ends the process when the X connection
+/// breaks (server gone, or this client killed, e.g. by xkill); winit keeps
+/// it. This one turns the break into a lost display instead.
+mod xlib_io {
+    use std::os::raw::c_int;
+    use std::sync::OnceLock;
+
+    use x11_dl::xlib::{Display, Xlib};
+
+    type Handler = unsafe extern "C" fn(*mut Display) -> c_int;
+
+    static PREVIOUS: OnceLock<Option<Handler>> = OnceLock::new();
+
+    pub fn install() -> Result<(), String> {
+        if PREVIOUS.get().is_some() {
+            return Ok(());
+        }
+        let xlib = Xlib::open().map_err(|e| format!("loading libX11: {e}"))?;
+        // SAFETY: XSetIOErrorHandler only swaps a process-wide function
+        // pointer; `on_io_error` has the signature Xlib calls.
+        let previous = unsafe { (xlib.XSetIOErrorHandler)(Some(on_io_error)) };
+        // The handler lives in libX11, which must stay loaded with it.
+        std::mem::forget(xlib);
+        let _ = PREVIOUS.set(previous);
+        Ok(())
+    }
+
+    unsafe extern "C" fn on_io_error(display: *mut Display) -> c_int {
+        if Some(std::thread::current().id()) == super::DISPLAY_THREAD_ID.get().copied() {
+            super::set_display_ended(
+                "the connection to the X server broke (the server exited, or a client such as xkill closed this one)"
+                    .into(),
+            );
+            // Xlib exits the process when this handler returns. The display
+            // thread parks for good instead: its windows are gone with the
+            // connection, and clients learn it from DISPLAY_ENDED.
+            loop {
+                std::thread::park();
+            }
+        }
+        match PREVIOUS.get().copied().flatten() {
+            // SAFETY: the handler Xlib had before ours, called as Xlib would.
+            Some(previous) => unsafe { previous(display) },
+            None => 0,
+        }
+    }
 }
 
 struct DisplayApp {

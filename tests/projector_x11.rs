@@ -1,0 +1,533 @@
+//! The projector on real X servers (Xvfb, Xorg with the dummy driver) and
+//! offscreen, drawn by Mesa's lavapipe or any other wgpu adapter.
+//!
+//! winit allows one event loop per process, bound to one display, so every
+//! window test runs its window in a child process: this test binary started
+//! again on a single `child_*` entry (ignored when run directly), talking
+//! over stdin/stdout. Each test starts its own X server, so tests run in
+//! parallel. Screens are read with this file's own `GetImage` decoding,
+//! independent of the library's `X11Screen`.
+
+mod x11_harness;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use scatterscan::clock::SystemClock;
+use scatterscan::patterns::{default_region, PatternId};
+use scatterscan::projector::offscreen::OffscreenProjector;
+use scatterscan::projector::window::{Confirm, WindowConfig, WindowProjector};
+use scatterscan::projector::{Projector, ProjectorError, ProjectorImage};
+use x11_harness::{prerequisite, ChildIo, ChildSession, XServer};
+
+use x11rb::connection::Connection;
+use x11rb::protocol::xproto::{ConnectionExt as _, ImageFormat, ImageOrder};
+
+const CHILD_TIMEOUT: Duration = Duration::from_secs(120);
+
+/// Patterns of every kind, rendered by the pattern module, plus a raster
+/// whose neighbouring pixels all differ (any filtering, scaling or
+/// half-pixel shift changes it).
+fn test_patterns(width: usize, height: usize) -> Vec<(String, ProjectorImage)> {
+    let region = default_region(width, height);
+    let mut out: Vec<(String, ProjectorImage)> = [
+        "white",
+        "est-x-c04-p045",
+        "sep-y-s090",
+        "est-y-c32-p135+sep-x-s270",
+        "black",
+    ]
+    .iter()
+    .map(|id| {
+        let pattern: PatternId = id.parse().expect("a documented pattern id");
+        (
+            id.to_string(),
+            pattern.render(width, height, region).expect("region fits"),
+        )
+    })
+    .collect();
+    let texels = ProjectorImage {
+        width,
+        height,
+        data: (0..width * height)
+            .map(|i| {
+                let (x, y) = (i % width, i / width);
+                ((x * 7 + y * 13 + (x ^ y) % 2 * 128) % 256) as u8
+            })
+            .collect(),
+    };
+    out.insert(2, ("texel-ramp".into(), texels));
+    out
+}
+
+/// The screen (or a part of it) as `GetImage` on the root window returns
+/// it, decoded here for the 24-bit TrueColor LSB-first layout Xvfb and Xorg
+/// use on x86; anything else fails the test rather than being guessed.
+fn screenshot(display: &str, x: i16, y: i16, width: u16, height: u16) -> Vec<[u8; 3]> {
+    let (conn, screen) = x11rb::connect(Some(display)).expect("connect to the test X server");
+    let setup = conn.setup();
+    assert_eq!(setup.image_byte_order, ImageOrder::LSB_FIRST);
+    let root = setup.roots[screen].root;
+    assert_eq!(setup.roots[screen].root_depth, 24);
+    let reply = conn
+        .get_image(ImageFormat::Z_PIXMAP, root, x, y, width, height, !0)
+        .expect("send GetImage")
+        .reply()
+        .expect("GetImage reply");
+    assert_eq!(
+        reply.data.len(),
+        usize::from(width) * usize::from(height) * 4,
+        "32-bit pixels, no row padding"
+    );
+    reply
+        .data
+        .chunks_exact(4)
+        .map(|p| [p[2], p[1], p[0]])
+        .collect()
+}
+
+/// `None` if `shot` is `image` exactly (R = G = B = value), else a
+/// description of the first difference.
+fn compare(shot: &[[u8; 3]], image: &ProjectorImage) -> Option<String> {
+    let bad: Vec<usize> = (0..image.data.len())
+        .filter(|&i| {
+            let v = image.data[i];
+            shot[i] != [v, v, v]
+        })
+        .collect();
+    bad.first().map(|&i| {
+        format!(
+            "{} pixels differ; first at ({}, {}): screen {:?}, pattern {}",
+            bad.len(),
+            i % image.width,
+            i / image.width,
+            shot[i],
+            image.data[i]
+        )
+    })
+}
+
+// ---------------------------------------------------------------- offscreen
+
+#[test]
+fn offscreen_read_back_equals_each_pattern_exactly() {
+    let Some(mut projector) = prerequisite(
+        "a wgpu adapter (e.g. Mesa lavapipe)",
+        OffscreenProjector::new(1280, 800).map_err(|e| e.to_string()),
+    ) else {
+        return;
+    };
+    let screen = projector.screen();
+    assert_eq!(
+        screen.capture_screen().unwrap(),
+        ProjectorImage::filled(1280, 800, 0),
+        "starts black"
+    );
+    for (id, image) in test_patterns(1280, 800) {
+        projector.show(&image).unwrap();
+        let shown = screen.capture_screen().unwrap();
+        assert!(
+            shown == image,
+            "{id}: offscreen read-back differs from the pattern ({})",
+            projector.adapter_description()
+        );
+    }
+    let wrong = ProjectorImage::filled(800, 1280, 1);
+    assert!(matches!(
+        projector.show(&wrong),
+        Err(ProjectorError::SizeMismatch { .. })
+    ));
+}
+
+#[test]
+fn offscreen_odd_sizes_read_back_exactly() {
+    // 333 * 4 bytes is not a multiple of the 256-byte copy row alignment.
+    let Some(mut projector) = prerequisite(
+        "a wgpu adapter",
+        OffscreenProjector::new(333, 7).map_err(|e| e.to_string()),
+    ) else {
+        return;
+    };
+    let image = ProjectorImage {
+        width: 333,
+        height: 7,
+        data: (0..333 * 7).map(|i| (i * 31 % 251) as u8).collect(),
+    };
+    projector.show(&image).unwrap();
+    assert_eq!(projector.screen().capture_screen().unwrap(), image);
+}
+
+// ------------------------------------------------------------------ windows
+
+fn window_config(args: &str) -> WindowConfig {
+    let mut config = WindowConfig {
+        monitor: "primary".parse().unwrap(),
+        settle: Duration::ZERO,
+        ..WindowConfig::default()
+    };
+    for kv in args.split_whitespace() {
+        match kv.split_once('=') {
+            Some(("monitor", m)) => config.monitor = m.parse().unwrap(),
+            Some(("confirm", "presented")) => config.confirm = Confirm::Presented,
+            Some(("confirm", "readback")) => config.confirm = Confirm::default(),
+            _ => {}
+        }
+    }
+    config
+}
+
+/// Child: open a window, show each test pattern; after each show() the
+/// child's own screenshot must equal the pattern: at once when show()
+/// confirms by read-back, within 5 s when it only waits for present.
+#[test]
+#[ignore = "child process entry: run by window_shows_patterns_exactly_* through ChildSession"]
+fn child_show_sequence() {
+    let Some(io) = ChildIo::get() else { return };
+    let config = window_config(&io.args);
+    let display = std::env::var("DISPLAY").unwrap();
+    let readback = config.confirm != Confirm::Presented;
+    let mut projector = WindowProjector::open(config, Arc::new(SystemClock::new()))
+        .expect("open the projector window");
+    let (w, h) = (projector.info().width, projector.info().height);
+    io.say(
+        "OPEN",
+        format!(
+            "{}x{} on {} by {}",
+            w,
+            h,
+            projector.monitor(),
+            projector.adapter_description()
+        ),
+    );
+    assert_eq!(projector.confirms_on_screen(), readback);
+    for (id, image) in test_patterns(w, h) {
+        let t0 = Instant::now();
+        projector
+            .show(&image)
+            .unwrap_or_else(|e| panic!("show {id}: {e}"));
+        let shown_in = t0.elapsed();
+        let mut polls = 0;
+        loop {
+            polls += 1;
+            let shot = screenshot(&display, 0, 0, w as u16, h as u16);
+            match compare(&shot, &image) {
+                None => break,
+                Some(diff) if readback => {
+                    panic!("{id}: show() confirmed the frame, but the screen differs: {diff}")
+                }
+                Some(diff) if t0.elapsed() > Duration::from_secs(5) => {
+                    panic!("{id}: not on screen after 5 s: {diff}")
+                }
+                Some(_) => std::thread::sleep(Duration::from_millis(5)),
+            }
+        }
+        io.say(
+            "SHOWN",
+            format!(
+                "{id} show {:.1} ms, {polls} screenshot(s)",
+                shown_in.as_secs_f64() * 1e3
+            ),
+        );
+    }
+    projector.close().expect("close cleanly");
+    io.say("DONE", "");
+}
+
+fn run_sequence(width: u32, height: u32, args: &str) {
+    let Some(server) = prerequisite("Xvfb", XServer::xvfb(width, height)) else {
+        return;
+    };
+    let mut child = ChildSession::start("child_show_sequence", &server.display(), args);
+    let open = child.expect("OPEN", CHILD_TIMEOUT);
+    assert!(
+        open.starts_with(&format!("{width}x{height} ")),
+        "window takes the monitor's native size: {open}"
+    );
+    for _ in 0..test_patterns(1, 1).len() {
+        child.expect("SHOWN", CHILD_TIMEOUT);
+    }
+    child.expect("DONE", CHILD_TIMEOUT);
+    let transcript = child.finish(CHILD_TIMEOUT);
+    eprintln!("{transcript}");
+}
+
+#[test]
+fn window_shows_patterns_exactly_1280x800_confirmed_by_read_back() {
+    run_sequence(1280, 800, "confirm=readback");
+}
+
+#[test]
+fn window_shows_patterns_exactly_1920x1080_confirmed_by_read_back() {
+    run_sequence(1920, 1080, "confirm=readback");
+}
+
+#[test]
+fn window_shows_patterns_exactly_1280x800_after_present_only() {
+    run_sequence(1280, 800, "confirm=presented");
+}
+
+// ------------------------------------------------------------ lost windows
+
+/// Child: show a pattern, let the parent close the window from outside,
+/// then show again: must be `Lost` with a reason, within seconds.
+#[test]
+#[ignore = "child process entry: run by the window_lost_* tests through ChildSession"]
+fn child_lose_window() {
+    let Some(io) = ChildIo::get() else { return };
+    let mut projector =
+        WindowProjector::open(window_config(&io.args), Arc::new(SystemClock::new()))
+            .expect("open the projector window");
+    let (w, h) = (projector.info().width, projector.info().height);
+    let first = ProjectorImage::filled(w, h, 200);
+    projector.show(&first).expect("first pattern");
+    io.say("READY", "");
+    io.wait_line();
+    let t0 = Instant::now();
+    let mut outcome = Ok(());
+    // The window may take a moment to be reported gone; a scan keeps
+    // showing patterns, so keep showing until the loss is seen.
+    for k in 0..200u32 {
+        outcome = projector.show(&ProjectorImage::filled(w, h, (k % 200) as u8));
+        if outcome.is_err() {
+            break;
+        }
+    }
+    match outcome {
+        Err(ProjectorError::Lost(reason)) => io.say(
+            "LOST",
+            format!("{:.0} ms: {reason}", t0.elapsed().as_secs_f64() * 1e3),
+        ),
+        other => panic!("expected ProjectorError::Lost after the window was closed, got {other:?}"),
+    }
+    assert!(
+        matches!(projector.show(&first), Err(ProjectorError::Lost(_))),
+        "stays lost"
+    );
+    io.say("DONE", "");
+}
+
+/// The projector window(s) on `display`: top-level windows named
+/// "scatterscan projector".
+fn projector_windows(conn: &impl Connection, root: u32) -> Vec<u32> {
+    use x11rb::protocol::xproto::AtomEnum;
+    let tree = conn.query_tree(root).unwrap().reply().unwrap();
+    tree.children
+        .into_iter()
+        .filter(|&w| {
+            conn.get_property(false, w, AtomEnum::WM_NAME, AtomEnum::STRING, 0, 64)
+                .ok()
+                .and_then(|c| c.reply().ok())
+                .is_some_and(|p| p.value == b"scatterscan projector")
+        })
+        .collect()
+}
+
+#[test]
+fn window_lost_when_another_client_destroys_it() {
+    let Some(server) = prerequisite("Xvfb", XServer::xvfb(1280, 800)) else {
+        return;
+    };
+    let mut child = ChildSession::start("child_lose_window", &server.display(), "");
+    child.expect("READY", CHILD_TIMEOUT);
+    let (conn, screen) = x11rb::connect(Some(&server.display())).unwrap();
+    let root = conn.setup().roots[screen].root;
+    let windows = projector_windows(&conn, root);
+    assert_eq!(windows.len(), 1, "one projector window on the screen");
+    conn.destroy_window(windows[0]).unwrap();
+    conn.flush().unwrap();
+    child.send("go");
+    let lost = child.expect("LOST", CHILD_TIMEOUT);
+    eprintln!("show() after DestroyWindow: {lost}");
+    assert!(
+        lost.contains("destroyed"),
+        "the reason says what happened: {lost}"
+    );
+    child.expect("DONE", CHILD_TIMEOUT);
+    child.finish(CHILD_TIMEOUT);
+}
+
+#[test]
+fn window_lost_when_its_client_is_killed_like_xkill() {
+    let Some(server) = prerequisite("Xvfb", XServer::xvfb(1280, 800)) else {
+        return;
+    };
+    let mut child = ChildSession::start("child_lose_window", &server.display(), "");
+    child.expect("READY", CHILD_TIMEOUT);
+    let (conn, screen) = x11rb::connect(Some(&server.display())).unwrap();
+    let root = conn.setup().roots[screen].root;
+    let windows = projector_windows(&conn, root);
+    assert_eq!(windows.len(), 1, "one projector window on the screen");
+    // What xkill does: the server closes the connection owning the window.
+    conn.kill_client(windows[0]).unwrap();
+    conn.flush().unwrap();
+    child.send("go");
+    let lost = child.expect("LOST", CHILD_TIMEOUT);
+    eprintln!("show() after KillClient: {lost}");
+    assert!(lost.contains("connection to the X server broke"), "{lost}");
+    child.expect("DONE", CHILD_TIMEOUT);
+    child.finish(CHILD_TIMEOUT);
+}
+
+#[test]
+fn window_lost_when_the_x_server_dies() {
+    let Some(mut server) = prerequisite("Xvfb", XServer::xvfb(1280, 800)) else {
+        return;
+    };
+    let mut child = ChildSession::start("child_lose_window", &server.display(), "");
+    child.expect("READY", CHILD_TIMEOUT);
+    server.kill();
+    child.send("go");
+    let lost = child.expect("LOST", CHILD_TIMEOUT);
+    eprintln!("show() after the X server died: {lost}");
+    assert!(lost.contains("connection to the X server broke"), "{lost}");
+    child.expect("DONE", CHILD_TIMEOUT);
+    child.finish(CHILD_TIMEOUT);
+}
+
+// ----------------------------------------------------------- monitor choice
+
+/// Child: open on the monitor named in the args (or report why not), show
+/// the texel ramp, report where the window went, and hold it until told.
+#[test]
+#[ignore = "child process entry: run by monitor_choice_on_two_output_xorg_dummy through ChildSession"]
+fn child_open_on_monitor() {
+    let Some(io) = ChildIo::get() else { return };
+    let monitors =
+        scatterscan::projector::window::list_monitors(Default::default()).expect("list monitors");
+    io.say(
+        "MONITORS",
+        monitors
+            .iter()
+            .map(|m| m.to_string())
+            .collect::<Vec<_>>()
+            .join("; "),
+    );
+    let mut projector =
+        match WindowProjector::open(window_config(&io.args), Arc::new(SystemClock::new())) {
+            Ok(p) => p,
+            Err(e) => {
+                io.say("ERROR", e);
+                return;
+            }
+        };
+    let m = projector.monitor().clone();
+    io.say(
+        "MONITOR",
+        format!("{} {}x{}+{}+{}", m.name, m.width, m.height, m.x, m.y),
+    );
+    let ramp = test_patterns(m.width as usize, m.height as usize).swap_remove(2);
+    assert_eq!(ramp.0, "texel-ramp");
+    projector.show(&ramp.1).expect("show on the chosen monitor");
+    io.say("SHOWN", "");
+    io.wait_line();
+    projector.close().expect("close cleanly");
+}
+
+#[test]
+fn monitor_choice_on_two_output_xorg_dummy() {
+    let Some(server) = prerequisite(
+        "Xorg with the dummy driver (two RandR outputs)",
+        XServer::xorg_dummy_two_outputs(),
+    ) else {
+        return;
+    };
+    let display = server.display();
+    let dummy0 = (0i16, 1920u16, 1080u16);
+    let dummy1 = (1920i16, 1280u16, 800u16);
+    for (choice, want, (x, w, h), other) in [
+        ("DUMMY1", "DUMMY1 1280x800+1920+0", dummy1, dummy0),
+        ("1", "DUMMY1 1280x800+1920+0", dummy1, dummy0),
+        ("non-primary", "DUMMY1 1280x800+1920+0", dummy1, dummy0),
+        ("primary", "DUMMY0 1920x1080+0+0", dummy0, dummy1),
+        ("0", "DUMMY0 1920x1080+0+0", dummy0, dummy1),
+    ] {
+        let mut child = ChildSession::start(
+            "child_open_on_monitor",
+            &display,
+            &format!("monitor={choice}"),
+        );
+        let monitors = child.expect("MONITORS", CHILD_TIMEOUT);
+        assert!(
+            monitors.contains("0: DUMMY0 1920x1080+0+0")
+                && monitors.contains("(primary)")
+                && monitors.contains("1: DUMMY1 1280x800+1920+0"),
+            "winit lists both dummy outputs: {monitors}"
+        );
+        let got = child.expect("MONITOR", CHILD_TIMEOUT);
+        assert_eq!(got, want, "monitor chosen by {choice:?}");
+        child.expect("SHOWN", CHILD_TIMEOUT);
+        let ramp = test_patterns(w as usize, h as usize).swap_remove(2).1;
+        let shot = screenshot(&display, x, 0, w, h);
+        assert_eq!(
+            compare(&shot, &ramp),
+            None,
+            "{choice:?}: the pattern fills {want} exactly"
+        );
+        // The other output does not show it (it is smaller, so compare the
+        // top-left corner both share).
+        let (ox, ow, oh) = other;
+        let corner = ProjectorImage {
+            width: usize::from(ow.min(w)),
+            height: usize::from(oh.min(h)),
+            data: (0..usize::from(oh.min(h)))
+                .flat_map(|y| (0..usize::from(ow.min(w))).map(move |x| (x, y)))
+                .map(|(px, py)| ramp.data[py * w as usize + px])
+                .collect(),
+        };
+        let other_shot = screenshot(&display, ox, 0, corner.width as u16, corner.height as u16);
+        assert!(
+            compare(&other_shot, &corner).is_some(),
+            "{choice:?}: the other output stays clear"
+        );
+        child.send("close");
+        child.finish(CHILD_TIMEOUT);
+    }
+
+    let mut child = ChildSession::start("child_open_on_monitor", &display, "monitor=HDMI-9");
+    child.expect("MONITORS", CHILD_TIMEOUT);
+    let err = child.expect("ERROR", CHILD_TIMEOUT);
+    eprintln!("unknown monitor: {err}");
+    assert!(
+        err.contains("HDMI-9") && err.contains("DUMMY0") && err.contains("DUMMY1"),
+        "{err}"
+    );
+    child.finish(CHILD_TIMEOUT);
+}
+
+// --------------------------------------------------------------- no display
+
+#[test]
+#[ignore = "child process entry: run by no_display_is_a_clear_error through ChildSession"]
+fn child_open_without_display() {
+    let Some(io) = ChildIo::get() else { return };
+    if io.args == "unset" {
+        std::env::remove_var("DISPLAY");
+    }
+    match WindowProjector::open(window_config(""), Arc::new(SystemClock::new())) {
+        Err(e @ ProjectorError::NoDisplay(_)) => io.say("ERROR", e),
+        Err(other) => panic!("expected NoDisplay, got {other:?}"),
+        Ok(_) => panic!("a window opened without a display"),
+    }
+}
+
+#[test]
+fn no_display_is_a_clear_error() {
+    let mut child = ChildSession::start("child_open_without_display", "", "unset");
+    let message = child.expect("ERROR", CHILD_TIMEOUT);
+    eprintln!("no display: {message}");
+    assert!(
+        message.contains("DISPLAY") && message.contains("WAYLAND_DISPLAY"),
+        "{message}"
+    );
+    child.finish(CHILD_TIMEOUT);
+
+    // A display that is named but has no server behind it.
+    let mut child = ChildSession::start("child_open_without_display", ":64999", "refused");
+    let message = child.expect("ERROR", CHILD_TIMEOUT);
+    eprintln!("refused: {message}");
+    assert!(
+        message.contains("DISPLAY") && message.contains(":64999"),
+        "{message}"
+    );
+    child.finish(CHILD_TIMEOUT);
+}
