@@ -531,3 +531,106 @@ fn no_display_is_a_clear_error() {
     );
     child.finish(CHILD_TIMEOUT);
 }
+
+// ------------------------------------------------------ `scatterscan show`
+
+fn scatterscan(display: &str, args: &[&str]) -> std::process::Command {
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_scatterscan"));
+    cmd.args(args)
+        .env("DISPLAY", display)
+        .env_remove("WAYLAND_DISPLAY");
+    cmd
+}
+
+#[test]
+fn show_command_holds_the_pattern_until_the_window_is_closed() {
+    let Some(server) = prerequisite("Xvfb", XServer::xvfb(1280, 800)) else {
+        return;
+    };
+    let display = server.display();
+    let list = scatterscan(&display, &["show", "--list-monitors"])
+        .output()
+        .unwrap();
+    let listed = String::from_utf8_lossy(&list.stdout);
+    assert!(
+        list.status.success() && listed.contains("1280x800+0+0") && listed.contains("(primary)"),
+        "{listed}"
+    );
+
+    let mut show = scatterscan(&display, &["show", "est-x-c04-p045", "--monitor", "0"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let expected: PatternId = "est-x-c04-p045".parse().unwrap();
+    let expected = expected
+        .render(1280, 800, default_region(1280, 800))
+        .unwrap();
+    let t0 = Instant::now();
+    loop {
+        let shot = screenshot(&display, 0, 0, 1280, 800);
+        match compare(&shot, &expected) {
+            None => break,
+            Some(diff) => {
+                assert!(show.try_wait().unwrap().is_none(), "show exited early");
+                assert!(
+                    t0.elapsed() < CHILD_TIMEOUT,
+                    "pattern never on screen: {diff}"
+                );
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+    }
+    // Still held a second later.
+    std::thread::sleep(Duration::from_secs(1));
+    assert_eq!(
+        compare(&screenshot(&display, 0, 0, 1280, 800), &expected),
+        None
+    );
+    assert!(
+        show.try_wait().unwrap().is_none(),
+        "holds until interrupted"
+    );
+
+    // An operator closing the window ends `show` with a clear error.
+    let (conn, screen) = x11rb::connect(Some(&display)).unwrap();
+    let root = conn.setup().roots[screen].root;
+    for w in projector_windows(&conn, root) {
+        conn.destroy_window(w).unwrap();
+    }
+    conn.flush().unwrap();
+    let out = show.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "show fails once its window is gone");
+    assert!(
+        stderr.contains("was lost") && stderr.contains("est-x-c04-p045"),
+        "{stderr}"
+    );
+    assert!(String::from_utf8_lossy(&out.stdout)
+        .contains("showing est-x-c04-p045 on 0: screen 1280x800+0+0"));
+}
+
+#[test]
+fn show_command_with_seconds_exits_by_itself_and_refuses_unknown_ids() {
+    let bad = scatterscan("", &["show", "est-q-c99"]).output().unwrap();
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success() && stderr.contains("est-q-c99"),
+        "{stderr}"
+    );
+
+    let Some(server) = prerequisite("Xvfb", XServer::xvfb(1280, 800)) else {
+        return;
+    };
+    let out = scatterscan(
+        &server.display(),
+        &["show", "white", "--monitor", "primary", "--seconds", "0.5"],
+    )
+    .output()
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

@@ -8,6 +8,7 @@ pub mod patterns;
 pub mod replay;
 pub mod scan;
 pub mod serve;
+pub mod show;
 
 #[derive(Parser, Debug)]
 #[command(name = "scatterscan", version, about = "Measure heterogeneous subsurface scattering with structured light")]
@@ -28,6 +29,8 @@ pub enum Command {
     Scan(scan::Args),
     /// Re-run HDR, separation and estimation offline from a recorded session.
     Replay(replay::Args),
+    /// Put one pattern on the projector and hold it (rig alignment).
+    Show(show::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -37,5 +40,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(args) => serve::run(args),
         Command::Scan(args) => scan::run(args),
         Command::Replay(args) => replay::run(args),
+        Command::Show(args) => show::run(args),
     }
 }
