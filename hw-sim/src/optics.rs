@@ -148,21 +148,20 @@ impl Region {
     }
 }
 
-const OUTSIDE: u32 = u32::MAX;
-
-/// Precomputed projector sampling for one region: which projector pixel each
-/// sub-sample sees, the falloff per pixel, and the blur kernel.
+/// Precomputed projector sampling for one region: for every pixel the
+/// projector pixels its sub-samples land in, each with its share of the
+/// sub-samples times falloff and peak irradiance (sub-samples outside the
+/// raster get no light), and the blur kernel.
 pub(crate) struct IrradianceMap {
     /// Region the irradiance is delivered on.
     region: Region,
     /// Region sampled before the blur (`region` grown by the blur radius).
     sampled: Region,
-    subsamples: usize,
-    index: Vec<u32>,
-    falloff: Vec<f32>,
+    /// Pixel `i`'s entries are `entries[offsets[i]..offsets[i + 1]]`.
+    offsets: Vec<u32>,
+    entries: Vec<(u32, f32)>,
     blur: Vec<f32>,
     table: [f32; 256],
-    peak: f32,
 }
 
 impl IrradianceMap {
@@ -191,21 +190,22 @@ impl IrradianceMap {
         let (pw, ph) = (optics.width, optics.height);
         let (cx, cy) = (pw as f64 / 2.0, ph as f64 / 2.0);
         let corner2 = cx * cx + cy * cy;
-        let mut index = Vec::with_capacity(sampled.len() * s * s);
-        let mut falloff = Vec::with_capacity(sampled.len());
+        let mut offsets = Vec::with_capacity(sampled.len() + 1);
+        let mut entries = Vec::with_capacity(sampled.len() * 4);
+        let mut hits: Vec<u32> = Vec::with_capacity(s * s);
+        offsets.push(0u32);
         for i in 0..sampled.len() {
             let (px, py) = sampled.centre(i);
+            hits.clear();
             for b in 0..s {
                 for a in 0..s {
                     let x = px - 0.5 + (a as f64 + 0.5) / s as f64;
                     let y = py - 0.5 + (b as f64 + 0.5) / s as f64;
-                    let idx = match h.apply(x, y) {
-                        Some((u, v)) if u >= 0.0 && v >= 0.0 && u < pw as f64 && v < ph as f64 => {
-                            (v as usize * pw + u as usize) as u32
+                    if let Some((u, v)) = h.apply(x, y) {
+                        if u >= 0.0 && v >= 0.0 && u < pw as f64 && v < ph as f64 {
+                            hits.push((v as usize * pw + u as usize) as u32);
                         }
-                        _ => OUTSIDE,
-                    };
-                    index.push(idx);
+                    }
                 }
             }
             let f = match h.apply(px, py) {
@@ -215,46 +215,38 @@ impl IrradianceMap {
                 }
                 None => 0.0,
             };
-            falloff.push(f as f32);
+            let per_hit = optics.peak_irradiance * f / (s * s) as f64;
+            hits.sort_unstable();
+            let mut j = 0;
+            while j < hits.len() {
+                let k = hits[j];
+                let run = hits[j..].iter().take_while(|&&h| h == k).count();
+                entries.push((k, (per_hit * run as f64) as f32));
+                j += run;
+            }
+            offsets.push(entries.len() as u32);
         }
         IrradianceMap {
             region,
             sampled,
-            subsamples: s * s,
-            index,
-            falloff,
+            offsets,
+            entries,
             blur,
             table: optics.response_table(),
-            peak: optics.peak_irradiance as f32,
         }
-    }
-
-    /// Region the irradiance is delivered on.
-    pub(crate) fn region(&self) -> Region {
-        self.region
     }
 
     /// Irradiance over `region`, row-major. The raster must have the
     /// projector's size (checked by the caller).
     pub(crate) fn irradiance(&self, raster: &GreyRaster) -> Vec<f32> {
-        let n = self.subsamples;
-        let inv = self.peak / n as f32;
         let sharp: Vec<f32> = self
-            .index
-            .chunks_exact(n)
-            .zip(&self.falloff)
-            .map(|(idx, &f)| {
-                let s: f32 = idx
+            .offsets
+            .windows(2)
+            .map(|w| {
+                self.entries[w[0] as usize..w[1] as usize]
                     .iter()
-                    .map(|&k| {
-                        if k == OUTSIDE {
-                            0.0
-                        } else {
-                            self.table[raster.data[k as usize] as usize]
-                        }
-                    })
-                    .sum();
-                s * inv * f
+                    .map(|&(k, wt)| wt * self.table[raster.data[k as usize] as usize])
+                    .sum()
             })
             .collect();
         self.blurred(&sharp)

@@ -215,7 +215,10 @@ pub struct SceneTruth {
 struct Geometry {
     settings: SensorSettings,
     roi: Region,
-    irradiance: IrradianceMap,
+    /// Projector sampling over the ROI (plate) and over the ROI grown by the
+    /// kernel radius (material), built on first use.
+    roi_map: OnceLock<IrradianceMap>,
+    input_map: OnceLock<IrradianceMap>,
     transport: OnceLock<MaterialTransport>,
     plate: Vec<f32>,
     /// `κ V(x) c_b(x)` per band over the ROI: how much of band b's radiance
@@ -232,7 +235,6 @@ impl Geometry {
             width: r.width,
             height: r.height,
         };
-        let input = roi.grow(cfg.scene.material.kernel_radius_px);
         let plate = (0..roi.len())
             .map(|i| {
                 let (x, y) = roi.centre(i);
@@ -265,7 +267,8 @@ impl Geometry {
             })
             .collect();
         Geometry {
-            irradiance: IrradianceMap::new(&cfg.projector, input),
+            roi_map: OnceLock::new(),
+            input_map: OnceLock::new(),
             settings,
             roi,
             transport: OnceLock::new(),
@@ -279,22 +282,29 @@ impl Geometry {
             .get_or_init(|| MaterialTransport::new(t, self.roi))
     }
 
-    fn irradiance_region(&self) -> Region {
-        self.irradiance.region()
-    }
-
-    fn truth(&self, cfg: &RigConfig, target: Target, e_input: &[f32]) -> SceneTruth {
-        let input = self.irradiance_region();
-        let e_roi = input.crop(e_input, &self.roi);
+    fn truth(&self, cfg: &RigConfig, target: Target, raster: &GreyRaster) -> SceneTruth {
         let bands = cfg.scene.material.bands();
-        let (direct, subsurface) = match target {
-            Target::Plate => (
-                vec![self.plate.iter().zip(&e_roi).map(|(a, e)| a * e).collect(); bands],
-                vec![vec![0.0; self.roi.len()]; bands],
-            ),
+        let (e_roi, direct, subsurface) = match target {
+            Target::Plate => {
+                let e_roi = self
+                    .roi_map
+                    .get_or_init(|| IrradianceMap::new(&cfg.projector, self.roi))
+                    .irradiance(raster);
+                let direct = self.plate.iter().zip(&e_roi).map(|(a, e)| a * e).collect();
+                (e_roi, vec![direct; bands], vec![vec![0.0; self.roi.len()]; bands])
+            }
             Target::Material => {
                 let t = self.transport(&cfg.scene.material);
-                (t.direct(e_input), t.subsurface(e_input))
+                let input = t.input_region();
+                let e_input = self
+                    .input_map
+                    .get_or_init(|| IrradianceMap::new(&cfg.projector, input))
+                    .irradiance(raster);
+                (
+                    input.crop(&e_input, &self.roi),
+                    t.direct(&e_input),
+                    t.subsurface(&e_input),
+                )
             }
         };
         SceneTruth {
@@ -519,8 +529,7 @@ impl Rig {
                 }
             }
         }
-        let e = geometry.irradiance.irradiance(raster);
-        let truth = geometry.truth(&self.shared.config, target, &e);
+        let truth = geometry.truth(&self.shared.config, target, raster);
         let rate = Arc::new(geometry.rate(&truth));
         let mut st = self.state();
         if st
@@ -686,8 +695,7 @@ impl Rig {
             let mut st = self.state();
             (self.geometry(&mut st), st.target)
         };
-        let e = g.irradiance.irradiance(raster);
-        Ok(g.truth(&self.shared.config, target, &e))
+        Ok(g.truth(&self.shared.config, target, raster))
     }
 
     /// Material fractions `α_m` over the ROI, one plane per material.

@@ -8,8 +8,9 @@
 //!    pixel's colour filter passes (see `rig`); binned pixels average `q`.
 //! 2. Expected charge `λ = (q + dark_current) · t`, with `t` the exposure
 //!    read back (quantised to `exposure_step_s`).
-//! 3. Shot noise: `N_e ~ Poisson(n λ)` (exact below 64 electrons, else the
-//!    normal approximation `N(nλ, nλ)`), clipped to `[0, n · full_well]`.
+//! 3. Shot noise: `N_e ~ Poisson(n λ)` (exact below 16 electrons, else the
+//!    normal approximation `N(nλ, nλ)`, which has the same mean and
+//!    variance), clipped to `[0, n · full_well]`.
 //! 4. Read noise: `N_e += N(0, n σ_r²)`; then `e = N_e / n` (digital binning
 //!    averages the `n` pixels).
 //! 5. Conversion: `DN = round(black + g · k · e)`, `k = (2^bits - 1) / full_well`
@@ -21,7 +22,7 @@
 //! `Var[DN] ≈ (g k)² (λ + σ_r²) / n + 1/12`.
 
 use rand::Rng;
-use rand_distr::{Distribution, Poisson, StandardNormal};
+use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::Rect;
@@ -226,6 +227,23 @@ impl SensorConfig {
     }
 }
 
+/// Below this many expected electrons shot noise is drawn exactly.
+const EXACT_POISSON_BELOW: f64 = 16.0;
+
+/// Poisson sample by inversion of the CDF: one uniform, about `λ + 1` steps.
+fn poisson_small(lambda: f64, rng: &mut impl Rng) -> f64 {
+    let u: f64 = rng.random();
+    let mut p = (-lambda).exp();
+    let mut cdf = p;
+    let mut k = 0u32;
+    while u > cdf && k < 1000 {
+        k += 1;
+        p *= lambda / k as f64;
+        cdf += p;
+    }
+    k as f64
+}
+
 /// Digitise one frame. `rate` holds `q` (electrons/s per unbinned pixel,
 /// already binned and vignetted) for every output pixel.
 pub(crate) fn digitise(
@@ -239,26 +257,33 @@ pub(crate) fn digitise(
     let max = SensorConfig::max_dn(s.bits) as f64;
     let k = s.gain * max / cfg.full_well_e;
     let well = n * cfg.full_well_e;
-    let read_sd = (n).sqrt() * cfg.read_noise_e;
+    let read_var = n * cfg.read_noise_e * cfg.read_noise_e;
+    let read_sd = read_var.sqrt();
     rate.iter()
         .map(|&q| {
             let lambda = n * (q as f64 + cfg.dark_current_e_per_s) * exposure_s;
-            let shot = if lambda <= 0.0 {
-                0.0
-            } else if lambda < 64.0 {
-                match Poisson::new(lambda) {
-                    Ok(p) => p.sample(rng),
-                    Err(_) => lambda,
+            let e = if lambda < EXACT_POISSON_BELOW {
+                let shot = if lambda > 0.0 {
+                    poisson_small(lambda, rng).min(well)
+                } else {
+                    0.0
+                };
+                if read_sd > 0.0 {
+                    let z: f64 = StandardNormal.sample(rng);
+                    shot + read_sd * z
+                } else {
+                    shot
                 }
+            } else if lambda + 6.0 * lambda.sqrt() < well {
+                // The well cannot clip: shot and read noise in one draw.
+                let z: f64 = StandardNormal.sample(rng);
+                lambda + (lambda + read_var).sqrt() * z
             } else {
                 let z: f64 = StandardNormal.sample(rng);
-                lambda + lambda.sqrt() * z
-            };
-            let mut e = shot.clamp(0.0, well);
-            if read_sd > 0.0 {
+                let shot = (lambda + lambda.sqrt() * z).clamp(0.0, well);
                 let z: f64 = StandardNormal.sample(rng);
-                e += read_sd * z;
-            }
+                shot + read_sd * z
+            };
             let dn = (s.black_level_dn + k * e / n).round();
             dn.clamp(0.0, max) as u16
         })
@@ -268,6 +293,21 @@ pub(crate) fn digitise(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn small_poisson_has_its_moments() {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let lambda = 11.5;
+        let n = 200_000;
+        let v: Vec<f64> = (0..n).map(|_| poisson_small(lambda, &mut rng)).collect();
+        let m = v.iter().sum::<f64>() / n as f64;
+        let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n as f64;
+        assert!((m - lambda).abs() < 0.05, "{m}");
+        assert!((var / lambda - 1.0).abs() < 0.02, "{var}");
+        let p0 = v.iter().filter(|&&x| x == 0.0).count() as f64 / n as f64;
+        assert!(p0 < 1e-4);
+    }
 
     #[test]
     fn cfa_layouts() {

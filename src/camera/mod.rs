@@ -175,3 +175,25 @@ pub mod sim;
 pub mod v4l2;
 pub mod v4l2_formats;
 pub mod worker;
+
+/// Every camera backend compiled into this build, the simulated one first.
+pub fn backends() -> Vec<Box<dyn CameraBackend>> {
+    #[allow(unused_mut)]
+    let mut all: Vec<Box<dyn CameraBackend>> = vec![Box::new(sim::SimBackend::default())];
+    #[cfg(feature = "aravis")]
+    all.push(Box::new(aravis::AravisBackend::new()));
+    #[cfg(feature = "v4l")]
+    all.push(Box::new(v4l2::V4l2Backend::new()));
+    all
+}
+
+/// Backends this build leaves out, as (backend, cargo feature that adds it).
+pub fn backends_not_compiled() -> Vec<(&'static str, &'static str)> {
+    #[allow(unused_mut)]
+    let mut missing = Vec::new();
+    #[cfg(not(feature = "aravis"))]
+    missing.push(("aravis", "aravis"));
+    #[cfg(not(feature = "v4l"))]
+    missing.push(("v4l2", "v4l"));
+    missing
+}

@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod cameras;
 pub mod demo;
 pub mod patterns;
 pub mod replay;
@@ -31,6 +32,8 @@ pub enum Command {
     Replay(replay::Args),
     /// Put one pattern on the projector and hold it (rig alignment).
     Show(show::Args),
+    /// List the cameras every compiled-in backend finds.
+    Cameras(cameras::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -41,5 +44,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Scan(args) => scan::run(args),
         Command::Replay(args) => replay::run(args),
         Command::Show(args) => show::run(args),
+        Command::Cameras(args) => cameras::run(args),
     }
 }
