@@ -4,10 +4,9 @@
 //! simulated camera looking, through hw-sim's optics, at whatever the
 //! in-memory projector shows, on a virtual clock.
 
-use crate::camera::{
-    Camera, CameraBackend, CameraError, CameraInfo, CameraSettings, FrameMeta, FrameStatus,
-    PixelFormat, RawFrame,
-};
+use crate::camera::sim::{RigClock, SimCamera, SimCameraOptions};
+use crate::camera::worker::CameraWorker;
+use crate::camera::{Camera, CameraBackend, CameraError, CameraSettings, PixelFormat, RawFrame};
 use crate::clock::{Clock, SystemClock};
 use crate::config::{CameraBackendKind, ClockKind, Config, ProjectorBackendKind, SimScene};
 use crate::engine::job::JobKind;
@@ -15,12 +14,11 @@ use crate::hdr::SensorModel;
 use crate::image::Rect;
 use crate::patterns::PatternId;
 use crate::projector::memory::{MemoryProjector, MemoryTiming};
-use crate::projector::{Projector, ProjectorImage, Screen};
+use crate::projector::{Projector, ProjectorImage};
 use crate::session::{self, CameraRecord, ProjectorRecord};
 use serde_json::{json, Value};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use tokio::sync::oneshot;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RigError {
@@ -34,162 +32,6 @@ pub enum RigError {
     Config(String),
     #[error("the {0} camera backend is not compiled in (build with --features {0})")]
     NotCompiled(&'static str),
-    #[error("the camera thread stopped")]
-    CameraThread,
-}
-
-/// hw-sim's clock as the engine's [`Clock`].
-struct SimClockAdapter(hw_sim::SimClock);
-
-impl Clock for SimClockAdapter {
-    fn now(&self) -> Duration {
-        self.0.now()
-    }
-
-    fn sleep(&self, d: Duration) {
-        self.0.sleep(d)
-    }
-}
-
-/// Longest wait for a simulated buffer beyond its exposure.
-const SIM_FRAME_TIMEOUT_S: f64 = 5.0;
-
-/// hw-sim's camera behind the [`Camera`] trait, seeing the projector through
-/// `screen`.
-struct SimCamera {
-    rig: hw_sim::Rig,
-    screen: Arc<dyn Screen>,
-    info: CameraInfo,
-    format: PixelFormat,
-}
-
-impl SimCamera {
-    fn error(&self, e: hw_sim::RigError) -> CameraError {
-        let camera = self.info.id.clone();
-        match e {
-            hw_sim::RigError::Disconnected { .. } => CameraError::Disconnected {
-                camera,
-                why: e.to_string(),
-            },
-            hw_sim::RigError::Timeout { .. } => CameraError::NoFrame {
-                camera,
-                attempts: 1,
-                why: e.to_string(),
-            },
-            hw_sim::RigError::Exposure { .. } => CameraError::OutOfRange {
-                camera,
-                what: "exposure",
-                value: e.to_string(),
-                range: format!("{:?}", self.info.exposure_range),
-            },
-            other => CameraError::Device {
-                camera,
-                why: other.to_string(),
-            },
-        }
-    }
-}
-
-impl Camera for SimCamera {
-    fn info(&self) -> &CameraInfo {
-        &self.info
-    }
-
-    fn configure(&mut self, settings: &CameraSettings) -> Result<(), CameraError> {
-        let sensor = &self.rig.config().sensor;
-        let roi = settings
-            .roi
-            .unwrap_or(Rect::new(0, 0, sensor.width, sensor.height));
-        let bits = settings.pixel_format.bits();
-        let s = hw_sim::SensorSettings {
-            roi: hw_sim::Rect::new(roi.x, roi.y, roi.width, roi.height),
-            binning: settings.binning.max(1) as usize,
-            bits,
-            gain: settings.gain,
-            black_level_dn: settings
-                .black_level
-                .unwrap_or(f64::from((1u32 << bits) / 64)),
-        };
-        self.rig.configure(s).map_err(|e| self.error(e))?;
-        self.format = settings.pixel_format;
-        Ok(())
-    }
-
-    fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, CameraError> {
-        let screen = self.screen.clone();
-        let view = move || {
-            screen
-                .capture_screen()
-                .map(|img| hw_sim::GreyRaster {
-                    width: img.width,
-                    height: img.height,
-                    data: img.data,
-                })
-                .map_err(|e| e.to_string())
-        };
-        let f = self
-            .rig
-            .capture(&view, exposure_s, exposure_s + SIM_FRAME_TIMEOUT_S)
-            .map_err(|e| self.error(e))?;
-        if f.status != hw_sim::BufferStatus::Complete {
-            return Err(CameraError::NoFrame {
-                camera: self.info.id.clone(),
-                attempts: 1,
-                why: format!("frame {} arrived incomplete ({:?})", f.frame_id, f.status),
-            });
-        }
-        Ok(RawFrame {
-            width: f.width,
-            height: f.height,
-            format: self.format,
-            pixels: f.pixels,
-            meta: FrameMeta {
-                frame_id: f.frame_id,
-                exposure_requested_s: f.exposure_requested_s,
-                exposure_s: f.exposure_s,
-                gain: f.gain,
-                device_timestamp_ns: f.timestamp_ns,
-                host_time: chrono::Utc::now(),
-                status: FrameStatus::Ok,
-            },
-        })
-    }
-}
-
-type CameraJob = Box<dyn FnOnce(&mut dyn Camera) + Send>;
-
-/// A camera owned by a thread of its own, so blocking SDK calls never hold
-/// an async worker thread.
-struct CameraThread {
-    tx: std::sync::mpsc::Sender<CameraJob>,
-}
-
-impl CameraThread {
-    fn spawn(mut camera: Box<dyn Camera>) -> Result<CameraThread, RigError> {
-        let (tx, rx) = std::sync::mpsc::channel::<CameraJob>();
-        std::thread::Builder::new()
-            .name("camera".into())
-            .spawn(move || {
-                while let Ok(job) = rx.recv() {
-                    job(camera.as_mut());
-                }
-            })
-            .map_err(|_| RigError::CameraThread)?;
-        Ok(CameraThread { tx })
-    }
-
-    async fn call<T: Send + 'static>(
-        &self,
-        f: impl FnOnce(&mut dyn Camera) -> T + Send + 'static,
-    ) -> Result<T, RigError> {
-        let (reply, answer) = oneshot::channel();
-        self.tx
-            .send(Box::new(move |cam| {
-                let _ = reply.send(f(cam));
-            }))
-            .map_err(|_| RigError::CameraThread)?;
-        answer.await.map_err(|_| RigError::CameraThread)
-    }
 }
 
 #[cfg(feature = "aravis")]
@@ -214,7 +56,7 @@ fn v4l2_backend() -> Result<Box<dyn CameraBackend>, RigError> {
 
 /// The rig in use.
 pub struct Rig {
-    camera: CameraThread,
+    camera: CameraWorker,
     projector: Arc<Mutex<Box<dyn Projector>>>,
     clock: Arc<dyn Clock>,
     template: session::Rig,
@@ -253,7 +95,7 @@ impl Rig {
             ClockKind::Virtual => hw_sim::SimClock::virtual_time(),
             ClockKind::Realtime => hw_sim::SimClock::real_time(),
         };
-        let clock: Arc<dyn Clock> = Arc::new(SimClockAdapter(sim_clock.clone()));
+        let clock: Arc<dyn Clock> = Arc::new(RigClock::new(sim_clock.clone()));
         let mut cfg = hw_sim::RigConfig {
             seed: config.sim.seed,
             ..hw_sim::RigConfig::default()
@@ -272,17 +114,15 @@ impl Rig {
             )));
         }
         let (pw, ph) = (cfg.projector.width, cfg.projector.height);
-        // The projector region that lights the ROI: the simulated rig's
-        // magnification (1.25 projector pixels per camera pixel), centred.
+        // The projector region that lights the ROI: its sides are the ROI's
+        // rounded up to a multiple of 256 projector pixels, so the 64-cycle
+        // separation stripes have whole-pixel periods divisible by 4 (see
+        // `patterns::default_region`); a 256x256 ROI sees them at 4 camera
+        // pixels per period, the finest a camera resolves.
         let region = config.projector.pattern_rect.unwrap_or_else(|| {
-            let w = ((roi.width as f64) * 1.25).round() as usize;
-            let h = ((roi.height as f64) * 1.25).round() as usize;
-            Rect::new(
-                (pw - w.min(pw)) / 2,
-                (ph - h.min(ph)) / 2,
-                w.min(pw),
-                h.min(ph),
-            )
+            let side = |n: usize, max: usize| (n.div_ceil(256) * 256).max(256).min(max);
+            let (w, h) = (side(roi.width, pw), side(roi.height, ph));
+            Rect::new((pw - w) / 2, (ph - h) / 2, w, h)
         });
         if !region.fits_in(pw, ph) {
             return Err(RigError::Config(format!(
@@ -300,22 +140,6 @@ impl Rig {
         let screen = projector.screen();
         let bits = sim_bits(config.camera.bits);
         let sc = &sim.config().sensor;
-        let info = CameraInfo {
-            id: format!("sim:{}", sim.config().serial),
-            vendor: "hw-sim".into(),
-            model: sim.config().model.clone(),
-            serial: sim.config().serial.clone(),
-            backend: "sim".into(),
-            sensor_width: sw,
-            sensor_height: sh,
-            pixel_formats: sc
-                .bit_depths
-                .iter()
-                .map(|&b| PixelFormat::Mono { bits: b })
-                .collect(),
-            exposure_range: sc.exposure_range_s,
-            gain_range: sc.gain_range,
-        };
         let black = f64::from((1u32 << bits) / 64);
         let max = f64::from(hw_sim::SensorConfig::max_dn(bits));
         let sensor_model = SensorModel {
@@ -329,12 +153,13 @@ impl Rig {
             .capture
             .plate_albedo
             .unwrap_or(sim.config().scene.plate.albedo);
-        let mut camera = SimCamera {
-            rig: sim.clone(),
-            screen,
-            info,
-            format: PixelFormat::Mono { bits },
-        };
+        // One trigger per capture: retries are the engine's, so they are
+        // counted, reported and bounded by `capture.frame_retries`.
+        let mut camera = SimCamera::new(format!("sim:{}", sim.config().serial), sim.clone(), screen)
+            .with_options(SimCameraOptions {
+                max_attempts: 1,
+                ..SimCameraOptions::default()
+            });
         let settings = CameraSettings {
             roi: Some(roi),
             binning: 1,
@@ -345,10 +170,10 @@ impl Rig {
         camera.configure(&settings)?;
         let template = session::Rig {
             camera: CameraRecord {
-                vendor: camera.info.vendor.clone(),
-                model: camera.info.model.clone(),
-                serial: camera.info.serial.clone(),
-                backend: "sim".into(),
+                vendor: camera.info().vendor.clone(),
+                model: camera.info().model.clone(),
+                serial: camera.info().serial.clone(),
+                backend: camera.info().backend.clone(),
                 sensor_width: sw,
                 sensor_height: sh,
                 pixel_format: PixelFormat::Mono { bits },
@@ -381,7 +206,7 @@ impl Rig {
             roi.height
         );
         Ok(Rig {
-            camera: CameraThread::spawn(Box::new(camera))?,
+            camera: CameraWorker::spawn(Box::new(camera))?,
             projector: Arc::new(Mutex::new(Box::new(projector))),
             clock,
             template,
@@ -497,7 +322,7 @@ impl Rig {
             info.vendor, info.model, info.backend, pinfo.name
         );
         Ok(Rig {
-            camera: CameraThread::spawn(camera)?,
+            camera: CameraWorker::spawn(camera)?,
             projector: Arc::new(Mutex::new(projector)),
             clock,
             template,
@@ -579,12 +404,6 @@ impl Rig {
 
     /// One frame at `exposure_s`.
     pub async fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, CameraError> {
-        match self.camera.call(move |cam| cam.capture(exposure_s)).await {
-            Ok(r) => r,
-            Err(e) => Err(CameraError::Disconnected {
-                camera: self.template.camera.serial.clone(),
-                why: e.to_string(),
-            }),
-        }
+        self.camera.capture(exposure_s).await
     }
 }

@@ -225,6 +225,37 @@ mod tests {
         assert!((out.channels[0].global.get(5, 7) as f64 - g).abs() < 1e-3);
     }
 
+    /// The protocol's products light the stripes at the sinusoid's level s,
+    /// not at white, while black still leaks β of white. Subtracting a
+    /// projector-black dark bracket leaves stripes at (1-β)·s and black at 0,
+    /// so β = 0 gives the components under (1-β)·s: what a dark-subtracted
+    /// reference plate measures as that pattern's irradiance.
+    #[test]
+    fn dark_subtracted_products_separate_with_zero_beta() {
+        let beta = 0.06;
+        let s = 0.3; // the sinusoid's value at this pixel
+        let (d, g) = (80.0, 200.0); // responses to full white
+        let shots: Vec<HdrImage> = (0..4)
+            .map(|k| {
+                let lit = k < 2;
+                let level = if lit { beta + (1.0 - beta) * s } else { beta };
+                // Half the stripes at the lit level, half at black.
+                let global = g * 0.5 * ((beta + (1.0 - beta) * s) + beta);
+                let dark = beta * (d + g);
+                let value = level * d + global - dark;
+                let mut img = images(0.0).swap_remove(0);
+                img.channels[0].radiance = Plane::filled(W, H, value as f32);
+                img
+            })
+            .collect();
+        let out = separate(&shots, 0.0).unwrap();
+        let want_d = (1.0 - beta) * s * d;
+        let want_g = (1.0 - beta) * s * g;
+        let y = &out.channels[0];
+        assert!((y.direct.get(0, 0) as f64 / want_d - 1.0).abs() < 1e-4);
+        assert!((y.global.get(0, 0) as f64 / want_g - 1.0).abs() < 1e-4);
+    }
+
     #[test]
     fn invalid_inputs_make_invalid_outputs() {
         let mut imgs = images(0.05);

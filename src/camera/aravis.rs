@@ -138,19 +138,24 @@ impl AravisBackend {
     /// Open by device id, serial number, physical id (MAC) or address.
     pub fn open_camera(&self, id_or_serial: &str) -> Result<AravisCamera, CameraError> {
         let devices = list_devices();
-        let by = |f: fn(&DeviceEntry) -> &str| -> Vec<&DeviceEntry> {
-            devices.iter().filter(|d| f(d) == id_or_serial).collect()
-        };
-        let mut found = by(|d| &d.listing.id);
-        for field in [
-            (|d: &DeviceEntry| d.listing.serial.as_str()) as fn(&DeviceEntry) -> &str,
+        // Most specific first: an id never collides with another camera's
+        // serial, but a serial may repeat across vendors.
+        let keys: [fn(&DeviceEntry) -> &str; 4] = [
+            |d| &d.listing.id,
+            |d| &d.listing.serial,
             |d| &d.physical_id,
             |d| &d.address,
-        ] {
-            if found.is_empty() {
-                found = by(field);
-            }
-        }
+        ];
+        let found: Vec<&DeviceEntry> = keys
+            .iter()
+            .map(|key| {
+                devices
+                    .iter()
+                    .filter(|d| !id_or_serial.is_empty() && key(d) == id_or_serial)
+                    .collect::<Vec<_>>()
+            })
+            .find(|m| !m.is_empty())
+            .unwrap_or_default();
         let entry = match found.as_slice() {
             [] => return Err(CameraError::NotFound(id_or_serial.to_string())),
             [one] => *one,
@@ -927,10 +932,11 @@ impl AravisCamera {
         exposure_s: f64,
         not_before_ns: &mut Option<u64>,
     ) -> Result<(aravis::Buffer, u32), CameraError> {
-        let stream = self
-            .stream
-            .clone()
-            .ok_or_else(|| self.device_error("capture() called before configure()"))?;
+        let stream = self.stream.clone().ok_or_else(|| {
+            self.device_error(
+                "not configured: call configure() (and let it succeed) before capture()",
+            )
+        })?;
         let attempts = self.options.max_attempts.max(1);
         let wait = Duration::from_secs_f64(exposure_s) + self.options.frame_timeout_margin;
         let mut failed = 0;
@@ -994,10 +1000,11 @@ impl AravisCamera {
         exposure_s: f64,
         failed: u32,
     ) -> Result<RawFrame, CameraError> {
-        let active = self
-            .active
-            .as_ref()
-            .ok_or_else(|| self.device_error("capture() called before configure()"))?;
+        let active = self.active.as_ref().ok_or_else(|| {
+            self.device_error(
+                "not configured: call configure() (and let it succeed) before capture()",
+            )
+        })?;
         if buffer.payload_type() != aravis::BufferPayloadType::Image {
             return Err(self.device_error(&format!(
                 "frame {} carries {:?}, not an image",
@@ -1087,7 +1094,9 @@ impl Camera for AravisCamera {
         let _span = tracing::debug_span!("frame", camera = %self.info.id, exposure_s).entered();
         self.check_lost()?;
         if self.active.is_none() {
-            return Err(self.device_error("capture() called before configure()"));
+            return Err(self.device_error(
+                "not configured: call configure() (and let it succeed) before capture()",
+            ));
         }
         let changed = self.apply_exposure(exposure_s)?;
         if let Some(stream) = &self.stream {
@@ -1158,7 +1167,7 @@ fn linear_to_db(gain: f64) -> f64 {
 /// GigE Vision 1.x block ids are 16 bits and wrap from 65535 to 1 (0 is
 /// never used); later ids are 64 bits and do not wrap in practice.
 fn frame_id_is_newer(id: u64, last: u64) -> bool {
-    id > last || (last >= 0xFF00 && last <= 0xFFFF && id >= 1 && id < 0x100)
+    id > last || ((0xFF00..=0xFFFF).contains(&last) && (1..0x100).contains(&id))
 }
 
 /// GenICam Pixel Format Naming Convention: the device formats the scan can

@@ -268,7 +268,19 @@ fn monotonic_ns() -> i64 {
     };
     // SAFETY: `ts` is a valid out-pointer; CLOCK_MONOTONIC always exists.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as i64 * 1_000_000_000 + ts.tv_nsec as i64
+    timespec_ns(&ts)
+}
+
+// `time_t` and `c_long` are i32 on 32-bit targets: the conversions are
+// no-ops only on 64-bit ones.
+#[allow(clippy::useless_conversion)]
+fn timespec_ns(ts: &libc::timespec) -> i64 {
+    i64::from(ts.tv_sec) * 1_000_000_000 + i64::from(ts.tv_nsec)
+}
+
+#[allow(clippy::useless_conversion)]
+fn timestamp_ns(t: &v4l::timestamp::Timestamp) -> i64 {
+    i64::from(t.sec) * 1_000_000_000 + i64::from(t.usec) * 1000
 }
 
 fn exposure_units(exposure_s: f64) -> i64 {
@@ -706,8 +718,7 @@ impl Camera for V4l2Camera {
                 u32::from(meta.flags) & ts_mask == u32::from(BufFlags::TIMESTAMP_MONOTONIC);
             let soe = u32::from(meta.flags) & u32::from(BufFlags::TSTAMP_SRC_MASK)
                 == u32::from(BufFlags::TSTAMP_SRC_SOE);
-            let ts_ns =
-                meta.timestamp.sec as i64 * 1_000_000_000 + meta.timestamp.usec as i64 * 1000;
+            let ts_ns = timestamp_ns(&meta.timestamp);
             let verdict = guard.judge(meta.sequence, ts_ns, soe);
             if verdict != Verdict::Fresh {
                 tracing::debug!(camera = %id, sequence = meta.sequence, ?verdict, "frame discarded");

@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod bench;
+pub mod calibrate;
 pub mod cameras;
 pub mod demo;
 pub mod patterns;
@@ -32,6 +34,10 @@ pub enum Command {
     Replay(replay::Args),
     /// Put one pattern on the projector and hold it (rig alignment).
     Show(show::Args),
+    /// Measure the projector's latency and response; recommend the settle time.
+    Calibrate(calibrate::Args),
+    /// Benchmarks on synthetic data (`bench estimator`).
+    Bench(bench::Args),
     /// List the cameras every compiled-in backend finds.
     Cameras(cameras::Args),
 }
@@ -44,6 +50,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Scan(args) => scan::run(args),
         Command::Replay(args) => replay::run(args),
         Command::Show(args) => show::run(args),
+        Command::Calibrate(args) => calibrate::run(args),
+        Command::Bench(args) => bench::run(args),
         Command::Cameras(args) => cameras::run(args),
     }
 }

@@ -169,7 +169,18 @@ impl Service {
             loop {
                 tokio::time::sleep(tick).await;
                 let Some(s) = weak.upgrade() else { return };
-                if lock(&s.table).capture.is_none() {
+                // Only a capture taking frames feeds the dog itself; its
+                // processing and estimation tails take no frames (the
+                // estimator is bounded by its iteration cap), so they are
+                // fed from here like idle time.
+                let job = {
+                    let t = lock(&s.table);
+                    t.capture.as_ref().and_then(|id| t.jobs.get(id)).cloned()
+                };
+                let taking_frames = job.is_some_and(|j| {
+                    matches!(j.snapshot().state, JobState::Queued | JobState::Capturing)
+                });
+                if !taking_frames {
                     s.watchdog.alive();
                 }
             }

@@ -1,1 +1,486 @@
-//! (module under construction)
+//! Estimation of heterogeneous subsurface scattering with separable
+//! Gaussian kernels (method.md §§2-3): from irradiance images `Ê_l`
+//! (reference plate / albedo) and subsurface images `I_l` (separated global
+//! light) under the same patterns, per-pixel weights `W_h ≥ 0` and shared
+//! widths `σ_1 > … > σ_NG`.
+//!
+//! Pure math: no I/O, no async. The method, its discretisation and its
+//! figures are in `docs/estimator.md`.
+//!
+//! - [`estimate`] / [`estimate_channels`]: the whole fit, with held-out
+//!   check, margin and validity mask.
+//! - [`relight`]: predict the subsurface image under any light.
+//! - [`sss`]: LinSSS `.sss` export and import.
+//! - [`objective`]: the objective and its analytic gradients, generic over
+//!   `f32`/`f64`, for checking and for callers that want their own solver.
+
+mod conv;
+mod fit;
+pub mod gaussian;
+mod linalg;
+mod model;
+pub mod objective;
+mod optimise;
+mod precond;
+mod prepare;
+pub mod real;
+pub mod relight;
+pub mod sss;
+
+pub use fit::{estimate, estimate_channels};
+pub use optimise::StopReason;
+pub use relight::{relight, relight_planes, ScatteringModel};
+
+use crate::image::{Plane, Rect};
+use serde::{Deserialize, Serialize};
+
+/// One colour channel's measurement. All planes are full camera frames of
+/// the same size; the fit uses the ROI (plus margin) of each.
+#[derive(Clone, Copy, Debug)]
+pub struct ChannelData<'a> {
+    /// `Ê_l`: irradiance per estimation pattern (reference plate HDR divided
+    /// by the plate albedo). Any global constant is absorbed by the weights.
+    pub irradiance: &'a [Plane<f32>],
+    /// `I_l`: the subsurface (global) image under the same pattern.
+    pub observed: &'a [Plane<f32>],
+    /// Pixels that count (`true`); saturated, unlit or flagged pixels are
+    /// `false`. `None`: all pixels count.
+    pub valid: Option<&'a Plane<bool>>,
+}
+
+/// Which patterns the held-out check leaves out of its first fit.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeldOut {
+    /// No check: one fit on all patterns.
+    None,
+    /// `n` patterns spread evenly over the list: indices
+    /// `⌊(k + ½)·NL/n⌋`, `k = 0..n`.
+    Spread(usize),
+    /// These pattern indices.
+    Indices(Vec<usize>),
+}
+
+impl HeldOut {
+    /// The held-out indices for `count` patterns (sorted, unique).
+    pub fn indices(&self, count: usize) -> Vec<usize> {
+        let mut v = match self {
+            HeldOut::None => vec![],
+            HeldOut::Spread(n) => {
+                let n = (*n).min(count);
+                (0..n).map(|k| ((2 * k + 1) * count) / (2 * n)).collect()
+            }
+            HeldOut::Indices(v) => v.clone(),
+        };
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+}
+
+/// Optional quadratic priors on the weights (all 0 by default). They trade
+/// a slightly higher data residual for profiles that extrapolate better to
+/// lights the patterns do not probe (see `docs/estimator.md`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Priors {
+    /// Weight of `Σ_h ‖∇W_h‖²` (spatial smoothness), relative to the data
+    /// term's scale.
+    pub spatial: f64,
+    /// Weight of `Σ_h ‖W_h - W_{h+1}‖²` (smooth profiles across scales).
+    pub across_scales: f64,
+}
+
+impl Default for Priors {
+    fn default() -> Self {
+        Priors {
+            spatial: 0.0,
+            across_scales: 0.0,
+        }
+    }
+}
+
+/// Settings of one estimation. Defaults suit a 256x256 ROI of the paper's
+/// protocol (32 patterns, 8 Gaussians).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct EstimatorConfig {
+    /// Number of Gaussians `NG`.
+    pub gaussians: usize,
+    /// Bounds on every width, in pixels.
+    pub sigma_min_px: f64,
+    pub sigma_max_px: f64,
+    /// Consecutive widths keep `σ_h ≥ min_sigma_ratio · σ_{h+1}`: strictly
+    /// descending, never merging.
+    pub min_sigma_ratio: f64,
+    /// Starting widths (descending, in bounds); `None`: geometric from
+    /// `0.6` px to a quarter of the ROI's smaller side (at most
+    /// `sigma_max_px / 2`).
+    pub sigma_init_px: Option<Vec<f64>>,
+    /// Pixels fitted around the ROI (clipped to the frame): irradiance and
+    /// observations there are used, weights there are estimated and not
+    /// reported. Removes the border bias from light scattering in from
+    /// outside the ROI.
+    pub margin_px: usize,
+    pub heldout: HeldOut,
+    /// Stop when the relative residual of the fit falls to this.
+    pub target_rel_residual: f64,
+    /// Stop when one outer iteration lowers the objective by less than this
+    /// fraction.
+    pub min_progress: f64,
+    /// Cap on outer iterations (each: a few weight steps and a width step).
+    pub max_outer_iterations: usize,
+    /// Pattern-space directions whose irradiance singular value is below
+    /// this fraction of the largest are dropped (they carry no light; see
+    /// `docs/estimator.md`, compression).
+    pub rank_tolerance: f64,
+    pub priors: Priors,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        EstimatorConfig {
+            gaussians: 8,
+            sigma_min_px: 0.3,
+            sigma_max_px: 64.0,
+            min_sigma_ratio: 1.05,
+            sigma_init_px: None,
+            margin_px: 0,
+            heldout: HeldOut::Spread(4),
+            target_rel_residual: 2e-4,
+            min_progress: 1e-3,
+            max_outer_iterations: 60,
+            rank_tolerance: 1e-5,
+            priors: Priors::default(),
+        }
+    }
+}
+
+/// Which fit a trace point belongs to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// The fit without the held-out patterns.
+    HeldOut,
+    /// The final fit on all patterns.
+    Final,
+}
+
+/// One point of the convergence trace (after each outer iteration).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TracePoint {
+    pub stage: Stage,
+    /// Outer iteration within the stage (0: the initial guess).
+    pub iteration: usize,
+    /// Weight steps so far within the stage.
+    pub weight_steps: usize,
+    /// `½ Σ D²` in the fit's scaled units.
+    pub objective: f64,
+    /// `sqrt(Σ D² / Σ I²)` over the fit region's valid pixels.
+    pub rel_residual: f64,
+    pub sigmas_px: Vec<f64>,
+    /// Wall time since the stage started (not part of the deterministic
+    /// output).
+    pub seconds: f64,
+}
+
+/// The held-out check: prediction error on patterns left out of a fit.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct HeldOutCheck {
+    pub indices: Vec<usize>,
+    /// `sqrt(Σ D² / Σ I²)` over the held-out patterns (ROI, valid pixels).
+    pub rel_rmse: f64,
+    /// The same per held-out pattern.
+    pub per_pattern: Vec<f64>,
+    /// The fit's own relative residual on the patterns it used.
+    pub fit_rel_residual: f64,
+}
+
+/// The result for one channel.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Estimate {
+    /// The ROI in frame coordinates; `weights` cover exactly this.
+    pub roi: Rect,
+    /// The region actually fitted (ROI plus margin, clipped to the frame).
+    pub fit_rect: Rect,
+    /// Widths in pixels, descending.
+    pub sigmas_px: Vec<f64>,
+    /// One weight map per width, ROI-sized.
+    pub weights: Vec<Plane<f32>>,
+    /// `sqrt(Σ D² / Σ I²)` of the final fit, all patterns, ROI valid pixels.
+    pub rel_residual: f64,
+    /// The same per input pattern (index as given).
+    pub per_pattern_rel_residual: Vec<f64>,
+    pub heldout: Option<HeldOutCheck>,
+    pub trace: Vec<TracePoint>,
+    /// Outer iterations and weight steps of the final fit.
+    pub iterations: usize,
+    pub weight_steps: usize,
+    pub stop: StopReason,
+    /// Dimension of the pattern space the final fit worked in.
+    pub pattern_rank: usize,
+}
+
+impl Estimate {
+    /// The estimate as a model that can be relit.
+    pub fn model(&self) -> ScatteringModel {
+        ScatteringModel {
+            sigmas_px: self.sigmas_px.clone(),
+            weights: self.weights.clone(),
+        }
+    }
+}
+
+/// Why an estimation could not run. Messages name the offending input.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum EstimateError {
+    #[error("{what}: {got} images given, expected {expected}")]
+    Count { what: &'static str, got: usize, expected: usize },
+    #[error("{what} {index} is {got_w}x{got_h}, expected {want_w}x{want_h} like the first irradiance image")]
+    Size {
+        what: &'static str,
+        index: usize,
+        got_w: usize,
+        got_h: usize,
+        want_w: usize,
+        want_h: usize,
+    },
+    #[error("{what} {index} has a non-finite sample ({value}) at pixel ({x}, {y})")]
+    NonFinite {
+        what: &'static str,
+        index: usize,
+        x: usize,
+        y: usize,
+        value: f32,
+    },
+    #[error("irradiance image {index} is zero everywhere in the fit region {rect:?}: no light was measured")]
+    ZeroIrradiance { index: usize, rect: Rect },
+    #[error("{got} patterns left for the fit, at least {needed} needed ({gaussians} Gaussians; held out: {heldout})")]
+    TooFewPatterns {
+        got: usize,
+        needed: usize,
+        gaussians: usize,
+        heldout: usize,
+    },
+    #[error("held-out pattern index {index} is out of range (0..{count})")]
+    HeldOutIndex { index: usize, count: usize },
+    #[error("the number of Gaussians must be at least 1 (got 0)")]
+    NoGaussians,
+    #[error("ROI {roi:?} is empty or outside the {width}x{height} frame")]
+    RoiOutside { roi: Rect, width: usize, height: usize },
+    #[error("no valid pixel in the fit region {rect:?}")]
+    NoValidPixels { rect: Rect },
+    #[error("config {field} = {value}: {reason}")]
+    Config {
+        field: &'static str,
+        value: String,
+        reason: &'static str,
+    },
+    #[error("channel {channel}: {source}")]
+    Channel {
+        channel: usize,
+        #[source]
+        source: Box<EstimateError>,
+    },
+}
+
+/// Validated view of a channel's input.
+pub(crate) fn validate(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> Result<(), EstimateError> {
+    validate_config(cfg, roi)?;
+    let nl = data.irradiance.len();
+    if data.observed.len() != nl {
+        return Err(EstimateError::Count {
+            what: "observed",
+            got: data.observed.len(),
+            expected: nl,
+        });
+    }
+    let Some(first) = data.irradiance.first() else {
+        return Err(EstimateError::TooFewPatterns {
+            got: 0,
+            needed: min_patterns(cfg.gaussians),
+            gaussians: cfg.gaussians,
+            heldout: 0,
+        });
+    };
+    let (fw, fh) = (first.width, first.height);
+    let check = |what: &'static str, index: usize, w: usize, h: usize, len: usize| {
+        if w != fw || h != fh || len != w * h {
+            Err(EstimateError::Size {
+                what,
+                index,
+                got_w: w,
+                got_h: h,
+                want_w: fw,
+                want_h: fh,
+            })
+        } else {
+            Ok(())
+        }
+    };
+    for (i, p) in data.irradiance.iter().enumerate() {
+        check("irradiance", i, p.width, p.height, p.data.len())?;
+    }
+    for (i, p) in data.observed.iter().enumerate() {
+        check("observed", i, p.width, p.height, p.data.len())?;
+    }
+    if let Some(m) = data.valid {
+        check("validity mask", 0, m.width, m.height, m.data.len())?;
+    }
+    if !roi.fits_in(fw, fh) {
+        return Err(EstimateError::RoiOutside {
+            roi,
+            width: fw,
+            height: fh,
+        });
+    }
+    for &i in &cfg.heldout.indices(nl) {
+        if i >= nl {
+            return Err(EstimateError::HeldOutIndex { index: i, count: nl });
+        }
+    }
+    let held = cfg.heldout.indices(nl).len();
+    let needed = min_patterns(cfg.gaussians);
+    if nl < needed || nl - held < needed {
+        return Err(EstimateError::TooFewPatterns {
+            got: nl - held.min(nl),
+            needed,
+            gaussians: cfg.gaussians,
+            heldout: held,
+        });
+    }
+    let fit = fit_rect(roi, cfg.margin_px, fw, fh);
+    let valid = |x: usize, y: usize| data.valid.is_none_or(|m| m.get(x, y));
+    for (what, stack) in [("irradiance", data.irradiance), ("observed", data.observed)] {
+        for (index, p) in stack.iter().enumerate() {
+            for y in fit.y..fit.y + fit.height {
+                for x in fit.x..fit.x + fit.width {
+                    let v = p.get(x, y);
+                    // Irradiance enters the model at every pixel (light
+                    // spreads from masked pixels too); observations only
+                    // where valid.
+                    if !v.is_finite() && (what == "irradiance" || valid(x, y)) {
+                        return Err(EstimateError::NonFinite {
+                            what,
+                            index,
+                            x,
+                            y,
+                            value: v,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    for (index, p) in data.irradiance.iter().enumerate() {
+        let lit = (fit.y..fit.y + fit.height).any(|y| (fit.x..fit.x + fit.width).any(|x| p.get(x, y) != 0.0));
+        if !lit {
+            return Err(EstimateError::ZeroIrradiance { index, rect: fit });
+        }
+    }
+    let any_valid = (fit.y..fit.y + fit.height).any(|y| (fit.x..fit.x + fit.width).any(|x| valid(x, y)));
+    if !any_valid {
+        return Err(EstimateError::NoValidPixels { rect: fit });
+    }
+    Ok(())
+}
+
+/// The fewest patterns a fit accepts: as many as Gaussians (each pixel has
+/// `NG` unknowns) and at least two (weights and widths).
+pub fn min_patterns(gaussians: usize) -> usize {
+    gaussians.max(2)
+}
+
+fn config_err(field: &'static str, value: impl std::fmt::Debug, reason: &'static str) -> EstimateError {
+    EstimateError::Config {
+        field,
+        value: format!("{value:?}"),
+        reason,
+    }
+}
+
+fn validate_config(cfg: &EstimatorConfig, roi: Rect) -> Result<(), EstimateError> {
+    if cfg.gaussians == 0 {
+        return Err(EstimateError::NoGaussians);
+    }
+    if cfg.gaussians > linalg::NNLS_MAX {
+        return Err(config_err("gaussians", cfg.gaussians, "at most 32 Gaussians are supported"));
+    }
+    if !(cfg.sigma_min_px.is_finite() && cfg.sigma_min_px > 0.0) {
+        return Err(config_err("sigma_min_px", cfg.sigma_min_px, "must be finite and > 0"));
+    }
+    if !(cfg.sigma_max_px.is_finite() && cfg.sigma_max_px > cfg.sigma_min_px) {
+        return Err(config_err("sigma_max_px", cfg.sigma_max_px, "must be finite and > sigma_min_px"));
+    }
+    if !(cfg.min_sigma_ratio.is_finite() && cfg.min_sigma_ratio > 1.0) {
+        return Err(config_err("min_sigma_ratio", cfg.min_sigma_ratio, "must be finite and > 1"));
+    }
+    let span = cfg.min_sigma_ratio.powi(cfg.gaussians as i32 - 1);
+    if cfg.sigma_min_px * span > cfg.sigma_max_px {
+        return Err(config_err(
+            "min_sigma_ratio",
+            cfg.min_sigma_ratio,
+            "the widths cannot all fit between sigma_min_px and sigma_max_px",
+        ));
+    }
+    if let Some(s) = &cfg.sigma_init_px {
+        if s.len() != cfg.gaussians {
+            return Err(config_err("sigma_init_px", s, "needs one width per Gaussian"));
+        }
+        let ok_bounds = s
+            .iter()
+            .all(|&v| v.is_finite() && v >= cfg.sigma_min_px && v <= cfg.sigma_max_px);
+        let ok_order = s.windows(2).all(|p| p[0] >= cfg.min_sigma_ratio * p[1] * (1.0 - 1e-12));
+        if !ok_bounds || !ok_order {
+            return Err(config_err(
+                "sigma_init_px",
+                s,
+                "must lie within the bounds, descending by at least min_sigma_ratio",
+            ));
+        }
+    }
+    for (field, v) in [
+        ("target_rel_residual", cfg.target_rel_residual),
+        ("min_progress", cfg.min_progress),
+        ("rank_tolerance", cfg.rank_tolerance),
+        ("priors.spatial", cfg.priors.spatial),
+        ("priors.across_scales", cfg.priors.across_scales),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(config_err(field, v, "must be finite and >= 0"));
+        }
+    }
+    if cfg.rank_tolerance >= 1.0 {
+        return Err(config_err("rank_tolerance", cfg.rank_tolerance, "must be < 1"));
+    }
+    let _ = roi;
+    Ok(())
+}
+
+/// ROI grown by `margin` on every side, clipped to the frame.
+pub fn fit_rect(roi: Rect, margin: usize, width: usize, height: usize) -> Rect {
+    let x0 = roi.x.saturating_sub(margin);
+    let y0 = roi.y.saturating_sub(margin);
+    let x1 = (roi.x + roi.width).saturating_add(margin).min(width);
+    let y1 = (roi.y + roi.height).saturating_add(margin).min(height);
+    Rect::new(x0, y0, x1 - x0, y1 - y0)
+}
+
+/// Default starting widths: geometric from 0.6 px to a quarter of the ROI's
+/// smaller side (capped at half the upper bound), pulled into the bounds.
+pub fn default_sigma_init(cfg: &EstimatorConfig, roi: Rect) -> Vec<f64> {
+    let ng = cfg.gaussians;
+    let hi = (roi.width.min(roi.height) as f64 / 4.0)
+        .min(cfg.sigma_max_px / 2.0)
+        .max(cfg.sigma_min_px);
+    let lo = 0.6f64.clamp(cfg.sigma_min_px, hi);
+    let mut s: Vec<f64> = if ng == 1 {
+        vec![(lo * hi).sqrt()]
+    } else {
+        (0..ng)
+            .map(|i| hi * (lo / hi).powf(i as f64 / (ng - 1) as f64))
+            .collect()
+    };
+    optimise::project_sigmas(&mut s, cfg.sigma_min_px, cfg.sigma_max_px, cfg.min_sigma_ratio);
+    s
+}

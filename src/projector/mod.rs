@@ -3,10 +3,12 @@
 
 use serde::{Deserialize, Serialize};
 
+pub mod calibrate;
 pub mod gpu;
 pub mod memory;
 pub mod monitor;
 pub mod offscreen;
+mod serde_secs;
 pub mod window;
 pub mod x11_screen;
 

@@ -57,7 +57,7 @@ pub enum Confirm {
     /// On X11, read the monitor's area back until it equals the pattern
     /// (fails after `timeout`); elsewhere as `Presented`.
     ReadBack {
-        #[serde(with = "secs_f64")]
+        #[serde(with = "super::serde_secs")]
         timeout: Duration,
     },
 }
@@ -70,21 +70,6 @@ impl Default for Confirm {
     }
 }
 
-mod secs_f64 {
-    use serde::{Deserialize, Deserializer, Serializer};
-    use std::time::Duration;
-
-    pub fn serialize<S: Serializer>(d: &Duration, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_f64(d.as_secs_f64())
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Duration, D::Error> {
-        let secs = f64::deserialize(d)?;
-        Duration::try_from_secs_f64(secs)
-            .map_err(|e| serde::de::Error::custom(format!("{secs} s: {e}")))
-    }
-}
-
 /// How to open a window projector.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
@@ -92,13 +77,13 @@ pub struct WindowConfig {
     pub monitor: MonitorChoice,
     /// Waited after each frame is confirmed on screen, before `show`
     /// returns: the projector's own latency (see `calibrate`).
-    #[serde(with = "secs_f64")]
+    #[serde(with = "super::serde_secs")]
     pub settle: Duration,
     pub confirm: Confirm,
     pub backend: DisplayBackend,
     /// Longest wait for the display thread to answer a request (window
     /// creation, one present).
-    #[serde(with = "secs_f64")]
+    #[serde(with = "super::serde_secs")]
     pub request_timeout: Duration,
 }
 

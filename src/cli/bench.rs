@@ -1,0 +1,287 @@
+//! `scatterscan bench estimator`: the estimator on synthetic data with a
+//! known truth (hw-sim), timed. The last output line is one JSON object
+//! (fields in docs/performance.md); earlier lines are for people.
+
+use crate::estimator::{self, ChannelData, EstimatorConfig, HeldOut, Priors, ScatteringModel};
+use crate::image::{Plane, Rect};
+use anyhow::{bail, Context};
+use hw_sim::synthetic::{self, DatasetConfig, Field, MaterialConfig, Renderer};
+use serde::Serialize;
+use std::time::Instant;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[command(subcommand)]
+    pub what: What,
+}
+
+#[derive(clap::Subcommand, Debug)]
+pub enum What {
+    /// Time the estimator on a synthetic measurement with known truth.
+    Estimator(EstimatorArgs),
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct EstimatorArgs {
+    /// Side of the square region, in pixels.
+    #[arg(long, default_value_t = 256)]
+    pub size: usize,
+    /// Number of estimation patterns (evenly chosen among the 32 sinusoids).
+    #[arg(long, default_value_t = 32)]
+    pub patterns: usize,
+    /// Number of Gaussians, in the truth and in the fit.
+    #[arg(long, default_value_t = 8)]
+    pub gaussians: usize,
+    /// 1 (mono) or 3 (RGB, each channel its own truth and fit).
+    #[arg(long, default_value_t = 1)]
+    pub channels: usize,
+    /// Gaussian noise on irradiance and observations, relative to each
+    /// image's RMS (0.01 = 1%).
+    #[arg(long, default_value_t = 0.0)]
+    pub noise: f64,
+    /// Patterns held out for the check (0: none).
+    #[arg(long, default_value_t = 4)]
+    pub heldout: usize,
+    /// Stop when the relative residual reaches this.
+    #[arg(long, default_value_t = 1e-3)]
+    pub target: f64,
+    /// Spatial smoothness prior weight (see docs/estimator.md).
+    #[arg(long, default_value_t = 0.0)]
+    pub spatial_prior: f64,
+    /// Across-scales smoothness prior weight.
+    #[arg(long, default_value_t = 0.0)]
+    pub scale_prior: f64,
+    /// Seed of the synthetic material.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Print the convergence trace.
+    #[arg(long)]
+    pub trace: bool,
+}
+
+#[derive(Serialize)]
+struct Report {
+    size: usize,
+    patterns: usize,
+    gaussians: usize,
+    channels: usize,
+    noise: f64,
+    threads: usize,
+    seconds: f64,
+    seconds_heldout_fit: f64,
+    seconds_to_1e3: Option<f64>,
+    iterations: usize,
+    weight_steps: usize,
+    rel_residual: f64,
+    heldout_rel_rmse: Option<f64>,
+    uniform_rel_rmse: f64,
+    line_rel_rmse: f64,
+    disc_rel_rmse: f64,
+    peak_rss_mib: Option<f64>,
+    pattern_rank: usize,
+    stop: estimator::StopReason,
+    sigmas_px: Vec<Vec<f64>>,
+    truth_sigmas_px: Vec<Vec<f64>>,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    match args.what {
+        What::Estimator(a) => run_estimator(&a),
+    }
+}
+
+/// Truth widths: geometric from 28 px down to 0.5 px (the spread of the
+/// issue), scaled per channel so colours differ.
+fn truth_sigmas(gaussians: usize, channel: usize) -> Vec<f64> {
+    let scale = [1.0, 0.8, 0.6][channel % 3];
+    let hi: f64 = std::env::var("SS_SIGMA_HI").ok().and_then(|v| v.parse().ok()).unwrap_or(28.0);
+    let lo = 0.5f64;
+    (0..gaussians)
+        .map(|i| {
+            let t = if gaussians == 1 { 0.5 } else { i as f64 / (gaussians - 1) as f64 };
+            scale * hi * (lo / hi).powf(t)
+        })
+        .collect()
+}
+
+fn to_plane(f: &Field) -> Plane<f32> {
+    Plane {
+        width: f.width,
+        height: f.height,
+        data: f.data.clone(),
+    }
+}
+
+fn rel_rmse(pred: &Plane<f32>, truth: &Field) -> f64 {
+    let mut num = 0.0;
+    let mut den = 0.0;
+    for (&p, &t) in pred.data.iter().zip(&truth.data) {
+        num += (f64::from(p) - f64::from(t)).powi(2);
+        den += f64::from(t).powi(2);
+    }
+    (num / den.max(f64::MIN_POSITIVE)).sqrt()
+}
+
+/// Peak resident memory of this process, from /proc (Linux).
+pub fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
+    if a.channels != 1 && a.channels != 3 {
+        bail!("--channels must be 1 or 3, got {}", a.channels);
+    }
+    if a.size < 8 {
+        bail!("--size must be at least 8, got {}", a.size);
+    }
+    if a.patterns == 0 || a.patterns > 32 {
+        bail!("--patterns must be 1..=32, got {}", a.patterns);
+    }
+    let pick: Vec<usize> = (0..a.patterns).map(|k| k * 32 / a.patterns).collect();
+    let threads = rayon::current_num_threads();
+    println!(
+        "synthetic {0}x{0}, {1} patterns, {2} Gaussians, {3} channel(s), noise {4}; {threads} threads",
+        a.size, a.patterns, a.gaussians, a.channels, a.noise
+    );
+    let gen_start = Instant::now();
+    let mut datasets = Vec::new();
+    for c in 0..a.channels {
+        let mut cfg = DatasetConfig::square(a.size, truth_sigmas(a.gaussians, c), Renderer::Fft);
+        cfg.materials = MaterialConfig {
+            seed: a.seed + c as u64,
+            ..cfg.materials
+        };
+        cfg.irradiance_noise = a.noise;
+        cfg.observed_noise = a.noise;
+        cfg.noise_seed = 1000 + a.seed + c as u64;
+        let ds = synthetic::generate(&cfg).context("generating synthetic data")?;
+        datasets.push(ds);
+    }
+    println!("generated in {:.1} s", gen_start.elapsed().as_secs_f64());
+    let planes: Vec<(Vec<Plane<f32>>, Vec<Plane<f32>>)> = datasets
+        .iter()
+        .map(|d| {
+            (
+                pick.iter().map(|&i| to_plane(&d.irradiance[i])).collect(),
+                pick.iter().map(|&i| to_plane(&d.observed[i])).collect(),
+            )
+        })
+        .collect();
+    let inputs: Vec<ChannelData> = planes
+        .iter()
+        .map(|(e, i)| ChannelData {
+            irradiance: e,
+            observed: i,
+            valid: None,
+        })
+        .collect();
+    let cfg = EstimatorConfig {
+        gaussians: a.gaussians,
+        heldout: if a.heldout == 0 { HeldOut::None } else { HeldOut::Spread(a.heldout) },
+        target_rel_residual: a.target,
+        priors: Priors {
+            spatial: a.spatial_prior,
+            across_scales: a.scale_prior,
+        },
+        ..EstimatorConfig::default()
+    };
+    let mut cfg = cfg;
+    if std::env::var("SS_TRUTH_SIGMA").is_ok() {
+        cfg.sigma_init_px = Some(datasets[0].truth.sigmas.clone());
+    }
+    if let Ok(v) = std::env::var("SS_MAX_OUTER") {
+        cfg.max_outer_iterations = v.parse()?;
+    }
+    let roi = Rect::new(0, 0, a.size, a.size);
+    let t0 = Instant::now();
+    let estimates = estimator::estimate_channels(&inputs, roi, &cfg).context("estimating")?;
+    let seconds = t0.elapsed().as_secs_f64();
+    let lights = synthetic::standard_lights(a.size, a.size);
+    let mut errs = [0.0f64; 3];
+    for (est, ds) in estimates.iter().zip(&datasets) {
+        let model: ScatteringModel = est.model();
+        for (k, (_, light)) in lights.iter().enumerate() {
+            let truth = synthetic::relight_truth(&ds.truth, *light, Renderer::Fft).context("relighting the truth")?;
+            let pred = estimator::relight(&model, &to_plane(&light.field(a.size, a.size))).context("relighting")?;
+            // Worst channel.
+            errs[k] = errs[k].max(rel_rmse(&pred, &truth));
+        }
+    }
+    if a.trace {
+        for (c, est) in estimates.iter().enumerate() {
+            for t in &est.trace {
+                println!(
+                    "ch{c} {:?} it {:3} steps {:4} t {:7.2}s rel {:.3e} σ {:?}",
+                    t.stage,
+                    t.iteration,
+                    t.weight_steps,
+                    t.seconds,
+                    t.rel_residual,
+                    t.sigmas_px.iter().map(|s| (s * 100.0).round() / 100.0).collect::<Vec<_>>()
+                );
+            }
+        }
+    }
+    let worst = |f: fn(&estimator::Estimate) -> f64| estimates.iter().map(f).fold(0.0, f64::max);
+    let heldout_time: f64 = estimates
+        .iter()
+        .map(|e| {
+            e.trace
+                .iter()
+                .filter(|t| t.stage == estimator::Stage::HeldOut)
+                .map(|t| t.seconds)
+                .fold(0.0, f64::max)
+        })
+        .sum();
+    let to_target = estimates
+        .iter()
+        .map(|e| {
+            e.trace
+                .iter()
+                .find(|t| t.stage == estimator::Stage::Final && t.rel_residual <= 1e-3)
+                .map(|t| t.seconds)
+        })
+        .collect::<Option<Vec<f64>>>()
+        .map(|v| v.iter().sum::<f64>() + heldout_time);
+    let report = Report {
+        size: a.size,
+        patterns: a.patterns,
+        gaussians: a.gaussians,
+        channels: a.channels,
+        noise: a.noise,
+        threads,
+        seconds,
+        seconds_heldout_fit: heldout_time,
+        seconds_to_1e3: to_target,
+        iterations: estimates.iter().map(|e| e.iterations).sum(),
+        weight_steps: estimates.iter().map(|e| e.weight_steps).sum(),
+        rel_residual: worst(|e| e.rel_residual),
+        heldout_rel_rmse: estimates
+            .iter()
+            .map(|e| e.heldout.as_ref().map(|h| h.rel_rmse))
+            .collect::<Option<Vec<f64>>>()
+            .map(|v| v.into_iter().fold(0.0, f64::max)),
+        uniform_rel_rmse: errs[0],
+        line_rel_rmse: errs[1],
+        disc_rel_rmse: errs[2],
+        peak_rss_mib: peak_rss_mib(),
+        pattern_rank: estimates.iter().map(|e| e.pattern_rank).max().unwrap_or(0),
+        stop: estimates.last().map_or(estimator::StopReason::MaxIterations, |e| e.stop),
+        sigmas_px: estimates.iter().map(|e| e.sigmas_px.clone()).collect(),
+        truth_sigmas_px: datasets.iter().map(|d| d.truth.sigmas.clone()).collect(),
+    };
+    println!(
+        "estimated in {:.2} s: rel_residual {:.2e}, held-out {:?}, relit uniform {:.2e} line {:.2e} disc {:.2e}",
+        report.seconds,
+        report.rel_residual,
+        report.heldout_rel_rmse,
+        report.uniform_rel_rmse,
+        report.line_rel_rmse,
+        report.disc_rel_rmse
+    );
+    println!("{}", serde_json::to_string(&report)?);
+    Ok(())
+}

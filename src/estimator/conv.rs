@@ -1,0 +1,438 @@
+//! Linear (not circular) 2-D convolution of a `w x h` region by FFT.
+//!
+//! The region is zero-padded to `px x py` with `px ≥ w + rx`, `py ≥ h + ry`
+//! (`rx`, `ry` the kernel radii): a circular convolution on that grid then
+//! equals the linear one on every region pixel, i.e. the model sees zero
+//! light and zero material outside the region, never a wrapped-around copy.
+//! The cost does not depend on σ.
+//!
+//! Real-to-complex transforms pack two real rows into one complex FFT and
+//! skip the rows that are known to be zero (forward) or not needed
+//! (inverse). A spectrum holds bins `kx = 0..=px/2` (the rest follow from
+//! Hermitian symmetry), stored column-major: `spec[kx·py + ky]`. Transforms
+//! are unnormalised (`inverse(forward(x)) = px·py·x`); callers fold `1/(px·py)`
+//! into their kernel spectra.
+//!
+//! Every call is single-threaded on caller-owned scratch, so callers can run
+//! many in parallel and the result never depends on the thread count.
+
+use super::real::Real;
+use rustfft::num_complex::Complex;
+use rustfft::{Fft, FftPlanner};
+use std::sync::Arc;
+
+/// The smallest even size `≥ need` of the form `2^a` or `3·2^a` (fast in
+/// rustfft, and never more than 1.34x the minimum).
+pub fn fast_size(need: usize) -> usize {
+    let need = need.max(2);
+    let mut best = usize::MAX;
+    let mut p = 2usize;
+    while p / 2 < need {
+        if p >= need {
+            best = best.min(p);
+        }
+        if 3 * p >= need && 3 * p % 2 == 0 {
+            best = best.min(3 * p);
+        }
+        p *= 2;
+    }
+    best
+}
+
+pub struct Conv2<T: Real> {
+    pub w: usize,
+    pub h: usize,
+    pub px: usize,
+    pub py: usize,
+    /// Stored bins along x: `px/2 + 1`.
+    pub nkx: usize,
+    row_fwd: Arc<dyn Fft<T>>,
+    row_inv: Arc<dyn Fft<T>>,
+    col_fwd: Arc<dyn Fft<T>>,
+    col_inv: Arc<dyn Fft<T>>,
+    scratch_len: usize,
+}
+
+/// Per-call scratch of one worker.
+pub struct Workspace<T: Real> {
+    rows: Vec<Complex<T>>,
+    cols: Vec<Complex<T>>,
+    scratch: Vec<Complex<T>>,
+}
+
+/// Columns transformed together: a block of `BLOCK` columns stays in cache
+/// between the transform and what consumes it.
+const BLOCK: usize = 8;
+
+/// Padding of row and column strides in the work buffers: power-of-two
+/// strides (4 KiB for 512 complex f32) would map every row of a column to
+/// the same cache set.
+const PAD: usize = 8;
+
+impl<T: Real> Conv2<T> {
+    /// An engine for a `w x h` region and kernels of radius up to `rx`, `ry`.
+    pub fn new(w: usize, h: usize, rx: usize, ry: usize) -> Conv2<T> {
+        let px = fast_size(w + rx);
+        let py = fast_size(h + ry);
+        let mut planner = FftPlanner::<T>::new();
+        let row_fwd = planner.plan_fft_forward(px);
+        let row_inv = planner.plan_fft_inverse(px);
+        let col_fwd = planner.plan_fft_forward(py);
+        let col_inv = planner.plan_fft_inverse(py);
+        let scratch_len = [
+            row_fwd.get_inplace_scratch_len(),
+            row_inv.get_inplace_scratch_len(),
+            col_fwd.get_inplace_scratch_len(),
+            col_inv.get_inplace_scratch_len(),
+        ]
+        .into_iter()
+        .max()
+        .unwrap_or(0);
+        Conv2 {
+            w,
+            h,
+            px,
+            py,
+            nkx: px / 2 + 1,
+            row_fwd,
+            row_inv,
+            col_fwd,
+            col_inv,
+            scratch_len,
+        }
+    }
+
+    pub fn spec_len(&self) -> usize {
+        self.nkx * self.py
+    }
+
+    pub fn workspace(&self) -> Workspace<T> {
+        Workspace {
+            rows: vec![Complex::default(); self.h.div_ceil(2) * (self.px + PAD)],
+            cols: vec![Complex::default(); BLOCK * (self.py + PAD)],
+            scratch: vec![Complex::default(); self.scratch_len],
+        }
+    }
+
+    pub fn zero_spectrum(&self) -> Vec<Complex<T>> {
+        vec![Complex::default(); self.spec_len()]
+    }
+
+    /// Row pass of the forward transform: two real rows per complex FFT.
+    fn rows_forward(&self, x: &[T], ws: &mut Workspace<T>) {
+        let (w, h, px) = (self.w, self.h, self.px);
+        debug_assert_eq!(x.len(), w * h);
+        let pairs = h.div_ceil(2);
+        let zero = T::zero();
+        let rs = px + PAD;
+        for p in 0..pairs {
+            let row = &mut ws.rows[p * rs..p * rs + px];
+            let y0 = 2 * p;
+            let r0 = &x[y0 * w..(y0 + 1) * w];
+            if y0 + 1 < h {
+                let r1 = &x[(y0 + 1) * w..(y0 + 2) * w];
+                for ((o, &a), &b) in row.iter_mut().zip(r0).zip(r1) {
+                    *o = Complex::new(a, b);
+                }
+            } else {
+                for (o, &a) in row.iter_mut().zip(r0) {
+                    *o = Complex::new(a, zero);
+                }
+            }
+            row[w..].fill(Complex::default());
+            self.row_fwd.process_with_scratch(row, &mut ws.scratch);
+        }
+    }
+
+    /// Column pass of the forward transform: unpacks the row pairs into
+    /// blocks of columns, transforms them and hands each block to `sink`
+    /// as `(k0, buffer, stride, count)`: column `k0 + c` is
+    /// `buffer[c·stride..c·stride + py]`.
+    fn columns_forward(&self, ws: &mut Workspace<T>, mut sink: impl FnMut(usize, &[Complex<T>], usize, usize)) {
+        let (h, px, py, nkx) = (self.h, self.px, self.py, self.nkx);
+        let pairs = h.div_ceil(2);
+        let half = T::of(0.5);
+        let Workspace { rows, cols, scratch } = ws;
+        let (rs, cs) = (px + PAD, py + PAD);
+        for k0 in (0..nkx).step_by(BLOCK) {
+            let count = BLOCK.min(nkx - k0);
+            for p in 0..pairs {
+                let row = &rows[p * rs..p * rs + px];
+                let second = 2 * p + 1 < h;
+                for c in 0..count {
+                    let k = k0 + c;
+                    let mirror = if k == 0 { 0 } else { px - k };
+                    let z = row[k];
+                    let zc = row[mirror].conj();
+                    let col = &mut cols[c * cs..c * cs + py];
+                    col[2 * p] = Complex::new((z.re + zc.re) * half, (z.im + zc.im) * half);
+                    if second {
+                        // (z - zc) / 2i
+                        col[2 * p + 1] = Complex::new((z.im - zc.im) * half, (zc.re - z.re) * half);
+                    }
+                }
+            }
+            for c in 0..count {
+                let col = &mut cols[c * cs..c * cs + py];
+                col[h..].fill(Complex::default());
+                self.col_fwd.process_with_scratch(col, scratch);
+            }
+            sink(k0, &cols[..], cs, count);
+        }
+    }
+
+    /// Spectrum of the region image `x` (`w·h` samples, row-major).
+    pub fn forward(&self, x: &[T], out: &mut [Complex<T>], ws: &mut Workspace<T>) {
+        debug_assert_eq!(out.len(), self.spec_len());
+        let py = self.py;
+        self.rows_forward(x, ws);
+        self.columns_forward(ws, |k0, buf, cs, count| {
+            for c in 0..count {
+                out[(k0 + c) * py..(k0 + c + 1) * py].copy_from_slice(&buf[c * cs..c * cs + py]);
+            }
+        });
+    }
+
+    /// `acc += F(x) · (gx ⊗ gy)`: the transform of `x` times a separable real
+    /// kernel spectrum, accumulated without storing the transform.
+    pub fn forward_mul_add(&self, x: &[T], acc: &mut [Complex<T>], gx: &[T], gy: &[T], ws: &mut Workspace<T>) {
+        let py = self.py;
+        self.rows_forward(x, ws);
+        self.columns_forward(ws, |k0, buf, cs, count| {
+            for c in 0..count {
+                let col = &buf[c * cs..c * cs + py];
+                let k = k0 + c;
+                let gk = gx[k];
+                let a = &mut acc[k * py..(k + 1) * py];
+                for ((av, bv), &g) in a.iter_mut().zip(col).zip(gy) {
+                    let f = gk * g;
+                    av.re += bv.re * f;
+                    av.im += bv.im * f;
+                }
+            }
+        });
+    }
+
+    /// `Σ_k f(k) Re(F(x)_k conj(b_k))` with `f = dgx⊗gy + gx⊗dgy` (the
+    /// σ-derivative of a separable kernel spectrum), fused with the forward
+    /// transform of `x`; see [`Conv2::weighted_inner`].
+    pub fn forward_inner_deriv(&self, x: &[T], b: &[Complex<T>], k: [&[T]; 4], ws: &mut Workspace<T>) -> f64 {
+        let [gx, gy, dgx, dgy] = k;
+        let (py, px) = (self.py, self.px);
+        let mut total = 0.0f64;
+        self.rows_forward(x, ws);
+        self.columns_forward(ws, |k0, buf, cs, count| {
+            for c in 0..count {
+                let col = &buf[c * cs..c * cs + py];
+                let kx = k0 + c;
+                let mult = if kx == 0 || 2 * kx == px { 1.0 } else { 2.0 };
+                let bv = &b[kx * py..(kx + 1) * py];
+                let mut sg = T::zero();
+                let mut sd = T::zero();
+                for (((u, v), &g), &dg) in col.iter().zip(bv).zip(gy).zip(dgy) {
+                    let re = u.re * v.re + u.im * v.im;
+                    sg += re * g;
+                    sd += re * dg;
+                }
+                total += mult * (dgx[kx].f64() * sg.f64() + gx[kx].f64() * sd.f64());
+            }
+        });
+        total
+    }
+
+    /// Inverse transform: `source(k, column)` fills the `py` values of
+    /// column `k`; the region image goes to `x`, unnormalised.
+    fn inverse_with(&self, x: &mut [T], ws: &mut Workspace<T>, mut source: impl FnMut(usize, &mut [Complex<T>])) {
+        let (w, h, px, py, nkx) = (self.w, self.h, self.px, self.py, self.nkx);
+        debug_assert_eq!(x.len(), w * h);
+        let pairs = h.div_ceil(2);
+        let Workspace { rows, cols, scratch } = ws;
+        let (rs, cs) = (px + PAD, py + PAD);
+        for k0 in (0..nkx).step_by(BLOCK) {
+            let count = BLOCK.min(nkx - k0);
+            for c in 0..count {
+                let col = &mut cols[c * cs..c * cs + py];
+                source(k0 + c, col);
+                self.col_inv.process_with_scratch(col, scratch);
+            }
+            for p in 0..pairs {
+                let row = &mut rows[p * rs..p * rs + px];
+                let second = 2 * p + 1 < h;
+                for c in 0..count {
+                    let k = k0 + c;
+                    let col = &cols[c * cs..c * cs + py];
+                    let a = col[2 * p];
+                    let b = if second { col[2 * p + 1] } else { Complex::default() };
+                    // z = a + i b at bin k; at px-k the conjugates combine.
+                    row[k] = Complex::new(a.re - b.im, a.im + b.re);
+                    if k > 0 && px - k >= nkx {
+                        row[px - k] = Complex::new(a.re + b.im, b.re - a.im);
+                    }
+                }
+            }
+        }
+        for p in 0..pairs {
+            let row = &mut rows[p * rs..p * rs + px];
+            self.row_inv.process_with_scratch(row, scratch);
+            let y0 = 2 * p;
+            for (o, v) in x[y0 * w..(y0 + 1) * w].iter_mut().zip(row.iter()) {
+                *o = v.re;
+            }
+            if y0 + 1 < h {
+                for (o, v) in x[(y0 + 1) * w..(y0 + 2) * w].iter_mut().zip(row.iter()) {
+                    *o = v.im;
+                }
+            }
+        }
+    }
+
+    /// The region image of spectrum `s` into `x`, unnormalised.
+    pub fn inverse(&self, s: &[Complex<T>], x: &mut [T], ws: &mut Workspace<T>) {
+        let py = self.py;
+        self.inverse_with(x, ws, |k, col| {
+            col.copy_from_slice(&s[k * py..(k + 1) * py]);
+        });
+    }
+
+    /// The region image of `s · (gx ⊗ gy)` into `x`, unnormalised.
+    pub fn inverse_mul(&self, s: &[Complex<T>], gx: &[T], gy: &[T], x: &mut [T], ws: &mut Workspace<T>) {
+        let py = self.py;
+        self.inverse_with(x, ws, |k, col| {
+            let gk = gx[k];
+            let b = &s[k * py..(k + 1) * py];
+            for ((av, bv), &g) in col.iter_mut().zip(b).zip(gy) {
+                let f = gk * g;
+                *av = Complex::new(bv.re * f, bv.im * f);
+            }
+        });
+    }
+
+    /// `acc += s · (gx ⊗ gy)` for a separable real kernel spectrum.
+    pub fn mul_add(&self, acc: &mut [Complex<T>], s: &[Complex<T>], gx: &[T], gy: &[T]) {
+        let py = self.py;
+        for (k, &gk) in gx.iter().enumerate() {
+            let a = &mut acc[k * py..(k + 1) * py];
+            let b = &s[k * py..(k + 1) * py];
+            for ((av, bv), &g) in a.iter_mut().zip(b).zip(gy) {
+                let f = gk * g;
+                av.re += bv.re * f;
+                av.im += bv.im * f;
+            }
+        }
+    }
+
+    /// `Σ_k f(k) Re(a_k conj(b_k))` over the full spectrum of two real
+    /// images, given their half spectra, with `f = gx ⊗ gy` real and even:
+    /// by Parseval this is `px·py · <F⁻¹(f) ∗ A, B>` for the region images
+    /// `A`, `B`. Accumulates in f64.
+    pub fn weighted_inner(&self, a: &[Complex<T>], b: &[Complex<T>], gx: &[T], gy: &[T]) -> f64 {
+        let py = self.py;
+        let mut total = 0.0f64;
+        for (k, &gk) in gx.iter().enumerate() {
+            // Bins 1..px/2 stand for themselves and their mirror image.
+            let mult = if k == 0 || 2 * k == self.px { 1.0 } else { 2.0 };
+            let av = &a[k * py..(k + 1) * py];
+            let bv = &b[k * py..(k + 1) * py];
+            let mut col = T::zero();
+            for ((x, y), &g) in av.iter().zip(bv).zip(gy) {
+                col += (x.re * y.re + x.im * y.im) * g;
+            }
+            total += mult * gk.f64() * col.f64();
+        }
+        total
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn direct_conv(x: &[f64], w: usize, h: usize, g: &[f64]) -> Vec<f64> {
+        let r = g.len() as isize - 1;
+        let mut out = vec![0.0; w * h];
+        for yo in 0..h as isize {
+            for xo in 0..w as isize {
+                let mut acc = 0.0;
+                for dy in -r..=r {
+                    for dx in -r..=r {
+                        let (xi, yi) = (xo - dx, yo - dy);
+                        if xi >= 0 && yi >= 0 && xi < w as isize && yi < h as isize {
+                            acc += g[dx.unsigned_abs()] * g[dy.unsigned_abs()] * x[(yi * w as isize + xi) as usize];
+                        }
+                    }
+                }
+                out[(yo * w as isize + xo) as usize] = acc;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn fast_sizes() {
+        assert_eq!(fast_size(511), 512);
+        assert_eq!(fast_size(513), 768);
+        assert_eq!(fast_size(300), 384);
+        assert_eq!(fast_size(1440), 1536);
+        assert_eq!(fast_size(5), 6);
+        assert_eq!(fast_size(1), 2);
+    }
+
+    #[test]
+    fn round_trip_is_scaled_identity() {
+        for (w, h) in [(8usize, 8usize), (7, 5), (16, 3), (1, 1)] {
+            let c = Conv2::<f64>::new(w, h, 3, 2);
+            let x: Vec<f64> = (0..w * h).map(|i| ((i * 37 % 11) as f64) - 4.0).collect();
+            let mut s = c.zero_spectrum();
+            let mut ws = c.workspace();
+            c.forward(&x, &mut s, &mut ws);
+            let mut y = vec![0.0; w * h];
+            c.inverse(&s, &mut y, &mut ws);
+            let n = (c.px * c.py) as f64;
+            for (a, b) in x.iter().zip(&y) {
+                assert!((a - b / n).abs() < 1e-12, "{w}x{h}: {a} vs {}", b / n);
+            }
+        }
+    }
+
+    #[test]
+    fn convolution_is_linear_with_zero_outside_the_region() {
+        // Odd sizes and a kernel reaching past the region: no wrap-around.
+        let (w, h) = (13usize, 9usize);
+        let g = super::super::gaussian::taps(3.0, 12).g;
+        let c = Conv2::<f64>::new(w, h, (g.len() - 1).min(w - 1), (g.len() - 1).min(h - 1));
+        let gx: Vec<f64> = super::super::gaussian::spectrum(&g[..w.min(g.len())], c.px, c.nkx);
+        let gy: Vec<f64> = super::super::gaussian::spectrum(&g[..h.min(g.len())], c.py, c.py);
+        let x: Vec<f64> = (0..w * h).map(|i| ((i * 7919 % 23) as f64) / 23.0).collect();
+        let mut s = c.zero_spectrum();
+        let mut acc = c.zero_spectrum();
+        let mut ws = c.workspace();
+        c.forward(&x, &mut s, &mut ws);
+        c.mul_add(&mut acc, &s, &gx, &gy);
+        let mut y = vec![0.0; w * h];
+        c.inverse(&acc, &mut y, &mut ws);
+        let n = (c.px * c.py) as f64;
+        let want = direct_conv(&x, w, h, &g);
+        for (a, b) in want.iter().zip(&y) {
+            assert!((a - b / n).abs() < 1e-12, "{a} vs {}", b / n);
+        }
+    }
+
+    #[test]
+    fn weighted_inner_is_parseval() {
+        let (w, h) = (10usize, 7usize);
+        let g = super::super::gaussian::taps(1.5, 6).g;
+        let c = Conv2::<f64>::new(w, h, 6, 6);
+        let gx = super::super::gaussian::spectrum(&g, c.px, c.nkx);
+        let gy = super::super::gaussian::spectrum(&g, c.py, c.py);
+        let a: Vec<f64> = (0..w * h).map(|i| (i as f64 * 0.37).sin()).collect();
+        let b: Vec<f64> = (0..w * h).map(|i| (i as f64 * 0.11).cos()).collect();
+        let mut ws = c.workspace();
+        let (mut sa, mut sb) = (c.zero_spectrum(), c.zero_spectrum());
+        c.forward(&a, &mut sa, &mut ws);
+        c.forward(&b, &mut sb, &mut ws);
+        let got = c.weighted_inner(&sa, &sb, &gx, &gy) / (c.px * c.py) as f64;
+        let ga = direct_conv(&a, w, h, &g);
+        let want: f64 = ga.iter().zip(&b).map(|(x, y)| x * y).sum();
+        assert!((got - want).abs() < 1e-10, "{got} vs {want}");
+    }
+}

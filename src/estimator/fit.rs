@@ -1,0 +1,202 @@
+//! The whole estimation of one channel: validation, held-out fit and check,
+//! final fit on all patterns (warm-started), evaluation on the ROI.
+
+use super::gaussian::support_radius;
+use super::optimise::{Settings, Solution, Solver};
+use super::prepare::{mask_of, prepare};
+use super::relight::predict;
+use super::{
+    default_sigma_init, fit_rect, validate, ChannelData, Estimate, EstimateError, EstimatorConfig, HeldOutCheck, Stage,
+    TracePoint,
+};
+use crate::image::{Plane, Rect};
+use std::time::Instant;
+
+/// Weight steps per outer iteration (between two width steps).
+const WEIGHT_STEPS: usize = 5;
+
+/// Estimates weights and widths for one channel on `roi` (frame
+/// coordinates). See [`EstimatorConfig`] for the settings and
+/// `docs/estimator.md` for the method.
+pub fn estimate(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> Result<Estimate, EstimateError> {
+    validate(data, roi, cfg)?;
+    let (fw, fh) = (data.irradiance[0].width, data.irradiance[0].height);
+    let fit = fit_rect(roi, cfg.margin_px, fw, fh);
+    let _span = tracing::info_span!("estimate", roi = ?roi, fit = ?fit, gaussians = cfg.gaussians).entered();
+    let radius = support_radius(cfg.sigma_max_px, fit.width, fit.height);
+    let nl = data.irradiance.len();
+    let held = cfg.heldout.indices(nl);
+    let sigma0 = cfg
+        .sigma_init_px
+        .clone()
+        .unwrap_or_else(|| default_sigma_init(cfg, roi));
+    let mask = mask_of(data, fit);
+    let roi_in_fit = Rect::new(roi.x - fit.x, roi.y - fit.y, roi.width, roi.height);
+    let mut trace = Vec::new();
+    let mut warm = None;
+    let mut heldout = None;
+    if !held.is_empty() {
+        let used: Vec<usize> = (0..nl).filter(|i| !held.contains(i)).collect();
+        let _s = tracing::info_span!("heldout_fit", patterns = used.len()).entered();
+        let (w, sol, _) = run_fit(data, &used, fit, radius, cfg, &sigma0, None, Stage::HeldOut, &mut trace);
+        let per = evaluate(data, &held, fit, roi_in_fit, &mask, &w, &sol.sigmas);
+        let fit_rel = evaluate(data, &used, fit, roi_in_fit, &mask, &w, &sol.sigmas);
+        heldout = Some(HeldOutCheck {
+            indices: held.clone(),
+            rel_rmse: pooled(&per),
+            per_pattern: per.iter().map(|p| p.rel()).collect(),
+            fit_rel_residual: pooled(&fit_rel),
+        });
+        tracing::info!(rel_rmse = heldout.as_ref().map(|h| h.rel_rmse), "held-out check");
+        warm = Some((w, sol.sigmas));
+    }
+    let all: Vec<usize> = (0..nl).collect();
+    let (sigma_start, w_start) = match warm {
+        Some((w, s)) => (s, Some(w)),
+        None => (sigma0, None),
+    };
+    let _s = tracing::info_span!("final_fit", patterns = nl).entered();
+    let (w, sol, rank) = run_fit(data, &all, fit, radius, cfg, &sigma_start, w_start, Stage::Final, &mut trace);
+    let per = evaluate(data, &all, fit, roi_in_fit, &mask, &w, &sol.sigmas);
+    let n = fit.width * fit.height;
+    let weights = (0..cfg.gaussians)
+        .map(|h| {
+            let plane = &w[h * n..(h + 1) * n];
+            Plane::from_fn(roi.width, roi.height, |x, y| {
+                plane[(y + roi_in_fit.y) * fit.width + x + roi_in_fit.x]
+            })
+        })
+        .collect();
+    Ok(Estimate {
+        roi,
+        fit_rect: fit,
+        sigmas_px: sol.sigmas.clone(),
+        weights,
+        rel_residual: pooled(&per),
+        per_pattern_rel_residual: per.iter().map(|p| p.rel()).collect(),
+        heldout,
+        trace,
+        iterations: sol.iterations,
+        weight_steps: sol.weight_steps,
+        stop: sol.stop,
+        pattern_rank: rank,
+    })
+}
+
+/// Estimates every channel independently (its own weights and widths).
+pub fn estimate_channels(channels: &[ChannelData], roi: Rect, cfg: &EstimatorConfig) -> Result<Vec<Estimate>, EstimateError> {
+    channels
+        .iter()
+        .enumerate()
+        .map(|(channel, data)| {
+            let _s = tracing::info_span!("channel", channel).entered();
+            estimate(data, roi, cfg).map_err(|e| EstimateError::Channel {
+                channel,
+                source: Box::new(e),
+            })
+        })
+        .collect()
+}
+
+/// One fit on the patterns `used`; returns weights in camera units (fit
+/// region, `NG` planes), the solver's solution and the pattern rank.
+#[allow(clippy::too_many_arguments)]
+fn run_fit(
+    data: &ChannelData,
+    used: &[usize],
+    fit: Rect,
+    radius: usize,
+    cfg: &EstimatorConfig,
+    sigmas: &[f64],
+    w_start: Option<Vec<f32>>,
+    stage: Stage,
+    trace: &mut Vec<TracePoint>,
+) -> (Vec<f32>, Solution<f32>, usize) {
+    let start = Instant::now();
+    let prep = prepare::<f32>(data, used, fit, cfg.gaussians, radius, cfg.rank_tolerance);
+    let settings = Settings {
+        sigma_min: cfg.sigma_min_px,
+        sigma_max: cfg.sigma_max_px,
+        min_ratio: cfg.min_sigma_ratio,
+        target_rel_residual: cfg.target_rel_residual,
+        min_progress: cfg.min_progress,
+        max_outer: cfg.max_outer_iterations,
+        weight_steps: WEIGHT_STEPS,
+        optimise_sigma: std::env::var("SS_NO_SIGMA").is_err(),
+        precond_ridge: std::env::var("SS_RIDGE").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-3),
+        target_energy: prep.target_energy,
+        dropped_energy: prep.dropped_energy,
+    };
+    let scale = prep.weight_scale as f32;
+    let w0 = w_start.map(|w| w.into_iter().map(|v| v / scale).collect());
+    let solver = Solver::new(&prep.problem, settings, sigmas, w0);
+    let sol = solver.run(start, |p| {
+        tracing::debug!(?stage, iteration = p.iteration, rel_residual = p.rel_residual, seconds = p.seconds, "fit progress");
+        trace.push(TracePoint {
+            stage,
+            iteration: p.iteration,
+            weight_steps: p.weight_steps,
+            objective: p.objective,
+            rel_residual: p.rel_residual,
+            sigmas_px: p.sigmas.clone(),
+            seconds: p.seconds,
+        });
+    });
+    let w = sol.w.iter().map(|&v| v * scale).collect();
+    (w, sol, prep.rank)
+}
+
+/// Residual and target energy of one pattern over the ROI's valid pixels.
+#[derive(Clone, Copy, Debug)]
+struct Energy {
+    residual: f64,
+    target: f64,
+}
+
+impl Energy {
+    fn rel(&self) -> f64 {
+        (self.residual / self.target.max(f64::MIN_POSITIVE)).sqrt()
+    }
+}
+
+fn pooled(v: &[Energy]) -> f64 {
+    let r: f64 = v.iter().map(|e| e.residual).sum();
+    let t: f64 = v.iter().map(|e| e.target).sum();
+    (r / t.max(f64::MIN_POSITIVE)).sqrt()
+}
+
+/// Predicts the patterns `which` with weights `w` (camera units, fit
+/// region) and compares with the observations on the ROI.
+fn evaluate(data: &ChannelData, which: &[usize], fit: Rect, roi: Rect, mask: &[f64], w: &[f32], sigmas: &[f64]) -> Vec<Energy> {
+    let crop = |p: &Plane<f32>| -> Vec<f32> {
+        let mut out = Vec::with_capacity(fit.width * fit.height);
+        for y in fit.y..fit.y + fit.height {
+            out.extend_from_slice(&p.data[y * p.width + fit.x..y * p.width + fit.x + fit.width]);
+        }
+        out
+    };
+    let lights: Vec<Vec<f32>> = which.iter().map(|&l| crop(&data.irradiance[l])).collect();
+    let pred = predict(w, fit.width, fit.height, sigmas, &lights);
+    which
+        .iter()
+        .zip(&pred)
+        .map(|(&l, p)| {
+            let obs = crop(&data.observed[l]);
+            let mut e = Energy {
+                residual: 0.0,
+                target: 0.0,
+            };
+            for y in roi.y..roi.y + roi.height {
+                for x in roi.x..roi.x + roi.width {
+                    let i = y * fit.width + x;
+                    if mask[i] > 0.0 {
+                        let o = f64::from(obs[i]);
+                        e.residual += (f64::from(p[i]) - o).powi(2);
+                        e.target += o * o;
+                    }
+                }
+            }
+            e
+        })
+        .collect()
+}

@@ -1,0 +1,323 @@
+//! The forward model (method.md eq. 8) on one fit region, its adjoint and
+//! its derivative with respect to the widths.
+//!
+//! `L_l = ½ Σ_h G_h ∗ (W_h ⊙ Ê_l) + ½ Σ_h W_h ⊙ (G_h ∗ Ê_l)`, with zero light
+//! and zero material outside the region (see `conv`). The residual of
+//! pattern `l` is `D_l = M ⊙ (L_l - I_l)` for the validity mask `M`, and
+//! the objective `F = ½ Σ_l ‖D_l‖²`.
+//!
+//! Layout: a stack of planes is one flat `Vec`, plane `i` at
+//! `[i·n, (i+1)·n)` (`n` pixels, row-major). Weights: `ng` planes. Pattern
+//! data: `r` planes. Gathered irradiance `C_hl = G_h ∗ Ê_l`: plane `h·r + l`.
+//! Spectra: `spec_len` complex values per plane.
+//!
+//! Parallelism: over patterns (forward) or over Gaussians (adjoint,
+//! gradients), each output plane computed by exactly one task in a fixed
+//! order, and every reduction summed per plane then in index order, so
+//! results are bit-identical whatever the number of threads.
+
+use super::conv::{Conv2, Workspace};
+use super::gaussian;
+use super::real::Real;
+use rayon::prelude::*;
+use rustfft::num_complex::Complex;
+use std::ops::{Deref, DerefMut};
+use std::sync::Mutex;
+
+/// Kernel spectra for one set of widths, on the problem's FFT grid.
+#[derive(Clone, Debug)]
+pub struct Kernels<T> {
+    pub sigmas: Vec<f64>,
+    /// Per Gaussian: x and y spectra of `g`, and of `∂g/∂σ`.
+    pub gx: Vec<Vec<T>>,
+    pub gy: Vec<Vec<T>>,
+    pub dgx: Vec<Vec<T>>,
+    pub dgy: Vec<Vec<T>>,
+}
+
+/// The pattern data of one fit, after compression and scaling.
+pub struct Problem<T: Real> {
+    pub w: usize,
+    pub h: usize,
+    pub n: usize,
+    pub ng: usize,
+    /// Kernel support radius (fixed for the problem, from the σ bound).
+    pub radius: usize,
+    pub conv: Conv2<T>,
+    /// Irradiance planes Ê_l (r of them).
+    pub e: Vec<T>,
+    /// Their spectra.
+    pub e_hat: Vec<Complex<T>>,
+    /// Observed planes I_l, already multiplied by the mask.
+    pub target: Vec<T>,
+    /// Validity mask, 1 or 0 per pixel.
+    pub mask: Vec<T>,
+    /// Number of pattern planes.
+    pub r: usize,
+    pool: Mutex<Vec<Scratch<T>>>,
+}
+
+/// Splits a flat stack into planes of `n`.
+fn plane<T>(v: &[T], i: usize, n: usize) -> &[T] {
+    &v[i * n..(i + 1) * n]
+}
+
+/// `Σ a·b` in f64 over fixed chunks, summed in order (thread-count
+/// independent).
+pub fn dot<T: Real>(a: &[T], b: &[T]) -> f64 {
+    const CHUNK: usize = 1 << 14;
+    let parts: Vec<f64> = a
+        .par_chunks(CHUNK)
+        .zip(b.par_chunks(CHUNK))
+        .map(|(x, y)| x.iter().zip(y).map(|(&p, &q)| (p * q).f64()).sum::<f64>())
+        .collect();
+    parts.iter().sum()
+}
+
+impl<T: Real> Problem<T> {
+    /// `e`, `target`: `r` planes of `w·h`; `mask`: `w·h`, 1 = valid.
+    pub fn new(w: usize, h: usize, ng: usize, radius: usize, e: Vec<T>, target: Vec<T>, mask: Vec<T>) -> Problem<T> {
+        let n = w * h;
+        let r = e.len() / n.max(1);
+        let conv = Conv2::new(w, h, radius.min(w.saturating_sub(1)), radius.min(h.saturating_sub(1)));
+        let spec = conv.spec_len();
+        let mut e_hat = vec![Complex::default(); r * spec];
+        e_hat
+            .par_chunks_mut(spec)
+            .zip(e.par_chunks(n))
+            .for_each_init(|| conv.workspace(), |ws, (s, x)| conv.forward(x, s, ws));
+        let target: Vec<T> = target
+            .par_chunks(n)
+            .flat_map_iter(|t| t.iter().zip(&mask).map(|(&a, &m)| a * m))
+            .collect();
+        Problem {
+            w,
+            h,
+            n,
+            ng,
+            radius,
+            conv,
+            e,
+            e_hat,
+            target,
+            mask,
+            r,
+            pool: Mutex::new(Vec::new()),
+        }
+    }
+
+    pub fn spec_len(&self) -> usize {
+        self.conv.spec_len()
+    }
+
+    /// Kernel spectra for `sigmas`, with `scale` folded into `g` (the
+    /// derivative spectra get the same scale).
+    pub fn kernels(&self, sigmas: &[f64]) -> Kernels<T> {
+        let c = &self.conv;
+        let rx = self.radius.min(self.w.saturating_sub(1));
+        let ry = self.radius.min(self.h.saturating_sub(1));
+        let inv = 1.0 / (c.px * c.py) as f64;
+        let mut k = Kernels {
+            sigmas: sigmas.to_vec(),
+            gx: vec![],
+            gy: vec![],
+            dgx: vec![],
+            dgy: vec![],
+        };
+        for &s in sigmas {
+            let tx = gaussian::taps(s, rx);
+            let ty = gaussian::taps(s, ry);
+            let cv = |v: Vec<f64>, f: f64| v.into_iter().map(|x| T::of(x * f)).collect::<Vec<T>>();
+            k.gx.push(cv(gaussian::spectrum(&tx.g, c.px, c.nkx), inv));
+            k.dgx.push(cv(gaussian::spectrum(&tx.dg, c.px, c.nkx), inv));
+            k.gy.push(cv(gaussian::spectrum(&ty.g, c.py, c.py), 1.0));
+            k.dgy.push(cv(gaussian::spectrum(&ty.dg, c.py, c.py), 1.0));
+        }
+        k
+    }
+
+    /// Scratch for one task, from the problem's pool (allocating big
+    /// buffers per call costs page faults comparable to the FFTs).
+    pub(crate) fn ws(&self) -> Pooled<'_, T> {
+        let s = self.pool.lock().ok().and_then(|mut p| p.pop());
+        Pooled {
+            pool: &self.pool,
+            s: Some(s.unwrap_or_else(|| Scratch {
+                ws: self.conv.workspace(),
+                a: self.conv.zero_spectrum(),
+                x: vec![T::zero(); self.n],
+            })),
+        }
+    }
+
+    /// `C_hl = G_h ∗ Ê_l` for every Gaussian and pattern (`ng·r` planes).
+    pub fn gathered(&self, k: &Kernels<T>) -> Vec<T> {
+        let (n, r) = (self.n, self.r);
+        let spec = self.spec_len();
+        let mut c = vec![T::zero(); self.ng * r * n];
+        c.par_chunks_mut(n).enumerate().for_each_init(
+            || self.ws(),
+            |s, (i, out)| {
+                let (h, l) = (i / r, i % r);
+                self.conv
+                    .inverse_mul(plane(&self.e_hat, l, spec), &k.gx[h], &k.gy[h], out, &mut s.ws);
+            },
+        );
+        c
+    }
+
+    /// `out = M ⊙ A(w)` (the masked model, linear in `w`) and its spectra.
+    pub fn apply(&self, k: &Kernels<T>, c: &[T], w: &[T], out: &mut [T], out_hat: &mut [Complex<T>]) {
+        let (n, r, ng) = (self.n, self.r, self.ng);
+        let spec = self.spec_len();
+        let half = T::of(0.5);
+        out.par_chunks_mut(n)
+            .zip(out_hat.par_chunks_mut(spec))
+            .enumerate()
+            .for_each_init(
+                || self.ws(),
+                |s, (l, (o, oh))| {
+                    let el = plane(&self.e, l, n);
+                    let Scratch { ws, a, x } = &mut **s;
+                    a.fill(Complex::default());
+                    for hh in 0..ng {
+                        let wh = plane(w, hh, n);
+                        for ((xv, &p), &q) in x.iter_mut().zip(wh).zip(el) {
+                            *xv = p * q;
+                        }
+                        self.conv.forward_mul_add(x, a, &k.gx[hh], &k.gy[hh], ws);
+                    }
+                    self.conv.inverse(a, o, ws);
+                    for v in o.iter_mut() {
+                        *v *= half;
+                    }
+                    for hh in 0..ng {
+                        let wh = plane(w, hh, n);
+                        let ch = plane(c, hh * r + l, n);
+                        for ((v, &a), &b) in o.iter_mut().zip(wh).zip(ch) {
+                            *v += half * a * b;
+                        }
+                    }
+                    for (v, &m) in o.iter_mut().zip(&self.mask) {
+                        *v *= m;
+                    }
+                    self.conv.forward(o, oh, &mut s.ws);
+                },
+            );
+    }
+
+    /// `grad = Aᵀ d` for a masked data-space stack `d` with spectra `d_hat`.
+    pub fn adjoint(&self, k: &Kernels<T>, c: &[T], d: &[T], d_hat: &[Complex<T>], grad: &mut [T]) {
+        let (n, r) = (self.n, self.r);
+        let spec = self.spec_len();
+        let half = T::of(0.5);
+        grad.par_chunks_mut(n).enumerate().for_each_init(
+            || self.ws(),
+            |s, (hh, g)| {
+                g.fill(T::zero());
+                let Scratch { ws, x, .. } = &mut **s;
+                for l in 0..r {
+                    self.conv
+                        .inverse_mul(plane(d_hat, l, spec), &k.gx[hh], &k.gy[hh], x, ws);
+                    let el = plane(&self.e, l, n);
+                    let dl = plane(d, l, n);
+                    let ch = plane(c, hh * r + l, n);
+                    for ((((gv, &ev), &xv), &dv), &cv) in g.iter_mut().zip(el).zip(x.iter()).zip(dl).zip(ch) {
+                        *gv += half * (ev * xv + dv * cv);
+                    }
+                }
+            },
+        );
+    }
+
+    /// `∂F/∂σ_h` at weights `w` for the masked residual `d` (spectra
+    /// `d_hat`): `Σ_l ½⟨D_l, G'_h ∗ (W_h Ê_l)⟩ + ½⟨D_l W_h, G'_h ∗ Ê_l⟩`,
+    /// both evaluated in the frequency domain (Parseval).
+    pub fn sigma_gradient(&self, k: &Kernels<T>, w: &[T], d: &[T], d_hat: &[Complex<T>]) -> Vec<f64> {
+        let (n, r, ng) = (self.n, self.r, self.ng);
+        let spec = self.spec_len();
+        (0..ng)
+            .into_par_iter()
+            .map_init(
+                || self.ws(),
+                |s, hh| {
+                    let wh = plane(w, hh, n);
+                    let mut total = 0.0;
+                    let kd = [&k.gx[hh][..], &k.gy[hh][..], &k.dgx[hh][..], &k.dgy[hh][..]];
+                    let Scratch { ws, x, .. } = &mut **s;
+                    for l in 0..r {
+                        let el = plane(&self.e, l, n);
+                        let dl = plane(d, l, n);
+                        for ((xv, &a), &b) in x.iter_mut().zip(wh).zip(el) {
+                            *xv = a * b;
+                        }
+                        let blur = self.conv.forward_inner_deriv(x, plane(d_hat, l, spec), kd, ws);
+                        for ((xv, &a), &b) in x.iter_mut().zip(wh).zip(dl) {
+                            *xv = a * b;
+                        }
+                        let local = self.conv.forward_inner_deriv(x, plane(&self.e_hat, l, spec), kd, ws);
+                        // The kernels carry 1/(px·py), which is exactly
+                        // Parseval's factor for an unnormalised DFT.
+                        total += 0.5 * (blur + local);
+                    }
+                    total
+                },
+            )
+            .collect()
+    }
+
+    /// Residual `d = M ⊙ (A w) - M ⊙ I` from `aw = M ⊙ A w`, with spectra.
+    pub fn residual_from(&self, aw: &[T], aw_hat: &[Complex<T>], d: &mut [T], d_hat: &mut [Complex<T>], target_hat: &[Complex<T>]) {
+        d.par_iter_mut()
+            .zip(aw.par_iter().zip(self.target.par_iter()))
+            .for_each(|(o, (&a, &t))| *o = a - t);
+        d_hat
+            .par_iter_mut()
+            .zip(aw_hat.par_iter().zip(target_hat.par_iter()))
+            .for_each(|(o, (&a, &t))| *o = a - t);
+    }
+
+    /// Spectra of the (masked) target planes.
+    pub fn target_spectra(&self) -> Vec<Complex<T>> {
+        let (n, spec) = (self.n, self.spec_len());
+        let mut out = vec![Complex::default(); self.r * spec];
+        out.par_chunks_mut(spec)
+            .zip(self.target.par_chunks(n))
+            .for_each_init(|| self.conv.workspace(), |ws, (s, x)| self.conv.forward(x, s, ws));
+        out
+    }
+}
+
+pub(crate) struct Scratch<T: Real> {
+    pub ws: Workspace<T>,
+    pub a: Vec<Complex<T>>,
+    pub x: Vec<T>,
+}
+
+/// A scratch set lent by a problem's pool; returned on drop.
+pub(crate) struct Pooled<'a, T: Real> {
+    pool: &'a Mutex<Vec<Scratch<T>>>,
+    s: Option<Scratch<T>>,
+}
+
+impl<T: Real> Deref for Pooled<'_, T> {
+    type Target = Scratch<T>;
+    fn deref(&self) -> &Scratch<T> {
+        // Present from construction until drop.
+        self.s.as_ref().unwrap_or_else(|| unreachable!())
+    }
+}
+
+impl<T: Real> DerefMut for Pooled<'_, T> {
+    fn deref_mut(&mut self) -> &mut Scratch<T> {
+        self.s.as_mut().unwrap_or_else(|| unreachable!())
+    }
+}
+
+impl<T: Real> Drop for Pooled<'_, T> {
+    fn drop(&mut self) {
+        if let (Some(s), Ok(mut p)) = (self.s.take(), self.pool.lock()) {
+            p.push(s);
+        }
+    }
+}

@@ -1,0 +1,673 @@
+//! The solver: alternating weight and width steps (as the paper found
+//! best), each exploiting its structure.
+//!
+//! Weight step (σ fixed): `F(W) = ½‖A W - I‖²` is a convex quadratic under
+//! `W ≥ 0`: projected preconditioned conjugate gradients. The
+//! preconditioner is the block-circulant model of the Hessian (`precond`).
+//! Each step works on the free variables (`w > 0`, or `w = 0` with a
+//! descent direction into the interior); the step length is the exact
+//! minimiser of the quadratic along the direction (one forward model
+//! evaluation gives it). When that step would cross `w = 0`, the point is
+//! projected onto `W ≥ 0`, its residual recomputed for the clipped part,
+//! and the conjugate directions restart.
+//!
+//! Width step (W fixed): a projected quasi-Newton (BFGS) step on `t = ln σ`
+//! from the analytic gradient. Between width steps the weights are nearly
+//! re-converged, so successive gradients sample the reduced objective
+//! `min_W F(W, σ)` and BFGS models its curvature (variable projection in
+//! spirit). A parabolic line search on the true objective accepts a step
+//! only if it lowers `F`, so `F` never increases. Widths are projected onto
+//! `σ_min ≤ σ_NG`, `σ_h ≥ ρ σ_{h+1}`, `σ_1 ≤ σ_max` (ρ = `min_sigma_ratio`
+//! > 1): strictly descending, never merging.
+//!
+//! Everything is deterministic: a fixed iteration structure, no timing in
+//! any decision, and thread-count independent reductions (see `model`).
+
+use super::linalg::nnls;
+use super::model::{dot, Kernels, Problem};
+use super::precond::Precond;
+use super::real::Real;
+use rayon::prelude::*;
+use rustfft::num_complex::Complex;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Why a fit stopped.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    /// The relative residual reached `target_rel_residual`.
+    Target,
+    /// An outer iteration improved the objective by less than `min_progress`.
+    Stalled,
+    /// `max_outer_iterations` ran out.
+    MaxIterations,
+}
+
+#[derive(Clone, Debug)]
+pub struct Settings {
+    pub sigma_min: f64,
+    pub sigma_max: f64,
+    pub min_ratio: f64,
+    pub target_rel_residual: f64,
+    pub min_progress: f64,
+    pub max_outer: usize,
+    /// Weight steps per outer iteration.
+    pub weight_steps: usize,
+    /// Whether width steps are taken at all.
+    pub optimise_sigma: bool,
+    /// Ridge of the preconditioner, relative to its mean diagonal.
+    pub precond_ridge: f64,
+    /// `Σ M I²` and the constant from dropped pattern directions.
+    pub target_energy: f64,
+    pub dropped_energy: f64,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Progress {
+    pub iteration: usize,
+    pub weight_steps: usize,
+    pub objective: f64,
+    pub rel_residual: f64,
+    pub sigmas: Vec<f64>,
+    pub seconds: f64,
+}
+
+pub struct Solution<T> {
+    pub w: Vec<T>,
+    pub sigmas: Vec<f64>,
+    pub iterations: usize,
+    pub weight_steps: usize,
+    pub stop: StopReason,
+    pub trace: Vec<Progress>,
+}
+
+/// Projects `s` (any order) onto `{lo ≤ s_NG, s_h ≥ ρ s_{h+1}, s_1 ≤ hi}` in
+/// log space: with `u_h = ln s_h + h ln ρ` the constraint is `u`
+/// non-increasing within box bounds, whose Euclidean projection is the
+/// isotonic regression (pool adjacent violators) clipped to the box.
+pub fn project_sigmas(s: &mut [f64], lo: f64, hi: f64, ratio: f64) {
+    let n = s.len();
+    if n == 0 {
+        return;
+    }
+    let lr = ratio.ln();
+    // u_h = ln s_h + h·ln ρ must be non-increasing in h... reversed: index
+    // h = 0 is the widest. Use v_k = ln s_k - (n-1-k)·ln ρ: then
+    // s_k ≥ ρ s_{k+1} ⇔ v_k ≥ v_{k+1}.
+    let v: Vec<f64> = s
+        .iter()
+        .enumerate()
+        .map(|(k, &x)| x.max(f64::MIN_POSITIVE).ln() - (n - 1 - k) as f64 * lr)
+        .collect();
+    // Pool adjacent violators for a non-increasing fit.
+    let mut blocks: Vec<(f64, usize)> = Vec::with_capacity(n);
+    for &x in &v {
+        blocks.push((x, 1));
+        while blocks.len() > 1 {
+            let (b, nb) = blocks[blocks.len() - 1];
+            let (a, na) = blocks[blocks.len() - 2];
+            if a >= b {
+                break;
+            }
+            blocks.pop();
+            blocks.pop();
+            blocks.push(((a * na as f64 + b * nb as f64) / (na + nb) as f64, na + nb));
+        }
+    }
+    // Box: v_{n-1} ≥ ln lo, v_0 ≤ ln hi - (n-1) ln ρ; with v monotone both
+    // bounds apply to every element.
+    let vlo = lo.ln();
+    let vhi = hi.ln() - (n - 1) as f64 * lr;
+    let mut k = 0;
+    for (val, count) in blocks {
+        for _ in 0..count {
+            let c = val.clamp(vlo, vhi.max(vlo));
+            s[k] = (c + (n - 1 - k) as f64 * lr).exp();
+            k += 1;
+        }
+    }
+}
+
+const PIXEL_CHUNK: usize = 256;
+
+/// Ridge of the local initialisation towards a flat profile, relative to
+/// the mean diagonal of the local normal matrix.
+const INIT_RIDGE: f64 = 0.05;
+
+/// Conjugate-gradient state between weight steps.
+struct Cg<T> {
+    p: Vec<T>,
+    r: Vec<T>,
+    rz: f64,
+}
+
+/// The model evaluated at trial widths (kept to install on acceptance).
+struct Trial<T: Real> {
+    kern: Kernels<T>,
+    c: Vec<T>,
+    d: Vec<T>,
+    d_hat: Vec<Complex<T>>,
+    f: f64,
+}
+
+pub struct Solver<'a, T: Real> {
+    p: &'a Problem<T>,
+    set: Settings,
+    kern: Kernels<T>,
+    c: Vec<T>,
+    precond: Precond<T>,
+    precond_sigmas: Vec<f64>,
+    target_hat: Vec<Complex<T>>,
+    pub w: Vec<T>,
+    d: Vec<T>,
+    d_hat: Vec<Complex<T>>,
+    grad: Vec<T>,
+    pub f: f64,
+    cg: Option<Cg<T>>,
+    free: Vec<bool>,
+    weight_steps: usize,
+    // BFGS inverse Hessian in t = ln σ, and the last (t, ∇_t F).
+    hinv: Option<Vec<f64>>,
+    last_t: Option<(Vec<f64>, Vec<f64>)>,
+}
+
+impl<'a, T: Real> Solver<'a, T> {
+    /// A solver at widths `sigmas`; weights `w0` (or, if `None`, the
+    /// per-pixel local initialisation, see [`Solver::local_init`]).
+    pub fn new(p: &'a Problem<T>, set: Settings, sigmas: &[f64], w0: Option<Vec<T>>) -> Solver<'a, T> {
+        let kern = p.kernels(sigmas);
+        let c = p.gathered(&kern);
+        let precond = Precond::new(p, sigmas, set.precond_ridge);
+        let mut s = Solver {
+            p,
+            set,
+            kern,
+            c,
+            precond,
+            precond_sigmas: sigmas.to_vec(),
+            target_hat: p.target_spectra(),
+            w: vec![],
+            d: vec![T::zero(); p.r * p.n],
+            d_hat: vec![Complex::default(); p.r * p.spec_len()],
+            grad: vec![T::zero(); p.ng * p.n],
+            f: 0.0,
+            cg: None,
+            free: vec![true; p.ng * p.n],
+            weight_steps: 0,
+            hinv: None,
+            last_t: None,
+        };
+        s.w = match w0 {
+            Some(w) => w,
+            None => s.local_init(),
+        };
+        let c = std::mem::take(&mut s.c);
+        let trial = s.evaluate(s.kern.clone(), c, &s.w);
+        s.install(trial);
+        s
+    }
+
+    pub fn rel_residual(&self) -> f64 {
+        ((2.0 * self.f + self.set.dropped_energy).max(0.0) / self.set.target_energy.max(f64::MIN_POSITIVE)).sqrt()
+    }
+
+    /// Per-pixel NNLS on the local model `I_l(x) ≈ Σ_h w_h(x) C_hl(x)`: the
+    /// two halves of eq. 8 agree where weights are smooth at the kernel's
+    /// scale, so this is close away from material boundaries, for the cost
+    /// of one pass. Pixels without data (masked) start at the mean of the
+    /// others.
+    pub fn local_init(&self) -> Vec<T> {
+        let (n, r, ng) = (self.p.n, self.p.r, self.p.ng);
+        let c = &self.c;
+        let t = &self.p.target;
+        let mask = &self.p.mask;
+        let per_pixel: Vec<Vec<f64>> = (0..n.div_ceil(PIXEL_CHUNK))
+            .into_par_iter()
+            .map(|chunk| {
+                let x0 = chunk * PIXEL_CHUNK;
+                let x1 = (x0 + PIXEL_CHUNK).min(n);
+                let mut out = vec![0.0; (x1 - x0) * ng];
+                let mut a = vec![0.0; ng * ng];
+                let mut b = vec![0.0; ng];
+                for x in x0..x1 {
+                    if mask[x].f64() == 0.0 {
+                        continue;
+                    }
+                    for i in 0..ng {
+                        for j in i..ng {
+                            let mut s = 0.0;
+                            for l in 0..r {
+                                s += c[(i * r + l) * n + x].f64() * c[(j * r + l) * n + x].f64();
+                            }
+                            a[i * ng + j] = s;
+                            a[j * ng + i] = s;
+                        }
+                        b[i] = (0..r).map(|l| c[(i * r + l) * n + x].f64() * t[l * n + x].f64()).sum();
+                    }
+                    // The local normal matrix is rank deficient (the
+                    // patterns probe few frequencies): regularise towards
+                    // a flat profile with the same albedo, which keeps the
+                    // start inside W > 0 where the solver moves freely.
+                    let tr = (0..ng).map(|i| a[i * ng + i]).sum::<f64>() / ng as f64;
+                    let sa: f64 = a.iter().sum();
+                    let sb: f64 = b.iter().sum();
+                    let flat = if sa > 0.0 { (sb / sa).max(0.0) } else { 0.0 };
+                    let lambda = INIT_RIDGE * tr + f64::MIN_POSITIVE;
+                    for i in 0..ng {
+                        a[i * ng + i] += lambda;
+                        b[i] += lambda * flat;
+                    }
+                    let v = &mut out[(x - x0) * ng..(x - x0 + 1) * ng];
+                    if nnls(&a, &b, ng, v).is_none() {
+                        v.fill(0.0);
+                    }
+                }
+                out
+            })
+            .collect();
+        let mut w = vec![T::zero(); ng * n];
+        let mut sum = vec![0.0; ng];
+        let mut count = 0usize;
+        for (chunk, vals) in per_pixel.iter().enumerate() {
+            for (k, v) in vals.chunks(ng).enumerate() {
+                let x = chunk * PIXEL_CHUNK + k;
+                if mask[x].f64() != 0.0 {
+                    count += 1;
+                    for h in 0..ng {
+                        sum[h] += v[h];
+                        w[h * n + x] = T::of(v[h]);
+                    }
+                }
+            }
+        }
+        for x in 0..n {
+            if mask[x].f64() == 0.0 {
+                for h in 0..ng {
+                    w[h * n + x] = T::of(sum[h] / count.max(1) as f64);
+                }
+            }
+        }
+        w
+    }
+
+    /// The model at kernels `kern` (gathered `c`) and weights `w`.
+    fn evaluate(&self, kern: Kernels<T>, c: Vec<T>, w: &[T]) -> Trial<T> {
+        let (r, n) = (self.p.r, self.p.n);
+        let mut aw = vec![T::zero(); r * n];
+        let mut aw_hat = vec![Complex::default(); r * self.p.spec_len()];
+        self.p.apply(&kern, &c, w, &mut aw, &mut aw_hat);
+        let mut d = vec![T::zero(); r * n];
+        let mut d_hat = vec![Complex::default(); r * self.p.spec_len()];
+        self.p.residual_from(&aw, &aw_hat, &mut d, &mut d_hat, &self.target_hat);
+        let f = 0.5 * dot(&d, &d);
+        Trial { kern, c, d, d_hat, f }
+    }
+
+    /// Makes `t` the current state and recomputes the gradient.
+    fn install(&mut self, t: Trial<T>) {
+        self.kern = t.kern;
+        self.c = t.c;
+        self.d = t.d;
+        self.d_hat = t.d_hat;
+        self.f = t.f;
+        self.p
+            .adjoint(&self.kern, &self.c, &self.d, &self.d_hat, &mut self.grad);
+        self.cg = None;
+        // A preconditioner for nearby widths is still a good one; rebuild
+        // only when a width moved by more than ~10%.
+        let moved = self
+            .kern
+            .sigmas
+            .iter()
+            .zip(&self.precond_sigmas)
+            .map(|(a, b)| (a / b).ln().abs())
+            .fold(0.0f64, f64::max);
+        if moved > 0.1 {
+            self.precond = Precond::new(self.p, &self.kern.sigmas, self.set.precond_ridge);
+            self.precond_sigmas = self.kern.sigmas.clone();
+        }
+    }
+
+    /// One projected preconditioned conjugate-gradient step on the weights;
+    /// returns the decrease of the objective.
+    pub fn weight_step(&mut self) -> f64 {
+        let (r, n, ng) = (self.p.r, self.p.n, self.p.ng);
+        let spec = self.p.spec_len();
+        // Free variables: positive, or at zero with the gradient pointing
+        // into the interior.
+        let zero = T::zero();
+        let free: Vec<bool> = self
+            .w
+            .par_iter()
+            .zip(self.grad.par_iter())
+            .map(|(&w, &g)| w > zero || g < zero)
+            .collect();
+        self.free = free;
+        let res: Vec<T> = self
+            .grad
+            .par_iter()
+            .zip(self.free.par_iter())
+            .map(|(&g, &f)| if f { -g } else { zero })
+            .collect();
+        let mut z = vec![zero; ng * n];
+        self.precond.apply(self.p, &res, &mut z);
+        // Two-metric rule: a variable at zero moves only if the scaled
+        // direction also points into the interior.
+        z.par_iter_mut()
+            .zip(self.free.par_iter().zip(self.w.par_iter()))
+            .for_each(|(z, (&f, &w))| {
+                if !f || (w == T::zero() && *z < T::zero()) {
+                    *z = T::zero();
+                }
+            });
+        let rz = dot(&res, &z);
+        if !(rz > 0.0) {
+            return 0.0;
+        }
+        // Polak–Ribière+ (restarts itself when the free set changes).
+        let p = match self.cg.take() {
+            Some(Cg { mut p, r: r_old, rz: rz_old }) => {
+                let beta = ((rz - dot(&z, &r_old)) / rz_old).max(0.0);
+                let tb = T::of(beta);
+                p.par_iter_mut()
+                    .zip(z.par_iter().zip(self.free.par_iter()))
+                    .for_each(|(p, (&z, &f))| *p = if f { z + tb * *p } else { T::zero() });
+                p
+            }
+            None => z,
+        };
+        let mut q = vec![zero; r * n];
+        let mut q_hat = vec![Complex::default(); r * spec];
+        self.p.apply(&self.kern, &self.c, &p, &mut q, &mut q_hat);
+        let rp = dot(&res, &p);
+        let qq = dot(&q, &q);
+        if !(rp > 0.0 && qq > 0.0) {
+            return 0.0;
+        }
+        let alpha = rp / qq;
+        let tau = max_step(&self.w, &p);
+        let f0 = self.f;
+        if std::env::var("SS_DEBUG").is_ok() {
+            let nfree = self.free.iter().filter(|&&f| f).count();
+            let nzero = self.w.iter().filter(|&&w| w == T::zero()).count();
+            let nclip = self.w.iter().zip(&p).filter(|(&w, &v)| (w + T::of(alpha) * v) < T::zero()).count();
+            eprintln!("step free {nfree} zero {nzero} clip {nclip} alpha {alpha:.3e} tau {tau:.3e} rel {:.3e}", self.rel_residual());
+        }
+        if alpha <= tau {
+            let ta = T::of(alpha);
+            self.w.par_iter_mut().zip(p.par_iter()).for_each(|(w, &v)| *w = (*w + ta * v).max(T::zero()));
+            axpy(&mut self.d, ta, &q);
+            axpy_c(&mut self.d_hat, ta, &q_hat);
+            self.f = 0.5 * dot(&self.d, &self.d);
+            self.cg = Some(Cg { p, r: res, rz });
+        } else {
+            // Project the minimiser along p onto W ≥ 0; the clipped part
+            // c = P(w + αp) - (w + αp) ≥ 0 needs its own model evaluation.
+            let ta = T::of(alpha);
+            let clip: Vec<T> = self
+                .w
+                .par_iter()
+                .zip(p.par_iter())
+                .map(|(&w, &v)| {
+                    let x = w + ta * v;
+                    if x < zero {
+                        -x
+                    } else {
+                        zero
+                    }
+                })
+                .collect();
+            let mut qc = vec![zero; r * n];
+            let mut qc_hat = vec![Complex::default(); r * spec];
+            self.p.apply(&self.kern, &self.c, &clip, &mut qc, &mut qc_hat);
+            let mut d1 = self.d.clone();
+            axpy(&mut d1, ta, &q);
+            axpy(&mut d1, T::one(), &qc);
+            let f1 = 0.5 * dot(&d1, &d1);
+            if f1 < f0 {
+                self.w
+                    .par_iter_mut()
+                    .zip(p.par_iter())
+                    .for_each(|(w, &v)| *w = (*w + ta * v).max(T::zero()));
+                self.d = d1;
+                axpy_c(&mut self.d_hat, ta, &q_hat);
+                axpy_c(&mut self.d_hat, T::one(), &qc_hat);
+                self.f = f1;
+            } else {
+                // Rare: the projection undid the progress; stop at the
+                // first bound along p instead (always a decrease).
+                let tt = T::of(tau);
+                self.w.par_iter_mut().zip(p.par_iter()).for_each(|(w, &v)| *w = (*w + tt * v).max(T::zero()));
+                axpy(&mut self.d, tt, &q);
+                axpy_c(&mut self.d_hat, tt, &q_hat);
+                self.f = 0.5 * dot(&self.d, &self.d);
+            }
+            self.cg = None;
+        }
+        self.p
+            .adjoint(&self.kern, &self.c, &self.d, &self.d_hat, &mut self.grad);
+        self.weight_steps += 1;
+        f0 - self.f
+    }
+
+    /// `∂F/∂σ` at the current state.
+    pub fn sigma_gradient(&self) -> Vec<f64> {
+        self.p.sigma_gradient(&self.kern, &self.w, &self.d, &self.d_hat)
+    }
+
+    /// The model at widths `sigmas` with the current weights.
+    fn trial(&self, sigmas: &[f64]) -> Trial<T> {
+        let kern = self.p.kernels(sigmas);
+        let c = self.p.gathered(&kern);
+        self.evaluate(kern, c, &self.w)
+    }
+
+    /// One projected quasi-Newton step on `t = ln σ` with the weights fixed.
+    /// Returns whether the widths changed.
+    pub fn sigma_step(&mut self) -> bool {
+        let ng = self.p.ng;
+        let sig = self.kern.sigmas.clone();
+        let t: Vec<f64> = sig.iter().map(|s| s.ln()).collect();
+        let gs = self.sigma_gradient();
+        let g: Vec<f64> = gs.iter().zip(&sig).map(|(g, s)| g * s).collect();
+        let gnorm = g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        if gnorm == 0.0 || !gnorm.is_finite() {
+            return false;
+        }
+        if let Some((t0, g0)) = &self.last_t {
+            let s: Vec<f64> = t.iter().zip(t0).map(|(a, b)| a - b).collect();
+            let y: Vec<f64> = g.iter().zip(g0).map(|(a, b)| a - b).collect();
+            let sy: f64 = s.iter().zip(&y).map(|(a, b)| a * b).sum();
+            let yy: f64 = y.iter().map(|a| a * a).sum();
+            if sy > 1e-12 * yy.sqrt() * s.iter().map(|a| a * a).sum::<f64>().sqrt() && yy > 0.0 {
+                let h = self.hinv.get_or_insert_with(|| {
+                    // Shanno's scaling of the first inverse Hessian.
+                    let mut m = vec![0.0; ng * ng];
+                    for i in 0..ng {
+                        m[i * ng + i] = sy / yy;
+                    }
+                    m
+                });
+                bfgs_update(h, &s, &y, ng);
+            }
+        }
+        const MAX_STEP: f64 = 0.25;
+        let mut p: Vec<f64> = match &self.hinv {
+            Some(h) => (0..ng).map(|i| -(0..ng).map(|j| h[i * ng + j] * g[j]).sum::<f64>()).collect(),
+            // No curvature yet: a steepest-descent step of 0.1 in ln σ.
+            None => g.iter().map(|v| -0.1 * v / gnorm).collect(),
+        };
+        let pmax = p.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        if pmax > MAX_STEP {
+            for v in &mut p {
+                *v *= MAX_STEP / pmax;
+            }
+        }
+        let at = |alpha: f64| -> (Vec<f64>, f64) {
+            let mut s: Vec<f64> = t.iter().zip(&p).map(|(a, b)| (a + alpha * b).exp()).collect();
+            project_sigmas(&mut s, self.set.sigma_min, self.set.sigma_max, self.set.min_ratio);
+            let pred: f64 = s.iter().zip(&t).zip(&g).map(|((a, b), gg)| (a.ln() - b) * gg).sum();
+            (s, pred)
+        };
+        let f0 = self.f;
+        let (s1, pred1) = at(1.0);
+        if !(pred1 < 0.0) {
+            self.hinv = None;
+            self.last_t = None;
+            return false;
+        }
+        let t1 = self.trial(&s1);
+        // Parabola through F(0), F'(0) and F(1) along the (projected) step.
+        let kappa = 2.0 * (t1.f - f0 - pred1);
+        let best = if kappa > 0.0 {
+            let a = (-pred1 / kappa).clamp(0.1, 2.0);
+            if (a - 1.0).abs() > 0.3 {
+                let (s2, _) = at(a);
+                let t2 = self.trial(&s2);
+                if t2.f < t1.f {
+                    t2
+                } else {
+                    t1
+                }
+            } else {
+                t1
+            }
+        } else {
+            t1
+        };
+        if best.f < f0 {
+            self.last_t = Some((t, g));
+            self.install(best);
+            true
+        } else {
+            self.hinv = None;
+            self.last_t = None;
+            false
+        }
+    }
+
+    /// Runs the alternating scheme until a stopping rule fires.
+    pub fn run(mut self, start: Instant, mut on_progress: impl FnMut(&Progress)) -> Solution<T> {
+        let mut trace = Vec::new();
+        let mut record = |s: &Self, it: usize, trace: &mut Vec<Progress>| {
+            let pr = Progress {
+                iteration: it,
+                weight_steps: s.weight_steps,
+                objective: s.f + 0.5 * s.set.dropped_energy,
+                rel_residual: s.rel_residual(),
+                sigmas: s.kern.sigmas.clone(),
+                seconds: start.elapsed().as_secs_f64(),
+            };
+            on_progress(&pr);
+            trace.push(pr);
+        };
+        record(&self, 0, &mut trace);
+        let mut stop = StopReason::MaxIterations;
+        let mut it = 0;
+        while it < self.set.max_outer {
+            if self.rel_residual() <= self.set.target_rel_residual {
+                stop = StopReason::Target;
+                break;
+            }
+            it += 1;
+            let f_before = self.f;
+            for _ in 0..self.set.weight_steps {
+                self.weight_step();
+            }
+            if self.set.optimise_sigma {
+                self.sigma_step();
+            }
+            record(&self, it, &mut trace);
+            let total_before = f_before + 0.5 * self.set.dropped_energy;
+            let total_after = self.f + 0.5 * self.set.dropped_energy;
+            if total_before - total_after < self.set.min_progress * total_before {
+                stop = if self.rel_residual() <= self.set.target_rel_residual {
+                    StopReason::Target
+                } else {
+                    StopReason::Stalled
+                };
+                break;
+            }
+        }
+        if it == self.set.max_outer && self.rel_residual() <= self.set.target_rel_residual {
+            stop = StopReason::Target;
+        }
+        Solution {
+            sigmas: self.kern.sigmas.clone(),
+            iterations: it,
+            weight_steps: self.weight_steps,
+            stop,
+            trace,
+            w: self.w,
+        }
+    }
+}
+
+/// Largest `τ ≥ 0` with `w + τ p ≥ 0` everywhere (∞ if `p ≥ 0`).
+fn max_step<T: Real>(w: &[T], p: &[T]) -> f64 {
+    const CHUNK: usize = 1 << 14;
+    let parts: Vec<f64> = w
+        .par_chunks(CHUNK)
+        .zip(p.par_chunks(CHUNK))
+        .map(|(wc, pc)| {
+            let mut tau = f64::INFINITY;
+            for (&wv, &pv) in wc.iter().zip(pc) {
+                if pv < T::zero() {
+                    tau = tau.min(wv.f64() / -pv.f64());
+                }
+            }
+            tau
+        })
+        .collect();
+    parts.into_iter().fold(f64::INFINITY, f64::min)
+}
+
+fn axpy<T: Real>(y: &mut [T], a: T, x: &[T]) {
+    y.par_iter_mut().zip(x.par_iter()).for_each(|(y, &x)| *y += a * x);
+}
+
+fn axpy_c<T: Real>(y: &mut [Complex<T>], a: T, x: &[Complex<T>]) {
+    y.par_iter_mut()
+        .zip(x.par_iter())
+        .for_each(|(y, &x)| *y = Complex::new(y.re + a * x.re, y.im + a * x.im));
+}
+
+/// BFGS update of the inverse Hessian `h` (row-major `n x n`).
+fn bfgs_update(h: &mut [f64], s: &[f64], y: &[f64], n: usize) {
+    let sy: f64 = s.iter().zip(y).map(|(a, b)| a * b).sum();
+    let rho = 1.0 / sy;
+    let hy: Vec<f64> = (0..n).map(|i| (0..n).map(|j| h[i * n + j] * y[j]).sum()).collect();
+    let yhy: f64 = y.iter().zip(&hy).map(|(a, b)| a * b).sum();
+    for i in 0..n {
+        for j in 0..n {
+            h[i * n + j] += -rho * (hy[i] * s[j] + s[i] * hy[j]) + (rho * rho * yhy + rho) * s[i] * s[j];
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn projection_orders_and_bounds() {
+        let mut s = vec![1.0, 5.0, 0.1, 2.0];
+        project_sigmas(&mut s, 0.3, 40.0, 1.1);
+        for p in s.windows(2) {
+            assert!(p[0] >= 1.1 * p[1] * (1.0 - 1e-12), "{s:?}");
+        }
+        assert!(s[3] >= 0.3 - 1e-12 && s[0] <= 40.0 + 1e-9);
+        // Feasible points are fixed points.
+        let mut f = vec![20.0, 5.0, 1.0, 0.5];
+        let g = f.clone();
+        project_sigmas(&mut f, 0.3, 40.0, 1.1);
+        for (a, b) in f.iter().zip(&g) {
+            assert!((a - b).abs() < 1e-12);
+        }
+        // Upper bound pushes the whole chain down.
+        let mut u = vec![100.0, 99.0];
+        project_sigmas(&mut u, 0.3, 10.0, 2.0);
+        assert!((u[0] - 10.0).abs() < 1e-9 && (u[1] - 5.0).abs() < 1e-9, "{u:?}");
+    }
+}

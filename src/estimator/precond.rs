@@ -1,0 +1,273 @@
+//! A frequency-domain block preconditioner for the weight step.
+//!
+//! Why: the Hessian `AᵀA` couples the `NG` weights of a pixel differently at
+//! each spatial frequency `ω` of a weight perturbation. Two wide Gaussians
+//! look alike pixel by pixel (both gather almost only the DC of the
+//! patterns) and differ only for perturbations at frequencies near `1/σ`,
+//! so no per-pixel block approximates the Hessian (condition numbers
+//! ~10⁴ remain). For stationary irradiance the Hessian is block-circulant:
+//! a mode `e^{iωx}` of Gaussian `h` produces, for pattern `l` with spectrum
+//! `Ê_l`, `½ Σ_f Ê_l(f) (Ĝ_h(ω+f) + Ĝ_h(f)) e^{i(ω+f)x}`, so
+//!
+//! `H̃(ω)_{hh'} = ¼ Σ_f S(f) (Ĝ_h(ω+f) + Ĝ_h(f)) (Ĝ_h'(ω+f) + Ĝ_h'(f))`,
+//! `S(f) = Σ_l |Ê_l(f)|²` (up to the DFT's normalisation).
+//!
+//! The sum over `f` is a sum of convolutions of functions of frequency, so
+//! all `NG(NG+1)/2` symbols cost one FFT each (products in space). The
+//! preconditioner is `D^{-½} F⁻¹ H̃(ω)⁻¹ F D^{-½}`, with `D` the local
+//! irradiance energy (vignetting) relative to its mean, and a small ridge on
+//! `H̃(ω)` for the directions the data do not determine.
+
+use super::gaussian;
+use super::model::Problem;
+use super::real::Real;
+use rayon::prelude::*;
+use rustfft::num_complex::Complex;
+use rustfft::FftPlanner;
+
+pub struct Precond<T: Real> {
+    ng: usize,
+    /// Packed upper triangle of `H̃(ω)⁻¹` per half-spectrum bin.
+    inv: Vec<T>,
+    /// `D^{-½}` per pixel.
+    scale: Vec<T>,
+}
+
+fn tri(i: usize, j: usize, ng: usize) -> usize {
+    let (i, j) = if i <= j { (i, j) } else { (j, i) };
+    i * ng - i * (i + 1) / 2 + j
+}
+
+/// Full-grid complex 2-D FFT (forward, unnormalised), row-major `px x py`.
+fn fft2(buf: &mut [Complex<f64>], px: usize, py: usize, inverse: bool) {
+    let mut planner = FftPlanner::<f64>::new();
+    let (fx, fy) = if inverse {
+        (planner.plan_fft_inverse(px), planner.plan_fft_inverse(py))
+    } else {
+        (planner.plan_fft_forward(px), planner.plan_fft_forward(py))
+    };
+    buf.par_chunks_mut(px).for_each(|row| fx.process(row));
+    let mut t = vec![Complex::default(); px * py];
+    t.par_chunks_mut(py).enumerate().for_each(|(x, col)| {
+        for (y, c) in col.iter_mut().enumerate() {
+            *c = buf[y * px + x];
+        }
+        fy.process(col);
+    });
+    buf.par_chunks_mut(px).enumerate().for_each(|(y, row)| {
+        for (x, v) in row.iter_mut().enumerate() {
+            *v = t[x * py + y];
+        }
+    });
+}
+
+/// Periodised symmetric 1-D taps on a grid of `p`.
+fn periodise(taps: &[f64], p: usize) -> Vec<f64> {
+    let mut v = vec![0.0; p];
+    v[0] += taps[0];
+    for (k, &t) in taps.iter().enumerate().skip(1) {
+        v[k % p] += t;
+        v[(p - k % p) % p] += t;
+    }
+    v
+}
+
+/// Circular convolution of two length-`p` sequences (small p, direct).
+fn circ_conv(a: &[f64], b: &[f64]) -> Vec<f64> {
+    let p = a.len();
+    let mut planner = FftPlanner::<f64>::new();
+    let f = planner.plan_fft_forward(p);
+    let i = planner.plan_fft_inverse(p);
+    let mut x: Vec<Complex<f64>> = a.iter().map(|&v| Complex::new(v, 0.0)).collect();
+    let mut y: Vec<Complex<f64>> = b.iter().map(|&v| Complex::new(v, 0.0)).collect();
+    f.process(&mut x);
+    f.process(&mut y);
+    let mut z: Vec<Complex<f64>> = x.iter().zip(&y).map(|(a, b)| a * b).collect();
+    i.process(&mut z);
+    z.iter().map(|c| c.re / p as f64).collect()
+}
+
+impl<T: Real> Precond<T> {
+    /// Builds the preconditioner for `problem` at widths `sigmas`; `ridge`
+    /// is added to every symbol relative to its mean diagonal.
+    pub fn new(problem: &Problem<T>, sigmas: &[f64], ridge: f64) -> Precond<T> {
+        let conv = &problem.conv;
+        let (px, py, nkx) = (conv.px, conv.py, conv.nkx);
+        let np = (px * py) as f64;
+        let ng = sigmas.len();
+        let (n, r) = (problem.n, problem.r);
+        let spec = conv.spec_len();
+        // S on the full grid from the half spectra of the patterns.
+        let mut s_half = vec![0.0f64; spec];
+        for l in 0..r {
+            let eh = &problem.e_hat[l * spec..(l + 1) * spec];
+            for (acc, v) in s_half.iter_mut().zip(eh) {
+                *acc += v.re.f64().powi(2) + v.im.f64().powi(2);
+            }
+        }
+        let s_at = |kx: usize, ky: usize| -> f64 {
+            if kx < nkx {
+                s_half[kx * py + ky]
+            } else {
+                s_half[(px - kx) * py + (py - ky) % py]
+            }
+        };
+        let rx = problem.radius.min(problem.w.saturating_sub(1));
+        let ry = problem.radius.min(problem.h.saturating_sub(1));
+        let taps_x: Vec<Vec<f64>> = sigmas.iter().map(|&s| gaussian::taps(s, rx).g).collect();
+        let taps_y: Vec<Vec<f64>> = sigmas.iter().map(|&s| gaussian::taps(s, ry).g).collect();
+        let spx: Vec<Vec<f64>> = taps_x.iter().map(|t| gaussian::spectrum(t, px, px)).collect();
+        let spy: Vec<Vec<f64>> = taps_y.iter().map(|t| gaussian::spectrum(t, py, py)).collect();
+        let gx: Vec<Vec<f64>> = taps_x.iter().map(|t| periodise(t, px)).collect();
+        let gy: Vec<Vec<f64>> = taps_y.iter().map(|t| periodise(t, py)).collect();
+        // Buffers are row-major px (x fastest) by py.
+        let to_space = |f: &dyn Fn(usize, usize) -> f64| -> Vec<f64> {
+            let mut b: Vec<Complex<f64>> = (0..py)
+                .flat_map(|ky| (0..px).map(move |kx| (kx, ky)))
+                .map(|(kx, ky)| Complex::new(f(kx, ky), 0.0))
+                .collect();
+            fft2(&mut b, px, py, true);
+            b.iter().map(|c| c.re / np).collect()
+        };
+        let s_space = to_space(&|kx, ky| s_at(kx, ky));
+        let u: Vec<Vec<f64>> = (0..ng)
+            .map(|h| to_space(&|kx, ky| s_at(kx, ky) * spx[h][kx] * spy[h][ky]))
+            .collect();
+        let nt = ng * (ng + 1) / 2;
+        let mut t4 = vec![0.0; nt];
+        for h in 0..ng {
+            for h2 in h..ng {
+                let mut acc = 0.0;
+                for ky in 0..py {
+                    for kx in 0..px {
+                        acc += s_at(kx, ky) * spx[h][kx] * spy[h][ky] * spx[h2][kx] * spy[h2][ky];
+                    }
+                }
+                t4[tri(h, h2, ng)] = acc;
+            }
+        }
+        // Symbols on the half grid, per pair.
+        let pairs: Vec<(usize, usize)> = (0..ng).flat_map(|h| (h..ng).map(move |h2| (h, h2))).collect();
+        let symbols: Vec<Vec<f64>> = pairs
+            .iter()
+            .map(|&(h, h2)| {
+                let kx1 = circ_conv(&gx[h], &gx[h2]);
+                let ky1 = circ_conv(&gy[h], &gy[h2]);
+                let mut b: Vec<Complex<f64>> = (0..py)
+                    .flat_map(|y| (0..px).map(move |x| (x, y)))
+                    .map(|(x, y)| {
+                        let i = y * px + x;
+                        let v = s_space[i] * kx1[x] * ky1[y]
+                            + u[h][i] * gx[h2][x] * gy[h2][y]
+                            + u[h2][i] * gx[h][x] * gy[h][y];
+                        Complex::new(v, 0.0)
+                    })
+                    .collect();
+                fft2(&mut b, px, py, false);
+                let c = 0.25 / (np * np);
+                let mut out = vec![0.0; spec];
+                for kx in 0..nkx {
+                    for ky in 0..py {
+                        out[kx * py + ky] = c * (np * b[ky * px + kx].re + t4[tri(h, h2, ng)]);
+                    }
+                }
+                out
+            })
+            .collect();
+        // Invert per bin.
+        let mean_diag: f64 = (0..ng)
+            .map(|h| symbols[tri(h, h, ng)].iter().sum::<f64>() / spec as f64)
+            .sum::<f64>()
+            / ng as f64;
+        let mut inv = vec![T::zero(); spec * nt];
+        inv.par_chunks_mut(nt).enumerate().for_each(|(bin, out)| {
+            let mut a = vec![0.0; ng * ng];
+            for i in 0..ng {
+                for j in 0..ng {
+                    a[i * ng + j] = symbols[tri(i, j, ng)][bin];
+                }
+                a[i * ng + i] += ridge * mean_diag;
+            }
+            let ainv = super::linalg::spd_inverse(&a, ng);
+            for i in 0..ng {
+                for j in i..ng {
+                    out[tri(i, j, ng)] = T::of(ainv[i * ng + j]);
+                }
+            }
+        });
+        // Local energy relative to the mean: irradiance squared.
+        let mut energy = vec![0.0f64; n];
+        for l in 0..r {
+            for (acc, &v) in energy.iter_mut().zip(&problem.e[l * n..(l + 1) * n]) {
+                *acc += v.f64().powi(2);
+            }
+        }
+        let mean = energy.iter().sum::<f64>() / n as f64;
+        let scale = energy
+            .iter()
+            .map(|&e| T::of((mean / e.max(1e-6 * mean)).sqrt()))
+            .collect();
+        Precond { ng, inv, scale }
+    }
+
+    /// `z = P⁻¹ g` (both `NG` planes of the region).
+    pub fn apply(&self, problem: &Problem<T>, g: &[T], z: &mut [T]) {
+        let conv = &problem.conv;
+        let (n, ng) = (problem.n, self.ng);
+        let spec = conv.spec_len();
+        let nt = ng * (ng + 1) / 2;
+        let mut hat = vec![Complex::<T>::default(); ng * spec];
+        hat.par_chunks_mut(spec).enumerate().for_each_init(
+            || (conv.workspace(), vec![T::zero(); n]),
+            |(ws, x), (h, out)| {
+                for ((xv, &gv), &s) in x.iter_mut().zip(&g[h * n..(h + 1) * n]).zip(&self.scale) {
+                    *xv = gv * s;
+                }
+                conv.forward(x, out, ws);
+            },
+        );
+        // Per bin: ẑ = H̃⁻¹ ĝ, in place through a transposed view.
+        const BINS: usize = 512;
+        let chunks: Vec<Vec<Complex<T>>> = (0..spec.div_ceil(BINS))
+            .into_par_iter()
+            .map(|c| {
+                let b0 = c * BINS;
+                let b1 = (b0 + BINS).min(spec);
+                let mut out = vec![Complex::<T>::default(); (b1 - b0) * ng];
+                for bin in b0..b1 {
+                    let m = &self.inv[bin * nt..(bin + 1) * nt];
+                    for i in 0..ng {
+                        let mut acc = Complex::<T>::default();
+                        for j in 0..ng {
+                            let v = hat[j * spec + bin];
+                            let a = m[tri(i, j, ng)];
+                            acc = Complex::new(acc.re + a * v.re, acc.im + a * v.im);
+                        }
+                        out[(bin - b0) * ng + i] = acc;
+                    }
+                }
+                out
+            })
+            .collect();
+        for (c, vals) in chunks.iter().enumerate() {
+            for (k, v) in vals.chunks(ng).enumerate() {
+                let bin = c * BINS + k;
+                for i in 0..ng {
+                    hat[i * spec + bin] = v[i];
+                }
+            }
+        }
+        let inv_np = T::of(1.0 / (conv.px * conv.py) as f64);
+        z.par_chunks_mut(n)
+            .zip(hat.par_chunks_mut(spec))
+            .for_each_init(
+                || conv.workspace(),
+                |ws, (zp, hp)| {
+                    conv.inverse(hp, zp, ws);
+                    for (zv, &s) in zp.iter_mut().zip(&self.scale) {
+                        *zv *= s * inv_np;
+                    }
+                },
+            );
+    }
+}

@@ -1,0 +1,155 @@
+//! Relighting: the subsurface image an estimate predicts under any incident
+//! light (uniform, a line, a disc, a point, any image), by eq. 8 on the
+//! estimate's region, with no light or material outside it.
+
+use super::gaussian::support_radius;
+use super::model::Problem;
+use super::real::Real;
+use crate::image::Plane;
+use serde::{Deserialize, Serialize};
+
+/// Weights and widths: everything needed to predict images.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ScatteringModel {
+    /// Widths in pixels, descending.
+    pub sigmas_px: Vec<f64>,
+    /// One weight map per width, all the same size.
+    pub weights: Vec<Plane<f32>>,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum RelightError {
+    #[error("model has {weights} weight maps for {sigmas} widths (need the same number, at least 1)")]
+    Shape { weights: usize, sigmas: usize },
+    #[error("weight map {index} is {got_w}x{got_h}, expected {want_w}x{want_h}")]
+    WeightSize {
+        index: usize,
+        got_w: usize,
+        got_h: usize,
+        want_w: usize,
+        want_h: usize,
+    },
+    #[error("light image {index} is {got_w}x{got_h}, the model is {want_w}x{want_h}")]
+    LightSize {
+        index: usize,
+        got_w: usize,
+        got_h: usize,
+        want_w: usize,
+        want_h: usize,
+    },
+    #[error("width σ_{index} = {sigma} must be finite and > 0")]
+    Sigma { index: usize, sigma: f64 },
+    #[error("{what} {index} has a non-finite value at pixel {pixel}")]
+    NonFinite { what: &'static str, index: usize, pixel: usize },
+}
+
+impl ScatteringModel {
+    pub fn width(&self) -> usize {
+        self.weights.first().map_or(0, |p| p.width)
+    }
+
+    pub fn height(&self) -> usize {
+        self.weights.first().map_or(0, |p| p.height)
+    }
+
+    pub fn check(&self) -> Result<(), RelightError> {
+        if self.weights.is_empty() || self.weights.len() != self.sigmas_px.len() {
+            return Err(RelightError::Shape {
+                weights: self.weights.len(),
+                sigmas: self.sigmas_px.len(),
+            });
+        }
+        let (w, h) = (self.width(), self.height());
+        for (index, p) in self.weights.iter().enumerate() {
+            if p.width != w || p.height != h || p.data.len() != w * h {
+                return Err(RelightError::WeightSize {
+                    index,
+                    got_w: p.width,
+                    got_h: p.height,
+                    want_w: w,
+                    want_h: h,
+                });
+            }
+            if let Some(pixel) = p.data.iter().position(|v| !v.is_finite()) {
+                return Err(RelightError::NonFinite {
+                    what: "weight map",
+                    index,
+                    pixel,
+                });
+            }
+        }
+        for (index, &sigma) in self.sigmas_px.iter().enumerate() {
+            if !(sigma.is_finite() && sigma > 0.0) {
+                return Err(RelightError::Sigma { index, sigma });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Planes per batch: bounds memory (`NG` gathered planes per light).
+const BATCH: usize = 8;
+
+/// Predicts `L` for each light from flat weights `w` (`ng` planes of
+/// `width x height`) and widths `sigmas`. No checks: callers validate.
+pub(crate) fn predict<T: Real>(w: &[T], width: usize, height: usize, sigmas: &[f64], lights: &[Vec<T>]) -> Vec<Vec<T>> {
+    let n = width * height;
+    let ng = sigmas.len();
+    let smax = sigmas.iter().cloned().fold(0.0, f64::max);
+    let radius = support_radius(smax, width, height);
+    let mut out = Vec::with_capacity(lights.len());
+    for batch in lights.chunks(BATCH) {
+        let e: Vec<T> = batch.iter().flat_map(|v| v.iter().copied()).collect();
+        let zeros = vec![T::zero(); e.len()];
+        let ones = vec![T::one(); n];
+        let p = Problem::new(width, height, ng, radius, e, zeros, ones);
+        let k = p.kernels(sigmas);
+        let c = p.gathered(&k);
+        let mut l = vec![T::zero(); p.r * n];
+        let mut l_hat = vec![Default::default(); p.r * p.spec_len()];
+        p.apply(&k, &c, w, &mut l, &mut l_hat);
+        out.extend(l.chunks(n).map(|c| c.to_vec()));
+    }
+    out
+}
+
+/// The subsurface image `model` predicts under one light image.
+pub fn relight(model: &ScatteringModel, light: &Plane<f32>) -> Result<Plane<f32>, RelightError> {
+    let mut v = relight_planes(model, std::slice::from_ref(light))?;
+    Ok(v.remove(0))
+}
+
+/// The subsurface images `model` predicts under several light images.
+pub fn relight_planes(model: &ScatteringModel, lights: &[Plane<f32>]) -> Result<Vec<Plane<f32>>, RelightError> {
+    model.check()?;
+    let (w, h) = (model.width(), model.height());
+    for (index, l) in lights.iter().enumerate() {
+        if l.width != w || l.height != h || l.data.len() != w * h {
+            return Err(RelightError::LightSize {
+                index,
+                got_w: l.width,
+                got_h: l.height,
+                want_w: w,
+                want_h: h,
+            });
+        }
+        if let Some(pixel) = l.data.iter().position(|v| !v.is_finite()) {
+            return Err(RelightError::NonFinite {
+                what: "light image",
+                index,
+                pixel,
+            });
+        }
+    }
+    let flat: Vec<f32> = model.weights.iter().flat_map(|p| p.data.iter().copied()).collect();
+    let e: Vec<Vec<f32>> = lights.iter().map(|l| l.data.clone()).collect();
+    let out = predict(&flat, w, h, &model.sigmas_px, &e);
+    Ok(out
+        .into_iter()
+        .map(|data| Plane {
+            width: w,
+            height: h,
+            data,
+        })
+        .collect())
+}

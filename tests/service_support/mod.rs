@@ -1,0 +1,157 @@
+//! Shared by the `service_*` integration tests: run the real `scatterscan
+//! serve` binary on an ephemeral port and talk to it over HTTP.
+#![allow(dead_code)] // each test file uses its own subset
+
+use scatterscan::cli::scan::SseParser;
+use serde_json::Value;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+pub struct Server {
+    child: Child,
+    pub base: String,
+    pub dir: tempfile::TempDir,
+    pub client: reqwest::Client,
+}
+
+impl Server {
+    /// Start `serve` with `config` (TOML) plus a `[server] state_dir` in a
+    /// fresh temporary directory.
+    pub fn start(config: &str) -> Server {
+        Self::start_with_server_table("", config)
+    }
+
+    /// As [`Server::start`], with `server_lines` added to the `[server]` table.
+    pub fn start_with_server_table(server_lines: &str, config: &str) -> Server {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let state = dir.path().join("sessions");
+        let cfg_path = dir.path().join("scatterscan.toml");
+        let text = format!(
+            "[server]\nstate_dir = {:?}\n{server_lines}\n{config}",
+            state.display().to_string()
+        );
+        std::fs::write(&cfg_path, text).expect("write config");
+        let mut child = Command::new(env!("CARGO_BIN_EXE_scatterscan"))
+            .args(["serve", "--listen", "127.0.0.1:0", "--config"])
+            .arg(&cfg_path)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn scatterscan serve");
+        let stdout = child.stdout.take().expect("stdout");
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if let Some(url) = line.strip_prefix("listening on ") {
+                    let _ = tx.send(url.to_string());
+                }
+            }
+        });
+        let base = rx
+            .recv_timeout(Duration::from_secs(60))
+            .expect("serve did not print its address within 60 s");
+        Server {
+            child,
+            base,
+            dir,
+            client: reqwest::Client::new(),
+        }
+    }
+
+    pub fn state_dir(&self) -> PathBuf {
+        self.dir.path().join("sessions")
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    pub async fn post(&self, path: &str, body: &str) -> (u16, Value) {
+        let r = self
+            .client
+            .post(self.url(path))
+            .header("content-type", "application/json")
+            .body(body.to_string())
+            .send()
+            .await
+            .expect("POST");
+        let status = r.status().as_u16();
+        let text = r.text().await.expect("body");
+        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+    }
+
+    pub async fn get(&self, path: &str) -> (u16, Value) {
+        let r = self.client.get(self.url(path)).send().await.expect("GET");
+        let status = r.status().as_u16();
+        let text = r.text().await.expect("body");
+        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+    }
+
+    pub async fn get_bytes(&self, path: &str) -> (u16, Vec<u8>) {
+        let r = self.client.get(self.url(path)).send().await.expect("GET");
+        let status = r.status().as_u16();
+        (status, r.bytes().await.expect("body").to_vec())
+    }
+
+    /// Follow a job's event stream to its `end`, calling `on` for each event
+    /// (return `false` to stop following early). Returns every event.
+    pub async fn follow(&self, id: &str, mut on: impl FnMut(&str, &Value) -> bool) -> Vec<(String, Value)> {
+        use futures::StreamExt;
+        let r = self
+            .client
+            .get(self.url(&format!("/v1/scans/{id}/events")))
+            .send()
+            .await
+            .expect("GET events");
+        assert_eq!(r.status().as_u16(), 200, "events of {id}");
+        let mut stream = r.bytes_stream();
+        let mut parser = SseParser::default();
+        let mut out = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(600);
+        while let Some(chunk) = stream.next().await {
+            assert!(Instant::now() < deadline, "job {id} did not end within 10 minutes");
+            let chunk = chunk.expect("event stream");
+            for ev in parser.push(&String::from_utf8_lossy(&chunk)) {
+                let v: Value = serde_json::from_str(&ev.data).expect("event data is JSON");
+                let go_on = on(&ev.event, &v);
+                let end = ev.event == "end";
+                out.push((ev.event, v));
+                if end || !go_on {
+                    return out;
+                }
+            }
+        }
+        panic!("event stream of {id} closed without an end event");
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        // Only the child this test started.
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The last `end` event's status.
+pub fn final_status(events: &[(String, Value)]) -> &Value {
+    &events.last().expect("events").1
+}
+
+/// Run the real binary with `args`, returning (exit ok, stdout).
+pub fn run_cli(args: &[&str], cwd: &Path) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_scatterscan"))
+        .args(args)
+        .current_dir(cwd)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run scatterscan");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
