@@ -2,8 +2,8 @@
 //! of heterogeneous subsurface scattering. See `docs/architecture.md`.
 
 pub mod camera;
-pub mod clock;
 pub mod cli;
+pub mod clock;
 pub mod config;
 pub mod engine;
 pub mod estimator;

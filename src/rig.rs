@@ -155,11 +155,12 @@ impl Rig {
             .unwrap_or(sim.config().scene.plate.albedo);
         // One trigger per capture: retries are the engine's, so they are
         // counted, reported and bounded by `capture.frame_retries`.
-        let mut camera = SimCamera::new(format!("sim:{}", sim.config().serial), sim.clone(), screen)
-            .with_options(SimCameraOptions {
-                max_attempts: 1,
-                ..SimCameraOptions::default()
-            });
+        let mut camera =
+            SimCamera::new(format!("sim:{}", sim.config().serial), sim.clone(), screen)
+                .with_options(SimCameraOptions {
+                    max_attempts: 1,
+                    ..SimCameraOptions::default()
+                });
         let settings = CameraSettings {
             roi: Some(roi),
             binning: 1,

@@ -18,7 +18,9 @@ fn setup() -> (Objective<f64>, Vec<f64>, Vec<f64>) {
     let mask: Vec<bool> = (0..w * h).map(|p| p % 17 != 3 && p != 0).collect();
     let obj = Objective::new(w, h, 3, &e, &i, Some(&mask), 8.0).expect("consistent sizes");
     // Weights away from the truth (and from zero) so the residual is large.
-    let weights: Vec<f64> = (0..3 * w * h).map(|k| 0.1 + 0.05 * ((k * 7919) % 13) as f64 / 13.0).collect();
+    let weights: Vec<f64> = (0..3 * w * h)
+        .map(|k| 0.1 + 0.05 * ((k * 7919) % 13) as f64 / 13.0)
+        .collect();
     let sigmas = vec![4.1, 1.9, 0.8];
     (obj, weights, sigmas)
 }
@@ -42,7 +44,11 @@ fn weight_gradient_matches_central_differences() {
         let fd = (obj.value(&wp, &s) - obj.value(&wm, &s)) / (2.0 * h);
         let e = rel_err(fd, ev.grad_w[k]);
         worst = worst.max(e);
-        assert!(e <= 1e-4, "weight {k}: analytic {} vs fd {fd} (rel {e:.2e})", ev.grad_w[k]);
+        assert!(
+            e <= 1e-4,
+            "weight {k}: analytic {} vs fd {fd} (rel {e:.2e})",
+            ev.grad_w[k]
+        );
     }
     eprintln!("worst weight-gradient relative error {worst:.2e}");
 }
@@ -59,7 +65,11 @@ fn sigma_gradient_matches_central_differences() {
         sm[k] -= h;
         let fd = (obj.value(&w, &sp) - obj.value(&w, &sm)) / (2.0 * h);
         let e = rel_err(fd, ev.grad_sigma[k]);
-        assert!(e <= 1e-4, "σ_{k}: analytic {} vs fd {fd} (rel {e:.2e})", ev.grad_sigma[k]);
+        assert!(
+            e <= 1e-4,
+            "σ_{k}: analytic {} vs fd {fd} (rel {e:.2e})",
+            ev.grad_sigma[k]
+        );
     }
 }
 
@@ -77,5 +87,9 @@ fn objective_is_zero_at_the_truth_inside_the_model_family() {
     let energy: f64 = i.iter().flatten().map(|v| v * v).sum();
     let f = obj.value(&w, &ds.truth.sigmas);
     // f32 storage of the synthetic images limits agreement to ~1e-7.
-    assert!((2.0 * f / energy).sqrt() < 1e-6, "relative residual {}", (2.0 * f / energy).sqrt());
+    assert!(
+        (2.0 * f / energy).sqrt() < 1e-6,
+        "relative residual {}",
+        (2.0 * f / energy).sqrt()
+    );
 }

@@ -634,3 +634,115 @@ fn show_command_with_seconds_exits_by_itself_and_refuses_unknown_ids() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+// -------------------------------------------------------------- closed loop
+
+/// Child: hw-sim's camera looks at the real X screen (`X11Screen`, i.e.
+/// GetImage) while a short show-then-capture sequence runs through the real
+/// window. A second, identical simulated rig looks at an in-memory screen
+/// given the same patterns directly; hw-sim's noise is keyed by what it
+/// sees, so each frame through the window must equal that rig's frame for
+/// the same pattern, bit for bit, and differ from the frame of the pattern
+/// before it (so a stale frame cannot pass).
+#[test]
+#[ignore = "child process entry: run by closed_loop_short_scan_through_the_real_window through ChildSession"]
+fn child_closed_loop() {
+    use scatterscan::camera::sim::{SharedScreen, SimCamera};
+    use scatterscan::camera::Camera;
+    use scatterscan::image::Rect;
+    use scatterscan::projector::x11_screen::X11Screen;
+    use scatterscan::projector::Screen;
+
+    let Some(io) = ChildIo::get() else { return };
+    let mut projector =
+        WindowProjector::open(window_config(&io.args), Arc::new(SystemClock::new()))
+            .expect("open the projector window");
+    let config = hw_sim::RigConfig::default();
+    assert_eq!(
+        (config.projector.width, config.projector.height),
+        (1280, 800)
+    );
+    assert_eq!(
+        (projector.info().width, projector.info().height),
+        (1280, 800)
+    );
+    let real_screen: Arc<dyn Screen> =
+        Arc::new(X11Screen::connect(None, None).expect("read the X screen"));
+    let mut through_window = SimCamera::new(
+        "sim:window",
+        hw_sim::Rig::new(config.clone(), hw_sim::SimClock::virtual_time()).unwrap(),
+        real_screen,
+    );
+    let reference_screen = SharedScreen::new(1280, 800);
+    let mut reference = SimCamera::new(
+        "sim:reference",
+        hw_sim::Rig::new(config, hw_sim::SimClock::virtual_time()).unwrap(),
+        Arc::new(reference_screen.clone()),
+    );
+    // hw-sim's default rig sees projector pixels (480, 240, 320, 320).
+    let region = Rect::new(480, 240, 320, 320);
+    let sequence = [
+        "black",
+        "white",
+        "est-x-c08-p000",
+        "est-x-c08-p045",
+        "est-x-c08-p090",
+        "est-x-c08-p135",
+        "est-x-c08-p000+sep-y-s000",
+        "est-x-c08-p000+sep-y-s090",
+        "est-x-c08-p000+sep-y-s180",
+        "est-x-c08-p000+sep-y-s270",
+    ];
+    let exposure = 0.05;
+    let mut previous: Option<Vec<u16>> = None;
+    let mut means = Vec::new();
+    for id in sequence {
+        let pattern: PatternId = id.parse().unwrap();
+        let image = pattern.render(1280, 800, region).unwrap();
+        projector
+            .show(&image)
+            .unwrap_or_else(|e| panic!("show {id}: {e}"));
+        let frame = through_window
+            .capture(exposure)
+            .expect("capture through the window");
+        reference_screen.show(image);
+        let expected = reference.capture(exposure).expect("reference capture");
+        assert!(
+            frame.pixels == expected.pixels,
+            "{id}: the frame through the window differs from the frame of the pattern itself"
+        );
+        if let Some(prev) = &previous {
+            assert!(
+                *prev != frame.pixels,
+                "{id}: the frame equals the previous pattern's"
+            );
+        }
+        let mean =
+            frame.pixels.iter().map(|&v| f64::from(v)).sum::<f64>() / frame.pixels.len() as f64;
+        means.push(mean);
+        io.say(
+            "FRAME",
+            format!("{id} frame {} mean {mean:.1} DN", frame.meta.frame_id),
+        );
+        previous = Some(frame.pixels);
+    }
+    assert!(
+        means[1] > 5.0 * means[0],
+        "white {} vs black {}",
+        means[1],
+        means[0]
+    );
+    projector.close().unwrap();
+    io.say("DONE", "");
+}
+
+#[test]
+fn closed_loop_short_scan_through_the_real_window() {
+    let Some(server) = prerequisite("Xvfb", XServer::xvfb(1280, 800)) else {
+        return;
+    };
+    let mut child = ChildSession::start("child_closed_loop", &server.display(), "");
+    child.expect("DONE", CHILD_TIMEOUT);
+    let transcript = child.finish(CHILD_TIMEOUT);
+    assert_eq!(transcript.matches("@FRAME").count(), 10, "{transcript}");
+}

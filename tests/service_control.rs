@@ -32,7 +32,10 @@ async fn second_capture_is_409_and_cancel_leaves_a_consistent_cancelled_session(
         let (s, body) = server.post(path, "{}").await;
         assert_eq!(s, 409, "{path}: {body}");
         assert_eq!(body["error"]["code"], "busy");
-        assert!(body["error"]["message"].as_str().unwrap().contains(&ref_id), "{body}");
+        assert!(
+            body["error"]["message"].as_str().unwrap().contains(&ref_id),
+            "{body}"
+        );
     }
     let events = server.follow(&ref_id, |_, _| true).await;
     assert_eq!(final_status(&events)["state"], "completed");
@@ -61,7 +64,10 @@ async fn second_capture_is_409_and_cancel_leaves_a_consistent_cancelled_session(
     assert_eq!(end["state"], "cancelled", "{end}");
     let done = end["progress"]["frames_done"].as_u64().unwrap();
     assert!(done < 258, "the scan stopped early: {done} frames");
-    assert!(done >= cancelled_at.unwrap(), "frames recorded before the cancel are kept");
+    assert!(
+        done >= cancelled_at.unwrap(),
+        "frames recorded before the cancel are kept"
+    );
 
     // The session on disk: status cancelled, every journalled frame readable,
     // exactly as many as the job reported.
@@ -78,6 +84,8 @@ async fn second_capture_is_409_and_cancel_leaves_a_consistent_cancelled_session(
     // The rig is free again.
     let (s, job) = server.post("/v1/references", "{}").await;
     assert_eq!(s, 202, "{job}");
-    let events = server.follow(job["id"].as_str().unwrap(), |_, _| true).await;
+    let events = server
+        .follow(job["id"].as_str().unwrap(), |_, _| true)
+        .await;
     assert_eq!(final_status(&events)["state"], "completed");
 }

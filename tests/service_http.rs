@@ -21,7 +21,9 @@ fn assert_json_error(status: u16, body: &Value, want: u16, code: &str, what: &st
     assert_eq!(status, want, "{what}: {body}");
     assert_eq!(body["error"]["code"], code, "{what}: {body}");
     assert!(
-        body["error"]["message"].as_str().is_some_and(|m| !m.is_empty()),
+        body["error"]["message"]
+            .as_str()
+            .is_some_and(|m| !m.is_empty()),
         "{what}: no message in {body}"
     );
 }
@@ -32,29 +34,134 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
     let cases: &[(&str, &str, u16, &str, &str)] = &[
         ("/v1/references", "{", 400, "invalid_json", "line"),
         ("/v1/references", "[1,2", 400, "invalid_json", "JSON"),
-        ("/v1/references", r#"{"exposures_s": "long"}"#, 422, "invalid_field", "invalid type"),
-        ("/v1/references", r#"{"exposures_s": [-0.1]}"#, 422, "invalid_field", "exposures_s"),
-        ("/v1/references", r#"{"exposures_s": [1e9]}"#, 422, "invalid_field", "exposures_s"),
-        ("/v1/references", r#"{"exposures_s": []}"#, 422, "invalid_field", "exposures_s"),
-        ("/v1/references", r#"{"exposures_s": [2.0, 1.0]}"#, 422, "invalid_field", "increasing"),
-        ("/v1/references", r#"{"settle_s": -1}"#, 422, "invalid_field", "settle_s"),
-        ("/v1/references", r#"{"plate_albedo": 1.5}"#, 422, "invalid_field", "plate_albedo"),
-        ("/v1/references", r#"{"patterns": 1000000000}"#, 422, "invalid_field", "unknown field"),
-        ("/v1/references", r#"{"label": "a\nb"}"#, 422, "invalid_field", "label"),
-        ("/v1/scans", r#"{"estimator": {"gaussians": 1000000000}}"#, 422, "invalid_field", "gaussians"),
-        ("/v1/scans", r#"{"estimator": {"gaussians": -3}}"#, 422, "invalid_field", "invalid value"),
-        ("/v1/scans", r#"{"reference": "../../etc"}"#, 422, "invalid_field", "reference"),
-        ("/v1/scans", r#"{"reference": "ref-nope"}"#, 404, "not_found", "ref-nope"),
-        ("/v1/scans", r#"{"estimate": "yes"}"#, 422, "invalid_field", "invalid type"),
-        ("/v1/sessions/ref-nope/estimate", "{}", 404, "not_found", "ref-nope"),
-        ("/v1/sessions/ref-x/estimate", r#"{"heldout": 99}"#, 422, "invalid_field", "heldout"),
-        ("/v1/scans/ref-nope/cancel", "{}", 404, "not_found", "ref-nope"),
+        (
+            "/v1/references",
+            r#"{"exposures_s": "long"}"#,
+            422,
+            "invalid_field",
+            "invalid type",
+        ),
+        (
+            "/v1/references",
+            r#"{"exposures_s": [-0.1]}"#,
+            422,
+            "invalid_field",
+            "exposures_s",
+        ),
+        (
+            "/v1/references",
+            r#"{"exposures_s": [1e9]}"#,
+            422,
+            "invalid_field",
+            "exposures_s",
+        ),
+        (
+            "/v1/references",
+            r#"{"exposures_s": []}"#,
+            422,
+            "invalid_field",
+            "exposures_s",
+        ),
+        (
+            "/v1/references",
+            r#"{"exposures_s": [2.0, 1.0]}"#,
+            422,
+            "invalid_field",
+            "increasing",
+        ),
+        (
+            "/v1/references",
+            r#"{"settle_s": -1}"#,
+            422,
+            "invalid_field",
+            "settle_s",
+        ),
+        (
+            "/v1/references",
+            r#"{"plate_albedo": 1.5}"#,
+            422,
+            "invalid_field",
+            "plate_albedo",
+        ),
+        (
+            "/v1/references",
+            r#"{"patterns": 1000000000}"#,
+            422,
+            "invalid_field",
+            "unknown field",
+        ),
+        (
+            "/v1/references",
+            r#"{"label": "a\nb"}"#,
+            422,
+            "invalid_field",
+            "label",
+        ),
+        (
+            "/v1/scans",
+            r#"{"estimator": {"gaussians": 1000000000}}"#,
+            422,
+            "invalid_field",
+            "gaussians",
+        ),
+        (
+            "/v1/scans",
+            r#"{"estimator": {"gaussians": -3}}"#,
+            422,
+            "invalid_field",
+            "invalid value",
+        ),
+        (
+            "/v1/scans",
+            r#"{"reference": "../../etc"}"#,
+            422,
+            "invalid_field",
+            "reference",
+        ),
+        (
+            "/v1/scans",
+            r#"{"reference": "ref-nope"}"#,
+            404,
+            "not_found",
+            "ref-nope",
+        ),
+        (
+            "/v1/scans",
+            r#"{"estimate": "yes"}"#,
+            422,
+            "invalid_field",
+            "invalid type",
+        ),
+        (
+            "/v1/sessions/ref-nope/estimate",
+            "{}",
+            404,
+            "not_found",
+            "ref-nope",
+        ),
+        (
+            "/v1/sessions/ref-x/estimate",
+            r#"{"heldout": 99}"#,
+            422,
+            "invalid_field",
+            "heldout",
+        ),
+        (
+            "/v1/scans/ref-nope/cancel",
+            "{}",
+            404,
+            "not_found",
+            "ref-nope",
+        ),
     ];
     for &(path, body, want, code, mention) in cases {
         let (s, v) = server.post(path, body).await;
         assert_json_error(s, &v, want, code, &format!("POST {path} {body}"));
         let msg = v["error"]["message"].as_str().unwrap();
-        assert!(msg.contains(mention), "POST {path} {body}: message {msg:?} should mention {mention:?}");
+        assert!(
+            msg.contains(mention),
+            "POST {path} {body}: message {msg:?} should mention {mention:?}"
+        );
     }
 
     // Wrong content type, oversized body.
@@ -67,7 +174,13 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
         .await
         .unwrap();
     let s = r.status().as_u16();
-    assert_json_error(s, &r.json().await.unwrap(), 415, "unsupported_media_type", "text/plain");
+    assert_json_error(
+        s,
+        &r.json().await.unwrap(),
+        415,
+        "unsupported_media_type",
+        "text/plain",
+    );
     let big = format!(r#"{{"label": "{}"}}"#, "x".repeat(200_000));
     let (s, v) = server.post("/v1/references", &big).await;
     assert_json_error(s, &v, 413, "body_too_large", "200 kB body");
@@ -84,9 +197,20 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
         let (s, v) = server.get(path).await;
         assert_json_error(s, &v, 404, "not_found", path);
     }
-    let r = server.client.delete(server.url("/v1/scans")).send().await.unwrap();
+    let r = server
+        .client
+        .delete(server.url("/v1/scans"))
+        .send()
+        .await
+        .unwrap();
     let s = r.status().as_u16();
-    assert_json_error(s, &r.json().await.unwrap(), 405, "method_not_allowed", "DELETE /v1/scans");
+    assert_json_error(
+        s,
+        &r.json().await.unwrap(),
+        405,
+        "method_not_allowed",
+        "DELETE /v1/scans",
+    );
     let (s, v) = server.get("/v1/references").await;
     assert_json_error(s, &v, 405, "method_not_allowed", "GET /v1/references");
 
@@ -96,18 +220,35 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
     let id = job["id"].as_str().unwrap().to_string();
     let ev = server.follow(&id, |_, _| true).await;
     assert_eq!(service_support::final_status(&ev)["state"], "completed");
-    let (s, m) = server.get(&format!("/v1/sessions/{id}/files/manifest.json")).await;
+    let (s, m) = server
+        .get(&format!("/v1/sessions/{id}/files/manifest.json"))
+        .await;
     assert_eq!((s, m["id"].as_str()), (200, Some(id.as_str())));
-    for name in ["../../../etc/passwd", "..%2F..%2Fetc%2Fpasswd", "%2Fetc%2Fpasswd", ".lock", "raw/..%2F..%2Fmanifest.json"] {
+    for name in [
+        "../../../etc/passwd",
+        "..%2F..%2Fetc%2Fpasswd",
+        "%2Fetc%2Fpasswd",
+        ".lock",
+        "raw/..%2F..%2Fmanifest.json",
+    ] {
         let (s, v) = server.get(&format!("/v1/sessions/{id}/files/{name}")).await;
         assert!(s == 404 || s == 400, "{name}: {s} {v}");
         assert!(v["error"]["code"].is_string(), "{name}: {v}");
     }
     let (s, v) = server.get(&format!("/v1/sessions/{id}")).await;
     assert_eq!(s, 200);
-    assert!(v["files"].as_array().unwrap().iter().any(|f| f == "manifest.json"), "{v}");
+    assert!(
+        v["files"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|f| f == "manifest.json"),
+        "{v}"
+    );
     // Estimating a reference session is refused with a reason.
-    let (s, v) = server.post(&format!("/v1/sessions/{id}/estimate"), "{}").await;
+    let (s, v) = server
+        .post(&format!("/v1/sessions/{id}/estimate"), "{}")
+        .await;
     assert_json_error(s, &v, 409, "not_finished", "estimate of a reference");
 
     // Health, metrics, OpenAPI.
@@ -117,8 +258,14 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
     let (s, text) = server.get_bytes("/metrics").await;
     let text = String::from_utf8(text).unwrap();
     assert_eq!(s, 200);
-    assert!(text.contains("scatterscan_frames_captured_total 33\n"), "{text}");
-    assert!(text.contains("scatterscan_http_server_errors_total 0\n"), "no 5xx was sent: {text}");
+    assert!(
+        text.contains("scatterscan_frames_captured_total 33\n"),
+        "{text}"
+    );
+    assert!(
+        text.contains("scatterscan_http_server_errors_total 0\n"),
+        "no 5xx was sent: {text}"
+    );
     let (s, doc) = server.get("/openapi.json").await;
     assert_eq!((s, doc["openapi"].as_str()), (200, Some("3.0.3")));
     assert!(doc["paths"]["/v1/scans/{id}/events"].is_object());
@@ -131,14 +278,29 @@ async fn a_configured_token_is_required_and_wrong_ones_refused() {
     let token_file = dir.path().join("token");
     std::fs::write(&token_file, format!("{token}\n")).unwrap();
     let server = Server::start_with_server_table(
-        &format!("bearer_token_file = {:?}\n", token_file.display().to_string()),
+        &format!(
+            "bearer_token_file = {:?}\n",
+            token_file.display().to_string()
+        ),
         CONFIG,
     );
     let (s, v) = server.get("/v1/sessions").await;
     assert_json_error(s, &v, 401, "unauthorized", "no token");
-    let r = server.client.get(server.url("/v1/sessions")).bearer_auth("correct-horse-battery-stapl3").send().await.unwrap();
+    let r = server
+        .client
+        .get(server.url("/v1/sessions"))
+        .bearer_auth("correct-horse-battery-stapl3")
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 401);
-    let r = server.client.get(server.url("/v1/sessions")).bearer_auth(token).send().await.unwrap();
+    let r = server
+        .client
+        .get(server.url("/v1/sessions"))
+        .bearer_auth(token)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 200);
     // Health and the API description stay open (monitoring, fuzzers).
     assert_eq!(server.get("/healthz").await.0, 200);
@@ -148,7 +310,13 @@ async fn a_configured_token_is_required_and_wrong_ones_refused() {
 #[test]
 fn listening_beyond_loopback_without_a_token_is_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let (ok, stdout, stderr) = run_cli(&["serve", "--listen", "0.0.0.0:0", "--state-dir", "s"], dir.path());
+    let (ok, stdout, stderr) = run_cli(
+        &["serve", "--listen", "0.0.0.0:0", "--state-dir", "s"],
+        dir.path(),
+    );
     assert!(!ok, "serve must refuse: {stdout}");
-    assert!(stderr.contains("bearer_token"), "the refusal names the fix: {stderr}");
+    assert!(
+        stderr.contains("bearer_token"),
+        "the refusal names the fix: {stderr}"
+    );
 }

@@ -42,10 +42,18 @@ fn check_against_truth(hdr: &[f32], valid: &[f32], truth: &[f32], expect_gain: f
         .filter(|((_, &t), &v)| v == 1.0 && t > 0.2 * peak)
         .map(|((&h, &t), _)| f64::from(h) / f64::from(t))
         .collect();
-    assert!(ratios.len() > 500, "{what}: only {} well-lit valid pixels", ratios.len());
+    assert!(
+        ratios.len() > 500,
+        "{what}: only {} well-lit valid pixels",
+        ratios.len()
+    );
     let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
     let sd = (ratios.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / ratios.len() as f64).sqrt();
-    assert!(sd / mean < 0.03, "{what}: HDR / truth varies by {:.2}% across the ROI", 100.0 * sd / mean);
+    assert!(
+        sd / mean < 0.03,
+        "{what}: HDR / truth varies by {:.2}% across the ROI",
+        100.0 * sd / mean
+    );
     assert!(
         (mean / expect_gain - 1.0).abs() < 0.03,
         "{what}: HDR / truth = {mean:.1} DN/s per unit radiance, the sensor's is {expect_gain:.1}"
@@ -77,7 +85,11 @@ fn sim_rig(manifest: &Manifest, seed: u64) -> hw_sim::Rig {
 fn raster(manifest: &Manifest, id: &str) -> hw_sim::GreyRaster {
     let pattern: PatternId = id.parse().expect("pattern id");
     let img = pattern
-        .render(manifest.rig.projector.width, manifest.rig.projector.height, manifest.rig.pattern_region)
+        .render(
+            manifest.rig.projector.width,
+            manifest.rig.projector.height,
+            manifest.rig.pattern_region,
+        )
         .expect("render");
     hw_sim::GreyRaster {
         width: img.width,
@@ -86,8 +98,14 @@ fn raster(manifest: &Manifest, id: &str) -> hw_sim::GreyRaster {
     }
 }
 
-async fn download_planes(server: &Server, session: &str, name: &str) -> scatterscan::session::Planes {
-    let (status, bytes) = server.get_bytes(&format!("/v1/sessions/{session}/files/{name}")).await;
+async fn download_planes(
+    server: &Server,
+    session: &str,
+    name: &str,
+) -> scatterscan::session::Planes {
+    let (status, bytes) = server
+        .get_bytes(&format!("/v1/sessions/{session}/files/{name}"))
+        .await;
     assert_eq!(status, 200, "download {session}/{name}");
     decode_planes(Path::new(name), &bytes, None).expect("decode EXR")
 }
@@ -103,7 +121,10 @@ fn lit_truth(rig: &hw_sim::Rig, manifest: &Manifest, id: &str, subsurface_only: 
             .collect()
     };
     let lit = total(&rig.truth_for_raster(&raster(manifest, id)).expect("truth"));
-    let dark = total(&rig.truth_for_raster(&raster(manifest, "black")).expect("truth"));
+    let dark = total(
+        &rig.truth_for_raster(&raster(manifest, "black"))
+            .expect("truth"),
+    );
     lit.iter().zip(&dark).map(|(a, b)| a - b).collect()
 }
 
@@ -118,16 +139,29 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
     let events = server.follow(&ref_id, |_, _| true).await;
     let end = final_status(&events);
     assert_eq!(end["state"], "completed", "{end}");
-    let frames: Vec<&Value> = events.iter().filter(|(e, _)| e == "frame").map(|(_, v)| v).collect();
+    let frames: Vec<&Value> = events
+        .iter()
+        .filter(|(e, _)| e == "frame")
+        .map(|(_, v)| v)
+        .collect();
     assert_eq!(frames.len(), 99, "one frame event per frame");
-    assert!(frames.windows(2).all(|w| w[1]["frames_done"].as_u64() > w[0]["frames_done"].as_u64()));
-    assert_eq!(frames[0]["pattern"], "black", "the dark bracket comes first");
+    assert!(frames
+        .windows(2)
+        .all(|w| w[1]["frames_done"].as_u64() > w[0]["frames_done"].as_u64()));
+    assert_eq!(
+        frames[0]["pattern"], "black",
+        "the dark bracket comes first"
+    );
     assert_eq!(end["progress"]["frames_done"], 99);
 
     // Material scan against that reference, with estimation.
     let (status, job) = server.post("/v1/scans", "{}").await;
     assert_eq!(status, 202, "{job}");
-    assert_eq!(job["reference"], ref_id.as_str(), "the latest compatible reference is taken");
+    assert_eq!(
+        job["reference"],
+        ref_id.as_str(),
+        "the latest compatible reference is taken"
+    );
     let mat_id = job["id"].as_str().unwrap().to_string();
     let events = server.follow(&mat_id, |_, _| true).await;
     let end = final_status(&events);
@@ -137,11 +171,17 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
         .iter()
         .filter(|(e, v)| e == "processed" && v["stage"] == "separation")
         .count();
-    assert_eq!(separations, 32, "one separated image per estimation pattern");
+    assert_eq!(
+        separations, 32,
+        "one separated image per estimation pattern"
+    );
     let chan = &end["result"]["channels"][0];
     let sigmas: Vec<f64> = serde_json::from_value(chan["sigmas_px"].clone()).unwrap();
     assert_eq!(sigmas.len(), 4);
-    assert!(sigmas.windows(2).all(|w| w[0] > w[1]), "widths descending: {sigmas:?}");
+    assert!(
+        sigmas.windows(2).all(|w| w[0] > w[1]),
+        "widths descending: {sigmas:?}"
+    );
     assert!(chan["rel_residual"].as_f64().unwrap().is_finite());
     assert!(chan["heldout_rel_rmse"].as_f64().unwrap().is_finite());
 
@@ -150,45 +190,74 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
     assert_eq!((s, st["state"].as_str()), (200, Some("completed")));
     let (s, list) = server.get("/v1/sessions").await;
     assert_eq!(s, 200);
-    let ids: Vec<&str> = list["sessions"].as_array().unwrap().iter().map(|v| v["id"].as_str().unwrap()).collect();
+    let ids: Vec<&str> = list["sessions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v["id"].as_str().unwrap())
+        .collect();
     assert_eq!(ids, vec![mat_id.as_str(), ref_id.as_str()], "newest first");
 
     // Downloads, checked against hw-sim's truth for the same projector images.
-    let (s, bytes) = server.get_bytes(&format!("/v1/sessions/{ref_id}/files/manifest.json")).await;
+    let (s, bytes) = server
+        .get_bytes(&format!("/v1/sessions/{ref_id}/files/manifest.json"))
+        .await;
     assert_eq!(s, 200);
     let manifest: Manifest = serde_json::from_slice(&bytes).unwrap();
     let rig = sim_rig(&manifest, 11);
     let sc = &rig.config().sensor;
     // DN per second per unit radiance at unit gain (full well maps to full scale).
-    let gain = sc.electrons_per_s_per_radiance * f64::from(hw_sim::SensorConfig::max_dn(12)) / sc.full_well_e;
+    let gain = sc.electrons_per_s_per_radiance * f64::from(hw_sim::SensorConfig::max_dn(12))
+        / sc.full_well_e;
     rig.set_target(hw_sim::Target::Plate);
     for id in ["est-x-c04-p000", "est-y-c16-p090"] {
         let hdr = download_planes(&server, &ref_id, &format!("hdr/{id}.exr")).await;
         let truth = lit_truth(&rig, &manifest, id, false);
-        check_against_truth(&hdr.get("Y").unwrap().data, &hdr.get("valid").unwrap().data, &truth, gain, id);
+        check_against_truth(
+            &hdr.get("Y").unwrap().data,
+            &hdr.get("valid").unwrap().data,
+            &truth,
+            gain,
+            id,
+        );
     }
     rig.set_target(hw_sim::Target::Material);
     for id in ["est-x-c04-p000+sep-y-s000", "est-y-c08-p045+sep-x-s180"] {
         let hdr = download_planes(&server, &mat_id, &format!("hdr/{id}.exr")).await;
         let truth = lit_truth(&rig, &manifest, id, false);
-        check_against_truth(&hdr.get("Y").unwrap().data, &hdr.get("valid").unwrap().data, &truth, gain, id);
+        check_against_truth(
+            &hdr.get("Y").unwrap().data,
+            &hdr.get("valid").unwrap().data,
+            &truth,
+            gain,
+            id,
+        );
     }
     let weights = download_planes(&server, &mat_id, "results/weights.exr").await;
     for h in 0..4 {
         let w = weights.get(&format!("w{h}.Y")).expect("weight map");
         assert_eq!((w.width, w.height), (64, 64));
-        assert!(w.data.iter().all(|v| v.is_finite() && *v >= 0.0), "weights are finite and non-negative");
+        assert!(
+            w.data.iter().all(|v| v.is_finite() && *v >= 0.0),
+            "weights are finite and non-negative"
+        );
     }
 
     // Replay offline: identical HDR, separated images and results.
     let out = server.dir.path().join("replay");
     let src = server.state_dir().join(&mat_id);
     let (ok, stdout, stderr) = run_cli(
-        &["replay", src.to_str().unwrap(), "--out", out.to_str().unwrap()],
+        &[
+            "replay",
+            src.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
         server.dir.path(),
     );
     assert!(ok, "replay failed:\n{stdout}\n{stderr}");
-    let last: Value = serde_json::from_str(stdout.lines().last().unwrap()).expect("last line is JSON");
+    let last: Value =
+        serde_json::from_str(stdout.lines().last().unwrap()).expect("last line is JSON");
     assert_eq!(last["identical"], true, "{stdout}");
     // 32 reference HDR + 128 material HDR + 32 separated + summary + weights.
     assert_eq!(last["compared"], 32 + 128 + 32 + 2, "{stdout}");

@@ -33,7 +33,11 @@ fn main() -> Result<(), hw_sim::RigError> {
             let phase = p as f64 * 0.39;
             let raster = GreyRaster::from_fn(pw, ph, |x, y| {
                 let u = (x as f64 - 480.0) / 320.0;
-                let sep = if ((y as f64 - 240.0) / 5.0).floor() as i64 % 2 == 0 { 1.0 } else { 0.0 };
+                let sep = if ((y as f64 - 240.0) / 5.0).floor() as i64 % 2 == 0 {
+                    1.0
+                } else {
+                    0.0
+                };
                 (255.0 * (0.5 + 0.5 * (std::f64::consts::TAU * freq * u + phase).sin()) * sep) as u8
             });
             for (i, &e) in exposures.iter().enumerate() {

@@ -291,7 +291,11 @@ impl Geometry {
                     .get_or_init(|| IrradianceMap::new(&cfg.projector, self.roi))
                     .irradiance(raster);
                 let direct = self.plate.iter().zip(&e_roi).map(|(a, e)| a * e).collect();
-                (e_roi, vec![direct; bands], vec![vec![0.0; self.roi.len()]; bands])
+                (
+                    e_roi,
+                    vec![direct; bands],
+                    vec![vec![0.0; self.roi.len()]; bands],
+                )
             }
             Target::Material => {
                 let t = self.transport(&cfg.scene.material);

@@ -94,11 +94,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 /// issue), scaled per channel so colours differ.
 fn truth_sigmas(gaussians: usize, channel: usize) -> Vec<f64> {
     let scale = [1.0, 0.8, 0.6][channel % 3];
-    let hi: f64 = std::env::var("SS_SIGMA_HI").ok().and_then(|v| v.parse().ok()).unwrap_or(28.0);
+    let hi: f64 = std::env::var("SS_SIGMA_HI")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(28.0);
     let lo = 0.5f64;
     (0..gaussians)
         .map(|i| {
-            let t = if gaussians == 1 { 0.5 } else { i as f64 / (gaussians - 1) as f64 };
+            let t = if gaussians == 1 {
+                0.5
+            } else {
+                i as f64 / (gaussians - 1) as f64
+            };
             scale * hi * (lo / hi).powf(t)
         })
         .collect()
@@ -180,7 +187,11 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
         .collect();
     let cfg = EstimatorConfig {
         gaussians: a.gaussians,
-        heldout: if a.heldout == 0 { HeldOut::None } else { HeldOut::Spread(a.heldout) },
+        heldout: if a.heldout == 0 {
+            HeldOut::None
+        } else {
+            HeldOut::Spread(a.heldout)
+        },
         target_rel_residual: a.target,
         priors: Priors {
             spatial: a.spatial_prior,
@@ -204,8 +215,10 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
     for (est, ds) in estimates.iter().zip(&datasets) {
         let model: ScatteringModel = est.model();
         for (k, (_, light)) in lights.iter().enumerate() {
-            let truth = synthetic::relight_truth(&ds.truth, *light, Renderer::Fft).context("relighting the truth")?;
-            let pred = estimator::relight(&model, &to_plane(&light.field(a.size, a.size))).context("relighting")?;
+            let truth = synthetic::relight_truth(&ds.truth, *light, Renderer::Fft)
+                .context("relighting the truth")?;
+            let pred = estimator::relight(&model, &to_plane(&light.field(a.size, a.size)))
+                .context("relighting")?;
             // Worst channel.
             errs[k] = errs[k].max(rel_rmse(&pred, &truth));
         }
@@ -220,7 +233,10 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
                     t.weight_steps,
                     t.seconds,
                     t.rel_residual,
-                    t.sigmas_px.iter().map(|s| (s * 100.0).round() / 100.0).collect::<Vec<_>>()
+                    t.sigmas_px
+                        .iter()
+                        .map(|s| (s * 100.0).round() / 100.0)
+                        .collect::<Vec<_>>()
                 );
             }
         }
@@ -269,7 +285,9 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
         disc_rel_rmse: errs[2],
         peak_rss_mib: peak_rss_mib(),
         pattern_rank: estimates.iter().map(|e| e.pattern_rank).max().unwrap_or(0),
-        stop: estimates.last().map_or(estimator::StopReason::MaxIterations, |e| e.stop),
+        stop: estimates
+            .last()
+            .map_or(estimator::StopReason::MaxIterations, |e| e.stop),
         sigmas_px: estimates.iter().map(|e| e.sigmas_px.clone()).collect(),
         truth_sigmas_px: datasets.iter().map(|d| d.truth.sigmas.clone()).collect(),
     };

@@ -14,7 +14,11 @@ pub mod serve;
 pub mod show;
 
 #[derive(Parser, Debug)]
-#[command(name = "scatterscan", version, about = "Measure heterogeneous subsurface scattering with structured light")]
+#[command(
+    name = "scatterscan",
+    version,
+    about = "Measure heterogeneous subsurface scattering with structured light"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

@@ -148,11 +148,19 @@ impl<T: Real> Conv2<T> {
     /// blocks of columns, transforms them and hands each block to `sink`
     /// as `(k0, buffer, stride, count)`: column `k0 + c` is
     /// `buffer[c·stride..c·stride + py]`.
-    fn columns_forward(&self, ws: &mut Workspace<T>, mut sink: impl FnMut(usize, &[Complex<T>], usize, usize)) {
+    fn columns_forward(
+        &self,
+        ws: &mut Workspace<T>,
+        mut sink: impl FnMut(usize, &[Complex<T>], usize, usize),
+    ) {
         let (h, px, py, nkx) = (self.h, self.px, self.py, self.nkx);
         let pairs = h.div_ceil(2);
         let half = T::of(0.5);
-        let Workspace { rows, cols, scratch } = ws;
+        let Workspace {
+            rows,
+            cols,
+            scratch,
+        } = ws;
         let (rs, cs) = (px + PAD, py + PAD);
         for k0 in (0..nkx).step_by(BLOCK) {
             let count = BLOCK.min(nkx - k0);
@@ -195,7 +203,14 @@ impl<T: Real> Conv2<T> {
 
     /// `acc += F(x) · (gx ⊗ gy)`: the transform of `x` times a separable real
     /// kernel spectrum, accumulated without storing the transform.
-    pub fn forward_mul_add(&self, x: &[T], acc: &mut [Complex<T>], gx: &[T], gy: &[T], ws: &mut Workspace<T>) {
+    pub fn forward_mul_add(
+        &self,
+        x: &[T],
+        acc: &mut [Complex<T>],
+        gx: &[T],
+        gy: &[T],
+        ws: &mut Workspace<T>,
+    ) {
         let py = self.py;
         self.rows_forward(x, ws);
         self.columns_forward(ws, |k0, buf, cs, count| {
@@ -216,7 +231,13 @@ impl<T: Real> Conv2<T> {
     /// `Σ_k f(k) Re(F(x)_k conj(b_k))` with `f = dgx⊗gy + gx⊗dgy` (the
     /// σ-derivative of a separable kernel spectrum), fused with the forward
     /// transform of `x`; see [`Conv2::weighted_inner`].
-    pub fn forward_inner_deriv(&self, x: &[T], b: &[Complex<T>], k: [&[T]; 4], ws: &mut Workspace<T>) -> f64 {
+    pub fn forward_inner_deriv(
+        &self,
+        x: &[T],
+        b: &[Complex<T>],
+        k: [&[T]; 4],
+        ws: &mut Workspace<T>,
+    ) -> f64 {
         let [gx, gy, dgx, dgy] = k;
         let (py, px) = (self.py, self.px);
         let mut total = 0.0f64;
@@ -242,11 +263,20 @@ impl<T: Real> Conv2<T> {
 
     /// Inverse transform: `source(k, column)` fills the `py` values of
     /// column `k`; the region image goes to `x`, unnormalised.
-    fn inverse_with(&self, x: &mut [T], ws: &mut Workspace<T>, mut source: impl FnMut(usize, &mut [Complex<T>])) {
+    fn inverse_with(
+        &self,
+        x: &mut [T],
+        ws: &mut Workspace<T>,
+        mut source: impl FnMut(usize, &mut [Complex<T>]),
+    ) {
         let (w, h, px, py, nkx) = (self.w, self.h, self.px, self.py, self.nkx);
         debug_assert_eq!(x.len(), w * h);
         let pairs = h.div_ceil(2);
-        let Workspace { rows, cols, scratch } = ws;
+        let Workspace {
+            rows,
+            cols,
+            scratch,
+        } = ws;
         let (rs, cs) = (px + PAD, py + PAD);
         for k0 in (0..nkx).step_by(BLOCK) {
             let count = BLOCK.min(nkx - k0);
@@ -262,7 +292,11 @@ impl<T: Real> Conv2<T> {
                     let k = k0 + c;
                     let col = &cols[c * cs..c * cs + py];
                     let a = col[2 * p];
-                    let b = if second { col[2 * p + 1] } else { Complex::default() };
+                    let b = if second {
+                        col[2 * p + 1]
+                    } else {
+                        Complex::default()
+                    };
                     // z = a + i b at bin k; at px-k the conjugates combine.
                     row[k] = Complex::new(a.re - b.im, a.im + b.re);
                     if k > 0 && px - k >= nkx {
@@ -295,7 +329,14 @@ impl<T: Real> Conv2<T> {
     }
 
     /// The region image of `s · (gx ⊗ gy)` into `x`, unnormalised.
-    pub fn inverse_mul(&self, s: &[Complex<T>], gx: &[T], gy: &[T], x: &mut [T], ws: &mut Workspace<T>) {
+    pub fn inverse_mul(
+        &self,
+        s: &[Complex<T>],
+        gx: &[T],
+        gy: &[T],
+        x: &mut [T],
+        ws: &mut Workspace<T>,
+    ) {
         let py = self.py;
         self.inverse_with(x, ws, |k, col| {
             let gk = gx[k];
@@ -357,7 +398,9 @@ mod tests {
                     for dx in -r..=r {
                         let (xi, yi) = (xo - dx, yo - dy);
                         if xi >= 0 && yi >= 0 && xi < w as isize && yi < h as isize {
-                            acc += g[dx.unsigned_abs()] * g[dy.unsigned_abs()] * x[(yi * w as isize + xi) as usize];
+                            acc += g[dx.unsigned_abs()]
+                                * g[dy.unsigned_abs()]
+                                * x[(yi * w as isize + xi) as usize];
                         }
                     }
                 }
@@ -402,7 +445,9 @@ mod tests {
         let c = Conv2::<f64>::new(w, h, (g.len() - 1).min(w - 1), (g.len() - 1).min(h - 1));
         let gx: Vec<f64> = super::super::gaussian::spectrum(&g[..w.min(g.len())], c.px, c.nkx);
         let gy: Vec<f64> = super::super::gaussian::spectrum(&g[..h.min(g.len())], c.py, c.py);
-        let x: Vec<f64> = (0..w * h).map(|i| ((i * 7919 % 23) as f64) / 23.0).collect();
+        let x: Vec<f64> = (0..w * h)
+            .map(|i| ((i * 7919 % 23) as f64) / 23.0)
+            .collect();
         let mut s = c.zero_spectrum();
         let mut acc = c.zero_spectrum();
         let mut ws = c.workspace();

@@ -6,8 +6,8 @@ use super::optimise::{Settings, Solution, Solver};
 use super::prepare::{mask_of, prepare};
 use super::relight::predict;
 use super::{
-    default_sigma_init, fit_rect, validate, ChannelData, Estimate, EstimateError, EstimatorConfig, HeldOutCheck, Stage,
-    TracePoint,
+    default_sigma_init, fit_rect, validate, ChannelData, Estimate, EstimateError, EstimatorConfig,
+    HeldOutCheck, Stage, TracePoint,
 };
 use crate::image::{Plane, Rect};
 use std::time::Instant;
@@ -18,11 +18,16 @@ const WEIGHT_STEPS: usize = 5;
 /// Estimates weights and widths for one channel on `roi` (frame
 /// coordinates). See [`EstimatorConfig`] for the settings and
 /// `docs/estimator.md` for the method.
-pub fn estimate(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> Result<Estimate, EstimateError> {
+pub fn estimate(
+    data: &ChannelData,
+    roi: Rect,
+    cfg: &EstimatorConfig,
+) -> Result<Estimate, EstimateError> {
     validate(data, roi, cfg)?;
     let (fw, fh) = (data.irradiance[0].width, data.irradiance[0].height);
     let fit = fit_rect(roi, cfg.margin_px, fw, fh);
-    let _span = tracing::info_span!("estimate", roi = ?roi, fit = ?fit, gaussians = cfg.gaussians).entered();
+    let _span = tracing::info_span!("estimate", roi = ?roi, fit = ?fit, gaussians = cfg.gaussians)
+        .entered();
     let radius = support_radius(cfg.sigma_max_px, fit.width, fit.height);
     let nl = data.irradiance.len();
     let held = cfg.heldout.indices(nl);
@@ -38,7 +43,17 @@ pub fn estimate(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> Result<
     if !held.is_empty() {
         let used: Vec<usize> = (0..nl).filter(|i| !held.contains(i)).collect();
         let _s = tracing::info_span!("heldout_fit", patterns = used.len()).entered();
-        let (w, sol, _) = run_fit(data, &used, fit, radius, cfg, &sigma0, None, Stage::HeldOut, &mut trace);
+        let (w, sol, _) = run_fit(
+            data,
+            &used,
+            fit,
+            radius,
+            cfg,
+            &sigma0,
+            None,
+            Stage::HeldOut,
+            &mut trace,
+        );
         let per = evaluate(data, &held, fit, roi_in_fit, &mask, &w, &sol.sigmas);
         let fit_rel = evaluate(data, &used, fit, roi_in_fit, &mask, &w, &sol.sigmas);
         heldout = Some(HeldOutCheck {
@@ -47,7 +62,10 @@ pub fn estimate(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> Result<
             per_pattern: per.iter().map(|p| p.rel()).collect(),
             fit_rel_residual: pooled(&fit_rel),
         });
-        tracing::info!(rel_rmse = heldout.as_ref().map(|h| h.rel_rmse), "held-out check");
+        tracing::info!(
+            rel_rmse = heldout.as_ref().map(|h| h.rel_rmse),
+            "held-out check"
+        );
         warm = Some((w, sol.sigmas));
     }
     let all: Vec<usize> = (0..nl).collect();
@@ -56,7 +74,17 @@ pub fn estimate(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> Result<
         None => (sigma0, None),
     };
     let _s = tracing::info_span!("final_fit", patterns = nl).entered();
-    let (w, sol, rank) = run_fit(data, &all, fit, radius, cfg, &sigma_start, w_start, Stage::Final, &mut trace);
+    let (w, sol, rank) = run_fit(
+        data,
+        &all,
+        fit,
+        radius,
+        cfg,
+        &sigma_start,
+        w_start,
+        Stage::Final,
+        &mut trace,
+    );
     let per = evaluate(data, &all, fit, roi_in_fit, &mask, &w, &sol.sigmas);
     let n = fit.width * fit.height;
     let weights = (0..cfg.gaussians)
@@ -84,7 +112,11 @@ pub fn estimate(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> Result<
 }
 
 /// Estimates every channel independently (its own weights and widths).
-pub fn estimate_channels(channels: &[ChannelData], roi: Rect, cfg: &EstimatorConfig) -> Result<Vec<Estimate>, EstimateError> {
+pub fn estimate_channels(
+    channels: &[ChannelData],
+    roi: Rect,
+    cfg: &EstimatorConfig,
+) -> Result<Vec<Estimate>, EstimateError> {
     channels
         .iter()
         .enumerate()
@@ -123,7 +155,10 @@ fn run_fit(
         max_outer: cfg.max_outer_iterations,
         weight_steps: WEIGHT_STEPS,
         optimise_sigma: std::env::var("SS_NO_SIGMA").is_err(),
-        precond_ridge: std::env::var("SS_RIDGE").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-3),
+        precond_ridge: std::env::var("SS_RIDGE")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(1e-3),
         target_energy: prep.target_energy,
         dropped_energy: prep.dropped_energy,
     };
@@ -131,7 +166,13 @@ fn run_fit(
     let w0 = w_start.map(|w| w.into_iter().map(|v| v / scale).collect());
     let solver = Solver::new(&prep.problem, settings, sigmas, w0);
     let sol = solver.run(start, |p| {
-        tracing::debug!(?stage, iteration = p.iteration, rel_residual = p.rel_residual, seconds = p.seconds, "fit progress");
+        tracing::debug!(
+            ?stage,
+            iteration = p.iteration,
+            rel_residual = p.rel_residual,
+            seconds = p.seconds,
+            "fit progress"
+        );
         trace.push(TracePoint {
             stage,
             iteration: p.iteration,
@@ -167,7 +208,15 @@ fn pooled(v: &[Energy]) -> f64 {
 
 /// Predicts the patterns `which` with weights `w` (camera units, fit
 /// region) and compares with the observations on the ROI.
-fn evaluate(data: &ChannelData, which: &[usize], fit: Rect, roi: Rect, mask: &[f64], w: &[f32], sigmas: &[f64]) -> Vec<Energy> {
+fn evaluate(
+    data: &ChannelData,
+    which: &[usize],
+    fit: Rect,
+    roi: Rect,
+    mask: &[f64],
+    w: &[f32],
+    sigmas: &[f64],
+) -> Vec<Energy> {
     let crop = |p: &Plane<f32>| -> Vec<f32> {
         let mut out = Vec::with_capacity(fit.width * fit.height);
         for y in fit.y..fit.y + fit.height {

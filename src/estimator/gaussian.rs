@@ -101,7 +101,10 @@ mod tests {
             let b = taps(sigma - h, 40);
             for k in 0..=40 {
                 let fd = (a.g[k] - b.g[k]) / (2.0 * h);
-                assert!((fd - t.dg[k]).abs() <= 1e-7 * (1.0 + t.dg[k].abs()), "σ={sigma} k={k}");
+                assert!(
+                    (fd - t.dg[k]).abs() <= 1e-7 * (1.0 + t.dg[k].abs()),
+                    "σ={sigma} k={k}"
+                );
             }
         }
     }
@@ -112,7 +115,12 @@ mod tests {
         // exponentially small terms once σ is above about 0.7 px.
         let sigma = 3.0;
         let t = taps(sigma, 60);
-        let var: f64 = 2.0 * t.g.iter().enumerate().map(|(k, g)| (k * k) as f64 * g).sum::<f64>();
+        let var: f64 = 2.0
+            * t.g
+                .iter()
+                .enumerate()
+                .map(|(k, g)| (k * k) as f64 * g)
+                .sum::<f64>();
         assert!((var - sigma * sigma).abs() < 1e-9);
     }
 
@@ -125,7 +133,8 @@ mod tests {
             let mut re = 0.0;
             for k in -9i64..=9 {
                 let x = k.rem_euclid(p as i64) as f64;
-                re += t[k.unsigned_abs() as usize] * (std::f64::consts::TAU * x * m as f64 / p as f64).cos();
+                re += t[k.unsigned_abs() as usize]
+                    * (std::f64::consts::TAU * x * m as f64 / p as f64).cos();
             }
             assert!((re - sm).abs() < 1e-12);
         }

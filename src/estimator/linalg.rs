@@ -117,7 +117,11 @@ pub fn spd_inverse(a: &[f64], n: usize) -> Vec<f64> {
     let mut m = a.to_vec();
     let mut ridge = 0.0;
     while !cholesky_sub(&m, n, &idx, &mut l) {
-        ridge = if ridge == 0.0 { 1e-12 * trace.max(f64::MIN_POSITIVE) } else { ridge * 10.0 };
+        ridge = if ridge == 0.0 {
+            1e-12 * trace.max(f64::MIN_POSITIVE)
+        } else {
+            ridge * 10.0
+        };
         m.copy_from_slice(a);
         for i in 0..n {
             m[i * n + i] += ridge;
@@ -151,8 +155,14 @@ pub fn nnls(a: &[f64], b: &[f64], n: usize, v: &mut [f64]) -> Option<usize> {
     let mut l = [0.0f64; NNLS_MAX * NNLS_MAX];
     let mut z = [0.0f64; NNLS_MAX];
     let mut grad = [0.0f64; NNLS_MAX];
-    let scale = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max).max(f64::MIN_POSITIVE);
-    let bscale = b[..n].iter().fold(0.0f64, |m, x| m.max(x.abs())).max(f64::MIN_POSITIVE);
+    let scale = (0..n)
+        .map(|i| a[i * n + i])
+        .fold(0.0f64, f64::max)
+        .max(f64::MIN_POSITIVE);
+    let bscale = b[..n]
+        .iter()
+        .fold(0.0f64, |m, x| m.max(x.abs()))
+        .max(f64::MIN_POSITIVE);
     let tol = 1e-12 * bscale.max(scale * v[..n].iter().fold(0.0f64, |m, x| m.max(x.abs())));
     for i in 0..n {
         v[i] = v[i].max(0.0);
@@ -250,7 +260,8 @@ mod tests {
         let mut a = vec![0.0; n * n];
         for i in 0..n {
             for j in 0..n {
-                a[i * n + j] = 1.0 / (1.0 + i as f64 + j as f64) + if i == j { 0.1 * i as f64 } else { 0.0 };
+                a[i * n + j] =
+                    1.0 / (1.0 + i as f64 + j as f64) + if i == j { 0.1 * i as f64 } else { 0.0 };
             }
         }
         let (vals, vecs) = symmetric_eigen(&a, n);
@@ -259,7 +270,9 @@ mod tests {
         }
         for i in 0..n {
             for j in 0..n {
-                let r: f64 = (0..n).map(|k| vecs[i * n + k] * vals[k] * vecs[j * n + k]).sum();
+                let r: f64 = (0..n)
+                    .map(|k| vecs[i * n + k] * vals[k] * vecs[j * n + k])
+                    .sum();
                 assert!((r - a[i * n + j]).abs() < 1e-12);
             }
         }
@@ -285,7 +298,10 @@ mod tests {
             for (t, &i) in idx.iter().enumerate() {
                 v[i] = z[t];
             }
-            let f: f64 = 0.5 * (0..n).map(|i| (0..n).map(|j| v[i] * a[i * n + j] * v[j]).sum::<f64>()).sum::<f64>()
+            let f: f64 = 0.5
+                * (0..n)
+                    .map(|i| (0..n).map(|j| v[i] * a[i * n + j] * v[j]).sum::<f64>())
+                    .sum::<f64>()
                 - (0..n).map(|i| b[i] * v[i]).sum::<f64>();
             if f < best_f {
                 best_f = f;
@@ -300,16 +316,21 @@ mod tests {
         let n = 6;
         for seed in 0..40u64 {
             // A = MᵀM + small ridge, b random: varied active sets.
-            let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let mut s = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             let mut rnd = || {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
             };
             let m: Vec<f64> = (0..n * n).map(|_| rnd()).collect();
             let mut a = vec![0.0; n * n];
             for i in 0..n {
                 for j in 0..n {
-                    a[i * n + j] = (0..n).map(|k| m[k * n + i] * m[k * n + j]).sum::<f64>() + if i == j { 1e-3 } else { 0.0 };
+                    a[i * n + j] = (0..n).map(|k| m[k * n + i] * m[k * n + j]).sum::<f64>()
+                        + if i == j { 1e-3 } else { 0.0 };
                 }
             }
             let b: Vec<f64> = (0..n).map(|_| rnd()).collect();
@@ -318,7 +339,10 @@ mod tests {
                 let mut v = warm;
                 nnls(&a, &b, n, &mut v).expect("positive definite");
                 for i in 0..n {
-                    assert!((v[i] - want[i]).abs() < 1e-9, "seed {seed}: {v:?} vs {want:?}");
+                    assert!(
+                        (v[i] - want[i]).abs() < 1e-9,
+                        "seed {seed}: {v:?} vs {want:?}"
+                    );
                 }
             }
         }

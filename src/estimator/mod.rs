@@ -235,7 +235,11 @@ impl Estimate {
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum EstimateError {
     #[error("{what}: {got} images given, expected {expected}")]
-    Count { what: &'static str, got: usize, expected: usize },
+    Count {
+        what: &'static str,
+        got: usize,
+        expected: usize,
+    },
     #[error("{what} {index} is {got_w}x{got_h}, expected {want_w}x{want_h} like the first irradiance image")]
     Size {
         what: &'static str,
@@ -267,7 +271,11 @@ pub enum EstimateError {
     #[error("the number of Gaussians must be at least 1 (got 0)")]
     NoGaussians,
     #[error("ROI {roi:?} is empty or outside the {width}x{height} frame")]
-    RoiOutside { roi: Rect, width: usize, height: usize },
+    RoiOutside {
+        roi: Rect,
+        width: usize,
+        height: usize,
+    },
     #[error("no valid pixel in the fit region {rect:?}")]
     NoValidPixels { rect: Rect },
     #[error("config {field} = {value}: {reason}")]
@@ -285,7 +293,11 @@ pub enum EstimateError {
 }
 
 /// Validated view of a channel's input.
-pub(crate) fn validate(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> Result<(), EstimateError> {
+pub(crate) fn validate(
+    data: &ChannelData,
+    roi: Rect,
+    cfg: &EstimatorConfig,
+) -> Result<(), EstimateError> {
     validate_config(cfg, roi)?;
     let nl = data.irradiance.len();
     if data.observed.len() != nl {
@@ -336,7 +348,10 @@ pub(crate) fn validate(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> 
     }
     for &i in &cfg.heldout.indices(nl) {
         if i >= nl {
-            return Err(EstimateError::HeldOutIndex { index: i, count: nl });
+            return Err(EstimateError::HeldOutIndex {
+                index: i,
+                count: nl,
+            });
         }
     }
     let held = cfg.heldout.indices(nl).len();
@@ -373,12 +388,14 @@ pub(crate) fn validate(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> 
         }
     }
     for (index, p) in data.irradiance.iter().enumerate() {
-        let lit = (fit.y..fit.y + fit.height).any(|y| (fit.x..fit.x + fit.width).any(|x| p.get(x, y) != 0.0));
+        let lit = (fit.y..fit.y + fit.height)
+            .any(|y| (fit.x..fit.x + fit.width).any(|x| p.get(x, y) != 0.0));
         if !lit {
             return Err(EstimateError::ZeroIrradiance { index, rect: fit });
         }
     }
-    let any_valid = (fit.y..fit.y + fit.height).any(|y| (fit.x..fit.x + fit.width).any(|x| valid(x, y)));
+    let any_valid =
+        (fit.y..fit.y + fit.height).any(|y| (fit.x..fit.x + fit.width).any(|x| valid(x, y)));
     if !any_valid {
         return Err(EstimateError::NoValidPixels { rect: fit });
     }
@@ -391,7 +408,11 @@ pub fn min_patterns(gaussians: usize) -> usize {
     gaussians.max(2)
 }
 
-fn config_err(field: &'static str, value: impl std::fmt::Debug, reason: &'static str) -> EstimateError {
+fn config_err(
+    field: &'static str,
+    value: impl std::fmt::Debug,
+    reason: &'static str,
+) -> EstimateError {
     EstimateError::Config {
         field,
         value: format!("{value:?}"),
@@ -404,16 +425,32 @@ fn validate_config(cfg: &EstimatorConfig, roi: Rect) -> Result<(), EstimateError
         return Err(EstimateError::NoGaussians);
     }
     if cfg.gaussians > linalg::NNLS_MAX {
-        return Err(config_err("gaussians", cfg.gaussians, "at most 32 Gaussians are supported"));
+        return Err(config_err(
+            "gaussians",
+            cfg.gaussians,
+            "at most 32 Gaussians are supported",
+        ));
     }
     if !(cfg.sigma_min_px.is_finite() && cfg.sigma_min_px > 0.0) {
-        return Err(config_err("sigma_min_px", cfg.sigma_min_px, "must be finite and > 0"));
+        return Err(config_err(
+            "sigma_min_px",
+            cfg.sigma_min_px,
+            "must be finite and > 0",
+        ));
     }
     if !(cfg.sigma_max_px.is_finite() && cfg.sigma_max_px > cfg.sigma_min_px) {
-        return Err(config_err("sigma_max_px", cfg.sigma_max_px, "must be finite and > sigma_min_px"));
+        return Err(config_err(
+            "sigma_max_px",
+            cfg.sigma_max_px,
+            "must be finite and > sigma_min_px",
+        ));
     }
     if !(cfg.min_sigma_ratio.is_finite() && cfg.min_sigma_ratio > 1.0) {
-        return Err(config_err("min_sigma_ratio", cfg.min_sigma_ratio, "must be finite and > 1"));
+        return Err(config_err(
+            "min_sigma_ratio",
+            cfg.min_sigma_ratio,
+            "must be finite and > 1",
+        ));
     }
     let span = cfg.min_sigma_ratio.powi(cfg.gaussians as i32 - 1);
     if cfg.sigma_min_px * span > cfg.sigma_max_px {
@@ -425,12 +462,18 @@ fn validate_config(cfg: &EstimatorConfig, roi: Rect) -> Result<(), EstimateError
     }
     if let Some(s) = &cfg.sigma_init_px {
         if s.len() != cfg.gaussians {
-            return Err(config_err("sigma_init_px", s, "needs one width per Gaussian"));
+            return Err(config_err(
+                "sigma_init_px",
+                s,
+                "needs one width per Gaussian",
+            ));
         }
         let ok_bounds = s
             .iter()
             .all(|&v| v.is_finite() && v >= cfg.sigma_min_px && v <= cfg.sigma_max_px);
-        let ok_order = s.windows(2).all(|p| p[0] >= cfg.min_sigma_ratio * p[1] * (1.0 - 1e-12));
+        let ok_order = s
+            .windows(2)
+            .all(|p| p[0] >= cfg.min_sigma_ratio * p[1] * (1.0 - 1e-12));
         if !ok_bounds || !ok_order {
             return Err(config_err(
                 "sigma_init_px",
@@ -451,7 +494,11 @@ fn validate_config(cfg: &EstimatorConfig, roi: Rect) -> Result<(), EstimateError
         }
     }
     if cfg.rank_tolerance >= 1.0 {
-        return Err(config_err("rank_tolerance", cfg.rank_tolerance, "must be < 1"));
+        return Err(config_err(
+            "rank_tolerance",
+            cfg.rank_tolerance,
+            "must be < 1",
+        ));
     }
     let _ = roi;
     Ok(())
@@ -481,6 +528,11 @@ pub fn default_sigma_init(cfg: &EstimatorConfig, roi: Rect) -> Vec<f64> {
             .map(|i| hi * (lo / hi).powf(i as f64 / (ng - 1) as f64))
             .collect()
     };
-    optimise::project_sigmas(&mut s, cfg.sigma_min_px, cfg.sigma_max_px, cfg.min_sigma_ratio);
+    optimise::project_sigmas(
+        &mut s,
+        cfg.sigma_min_px,
+        cfg.sigma_max_px,
+        cfg.min_sigma_ratio,
+    );
     s
 }

@@ -76,10 +76,23 @@ pub fn dot<T: Real>(a: &[T], b: &[T]) -> f64 {
 
 impl<T: Real> Problem<T> {
     /// `e`, `target`: `r` planes of `w·h`; `mask`: `w·h`, 1 = valid.
-    pub fn new(w: usize, h: usize, ng: usize, radius: usize, e: Vec<T>, target: Vec<T>, mask: Vec<T>) -> Problem<T> {
+    pub fn new(
+        w: usize,
+        h: usize,
+        ng: usize,
+        radius: usize,
+        e: Vec<T>,
+        target: Vec<T>,
+        mask: Vec<T>,
+    ) -> Problem<T> {
         let n = w * h;
         let r = e.len() / n.max(1);
-        let conv = Conv2::new(w, h, radius.min(w.saturating_sub(1)), radius.min(h.saturating_sub(1)));
+        let conv = Conv2::new(
+            w,
+            h,
+            radius.min(w.saturating_sub(1)),
+            radius.min(h.saturating_sub(1)),
+        );
         let spec = conv.spec_len();
         let mut e_hat = vec![Complex::default(); r * spec];
         e_hat
@@ -159,15 +172,27 @@ impl<T: Real> Problem<T> {
             || self.ws(),
             |s, (i, out)| {
                 let (h, l) = (i / r, i % r);
-                self.conv
-                    .inverse_mul(plane(&self.e_hat, l, spec), &k.gx[h], &k.gy[h], out, &mut s.ws);
+                self.conv.inverse_mul(
+                    plane(&self.e_hat, l, spec),
+                    &k.gx[h],
+                    &k.gy[h],
+                    out,
+                    &mut s.ws,
+                );
             },
         );
         c
     }
 
     /// `out = M ⊙ A(w)` (the masked model, linear in `w`) and its spectra.
-    pub fn apply(&self, k: &Kernels<T>, c: &[T], w: &[T], out: &mut [T], out_hat: &mut [Complex<T>]) {
+    pub fn apply(
+        &self,
+        k: &Kernels<T>,
+        c: &[T],
+        w: &[T],
+        out: &mut [T],
+        out_hat: &mut [Complex<T>],
+    ) {
         let (n, r, ng) = (self.n, self.r, self.ng);
         let spec = self.spec_len();
         let half = T::of(0.5);
@@ -222,7 +247,9 @@ impl<T: Real> Problem<T> {
                     let el = plane(&self.e, l, n);
                     let dl = plane(d, l, n);
                     let ch = plane(c, hh * r + l, n);
-                    for ((((gv, &ev), &xv), &dv), &cv) in g.iter_mut().zip(el).zip(x.iter()).zip(dl).zip(ch) {
+                    for ((((gv, &ev), &xv), &dv), &cv) in
+                        g.iter_mut().zip(el).zip(x.iter()).zip(dl).zip(ch)
+                    {
                         *gv += half * (ev * xv + dv * cv);
                     }
                 }
@@ -233,7 +260,13 @@ impl<T: Real> Problem<T> {
     /// `∂F/∂σ_h` at weights `w` for the masked residual `d` (spectra
     /// `d_hat`): `Σ_l ½⟨D_l, G'_h ∗ (W_h Ê_l)⟩ + ½⟨D_l W_h, G'_h ∗ Ê_l⟩`,
     /// both evaluated in the frequency domain (Parseval).
-    pub fn sigma_gradient(&self, k: &Kernels<T>, w: &[T], d: &[T], d_hat: &[Complex<T>]) -> Vec<f64> {
+    pub fn sigma_gradient(
+        &self,
+        k: &Kernels<T>,
+        w: &[T],
+        d: &[T],
+        d_hat: &[Complex<T>],
+    ) -> Vec<f64> {
         let (n, r, ng) = (self.n, self.r, self.ng);
         let spec = self.spec_len();
         (0..ng)
@@ -251,11 +284,15 @@ impl<T: Real> Problem<T> {
                         for ((xv, &a), &b) in x.iter_mut().zip(wh).zip(el) {
                             *xv = a * b;
                         }
-                        let blur = self.conv.forward_inner_deriv(x, plane(d_hat, l, spec), kd, ws);
+                        let blur = self
+                            .conv
+                            .forward_inner_deriv(x, plane(d_hat, l, spec), kd, ws);
                         for ((xv, &a), &b) in x.iter_mut().zip(wh).zip(dl) {
                             *xv = a * b;
                         }
-                        let local = self.conv.forward_inner_deriv(x, plane(&self.e_hat, l, spec), kd, ws);
+                        let local =
+                            self.conv
+                                .forward_inner_deriv(x, plane(&self.e_hat, l, spec), kd, ws);
                         // The kernels carry 1/(px·py), which is exactly
                         // Parseval's factor for an unnormalised DFT.
                         total += 0.5 * (blur + local);
@@ -267,7 +304,14 @@ impl<T: Real> Problem<T> {
     }
 
     /// Residual `d = M ⊙ (A w) - M ⊙ I` from `aw = M ⊙ A w`, with spectra.
-    pub fn residual_from(&self, aw: &[T], aw_hat: &[Complex<T>], d: &mut [T], d_hat: &mut [Complex<T>], target_hat: &[Complex<T>]) {
+    pub fn residual_from(
+        &self,
+        aw: &[T],
+        aw_hat: &[Complex<T>],
+        d: &mut [T],
+        d_hat: &mut [Complex<T>],
+        target_hat: &[Complex<T>],
+    ) {
         d.par_iter_mut()
             .zip(aw.par_iter().zip(self.target.par_iter()))
             .for_each(|(o, (&a, &t))| *o = a - t);
@@ -283,7 +327,10 @@ impl<T: Real> Problem<T> {
         let mut out = vec![Complex::default(); self.r * spec];
         out.par_chunks_mut(spec)
             .zip(self.target.par_chunks(n))
-            .for_each_init(|| self.conv.workspace(), |ws, (s, x)| self.conv.forward(x, s, ws));
+            .for_each_init(
+                || self.conv.workspace(),
+                |ws, (s, x)| self.conv.forward(x, s, ws),
+            );
         out
     }
 }

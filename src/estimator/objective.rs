@@ -72,13 +72,24 @@ impl<T: Real> Objective<T> {
             }
         }
         let m: Vec<T> = match mask {
-            Some(m) => m.iter().map(|&b| if b { T::one() } else { T::zero() }).collect(),
+            Some(m) => m
+                .iter()
+                .map(|&b| if b { T::one() } else { T::zero() })
+                .collect(),
             None => vec![T::one(); n],
         };
         let flat = |s: &[Vec<T>]| s.iter().flat_map(|p| p.iter().copied()).collect::<Vec<T>>();
         let radius = support_radius(sigma_max, width, height);
         Ok(Objective {
-            problem: Problem::new(width, height, gaussians, radius, flat(irradiance), flat(observed), m),
+            problem: Problem::new(
+                width,
+                height,
+                gaussians,
+                radius,
+                flat(irradiance),
+                flat(observed),
+                m,
+            ),
         })
     }
 
@@ -95,7 +106,11 @@ impl<T: Real> Objective<T> {
 
     pub fn value(&self, w: &[T], sigmas: &[f64]) -> f64 {
         let l = self.predict(w, sigmas);
-        let d: Vec<T> = l.iter().zip(&self.problem.target).map(|(&a, &b)| a - b).collect();
+        let d: Vec<T> = l
+            .iter()
+            .zip(&self.problem.target)
+            .map(|(&a, &b)| a - b)
+            .collect();
         0.5 * dot(&d, &d)
     }
 

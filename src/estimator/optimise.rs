@@ -133,7 +133,13 @@ const PIXEL_CHUNK: usize = 256;
 
 /// Ridge of the local initialisation towards a flat profile, relative to
 /// the mean diagonal of the local normal matrix.
-const INIT_RIDGE: f64 = 0.05;
+const INIT_RIDGE: f64 = 1e-6;
+
+/// Weight of the penalty on negative weights relative to the mean
+/// curvature of the data term per weight: a negative weight costs a
+/// hundred times what a positive one gains, so the penalty leaves
+/// negatives of about 1% of a typical gradient step, clamped at the end.
+const PENALTY: f64 = 100.0;
 
 /// Conjugate-gradient state between weight steps.
 struct Cg<T> {
@@ -165,7 +171,8 @@ pub struct Solver<'a, T: Real> {
     grad: Vec<T>,
     pub f: f64,
     cg: Option<Cg<T>>,
-    free: Vec<bool>,
+    /// Weight of the penalty on negative weights.
+    mu: f64,
     weight_steps: usize,
     // BFGS inverse Hessian in t = ln σ, and the last (t, ∇_t F).
     hinv: Option<Vec<f64>>,
@@ -175,7 +182,12 @@ pub struct Solver<'a, T: Real> {
 impl<'a, T: Real> Solver<'a, T> {
     /// A solver at widths `sigmas`; weights `w0` (or, if `None`, the
     /// per-pixel local initialisation, see [`Solver::local_init`]).
-    pub fn new(p: &'a Problem<T>, set: Settings, sigmas: &[f64], w0: Option<Vec<T>>) -> Solver<'a, T> {
+    pub fn new(
+        p: &'a Problem<T>,
+        set: Settings,
+        sigmas: &[f64],
+        w0: Option<Vec<T>>,
+    ) -> Solver<'a, T> {
         let kern = p.kernels(sigmas);
         let c = p.gathered(&kern);
         let precond = Precond::new(p, sigmas, set.precond_ridge);
@@ -193,7 +205,7 @@ impl<'a, T: Real> Solver<'a, T> {
             grad: vec![T::zero(); p.ng * p.n],
             f: 0.0,
             cg: None,
-            free: vec![true; p.ng * p.n],
+            mu: 0.0,
             weight_steps: 0,
             hinv: None,
             last_t: None,
@@ -202,6 +214,7 @@ impl<'a, T: Real> Solver<'a, T> {
             Some(w) => w,
             None => s.local_init(),
         };
+        s.mu = PENALTY * s.precond.curvature();
         let c = std::mem::take(&mut s.c);
         let trial = s.evaluate(s.kern.clone(), c, &s.w);
         s.install(trial);
@@ -209,7 +222,9 @@ impl<'a, T: Real> Solver<'a, T> {
     }
 
     pub fn rel_residual(&self) -> f64 {
-        ((2.0 * self.f + self.set.dropped_energy).max(0.0) / self.set.target_energy.max(f64::MIN_POSITIVE)).sqrt()
+        ((2.0 * self.f + self.set.dropped_energy).max(0.0)
+            / self.set.target_energy.max(f64::MIN_POSITIVE))
+        .sqrt()
     }
 
     /// Per-pixel NNLS on the local model `I_l(x) ≈ Σ_h w_h(x) C_hl(x)`: the
@@ -243,7 +258,9 @@ impl<'a, T: Real> Solver<'a, T> {
                             a[i * ng + j] = s;
                             a[j * ng + i] = s;
                         }
-                        b[i] = (0..r).map(|l| c[(i * r + l) * n + x].f64() * t[l * n + x].f64()).sum();
+                        b[i] = (0..r)
+                            .map(|l| c[(i * r + l) * n + x].f64() * t[l * n + x].f64())
+                            .sum();
                     }
                     // The local normal matrix is rank deficient (the
                     // patterns probe few frequencies): regularise towards
@@ -299,9 +316,16 @@ impl<'a, T: Real> Solver<'a, T> {
         self.p.apply(&kern, &c, w, &mut aw, &mut aw_hat);
         let mut d = vec![T::zero(); r * n];
         let mut d_hat = vec![Complex::default(); r * self.p.spec_len()];
-        self.p.residual_from(&aw, &aw_hat, &mut d, &mut d_hat, &self.target_hat);
+        self.p
+            .residual_from(&aw, &aw_hat, &mut d, &mut d_hat, &self.target_hat);
         let f = 0.5 * dot(&d, &d);
-        Trial { kern, c, d, d_hat, f }
+        Trial {
+            kern,
+            c,
+            d,
+            d_hat,
+            f,
+        }
     }
 
     /// Makes `t` the current state and recomputes the gradient.
@@ -313,6 +337,7 @@ impl<'a, T: Real> Solver<'a, T> {
         self.f = t.f;
         self.p
             .adjoint(&self.kern, &self.c, &self.d, &self.d_hat, &mut self.grad);
+        self.add_penalty_gradient();
         self.cg = None;
         // A preconditioner for nearby widths is still a good one; rebuild
         // only when a width moved by more than ~10%.
@@ -329,50 +354,49 @@ impl<'a, T: Real> Solver<'a, T> {
         }
     }
 
-    /// One projected preconditioned conjugate-gradient step on the weights;
-    /// returns the decrease of the objective.
+    /// The penalty's gradient `μ·min(w, 0)` added to `Aᵀd` in `self.grad`.
+    fn add_penalty_gradient(&mut self) {
+        let mu = T::of(self.mu);
+        self.grad
+            .par_iter_mut()
+            .zip(self.w.par_iter())
+            .for_each(|(g, &w)| {
+                if w < T::zero() {
+                    *g += mu * w;
+                }
+            });
+    }
+
+    /// `½ μ ‖min(w, 0)‖²`.
+    fn penalty(&self) -> f64 {
+        let neg: Vec<T> = self.w.par_iter().map(|&w| w.min(T::zero())).collect();
+        0.5 * self.mu * dot(&neg, &neg)
+    }
+
+    /// One preconditioned nonlinear conjugate-gradient step (Polak–Ribière+)
+    /// on `F(W) + ½ μ ‖min(W, 0)‖²`; returns the decrease of that sum.
     pub fn weight_step(&mut self) -> f64 {
         let (r, n, ng) = (self.p.r, self.p.n, self.p.ng);
         let spec = self.p.spec_len();
-        // Free variables: positive, or at zero with the gradient pointing
-        // into the interior.
         let zero = T::zero();
-        let free: Vec<bool> = self
-            .w
-            .par_iter()
-            .zip(self.grad.par_iter())
-            .map(|(&w, &g)| w > zero || g < zero)
-            .collect();
-        self.free = free;
-        let res: Vec<T> = self
-            .grad
-            .par_iter()
-            .zip(self.free.par_iter())
-            .map(|(&g, &f)| if f { -g } else { zero })
-            .collect();
+        let res: Vec<T> = self.grad.par_iter().map(|&g| -g).collect();
         let mut z = vec![zero; ng * n];
         self.precond.apply(self.p, &res, &mut z);
-        // Two-metric rule: a variable at zero moves only if the scaled
-        // direction also points into the interior.
-        z.par_iter_mut()
-            .zip(self.free.par_iter().zip(self.w.par_iter()))
-            .for_each(|(z, (&f, &w))| {
-                if !f || (w == T::zero() && *z < T::zero()) {
-                    *z = T::zero();
-                }
-            });
         let rz = dot(&res, &z);
         if !(rz > 0.0) {
             return 0.0;
         }
-        // Polak–Ribière+ (restarts itself when the free set changes).
         let p = match self.cg.take() {
-            Some(Cg { mut p, r: r_old, rz: rz_old }) => {
+            Some(Cg {
+                mut p,
+                r: r_old,
+                rz: rz_old,
+            }) => {
                 let beta = ((rz - dot(&z, &r_old)) / rz_old).max(0.0);
                 let tb = T::of(beta);
                 p.par_iter_mut()
-                    .zip(z.par_iter().zip(self.free.par_iter()))
-                    .for_each(|(p, (&z, &f))| *p = if f { z + tb * *p } else { T::zero() });
+                    .zip(z.par_iter())
+                    .for_each(|(p, &z)| *p = z + tb * *p);
                 p
             }
             None => z,
@@ -380,80 +404,42 @@ impl<'a, T: Real> Solver<'a, T> {
         let mut q = vec![zero; r * n];
         let mut q_hat = vec![Complex::default(); r * spec];
         self.p.apply(&self.kern, &self.c, &p, &mut q, &mut q_hat);
-        let rp = dot(&res, &p);
+        let gp = -dot(&res, &p);
         let qq = dot(&q, &q);
-        if !(rp > 0.0 && qq > 0.0) {
+        if !(gp < 0.0 && qq > 0.0) {
+            self.cg = None;
             return 0.0;
         }
-        let alpha = rp / qq;
-        let tau = max_step(&self.w, &p);
-        let f0 = self.f;
-        if std::env::var("SS_DEBUG").is_ok() {
-            let nfree = self.free.iter().filter(|&&f| f).count();
-            let nzero = self.w.iter().filter(|&&w| w == T::zero()).count();
-            let nclip = self.w.iter().zip(&p).filter(|(&w, &v)| (w + T::of(alpha) * v) < T::zero()).count();
-            eprintln!("step free {nfree} zero {nzero} clip {nclip} alpha {alpha:.3e} tau {tau:.3e} rel {:.3e}", self.rel_residual());
-        }
-        if alpha <= tau {
-            let ta = T::of(alpha);
-            self.w.par_iter_mut().zip(p.par_iter()).for_each(|(w, &v)| *w = (*w + ta * v).max(T::zero()));
-            axpy(&mut self.d, ta, &q);
-            axpy_c(&mut self.d_hat, ta, &q_hat);
-            self.f = 0.5 * dot(&self.d, &self.d);
-            self.cg = Some(Cg { p, r: res, rz });
-        } else {
-            // Project the minimiser along p onto W ≥ 0; the clipped part
-            // c = P(w + αp) - (w + αp) ≥ 0 needs its own model evaluation.
-            let ta = T::of(alpha);
-            let clip: Vec<T> = self
-                .w
-                .par_iter()
-                .zip(p.par_iter())
-                .map(|(&w, &v)| {
-                    let x = w + ta * v;
-                    if x < zero {
-                        -x
-                    } else {
-                        zero
-                    }
-                })
-                .collect();
-            let mut qc = vec![zero; r * n];
-            let mut qc_hat = vec![Complex::default(); r * spec];
-            self.p.apply(&self.kern, &self.c, &clip, &mut qc, &mut qc_hat);
-            let mut d1 = self.d.clone();
-            axpy(&mut d1, ta, &q);
-            axpy(&mut d1, T::one(), &qc);
-            let f1 = 0.5 * dot(&d1, &d1);
-            if f1 < f0 {
-                self.w
-                    .par_iter_mut()
-                    .zip(p.par_iter())
-                    .for_each(|(w, &v)| *w = (*w + ta * v).max(T::zero()));
-                self.d = d1;
-                axpy_c(&mut self.d_hat, ta, &q_hat);
-                axpy_c(&mut self.d_hat, T::one(), &qc_hat);
-                self.f = f1;
-            } else {
-                // Rare: the projection undid the progress; stop at the
-                // first bound along p instead (always a decrease).
-                let tt = T::of(tau);
-                self.w.par_iter_mut().zip(p.par_iter()).for_each(|(w, &v)| *w = (*w + tt * v).max(T::zero()));
-                axpy(&mut self.d, tt, &q);
-                axpy_c(&mut self.d_hat, tt, &q_hat);
-                self.f = 0.5 * dot(&self.d, &self.d);
-            }
-            self.cg = None;
-        }
+        let alpha = penalised_line_search(&self.w, &p, gp, qq, self.mu);
+        let before = self.f + self.penalty();
+        let ta = T::of(alpha);
+        axpy(&mut self.w, ta, &p);
+        axpy(&mut self.d, ta, &q);
+        axpy_c(&mut self.d_hat, ta, &q_hat);
+        self.f = 0.5 * dot(&self.d, &self.d);
         self.p
             .adjoint(&self.kern, &self.c, &self.d, &self.d_hat, &mut self.grad);
+        self.add_penalty_gradient();
+        self.cg = Some(Cg { p, r: res, rz });
         self.weight_steps += 1;
-        f0 - self.f
+        before - self.f - self.penalty()
+    }
+
+    /// Ends the fit inside `W ≥ 0`: clamps the (small) negative weights the
+    /// penalty left and recomputes the residual.
+    fn clamp(&mut self) {
+        if self.w.iter().any(|&w| w < T::zero()) {
+            self.w.par_iter_mut().for_each(|w| *w = w.max(T::zero()));
+            let c = std::mem::take(&mut self.c);
+            let t = self.evaluate(self.kern.clone(), c, &self.w);
+            self.install(t);
+        }
     }
 
     /// `∂F/∂σ` at the current state.
     pub fn sigma_gradient(&self) -> Vec<f64> {
-        self.p.sigma_gradient(&self.kern, &self.w, &self.d, &self.d_hat)
+        self.p
+            .sigma_gradient(&self.kern, &self.w, &self.d, &self.d_hat)
     }
 
     /// The model at widths `sigmas` with the current weights.
@@ -494,7 +480,9 @@ impl<'a, T: Real> Solver<'a, T> {
         }
         const MAX_STEP: f64 = 0.25;
         let mut p: Vec<f64> = match &self.hinv {
-            Some(h) => (0..ng).map(|i| -(0..ng).map(|j| h[i * ng + j] * g[j]).sum::<f64>()).collect(),
+            Some(h) => (0..ng)
+                .map(|i| -(0..ng).map(|j| h[i * ng + j] * g[j]).sum::<f64>())
+                .collect(),
             // No curvature yet: a steepest-descent step of 0.1 in ln σ.
             None => g.iter().map(|v| -0.1 * v / gnorm).collect(),
         };
@@ -505,9 +493,23 @@ impl<'a, T: Real> Solver<'a, T> {
             }
         }
         let at = |alpha: f64| -> (Vec<f64>, f64) {
-            let mut s: Vec<f64> = t.iter().zip(&p).map(|(a, b)| (a + alpha * b).exp()).collect();
-            project_sigmas(&mut s, self.set.sigma_min, self.set.sigma_max, self.set.min_ratio);
-            let pred: f64 = s.iter().zip(&t).zip(&g).map(|((a, b), gg)| (a.ln() - b) * gg).sum();
+            let mut s: Vec<f64> = t
+                .iter()
+                .zip(&p)
+                .map(|(a, b)| (a + alpha * b).exp())
+                .collect();
+            project_sigmas(
+                &mut s,
+                self.set.sigma_min,
+                self.set.sigma_max,
+                self.set.min_ratio,
+            );
+            let pred: f64 = s
+                .iter()
+                .zip(&t)
+                .zip(&g)
+                .map(|((a, b), gg)| (a.ln() - b) * gg)
+                .sum();
             (s, pred)
         };
         let f0 = self.f;
@@ -590,6 +592,7 @@ impl<'a, T: Real> Solver<'a, T> {
                 break;
             }
         }
+        self.clamp();
         if it == self.set.max_outer && self.rel_residual() <= self.set.target_rel_residual {
             stop = StopReason::Target;
         }
@@ -604,27 +607,57 @@ impl<'a, T: Real> Solver<'a, T> {
     }
 }
 
-/// Largest `τ ≥ 0` with `w + τ p ≥ 0` everywhere (∞ if `p ≥ 0`).
-fn max_step<T: Real>(w: &[T], p: &[T]) -> f64 {
+/// Exact minimiser of `φ(α) = F(w + αp) + ½ μ ‖min(w + αp, 0)‖²` where the
+/// data term is the quadratic `F + α·gp + ½ α² qq` (`gp = ∇φ(0)·p < 0`,
+/// `qq = ‖Ap‖²`). `φ'` is increasing and piecewise linear, so Newton's
+/// method from 0 reaches its root in a few steps; every step is `O(N)`
+/// and needs no model evaluation.
+fn penalised_line_search<T: Real>(w: &[T], p: &[T], gp: f64, qq: f64, mu: f64) -> f64 {
     const CHUNK: usize = 1 << 14;
-    let parts: Vec<f64> = w
-        .par_chunks(CHUNK)
-        .zip(p.par_chunks(CHUNK))
-        .map(|(wc, pc)| {
-            let mut tau = f64::INFINITY;
-            for (&wv, &pv) in wc.iter().zip(pc) {
-                if pv < T::zero() {
-                    tau = tau.min(wv.f64() / -pv.f64());
+    // φ'(α) and φ''(α); the penalty part of φ'(0) is already in gp.
+    let deriv = |alpha: f64| -> (f64, f64) {
+        let parts: Vec<(f64, f64)> = w
+            .par_chunks(CHUNK)
+            .zip(p.par_chunks(CHUNK))
+            .map(|(wc, pc)| {
+                let (mut d1, mut d2) = (0.0, 0.0);
+                for (&wv, &pv) in wc.iter().zip(pc) {
+                    let (wv, pv) = (wv.f64(), pv.f64());
+                    let x = wv + alpha * pv;
+                    // Change of the penalty derivative from α = 0.
+                    let now = if x < 0.0 { x * pv } else { 0.0 };
+                    let then = if wv < 0.0 { wv * pv } else { 0.0 };
+                    d1 += now - then;
+                    if x < 0.0 {
+                        d2 += pv * pv;
+                    }
                 }
-            }
-            tau
-        })
-        .collect();
-    parts.into_iter().fold(f64::INFINITY, f64::min)
+                (d1, d2)
+            })
+            .collect();
+        let (d1, d2) = parts.iter().fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+        (gp + alpha * qq + mu * d1, qq + mu * d2)
+    };
+    let mut alpha = 0.0;
+    for _ in 0..30 {
+        let (d1, d2) = deriv(alpha);
+        if d1.abs() <= 1e-10 * gp.abs() || d2 <= 0.0 {
+            break;
+        }
+        let next = alpha - d1 / d2;
+        if (next - alpha).abs() <= 1e-12 * alpha.abs() {
+            alpha = next;
+            break;
+        }
+        alpha = next;
+    }
+    alpha.max(0.0)
 }
 
 fn axpy<T: Real>(y: &mut [T], a: T, x: &[T]) {
-    y.par_iter_mut().zip(x.par_iter()).for_each(|(y, &x)| *y += a * x);
+    y.par_iter_mut()
+        .zip(x.par_iter())
+        .for_each(|(y, &x)| *y += a * x);
 }
 
 fn axpy_c<T: Real>(y: &mut [Complex<T>], a: T, x: &[Complex<T>]) {
@@ -637,11 +670,14 @@ fn axpy_c<T: Real>(y: &mut [Complex<T>], a: T, x: &[Complex<T>]) {
 fn bfgs_update(h: &mut [f64], s: &[f64], y: &[f64], n: usize) {
     let sy: f64 = s.iter().zip(y).map(|(a, b)| a * b).sum();
     let rho = 1.0 / sy;
-    let hy: Vec<f64> = (0..n).map(|i| (0..n).map(|j| h[i * n + j] * y[j]).sum()).collect();
+    let hy: Vec<f64> = (0..n)
+        .map(|i| (0..n).map(|j| h[i * n + j] * y[j]).sum())
+        .collect();
     let yhy: f64 = y.iter().zip(&hy).map(|(a, b)| a * b).sum();
     for i in 0..n {
         for j in 0..n {
-            h[i * n + j] += -rho * (hy[i] * s[j] + s[i] * hy[j]) + (rho * rho * yhy + rho) * s[i] * s[j];
+            h[i * n + j] +=
+                -rho * (hy[i] * s[j] + s[i] * hy[j]) + (rho * rho * yhy + rho) * s[i] * s[j];
         }
     }
 }
@@ -668,6 +704,9 @@ mod tests {
         // Upper bound pushes the whole chain down.
         let mut u = vec![100.0, 99.0];
         project_sigmas(&mut u, 0.3, 10.0, 2.0);
-        assert!((u[0] - 10.0).abs() < 1e-9 && (u[1] - 5.0).abs() < 1e-9, "{u:?}");
+        assert!(
+            (u[0] - 10.0).abs() < 1e-9 && (u[1] - 5.0).abs() < 1e-9,
+            "{u:?}"
+        );
     }
 }

@@ -27,6 +27,8 @@ use rustfft::FftPlanner;
 
 pub struct Precond<T: Real> {
     ng: usize,
+    /// Mean diagonal of the symbols: the typical curvature per weight.
+    mean_diag: f64,
     /// Packed upper triangle of `H̃(ω)⁻¹` per half-spectrum bin.
     inv: Vec<T>,
     /// `D^{-½}` per pixel.
@@ -116,8 +118,14 @@ impl<T: Real> Precond<T> {
         let ry = problem.radius.min(problem.h.saturating_sub(1));
         let taps_x: Vec<Vec<f64>> = sigmas.iter().map(|&s| gaussian::taps(s, rx).g).collect();
         let taps_y: Vec<Vec<f64>> = sigmas.iter().map(|&s| gaussian::taps(s, ry).g).collect();
-        let spx: Vec<Vec<f64>> = taps_x.iter().map(|t| gaussian::spectrum(t, px, px)).collect();
-        let spy: Vec<Vec<f64>> = taps_y.iter().map(|t| gaussian::spectrum(t, py, py)).collect();
+        let spx: Vec<Vec<f64>> = taps_x
+            .iter()
+            .map(|t| gaussian::spectrum(t, px, px))
+            .collect();
+        let spy: Vec<Vec<f64>> = taps_y
+            .iter()
+            .map(|t| gaussian::spectrum(t, py, py))
+            .collect();
         let gx: Vec<Vec<f64>> = taps_x.iter().map(|t| periodise(t, px)).collect();
         let gy: Vec<Vec<f64>> = taps_y.iter().map(|t| periodise(t, py)).collect();
         // Buffers are row-major px (x fastest) by py.
@@ -147,7 +155,9 @@ impl<T: Real> Precond<T> {
             }
         }
         // Symbols on the half grid, per pair.
-        let pairs: Vec<(usize, usize)> = (0..ng).flat_map(|h| (h..ng).map(move |h2| (h, h2))).collect();
+        let pairs: Vec<(usize, usize)> = (0..ng)
+            .flat_map(|h| (h..ng).map(move |h2| (h, h2)))
+            .collect();
         let symbols: Vec<Vec<f64>> = pairs
             .iter()
             .map(|&(h, h2)| {
@@ -207,7 +217,17 @@ impl<T: Real> Precond<T> {
             .iter()
             .map(|&e| T::of((mean / e.max(1e-6 * mean)).sqrt()))
             .collect();
-        Precond { ng, inv, scale }
+        Precond {
+            ng,
+            mean_diag,
+            inv,
+            scale,
+        }
+    }
+
+    /// The typical curvature of the data term per weight.
+    pub fn curvature(&self) -> f64 {
+        self.mean_diag
     }
 
     /// `z = P⁻¹ g` (both `NG` planes of the region).

@@ -98,15 +98,28 @@ pub fn prepare<T: Real>(
         gram[j * nl + i] = v;
     }
     let (lambda, vecs) = symmetric_eigen(&gram, nl);
-    let top = lambda.first().copied().unwrap_or(0.0).max(f64::MIN_POSITIVE);
+    let top = lambda
+        .first()
+        .copied()
+        .unwrap_or(0.0)
+        .max(f64::MIN_POSITIVE);
     let tol2 = rank_tolerance * rank_tolerance;
-    let rank = lambda.iter().take_while(|&&l| l > tol2 * top).count().max(1);
+    let rank = lambda
+        .iter()
+        .take_while(|&&l| l > tol2 * top)
+        .count()
+        .max(1);
     let s_e = (lambda.iter().map(|l| l.max(0.0)).sum::<f64>() / (n * nl) as f64)
         .sqrt()
         .max(f64::MIN_POSITIVE);
     let valid = mask.iter().filter(|&&m| m > 0.0).count().max(1);
-    let obs_energy: f64 = obs.iter().map(|v| v.iter().map(|x| x * x).sum::<f64>()).sum();
-    let s_i = (obs_energy / (valid * nl) as f64).sqrt().max(f64::MIN_POSITIVE);
+    let obs_energy: f64 = obs
+        .iter()
+        .map(|v| v.iter().map(|x| x * x).sum::<f64>())
+        .sum();
+    let s_i = (obs_energy / (valid * nl) as f64)
+        .sqrt()
+        .max(f64::MIN_POSITIVE);
     let combine = |stack: &[Vec<f64>], k: usize, scale: f64| -> Vec<f64> {
         let mut out = vec![0.0; n];
         for (l, plane) in stack.iter().enumerate() {
@@ -117,11 +130,25 @@ pub fn prepare<T: Real>(
         }
         out
     };
-    let virt_e: Vec<Vec<f64>> = (0..rank).into_par_iter().map(|k| combine(&e, k, s_e)).collect();
-    let virt_i: Vec<Vec<f64>> = (0..nl).into_par_iter().map(|k| combine(&obs, k, s_i)).collect();
-    let dropped_energy: f64 = virt_i[rank..].iter().map(|v| v.iter().map(|x| x * x).sum::<f64>()).sum();
+    let virt_e: Vec<Vec<f64>> = (0..rank)
+        .into_par_iter()
+        .map(|k| combine(&e, k, s_e))
+        .collect();
+    let virt_i: Vec<Vec<f64>> = (0..nl)
+        .into_par_iter()
+        .map(|k| combine(&obs, k, s_i))
+        .collect();
+    let dropped_energy: f64 = virt_i[rank..]
+        .iter()
+        .map(|v| v.iter().map(|x| x * x).sum::<f64>())
+        .sum();
     let target_energy = obs_energy / (s_i * s_i);
-    let to_t = |stack: &[Vec<f64>]| -> Vec<T> { stack.iter().flat_map(|v| v.iter().map(|&x| T::of(x))).collect() };
+    let to_t = |stack: &[Vec<f64>]| -> Vec<T> {
+        stack
+            .iter()
+            .flat_map(|v| v.iter().map(|&x| T::of(x)))
+            .collect()
+    };
     let problem = Problem::new(
         rect.width,
         rect.height,

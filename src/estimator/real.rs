@@ -7,7 +7,9 @@ use rustfft::num_traits::Float;
 use rustfft::FftNum;
 use std::ops::{AddAssign, MulAssign, SubAssign};
 
-pub trait Real: FftNum + Float + AddAssign + SubAssign + MulAssign + Default + Send + Sync + 'static {
+pub trait Real:
+    FftNum + Float + AddAssign + SubAssign + MulAssign + Default + Send + Sync + 'static
+{
     fn of(v: f64) -> Self;
     fn f64(self) -> f64;
 }

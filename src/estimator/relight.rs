@@ -19,7 +19,9 @@ pub struct ScatteringModel {
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum RelightError {
-    #[error("model has {weights} weight maps for {sigmas} widths (need the same number, at least 1)")]
+    #[error(
+        "model has {weights} weight maps for {sigmas} widths (need the same number, at least 1)"
+    )]
     Shape { weights: usize, sigmas: usize },
     #[error("weight map {index} is {got_w}x{got_h}, expected {want_w}x{want_h}")]
     WeightSize {
@@ -40,7 +42,11 @@ pub enum RelightError {
     #[error("width σ_{index} = {sigma} must be finite and > 0")]
     Sigma { index: usize, sigma: f64 },
     #[error("{what} {index} has a non-finite value at pixel {pixel}")]
-    NonFinite { what: &'static str, index: usize, pixel: usize },
+    NonFinite {
+        what: &'static str,
+        index: usize,
+        pixel: usize,
+    },
 }
 
 impl ScatteringModel {
@@ -92,7 +98,13 @@ const BATCH: usize = 8;
 
 /// Predicts `L` for each light from flat weights `w` (`ng` planes of
 /// `width x height`) and widths `sigmas`. No checks: callers validate.
-pub(crate) fn predict<T: Real>(w: &[T], width: usize, height: usize, sigmas: &[f64], lights: &[Vec<T>]) -> Vec<Vec<T>> {
+pub(crate) fn predict<T: Real>(
+    w: &[T],
+    width: usize,
+    height: usize,
+    sigmas: &[f64],
+    lights: &[Vec<T>],
+) -> Vec<Vec<T>> {
     let n = width * height;
     let ng = sigmas.len();
     let smax = sigmas.iter().cloned().fold(0.0, f64::max);
@@ -120,7 +132,10 @@ pub fn relight(model: &ScatteringModel, light: &Plane<f32>) -> Result<Plane<f32>
 }
 
 /// The subsurface images `model` predicts under several light images.
-pub fn relight_planes(model: &ScatteringModel, lights: &[Plane<f32>]) -> Result<Vec<Plane<f32>>, RelightError> {
+pub fn relight_planes(
+    model: &ScatteringModel,
+    lights: &[Plane<f32>],
+) -> Result<Vec<Plane<f32>>, RelightError> {
     model.check()?;
     let (w, h) = (model.width(), model.height());
     for (index, l) in lights.iter().enumerate() {
@@ -141,7 +156,11 @@ pub fn relight_planes(model: &ScatteringModel, lights: &[Plane<f32>]) -> Result<
             });
         }
     }
-    let flat: Vec<f32> = model.weights.iter().flat_map(|p| p.data.iter().copied()).collect();
+    let flat: Vec<f32> = model
+        .weights
+        .iter()
+        .flat_map(|p| p.data.iter().copied())
+        .collect();
     let e: Vec<Vec<f32>> = lights.iter().map(|l| l.data.clone()).collect();
     let out = predict(&flat, w, h, &model.sigmas_px, &e);
     Ok(out

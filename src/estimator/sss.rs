@@ -26,7 +26,11 @@ pub enum SssError {
     #[error("channel {channel}: {what}")]
     Shape { channel: usize, what: String },
     #[error("width σ = {sigma} of channel {channel}, Gaussian {gaussian}, cannot be written as β = 1/σ²")]
-    Sigma { channel: usize, gaussian: usize, sigma: f64 },
+    Sigma {
+        channel: usize,
+        gaussian: usize,
+        sigma: f64,
+    },
     #[error("header {field} = {value} is too large")]
     Header { field: &'static str, value: usize },
     #[error("file ends early: {0}")]
@@ -34,7 +38,11 @@ pub enum SssError {
     #[error("{0} bytes follow the data")]
     Trailing(usize),
     #[error("β = {beta} (channel {channel}, Gaussian {gaussian}) is not a positive finite number")]
-    Beta { channel: usize, gaussian: usize, beta: f64 },
+    Beta {
+        channel: usize,
+        gaussian: usize,
+        beta: f64,
+    },
     #[error("i/o: {0}")]
     Io(#[from] io::Error),
 }
@@ -49,7 +57,11 @@ pub fn default_ksize(channels: &[ScatteringModel]) -> u32 {
 }
 
 /// Writes 1 or 3 channels (same size, same number of Gaussians) as `.sss`.
-pub fn write_sss(mut out: impl Write, channels: &[ScatteringModel], ksize: u32) -> Result<(), SssError> {
+pub fn write_sss(
+    mut out: impl Write,
+    channels: &[ScatteringModel],
+    ksize: u32,
+) -> Result<(), SssError> {
     if channels.len() != 1 && channels.len() != 3 {
         return Err(SssError::Channels(channels.len()));
     }
@@ -74,14 +86,24 @@ pub fn write_sss(mut out: impl Write, channels: &[ScatteringModel], ksize: u32) 
         for (gaussian, &sigma) in c.sigmas_px.iter().enumerate() {
             let beta = 1.0 / (sigma * sigma);
             if !(beta.is_finite() && beta > 0.0) {
-                return Err(SssError::Sigma { channel, gaussian, sigma });
+                return Err(SssError::Sigma {
+                    channel,
+                    gaussian,
+                    sigma,
+                });
             }
         }
     }
-    let header = |field, v: usize| u32::try_from(v).map_err(|_| SssError::Header { field, value: v });
+    let header =
+        |field, v: usize| u32::try_from(v).map_err(|_| SssError::Header { field, value: v });
     let rgb: Vec<&ScatteringModel> = (0..3).map(|c| &channels[c % channels.len()]).collect();
     let mut buf = Vec::with_capacity(16 + w * h * ng * 24 + ng * 24);
-    for v in [header("width", w)?, header("height", h)?, header("n_gauss", ng)?, ksize] {
+    for v in [
+        header("width", w)?,
+        header("height", h)?,
+        header("n_gauss", ng)?,
+        ksize,
+    ] {
         buf.extend_from_slice(&v.to_le_bytes());
     }
     for y in 0..h {
@@ -114,7 +136,14 @@ pub struct SssFile {
 pub fn read_sss(mut input: impl Read) -> Result<SssFile, SssError> {
     let mut head = [0u8; 16];
     input.read_exact(&mut head).map_err(SssError::Truncated)?;
-    let u = |i: usize| u32::from_le_bytes([head[4 * i], head[4 * i + 1], head[4 * i + 2], head[4 * i + 3]]) as usize;
+    let u = |i: usize| {
+        u32::from_le_bytes([
+            head[4 * i],
+            head[4 * i + 1],
+            head[4 * i + 2],
+            head[4 * i + 3],
+        ]) as usize
+    };
     let (w, h, ng, ksize) = (u(0), u(1), u(2), u(3) as u32);
     let count = w
         .checked_mul(h)

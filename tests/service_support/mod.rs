@@ -80,14 +80,20 @@ impl Server {
             .expect("POST");
         let status = r.status().as_u16();
         let text = r.text().await.expect("body");
-        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+        (
+            status,
+            serde_json::from_str(&text).unwrap_or(Value::String(text)),
+        )
     }
 
     pub async fn get(&self, path: &str) -> (u16, Value) {
         let r = self.client.get(self.url(path)).send().await.expect("GET");
         let status = r.status().as_u16();
         let text = r.text().await.expect("body");
-        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+        (
+            status,
+            serde_json::from_str(&text).unwrap_or(Value::String(text)),
+        )
     }
 
     pub async fn get_bytes(&self, path: &str) -> (u16, Vec<u8>) {
@@ -98,7 +104,11 @@ impl Server {
 
     /// Follow a job's event stream to its `end`, calling `on` for each event
     /// (return `false` to stop following early). Returns every event.
-    pub async fn follow(&self, id: &str, mut on: impl FnMut(&str, &Value) -> bool) -> Vec<(String, Value)> {
+    pub async fn follow(
+        &self,
+        id: &str,
+        mut on: impl FnMut(&str, &Value) -> bool,
+    ) -> Vec<(String, Value)> {
         use futures::StreamExt;
         let r = self
             .client
@@ -112,7 +122,10 @@ impl Server {
         let mut out = Vec::new();
         let deadline = Instant::now() + Duration::from_secs(600);
         while let Some(chunk) = stream.next().await {
-            assert!(Instant::now() < deadline, "job {id} did not end within 10 minutes");
+            assert!(
+                Instant::now() < deadline,
+                "job {id} did not end within 10 minutes"
+            );
             let chunk = chunk.expect("event stream");
             for ev in parser.push(&String::from_utf8_lossy(&chunk)) {
                 let v: Value = serde_json::from_str(&ev.data).expect("event data is JSON");
