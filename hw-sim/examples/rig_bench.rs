@@ -3,8 +3,39 @@
 //! target, virtual clock.
 //!
 //! `cargo run --release -p hw-sim --example rig_bench`
+//!
+//! Times are this thread's CPU time (Linux `/proc/thread-self/schedstat`),
+//! so a busy machine does not inflate them; elsewhere, wall time.
 
 use std::time::Instant;
+
+/// Nanoseconds this thread has run on a CPU, or wall time as a fallback.
+struct Timer {
+    wall: Instant,
+}
+
+impl Timer {
+    fn cpu_ns() -> Option<u64> {
+        let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+        s.split_whitespace().next()?.parse().ok()
+    }
+
+    fn start() -> (Timer, Option<u64>) {
+        (
+            Timer {
+                wall: Instant::now(),
+            },
+            Self::cpu_ns(),
+        )
+    }
+
+    fn seconds(&self, cpu0: Option<u64>) -> f64 {
+        match (cpu0, Self::cpu_ns()) {
+            (Some(a), Some(b)) => (b - a) as f64 * 1e-9,
+            _ => self.wall.elapsed().as_secs_f64(),
+        }
+    }
+}
 
 use hw_sim::{GreyRaster, Rect, Rig, RigConfig, SensorSettings, SimClock, Target};
 
@@ -21,11 +52,11 @@ fn main() -> Result<(), hw_sim::RigError> {
     })?;
     for target in [Target::Plate, Target::Material] {
         rig.set_target(target);
-        let t0 = Instant::now();
+        let (t0, c0) = Timer::start();
         // Geometry (sampling tables, fractions, kernel spectra) is built on
         // first use; time it apart.
         rig.capture(&GreyRaster::filled(pw, ph, 0), 0.16, 10.0)?;
-        let setup = t0.elapsed();
+        let setup = t0.seconds(c0);
         let (mut first, mut rest) = (0.0, 0.0);
         let exposures = [0.16, 0.32, 0.7, 1.4, 3.0];
         for p in 0..160 {
@@ -41,10 +72,10 @@ fn main() -> Result<(), hw_sim::RigError> {
                 (255.0 * (0.5 + 0.5 * (std::f64::consts::TAU * freq * u + phase).sin()) * sep) as u8
             });
             for (i, &e) in exposures.iter().enumerate() {
-                let t = Instant::now();
+                let (t, c) = Timer::start();
                 let f = rig.capture(&raster, e, 10.0)?;
                 std::hint::black_box(&f.pixels);
-                let dt = t.elapsed().as_secs_f64();
+                let dt = t.seconds(c);
                 if i == 0 {
                     first += dt;
                 } else {
@@ -53,8 +84,8 @@ fn main() -> Result<(), hw_sim::RigError> {
             }
         }
         println!(
-            "{target:?}: setup {:.0} ms; new projector image {:.1} ms/frame; cached image {:.2} ms/frame; 800 frames {:.2} s",
-            setup.as_secs_f64() * 1e3,
+            "{target:?} (CPU time): setup {:.0} ms; new projector image {:.1} ms/frame; cached image {:.2} ms/frame; 800 frames {:.2} s",
+            setup * 1e3,
             first / 160.0 * 1e3,
             rest / 640.0 * 1e3,
             first + rest

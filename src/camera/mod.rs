@@ -189,11 +189,12 @@ pub fn backends() -> Vec<Box<dyn CameraBackend>> {
 
 /// Backends this build leaves out, as (backend, cargo feature that adds it).
 pub fn backends_not_compiled() -> Vec<(&'static str, &'static str)> {
-    #[allow(unused_mut)]
-    let mut missing = Vec::new();
-    #[cfg(not(feature = "aravis"))]
-    missing.push(("aravis", "aravis"));
-    #[cfg(not(feature = "v4l"))]
-    missing.push(("v4l2", "v4l"));
-    missing
+    [
+        (cfg!(feature = "aravis"), ("aravis", "aravis")),
+        (cfg!(feature = "v4l"), ("v4l2", "v4l")),
+    ]
+    .into_iter()
+    .filter(|(compiled, _)| !compiled)
+    .map(|(_, missing)| missing)
+    .collect()
 }
