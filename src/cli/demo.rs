@@ -4,7 +4,7 @@
 //! estimate relit and compared with the simulation's ground truth.
 //!
 //! The last output line is one JSON object: `seconds`, `frames`,
-//! `relit_rel_rmse` (uniform light), `session` (the material session's
+//! `relit_rel_rmse` (uniform light over the ROI), `session` (the material session's
 //! directory), and the other figures printed above it.
 
 use crate::config::{ClockKind, Config};
@@ -80,8 +80,12 @@ pub fn stored_model(material: &Session) -> anyhow::Result<ScatteringModel> {
     })
 }
 
-/// Relit error of `model` against the simulation under three lights that
-/// lie inside the ROI (uniform, a vertical line, a disc).
+/// Relit error of `model` against the simulation under lights that lie
+/// inside the ROI: `uniform` (1 over the whole ROI), `line` (a vertical
+/// line through its centre), `disc` (radius ROI/8 at its centre); and
+/// `uniform_everywhere`: unit light also beyond the ROI, where the model
+/// knows neither weights nor light, so light scattering in from outside
+/// is missing from its prediction near the border.
 pub fn relit_errors(
     model: &ScatteringModel,
     sim: &hw_sim::Rig,
@@ -103,14 +107,16 @@ pub fn relit_errors(
         let (dx, dy) = ((i - cx) as f64, (j - cy) as f64);
         dx * dx + dy * dy <= r * r
     };
+    let all = move |_: i64, _: i64| true;
     let mut out = serde_json::Map::new();
-    let uniform = sim.truth_uniform();
+    let everywhere = sim.truth_uniform();
     let pred = relight(model, &Plane::filled(w, h, 1.0f32))?;
     out.insert(
-        "uniform".into(),
-        json!(rel_rmse(&pred.data, &uniform.bands[0])),
+        "uniform_everywhere".into(),
+        json!(rel_rmse(&pred.data, &everywhere.bands[0])),
     );
     for (name, f) in [
+        ("uniform", &all as &(dyn Fn(i64, i64) -> bool + Sync)),
         ("line", &line as &(dyn Fn(i64, i64) -> bool + Sync)),
         ("disc", &disc as &(dyn Fn(i64, i64) -> bool + Sync)),
     ] {
@@ -224,10 +230,11 @@ async fn demo(config: Config) -> anyhow::Result<()> {
     let sim = service.sim_rig().context("the demo rig is not simulated")?;
     let relit = relit_errors(&model, &sim, material.rig().roi)?;
     println!(
-        "relit vs ground truth (rel. RMSE): uniform {:.3e}, line {:.3e}, disc {:.3e}",
+        "relit vs ground truth (rel. RMSE): uniform {:.3e}, line {:.3e}, disc {:.3e}; uniform also beyond the ROI {:.3e}",
         relit["uniform"].as_f64().unwrap_or(f64::NAN),
         relit["line"].as_f64().unwrap_or(f64::NAN),
-        relit["disc"].as_f64().unwrap_or(f64::NAN)
+        relit["disc"].as_f64().unwrap_or(f64::NAN),
+        relit["uniform_everywhere"].as_f64().unwrap_or(f64::NAN)
     );
     let frames = service.metrics().frames_captured.load(Ordering::Relaxed);
     let seconds = t0.elapsed().as_secs_f64();
@@ -239,6 +246,7 @@ async fn demo(config: Config) -> anyhow::Result<()> {
             "relit_rel_rmse": relit["uniform"],
             "relit_line_rel_rmse": relit["line"],
             "relit_disc_rel_rmse": relit["disc"],
+            "relit_everywhere_rel_rmse": relit["uniform_everywhere"],
             "rel_residual": chan["rel_residual"],
             "heldout_rel_rmse": chan["heldout_rel_rmse"],
             "reference_seconds": reference_s,

@@ -133,7 +133,7 @@ const PIXEL_CHUNK: usize = 256;
 
 /// Ridge of the local initialisation towards a flat profile, relative to
 /// the mean diagonal of the local normal matrix.
-const INIT_RIDGE: f64 = 1e-6;
+const INIT_RIDGE: f64 = 0.05;
 
 /// Weight of the penalty on negative weights relative to the mean
 /// curvature of the data term per weight: a negative weight costs a
@@ -411,6 +411,15 @@ impl<'a, T: Real> Solver<'a, T> {
             return 0.0;
         }
         let alpha = penalised_line_search(&self.w, &p, gp, qq, self.mu);
+        if std::env::var("SS_DEBUG").is_ok() {
+            let nneg = self.w.iter().filter(|&&w| w < T::zero()).count();
+            eprintln!(
+                "step alpha {alpha:.3e} free-alpha {:.3e} neg {nneg} mu {:.3e} rel {:.3e}",
+                -gp / qq,
+                self.mu,
+                self.rel_residual()
+            );
+        }
         let before = self.f + self.penalty();
         let ta = T::of(alpha);
         axpy(&mut self.w, ta, &p);
