@@ -133,7 +133,7 @@ const PIXEL_CHUNK: usize = 256;
 
 /// Ridge of the local initialisation towards a flat profile, relative to
 /// the mean diagonal of the local normal matrix.
-const INIT_RIDGE: f64 = 0.05;
+const INIT_RIDGE: f64 = 1e-6;
 
 /// Weight of the penalty on negative weights relative to the mean
 /// curvature of the data term per weight: a negative weight costs a
@@ -214,7 +214,11 @@ impl<'a, T: Real> Solver<'a, T> {
             Some(w) => w,
             None => s.local_init(),
         };
-        s.mu = PENALTY * s.precond.curvature();
+        s.mu = std::env::var("SS_PENALTY")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(PENALTY)
+            * s.precond.curvature();
         let c = std::mem::take(&mut s.c);
         let trial = s.evaluate(s.kern.clone(), c, &s.w);
         s.install(trial);
@@ -437,11 +441,29 @@ impl<'a, T: Real> Solver<'a, T> {
     /// Ends the fit inside `W ≥ 0`: clamps the (small) negative weights the
     /// penalty left and recomputes the residual.
     fn clamp(&mut self) {
+        if std::env::var("SS_DEBUG").is_ok() {
+            let neg: Vec<f64> = self
+                .w
+                .iter()
+                .filter(|&&w| w < T::zero())
+                .map(|w| w.f64())
+                .collect();
+            let pos: f64 = self
+                .w
+                .iter()
+                .filter(|&&w| w > T::zero())
+                .map(|w| w.f64())
+                .sum();
+            eprintln!("final: {} negative, sum {:.3e}, min {:.3e}; positive sum {:.3e}; rel before clamp {:.3e}", neg.len(), neg.iter().sum::<f64>(), neg.iter().cloned().fold(0.0, f64::min), pos, self.rel_residual());
+        }
         if self.w.iter().any(|&w| w < T::zero()) {
             self.w.par_iter_mut().for_each(|w| *w = w.max(T::zero()));
             let c = std::mem::take(&mut self.c);
             let t = self.evaluate(self.kern.clone(), c, &self.w);
             self.install(t);
+            if std::env::var("SS_DEBUG").is_ok() {
+                eprintln!("rel after clamp {:.3e}", self.rel_residual());
+            }
         }
     }
 
