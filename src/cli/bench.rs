@@ -45,6 +45,9 @@ pub struct EstimatorArgs {
     /// Stop when the relative residual reaches this.
     #[arg(long, default_value_t = 1e-3)]
     pub target: f64,
+    /// Ridge prior weight (see docs/estimator.md).
+    #[arg(long, default_value_t = 1e-3)]
+    pub ridge: f64,
     /// Spatial smoothness prior weight (see docs/estimator.md).
     #[arg(long, default_value_t = 0.0)]
     pub spatial_prior: f64,
@@ -194,6 +197,7 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
         },
         target_rel_residual: a.target,
         priors: Priors {
+            ridge: a.ridge,
             spatial: a.spatial_prior,
             across_scales: a.scale_prior,
         },

@@ -246,6 +246,25 @@ impl Service {
         handle
     }
 
+    /// `Busy` naming the running capture, if one runs.
+    fn check_idle(&self) -> Result<(), ServiceError> {
+        Self::busy(&lock(&self.table))
+    }
+
+    fn busy(t: &Table) -> Result<(), ServiceError> {
+        match &t.capture {
+            Some(running) => Err(ServiceError::Busy {
+                running: running.clone(),
+                kind: t
+                    .jobs
+                    .get(running)
+                    .map(|j| j.snapshot().kind)
+                    .unwrap_or(JobKind::Material),
+            }),
+            None => Ok(()),
+        }
+    }
+
     /// Claim the rig for `id`, or say who holds it.
     fn claim_rig(&self, id: &str) -> Result<(), ServiceError> {
         if self.shutting_down.load(Ordering::SeqCst) {
@@ -254,17 +273,7 @@ impl Service {
             ));
         }
         let mut t = lock(&self.table);
-        if let Some(running) = &t.capture {
-            let kind = t
-                .jobs
-                .get(running)
-                .map(|j| j.snapshot().kind)
-                .unwrap_or(JobKind::Material);
-            return Err(ServiceError::Busy {
-                running: running.clone(),
-                kind,
-            });
-        }
+        Self::busy(&t)?;
         t.capture = Some(id.to_string());
         Ok(())
     }
@@ -318,6 +327,9 @@ impl Service {
         }
         let (_, settle) = request::resolve_timing(&req.exposures_s, req.settle_s, &self.config)?;
         let params = req.estimator.resolve(&self.config)?;
+        // A running capture is the first thing to report: the reference it
+        // may be taking is not complete yet.
+        self.check_idle()?;
         let reference =
             self.pick_reference(req.reference.as_deref(), req.exposures_s.as_deref())?;
         let bracket = reference.rig().exposure_bracket_s.clone();

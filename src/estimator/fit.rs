@@ -158,7 +158,12 @@ fn run_fit(
         precond_ridge: std::env::var("SS_RIDGE")
             .ok()
             .and_then(|v| v.parse().ok())
-            .unwrap_or(1e-3),
+            .unwrap_or(1e-6),
+        prior: super::prior::Prior {
+            ridge: cfg.priors.ridge,
+            spatial: cfg.priors.spatial,
+            across: cfg.priors.across_scales,
+        },
         target_energy: prep.target_energy,
         dropped_energy: prep.dropped_energy,
     };

@@ -23,6 +23,7 @@ pub mod objective;
 mod optimise;
 mod precond;
 mod prepare;
+mod prior;
 pub mod real;
 pub mod relight;
 pub mod sss;
@@ -78,14 +79,18 @@ impl HeldOut {
     }
 }
 
-/// Optional quadratic priors on the weights (all 0 by default). They trade
-/// a slightly higher data residual for profiles that extrapolate better to
-/// lights the patterns do not probe (see `docs/estimator.md`).
+/// Quadratic priors on the weights. They trade a slightly higher data
+/// residual for a well-posed problem and profiles that extrapolate better
+/// to lights the patterns do not probe (see `docs/estimator.md`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct Priors {
-    /// Weight of `Σ_h ‖∇W_h‖²` (spatial smoothness), relative to the data
-    /// term's scale.
+    /// Weight of `‖W‖²`, relative to the data term's mean curvature per
+    /// weight. The patterns leave directions of `W` undetermined; this small
+    /// ridge picks the smallest weights among equally good fits, keeps
+    /// them away from zero and makes the solve well conditioned.
+    pub ridge: f64,
+    /// Weight of `Σ_h ‖∇W_h‖²` (spatial smoothness), relative like `ridge`.
     pub spatial: f64,
     /// Weight of `Σ_h ‖W_h - W_{h+1}‖²` (smooth profiles across scales).
     pub across_scales: f64,
@@ -94,6 +99,7 @@ pub struct Priors {
 impl Default for Priors {
     fn default() -> Self {
         Priors {
+            ridge: 1e-3,
             spatial: 0.0,
             across_scales: 0.0,
         }
@@ -486,6 +492,7 @@ fn validate_config(cfg: &EstimatorConfig, roi: Rect) -> Result<(), EstimateError
         ("target_rel_residual", cfg.target_rel_residual),
         ("min_progress", cfg.min_progress),
         ("rank_tolerance", cfg.rank_tolerance),
+        ("priors.ridge", cfg.priors.ridge),
         ("priors.spatial", cfg.priors.spatial),
         ("priors.across_scales", cfg.priors.across_scales),
     ] {

@@ -26,6 +26,7 @@
 use super::linalg::nnls;
 use super::model::{dot, Kernels, Problem};
 use super::precond::Precond;
+use super::prior::Prior;
 use super::real::Real;
 use rayon::prelude::*;
 use rustfft::num_complex::Complex;
@@ -58,6 +59,9 @@ pub struct Settings {
     pub optimise_sigma: bool,
     /// Ridge of the preconditioner, relative to its mean diagonal.
     pub precond_ridge: f64,
+    /// Priors on the weights, relative to the mean curvature per weight of
+    /// the data term at the starting widths.
+    pub prior: Prior,
     /// `Σ M I²` and the constant from dropped pattern directions.
     pub target_energy: f64,
     pub dropped_energy: f64,
@@ -131,15 +135,9 @@ pub fn project_sigmas(s: &mut [f64], lo: f64, hi: f64, ratio: f64) {
 
 const PIXEL_CHUNK: usize = 256;
 
-/// Ridge of the local initialisation towards a flat profile, relative to
-/// the mean diagonal of the local normal matrix.
-const INIT_RIDGE: f64 = 1e-6;
-
-/// Weight of the penalty on negative weights relative to the mean
-/// curvature of the data term per weight: a negative weight costs a
-/// hundred times what a positive one gains, so the penalty leaves
-/// negatives of about 1% of a typical gradient step, clamped at the end.
-const PENALTY: f64 = 100.0;
+/// Ridge of the local initialisation, relative to the mean diagonal of the
+/// local normal matrix: the local problem is rank deficient.
+const INIT_RIDGE: f64 = 1e-3;
 
 /// Conjugate-gradient state between weight steps.
 struct Cg<T> {
@@ -171,8 +169,8 @@ pub struct Solver<'a, T: Real> {
     grad: Vec<T>,
     pub f: f64,
     cg: Option<Cg<T>>,
-    /// Weight of the penalty on negative weights.
-    mu: f64,
+    /// The prior in absolute units (fixed for the fit).
+    prior: Prior,
     weight_steps: usize,
     // BFGS inverse Hessian in t = ln σ, and the last (t, ∇_t F).
     hinv: Option<Vec<f64>>,
@@ -190,7 +188,13 @@ impl<'a, T: Real> Solver<'a, T> {
     ) -> Solver<'a, T> {
         let kern = p.kernels(sigmas);
         let c = p.gathered(&kern);
-        let precond = Precond::new(p, sigmas, set.precond_ridge);
+        let rel = set.prior;
+        let precond = Precond::new(p, sigmas, set.precond_ridge, |md| Prior {
+            ridge: rel.ridge * md,
+            spatial: rel.spatial * md,
+            across: rel.across * md,
+        });
+        let prior = precond.prior();
         let mut s = Solver {
             p,
             set,
@@ -205,7 +209,7 @@ impl<'a, T: Real> Solver<'a, T> {
             grad: vec![T::zero(); p.ng * p.n],
             f: 0.0,
             cg: None,
-            mu: 0.0,
+            prior,
             weight_steps: 0,
             hinv: None,
             last_t: None,
@@ -214,11 +218,6 @@ impl<'a, T: Real> Solver<'a, T> {
             Some(w) => w,
             None => s.local_init(),
         };
-        s.mu = std::env::var("SS_PENALTY")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(PENALTY)
-            * s.precond.curvature();
         let c = std::mem::take(&mut s.c);
         let trial = s.evaluate(s.kern.clone(), c, &s.w);
         s.install(trial);
@@ -234,8 +233,9 @@ impl<'a, T: Real> Solver<'a, T> {
     /// Per-pixel NNLS on the local model `I_l(x) ≈ Σ_h w_h(x) C_hl(x)`: the
     /// two halves of eq. 8 agree where weights are smooth at the kernel's
     /// scale, so this is close away from material boundaries, for the cost
-    /// of one pass. Pixels without data (masked) start at the mean of the
-    /// others.
+    /// of one pass. A small ridge spreads the weights over the widths the
+    /// local data cannot tell apart, so few start at zero. Pixels without
+    /// data (masked) start at the mean of the others.
     pub fn local_init(&self) -> Vec<T> {
         let (n, r, ng) = (self.p.n, self.p.r, self.p.ng);
         let c = &self.c;
@@ -266,18 +266,9 @@ impl<'a, T: Real> Solver<'a, T> {
                             .map(|l| c[(i * r + l) * n + x].f64() * t[l * n + x].f64())
                             .sum();
                     }
-                    // The local normal matrix is rank deficient (the
-                    // patterns probe few frequencies): regularise towards
-                    // a flat profile with the same albedo, which keeps the
-                    // start inside W > 0 where the solver moves freely.
                     let tr = (0..ng).map(|i| a[i * ng + i]).sum::<f64>() / ng as f64;
-                    let sa: f64 = a.iter().sum();
-                    let sb: f64 = b.iter().sum();
-                    let flat = if sa > 0.0 { (sb / sa).max(0.0) } else { 0.0 };
-                    let lambda = INIT_RIDGE * tr + f64::MIN_POSITIVE;
                     for i in 0..ng {
-                        a[i * ng + i] += lambda;
-                        b[i] += lambda * flat;
+                        a[i * ng + i] += INIT_RIDGE * tr + f64::MIN_POSITIVE;
                     }
                     let v = &mut out[(x - x0) * ng..(x - x0 + 1) * ng];
                     if nnls(&a, &b, ng, v).is_none() {
@@ -341,7 +332,7 @@ impl<'a, T: Real> Solver<'a, T> {
         self.f = t.f;
         self.p
             .adjoint(&self.kern, &self.c, &self.d, &self.d_hat, &mut self.grad);
-        self.add_penalty_gradient();
+        self.add_prior_gradient();
         self.cg = None;
         // A preconditioner for nearby widths is still a good one; rebuild
         // only when a width moved by more than ~10%.
@@ -353,41 +344,52 @@ impl<'a, T: Real> Solver<'a, T> {
             .map(|(a, b)| (a / b).ln().abs())
             .fold(0.0f64, f64::max);
         if moved > 0.1 {
-            self.precond = Precond::new(self.p, &self.kern.sigmas, self.set.precond_ridge);
+            let prior = self.prior;
+            self.precond =
+                Precond::new(self.p, &self.kern.sigmas, self.set.precond_ridge, |_| prior);
             self.precond_sigmas = self.kern.sigmas.clone();
         }
     }
 
-    /// The penalty's gradient `μ·min(w, 0)` added to `Aᵀd` in `self.grad`.
-    fn add_penalty_gradient(&mut self) {
-        let mu = T::of(self.mu);
-        self.grad
-            .par_iter_mut()
-            .zip(self.w.par_iter())
-            .for_each(|(g, &w)| {
-                if w < T::zero() {
-                    *g += mu * w;
-                }
-            });
+    /// Adds the prior's gradient `Q w` to `self.grad`.
+    fn add_prior_gradient(&mut self) {
+        let (ng, w, h) = (self.p.ng, self.p.w, self.p.h);
+        self.prior.apply_add(&self.w, &mut self.grad, ng, w, h);
     }
 
-    /// `½ μ ‖min(w, 0)‖²`.
-    fn penalty(&self) -> f64 {
-        let neg: Vec<T> = self.w.par_iter().map(|&w| w.min(T::zero())).collect();
-        0.5 * self.mu * dot(&neg, &neg)
+    /// The objective the weight step minimises: data term plus prior.
+    pub fn total(&self) -> f64 {
+        self.f + 0.5 * self.prior.quad(&self.w, self.p.ng, self.p.w, self.p.h)
     }
 
-    /// One preconditioned nonlinear conjugate-gradient step (Polak–Ribière+)
-    /// on `F(W) + ½ μ ‖min(W, 0)‖²`; returns the decrease of that sum.
+    /// One projected preconditioned conjugate-gradient step (Polak–Ribière+)
+    /// on the weights; returns the decrease of [`Solver::total`].
     pub fn weight_step(&mut self) -> f64 {
         let (r, n, ng) = (self.p.r, self.p.n, self.p.ng);
         let spec = self.p.spec_len();
         let zero = T::zero();
-        let res: Vec<T> = self.grad.par_iter().map(|&g| -g).collect();
+        // Free variables: positive, or at zero with the gradient pointing
+        // into the interior.
+        let res: Vec<T> = self
+            .grad
+            .par_iter()
+            .zip(self.w.par_iter())
+            .map(|(&g, &w)| if w > zero || g < zero { -g } else { zero })
+            .collect();
         let mut z = vec![zero; ng * n];
         self.precond.apply(self.p, &res, &mut z);
+        // Two-metric rule: a variable at zero moves only if the scaled
+        // direction points into the interior too.
+        z.par_iter_mut()
+            .zip(res.par_iter().zip(self.w.par_iter()))
+            .for_each(|(z, (&rv, &w))| {
+                if w <= zero && (rv == zero || *z < zero) {
+                    *z = zero;
+                }
+            });
         let rz = dot(&res, &z);
         if !(rz > 0.0) {
+            self.cg = None;
             return 0.0;
         }
         let p = match self.cg.take() {
@@ -398,9 +400,13 @@ impl<'a, T: Real> Solver<'a, T> {
             }) => {
                 let beta = ((rz - dot(&z, &r_old)) / rz_old).max(0.0);
                 let tb = T::of(beta);
+                // Keep the old direction only where the variable may move.
                 p.par_iter_mut()
-                    .zip(z.par_iter())
-                    .for_each(|(p, &z)| *p = z + tb * *p);
+                    .zip(z.par_iter().zip(self.w.par_iter()))
+                    .for_each(|(p, (&z, &w))| {
+                        let v = z + tb * *p;
+                        *p = if w <= zero && v < zero { zero } else { v };
+                    });
                 p
             }
             None => z,
@@ -408,63 +414,85 @@ impl<'a, T: Real> Solver<'a, T> {
         let mut q = vec![zero; r * n];
         let mut q_hat = vec![Complex::default(); r * spec];
         self.p.apply(&self.kern, &self.c, &p, &mut q, &mut q_hat);
+        let (wd, hd) = (self.p.w, self.p.h);
         let gp = -dot(&res, &p);
-        let qq = dot(&q, &q);
-        if !(gp < 0.0 && qq > 0.0) {
+        let curv = dot(&q, &q) + self.prior.quad(&p, ng, wd, hd);
+        if !(gp < 0.0 && curv > 0.0) {
             self.cg = None;
             return 0.0;
         }
-        let alpha = penalised_line_search(&self.w, &p, gp, qq, self.mu);
+        let before = self.total();
+        let alpha = -gp / curv;
+        let (tau, limit) = max_step(&self.w, &p);
         if std::env::var("SS_DEBUG").is_ok() {
-            let nneg = self.w.iter().filter(|&&w| w < T::zero()).count();
-            eprintln!(
-                "step alpha {alpha:.3e} free-alpha {:.3e} neg {nneg} mu {:.3e} rel {:.3e}",
-                -gp / qq,
-                self.mu,
-                self.rel_residual()
-            );
+            let nzero = self.w.iter().filter(|&&w| w <= zero).count();
+            let nfix = p
+                .iter()
+                .zip(&self.w)
+                .filter(|(&zz, &w)| w <= zero && zz == zero)
+                .count();
+            eprintln!("step alpha {alpha:.3e} tau {tau:.3e} zero {nzero} fixed {nfix} rel {:.3e} total {:.4e}", self.rel_residual(), before);
         }
-        let before = self.f + self.penalty();
-        let ta = T::of(alpha);
-        axpy(&mut self.w, ta, &p);
-        axpy(&mut self.d, ta, &q);
-        axpy_c(&mut self.d_hat, ta, &q_hat);
+        if alpha <= tau || tau >= 0.5 * alpha {
+            // Inside, or close enough to stop at the first bound.
+            let step = alpha.min(tau);
+            let ts = T::of(step);
+            axpy(&mut self.w, ts, &p);
+            if step < alpha {
+                if let Some(i) = limit {
+                    self.w[i] = zero;
+                }
+            }
+            self.w.par_iter_mut().for_each(|w| *w = w.max(T::zero()));
+            axpy(&mut self.d, ts, &q);
+            axpy_c(&mut self.d_hat, ts, &q_hat);
+        } else {
+            // Project the minimiser along p onto W ≥ 0; the clipped part
+            // c = P(w + αp) - (w + αp) ≥ 0 needs its own model evaluation.
+            let ta = T::of(alpha);
+            let clip: Vec<T> = self
+                .w
+                .par_iter()
+                .zip(p.par_iter())
+                .map(|(&w, &v)| (-(w + ta * v)).max(zero))
+                .collect();
+            let mut qc = vec![zero; r * n];
+            let mut qc_hat = vec![Complex::default(); r * spec];
+            self.p
+                .apply(&self.kern, &self.c, &clip, &mut qc, &mut qc_hat);
+            let w_old = self.w.clone();
+            let d_old = self.d.clone();
+            let dh_old = self.d_hat.clone();
+            axpy(&mut self.w, ta, &p);
+            self.w.par_iter_mut().for_each(|w| *w = w.max(T::zero()));
+            axpy(&mut self.d, ta, &q);
+            axpy(&mut self.d, T::one(), &qc);
+            axpy_c(&mut self.d_hat, ta, &q_hat);
+            axpy_c(&mut self.d_hat, T::one(), &qc_hat);
+            self.f = 0.5 * dot(&self.d, &self.d);
+            // The quadratic along p predicts the value at the first bound.
+            let at_tau = before + tau * gp + 0.5 * tau * tau * curv;
+            if self.total() > at_tau {
+                let tt = T::of(tau);
+                self.w = w_old;
+                axpy(&mut self.w, tt, &p);
+                if let Some(i) = limit {
+                    self.w[i] = zero;
+                }
+                self.w.par_iter_mut().for_each(|w| *w = w.max(T::zero()));
+                self.d = d_old;
+                self.d_hat = dh_old;
+                axpy(&mut self.d, tt, &q);
+                axpy_c(&mut self.d_hat, tt, &q_hat);
+            }
+        }
         self.f = 0.5 * dot(&self.d, &self.d);
         self.p
             .adjoint(&self.kern, &self.c, &self.d, &self.d_hat, &mut self.grad);
-        self.add_penalty_gradient();
+        self.add_prior_gradient();
         self.cg = Some(Cg { p, r: res, rz });
         self.weight_steps += 1;
-        before - self.f - self.penalty()
-    }
-
-    /// Ends the fit inside `W ≥ 0`: clamps the (small) negative weights the
-    /// penalty left and recomputes the residual.
-    fn clamp(&mut self) {
-        if std::env::var("SS_DEBUG").is_ok() {
-            let neg: Vec<f64> = self
-                .w
-                .iter()
-                .filter(|&&w| w < T::zero())
-                .map(|w| w.f64())
-                .collect();
-            let pos: f64 = self
-                .w
-                .iter()
-                .filter(|&&w| w > T::zero())
-                .map(|w| w.f64())
-                .sum();
-            eprintln!("final: {} negative, sum {:.3e}, min {:.3e}; positive sum {:.3e}; rel before clamp {:.3e}", neg.len(), neg.iter().sum::<f64>(), neg.iter().cloned().fold(0.0, f64::min), pos, self.rel_residual());
-        }
-        if self.w.iter().any(|&w| w < T::zero()) {
-            self.w.par_iter_mut().for_each(|w| *w = w.max(T::zero()));
-            let c = std::mem::take(&mut self.c);
-            let t = self.evaluate(self.kern.clone(), c, &self.w);
-            self.install(t);
-            if std::env::var("SS_DEBUG").is_ok() {
-                eprintln!("rel after clamp {:.3e}", self.rel_residual());
-            }
-        }
+        before - self.total()
     }
 
     /// `∂F/∂σ` at the current state.
@@ -604,7 +632,7 @@ impl<'a, T: Real> Solver<'a, T> {
                 break;
             }
             it += 1;
-            let f_before = self.f;
+            let f_before = self.total();
             for _ in 0..self.set.weight_steps {
                 self.weight_step();
             }
@@ -613,7 +641,7 @@ impl<'a, T: Real> Solver<'a, T> {
             }
             record(&self, it, &mut trace);
             let total_before = f_before + 0.5 * self.set.dropped_energy;
-            let total_after = self.f + 0.5 * self.set.dropped_energy;
+            let total_after = self.total() + 0.5 * self.set.dropped_energy;
             if total_before - total_after < self.set.min_progress * total_before {
                 stop = if self.rel_residual() <= self.set.target_rel_residual {
                     StopReason::Target
@@ -623,7 +651,6 @@ impl<'a, T: Real> Solver<'a, T> {
                 break;
             }
         }
-        self.clamp();
         if it == self.set.max_outer && self.rel_residual() <= self.set.target_rel_residual {
             stop = StopReason::Target;
         }
@@ -638,51 +665,30 @@ impl<'a, T: Real> Solver<'a, T> {
     }
 }
 
-/// Exact minimiser of `φ(α) = F(w + αp) + ½ μ ‖min(w + αp, 0)‖²` where the
-/// data term is the quadratic `F + α·gp + ½ α² qq` (`gp = ∇φ(0)·p < 0`,
-/// `qq = ‖Ap‖²`). `φ'` is increasing and piecewise linear, so Newton's
-/// method from 0 reaches its root in a few steps; every step is `O(N)`
-/// and needs no model evaluation.
-fn penalised_line_search<T: Real>(w: &[T], p: &[T], gp: f64, qq: f64, mu: f64) -> f64 {
+/// Largest `τ ≥ 0` with `w + τ p ≥ 0` everywhere (∞ if `p ≥ 0`), and the
+/// index that limits it. Ties go to the lowest index (deterministic).
+fn max_step<T: Real>(w: &[T], p: &[T]) -> (f64, Option<usize>) {
     const CHUNK: usize = 1 << 14;
-    // φ'(α) and φ''(α); the penalty part of φ'(0) is already in gp.
-    let deriv = |alpha: f64| -> (f64, f64) {
-        let parts: Vec<(f64, f64)> = w
-            .par_chunks(CHUNK)
-            .zip(p.par_chunks(CHUNK))
-            .map(|(wc, pc)| {
-                let (mut d1, mut d2) = (0.0, 0.0);
-                for (&wv, &pv) in wc.iter().zip(pc) {
-                    let (wv, pv) = (wv.f64(), pv.f64());
-                    let x = wv + alpha * pv;
-                    // Change of the penalty derivative from α = 0.
-                    let now = if x < 0.0 { x * pv } else { 0.0 };
-                    let then = if wv < 0.0 { wv * pv } else { 0.0 };
-                    d1 += now - then;
-                    if x < 0.0 {
-                        d2 += pv * pv;
+    let parts: Vec<(f64, Option<usize>)> = w
+        .par_chunks(CHUNK)
+        .zip(p.par_chunks(CHUNK))
+        .enumerate()
+        .map(|(c, (wc, pc))| {
+            let mut best = (f64::INFINITY, None);
+            for (i, (&wv, &pv)) in wc.iter().zip(pc).enumerate() {
+                if pv < T::zero() {
+                    let t = wv.f64().max(0.0) / -pv.f64();
+                    if t < best.0 {
+                        best = (t, Some(c * CHUNK + i));
                     }
                 }
-                (d1, d2)
-            })
-            .collect();
-        let (d1, d2) = parts.iter().fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
-        (gp + alpha * qq + mu * d1, qq + mu * d2)
-    };
-    let mut alpha = 0.0;
-    for _ in 0..30 {
-        let (d1, d2) = deriv(alpha);
-        if d1.abs() <= 1e-10 * gp.abs() || d2 <= 0.0 {
-            break;
-        }
-        let next = alpha - d1 / d2;
-        if (next - alpha).abs() <= 1e-12 * alpha.abs() {
-            alpha = next;
-            break;
-        }
-        alpha = next;
-    }
-    alpha.max(0.0)
+            }
+            best
+        })
+        .collect();
+    parts
+        .into_iter()
+        .fold((f64::INFINITY, None), |a, b| if b.0 < a.0 { b } else { a })
 }
 
 fn axpy<T: Real>(y: &mut [T], a: T, x: &[T]) {

@@ -20,6 +20,7 @@
 
 use super::gaussian;
 use super::model::Problem;
+use super::prior::Prior;
 use super::real::Real;
 use rayon::prelude::*;
 use rustfft::num_complex::Complex;
@@ -29,6 +30,7 @@ pub struct Precond<T: Real> {
     ng: usize,
     /// Mean diagonal of the symbols: the typical curvature per weight.
     mean_diag: f64,
+    prior: Prior,
     /// Packed upper triangle of `H̃(ω)⁻¹` per half-spectrum bin.
     inv: Vec<T>,
     /// `D^{-½}` per pixel.
@@ -90,21 +92,32 @@ fn circ_conv(a: &[f64], b: &[f64]) -> Vec<f64> {
 }
 
 impl<T: Real> Precond<T> {
-    /// Builds the preconditioner for `problem` at widths `sigmas`; `ridge`
-    /// is added to every symbol relative to its mean diagonal.
-    pub fn new(problem: &Problem<T>, sigmas: &[f64], ridge: f64) -> Precond<T> {
+    /// Builds the preconditioner for `problem` at widths `sigmas`. `prior`
+    /// maps the mean curvature per weight to the (absolute) prior whose
+    /// symbol is added; `ridge` is a further ridge relative to the mean
+    /// curvature, for directions neither data nor prior determine.
+    pub fn new(
+        problem: &Problem<T>,
+        sigmas: &[f64],
+        ridge: f64,
+        prior: impl FnOnce(f64) -> Prior,
+    ) -> Precond<T> {
         let conv = &problem.conv;
         let (px, py, nkx) = (conv.px, conv.py, conv.nkx);
         let np = (px * py) as f64;
         let ng = sigmas.len();
         let (n, r) = (problem.n, problem.r);
         let spec = conv.spec_len();
-        // S on the full grid from the half spectra of the patterns.
+        // S on the full grid from the half spectra of the patterns. The
+        // weights live on the region only, a fraction w·h/(px·py) of the
+        // periodic grid the symbol averages over: scale S back up so the
+        // symbol is the curvature per weight of the region.
+        let area = np / n as f64;
         let mut s_half = vec![0.0f64; spec];
         for l in 0..r {
             let eh = &problem.e_hat[l * spec..(l + 1) * spec];
             for (acc, v) in s_half.iter_mut().zip(eh) {
-                *acc += v.re.f64().powi(2) + v.im.f64().powi(2);
+                *acc += (v.re.f64().powi(2) + v.im.f64().powi(2)) * area;
             }
         }
         let s_at = |kx: usize, ky: usize| -> f64 {
@@ -189,12 +202,17 @@ impl<T: Real> Precond<T> {
             .map(|h| symbols[tri(h, h, ng)].iter().sum::<f64>() / spec as f64)
             .sum::<f64>()
             / ng as f64;
+        let prior = prior(mean_diag);
         let mut inv = vec![T::zero(); spec * nt];
         inv.par_chunks_mut(nt).enumerate().for_each(|(bin, out)| {
+            let (kx, ky) = (bin / py, bin % py);
+            let wx = std::f64::consts::TAU * kx as f64 / px as f64;
+            let wy = std::f64::consts::TAU * ky as f64 / py as f64;
+            let q = prior.symbol(ng, wx, wy);
             let mut a = vec![0.0; ng * ng];
             for i in 0..ng {
                 for j in 0..ng {
-                    a[i * ng + j] = symbols[tri(i, j, ng)][bin];
+                    a[i * ng + j] = symbols[tri(i, j, ng)][bin] + q[i * ng + j];
                 }
                 a[i * ng + i] += ridge * mean_diag;
             }
@@ -220,6 +238,7 @@ impl<T: Real> Precond<T> {
         Precond {
             ng,
             mean_diag,
+            prior,
             inv,
             scale,
         }
@@ -228,6 +247,11 @@ impl<T: Real> Precond<T> {
     /// The typical curvature of the data term per weight.
     pub fn curvature(&self) -> f64 {
         self.mean_diag
+    }
+
+    /// The absolute prior this preconditioner was built with.
+    pub fn prior(&self) -> Prior {
+        self.prior
     }
 
     /// `z = P⁻¹ g` (both `NG` planes of the region).

@@ -485,9 +485,23 @@ fn display_thread_main(
         use winit::platform::wayland::EventLoopBuilderExtWayland;
         builder.with_wayland();
     }
-    let event_loop = match builder.build() {
-        Ok(l) => l,
-        Err(e) => {
+    // winit panics (rather than failing) when a library it loads at run
+    // time is missing, e.g. libxkbcommon-x11.
+    let built = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| builder.build()));
+    let event_loop = match built {
+        Ok(Ok(l)) => l,
+        Err(panic) => {
+            let why = panic
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| panic.downcast_ref::<&str>().copied())
+                .unwrap_or("(no message)");
+            let _ = started.send(Err(ProjectorError::Backend(format!(
+                "winit could not start its event loop: {why} (the X11 backend needs libX11, libX11-xcb, libXcursor, libXi and libxkbcommon-x11 at run time)"
+            ))));
+            return;
+        }
+        Ok(Err(e)) => {
             let _ = started.send(Err(ProjectorError::NoDisplay(format!(
                 "DISPLAY={:?}, WAYLAND_DISPLAY={:?}: {e}",
                 std::env::var("DISPLAY").unwrap_or_default(),
