@@ -57,10 +57,20 @@ pub struct EstimatorArgs {
     /// Seed of the synthetic material.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Widest truth width in pixels (the truth's widths are geometric
+    /// from this down to 0.5 px).
+    #[arg(long, default_value_t = 28.0)]
+    pub sigma_hi: f64,
+    /// Cap on outer iterations of each fit.
+    #[arg(long, default_value_t = EstimatorConfig::default().max_outer_iterations)]
+    pub max_outer: usize,
     /// Print the convergence trace.
     #[arg(long)]
     pub trace: bool,
 }
+
+/// One channel's irradiance and observed images.
+type Stacks = (Vec<Plane<f32>>, Vec<Plane<f32>>);
 
 #[derive(Serialize)]
 struct Report {
@@ -95,12 +105,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 /// Truth widths: geometric from 28 px down to 0.5 px (the spread of the
 /// issue), scaled per channel so colours differ.
-fn truth_sigmas(gaussians: usize, channel: usize) -> Vec<f64> {
+fn truth_sigmas(gaussians: usize, channel: usize, hi: f64) -> Vec<f64> {
     let scale = [1.0, 0.8, 0.6][channel % 3];
-    let hi: f64 = std::env::var("SS_SIGMA_HI")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(28.0);
     let lo = 0.5f64;
     (0..gaussians)
         .map(|i| {
@@ -159,7 +165,11 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
     let gen_start = Instant::now();
     let mut datasets = Vec::new();
     for c in 0..a.channels {
-        let mut cfg = DatasetConfig::square(a.size, truth_sigmas(a.gaussians, c), Renderer::Fft);
+        let mut cfg = DatasetConfig::square(
+            a.size,
+            truth_sigmas(a.gaussians, c, a.sigma_hi),
+            Renderer::Fft,
+        );
         cfg.materials = MaterialConfig {
             seed: a.seed + c as u64,
             ..cfg.materials
@@ -171,7 +181,7 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
         datasets.push(ds);
     }
     println!("generated in {:.1} s", gen_start.elapsed().as_secs_f64());
-    let planes: Vec<(Vec<Plane<f32>>, Vec<Plane<f32>>)> = datasets
+    let planes: Vec<Stacks> = datasets
         .iter()
         .map(|d| {
             (
@@ -196,6 +206,7 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
             HeldOut::Spread(a.heldout)
         },
         target_rel_residual: a.target,
+        max_outer_iterations: a.max_outer,
         priors: Priors {
             ridge: a.ridge,
             spatial: a.spatial_prior,
@@ -203,13 +214,6 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
         },
         ..EstimatorConfig::default()
     };
-    let mut cfg = cfg;
-    if std::env::var("SS_TRUTH_SIGMA").is_ok() {
-        cfg.sigma_init_px = Some(datasets[0].truth.sigmas.clone());
-    }
-    if let Ok(v) = std::env::var("SS_MAX_OUTER") {
-        cfg.max_outer_iterations = v.parse()?;
-    }
     let roi = Rect::new(0, 0, a.size, a.size);
     let t0 = Instant::now();
     let estimates = estimator::estimate_channels(&inputs, roi, &cfg).context("estimating")?;

@@ -31,7 +31,7 @@ pub fn fast_size(need: usize) -> usize {
         if p >= need {
             best = best.min(p);
         }
-        if 3 * p >= need && 3 * p % 2 == 0 {
+        if 3 * p >= need && (3 * p).is_multiple_of(2) {
             best = best.min(3 * p);
         }
         p *= 2;
@@ -230,7 +230,9 @@ impl<T: Real> Conv2<T> {
 
     /// `Σ_k f(k) Re(F(x)_k conj(b_k))` with `f = dgx⊗gy + gx⊗dgy` (the
     /// σ-derivative of a separable kernel spectrum), fused with the forward
-    /// transform of `x`; see [`Conv2::weighted_inner`].
+    /// transform of `x`. Bins `1..px/2` stand for themselves and their
+    /// mirror image; by Parseval the sum is `px·py · <F⁻¹(f) ∗ x, B>` for
+    /// the region image `B` of `b`. Accumulates in f64.
     pub fn forward_inner_deriv(
         &self,
         x: &[T],
@@ -347,41 +349,6 @@ impl<T: Real> Conv2<T> {
             }
         });
     }
-
-    /// `acc += s · (gx ⊗ gy)` for a separable real kernel spectrum.
-    pub fn mul_add(&self, acc: &mut [Complex<T>], s: &[Complex<T>], gx: &[T], gy: &[T]) {
-        let py = self.py;
-        for (k, &gk) in gx.iter().enumerate() {
-            let a = &mut acc[k * py..(k + 1) * py];
-            let b = &s[k * py..(k + 1) * py];
-            for ((av, bv), &g) in a.iter_mut().zip(b).zip(gy) {
-                let f = gk * g;
-                av.re += bv.re * f;
-                av.im += bv.im * f;
-            }
-        }
-    }
-
-    /// `Σ_k f(k) Re(a_k conj(b_k))` over the full spectrum of two real
-    /// images, given their half spectra, with `f = gx ⊗ gy` real and even:
-    /// by Parseval this is `px·py · <F⁻¹(f) ∗ A, B>` for the region images
-    /// `A`, `B`. Accumulates in f64.
-    pub fn weighted_inner(&self, a: &[Complex<T>], b: &[Complex<T>], gx: &[T], gy: &[T]) -> f64 {
-        let py = self.py;
-        let mut total = 0.0f64;
-        for (k, &gk) in gx.iter().enumerate() {
-            // Bins 1..px/2 stand for themselves and their mirror image.
-            let mult = if k == 0 || 2 * k == self.px { 1.0 } else { 2.0 };
-            let av = &a[k * py..(k + 1) * py];
-            let bv = &b[k * py..(k + 1) * py];
-            let mut col = T::zero();
-            for ((x, y), &g) in av.iter().zip(bv).zip(gy) {
-                col += (x.re * y.re + x.im * y.im) * g;
-            }
-            total += mult * gk.f64() * col.f64();
-        }
-        total
-    }
 }
 
 #[cfg(test)]
@@ -448,11 +415,9 @@ mod tests {
         let x: Vec<f64> = (0..w * h)
             .map(|i| ((i * 7919 % 23) as f64) / 23.0)
             .collect();
-        let mut s = c.zero_spectrum();
         let mut acc = c.zero_spectrum();
         let mut ws = c.workspace();
-        c.forward(&x, &mut s, &mut ws);
-        c.mul_add(&mut acc, &s, &gx, &gy);
+        c.forward_mul_add(&x, &mut acc, &gx, &gy, &mut ws);
         let mut y = vec![0.0; w * h];
         c.inverse(&acc, &mut y, &mut ws);
         let n = (c.px * c.py) as f64;
@@ -463,7 +428,7 @@ mod tests {
     }
 
     #[test]
-    fn weighted_inner_is_parseval() {
+    fn fused_inner_product_is_parseval() {
         let (w, h) = (10usize, 7usize);
         let g = super::super::gaussian::taps(1.5, 6).g;
         let c = Conv2::<f64>::new(w, h, 6, 6);
@@ -472,10 +437,12 @@ mod tests {
         let a: Vec<f64> = (0..w * h).map(|i| (i as f64 * 0.37).sin()).collect();
         let b: Vec<f64> = (0..w * h).map(|i| (i as f64 * 0.11).cos()).collect();
         let mut ws = c.workspace();
-        let (mut sa, mut sb) = (c.zero_spectrum(), c.zero_spectrum());
-        c.forward(&a, &mut sa, &mut ws);
+        let mut sb = c.zero_spectrum();
         c.forward(&b, &mut sb, &mut ws);
-        let got = c.weighted_inner(&sa, &sb, &gx, &gy) / (c.px * c.py) as f64;
+        // With dg = g in x and dg = 0 in y the weight is exactly gx ⊗ gy.
+        let zero = vec![0.0; gy.len()];
+        let k = [&gx[..], &gy[..], &gx[..], &zero[..]];
+        let got = c.forward_inner_deriv(&a, &sb, k, &mut ws) / (c.px * c.py) as f64;
         let ga = direct_conv(&a, w, h, &g);
         let want: f64 = ga.iter().zip(&b).map(|(x, y)| x * y).sum();
         assert!((got - want).abs() < 1e-10, "{got} vs {want}");

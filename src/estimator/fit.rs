@@ -15,6 +15,10 @@ use std::time::Instant;
 /// Weight steps per outer iteration (between two width steps).
 const WEIGHT_STEPS: usize = 5;
 
+/// Ridge of the weight step's preconditioner, relative to its mean
+/// diagonal: only for the directions neither data nor prior determine.
+const PRECOND_RIDGE: f64 = 1e-6;
+
 /// Estimates weights and widths for one channel on `roi` (frame
 /// coordinates). See [`EstimatorConfig`] for the settings and
 /// `docs/estimator.md` for the method.
@@ -154,11 +158,7 @@ fn run_fit(
         min_progress: cfg.min_progress,
         max_outer: cfg.max_outer_iterations,
         weight_steps: WEIGHT_STEPS,
-        optimise_sigma: std::env::var("SS_NO_SIGMA").is_err(),
-        precond_ridge: std::env::var("SS_RIDGE")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(1e-6),
+        precond_ridge: PRECOND_RIDGE,
         prior: super::prior::Prior {
             ridge: cfg.priors.ridge,
             spatial: cfg.priors.spatial,

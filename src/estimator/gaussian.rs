@@ -126,12 +126,14 @@ mod tests {
 
     #[test]
     fn spectrum_matches_direct_dft() {
-        let t = taps(2.0, 9).g;
+        // Radius 15 = 7.5σ: the dropped tail is below 1e-13, so the DC bin
+        // is the unit sum (and p = 32 > 2·15 keeps taps from overlapping).
+        let t = taps(2.0, 15).g;
         let p = 32;
         let s = spectrum(&t, p, p / 2 + 1);
         for (m, &sm) in s.iter().enumerate() {
             let mut re = 0.0;
-            for k in -9i64..=9 {
+            for k in -15i64..=15 {
                 let x = k.rem_euclid(p as i64) as f64;
                 re += t[k.unsigned_abs() as usize]
                     * (std::f64::consts::TAU * x * m as f64 / p as f64).cos();

@@ -213,9 +213,7 @@ pub fn nnls(a: &[f64], b: &[f64], n: usize, v: &mut [f64]) -> Option<usize> {
             }
             cholesky_solve(&l[..k * k], k, &mut z[..k]);
             if z[..k].iter().all(|&x| x > 0.0) {
-                for i in 0..n {
-                    v[i] = 0.0;
-                }
+                v[..n].fill(0.0);
                 for (t, &i) in idx[..k].iter().enumerate() {
                     v[i] = z[t];
                 }

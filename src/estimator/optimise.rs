@@ -55,8 +55,6 @@ pub struct Settings {
     pub max_outer: usize,
     /// Weight steps per outer iteration.
     pub weight_steps: usize,
-    /// Whether width steps are taken at all.
-    pub optimise_sigma: bool,
     /// Ridge of the preconditioner, relative to its mean diagonal.
     pub precond_ridge: f64,
     /// Priors on the weights, relative to the mean curvature per weight of
@@ -83,7 +81,6 @@ pub struct Solution<T> {
     pub iterations: usize,
     pub weight_steps: usize,
     pub stop: StopReason,
-    pub trace: Vec<Progress>,
 }
 
 /// Projects `s` (any order) onto `{lo ≤ s_NG, s_h ≥ ρ s_{h+1}, s_1 ≤ hi}` in
@@ -388,7 +385,7 @@ impl<'a, T: Real> Solver<'a, T> {
                 }
             });
         let rz = dot(&res, &z);
-        if !(rz > 0.0) {
+        if rz.is_nan() || rz <= 0.0 {
             self.cg = None;
             return 0.0;
         }
@@ -417,22 +414,13 @@ impl<'a, T: Real> Solver<'a, T> {
         let (wd, hd) = (self.p.w, self.p.h);
         let gp = -dot(&res, &p);
         let curv = dot(&q, &q) + self.prior.quad(&p, ng, wd, hd);
-        if !(gp < 0.0 && curv > 0.0) {
+        if gp.is_nan() || curv.is_nan() || gp >= 0.0 || curv <= 0.0 {
             self.cg = None;
             return 0.0;
         }
         let before = self.total();
         let alpha = -gp / curv;
         let (tau, limit) = max_step(&self.w, &p);
-        if std::env::var("SS_DEBUG").is_ok() {
-            let nzero = self.w.iter().filter(|&&w| w <= zero).count();
-            let nfix = p
-                .iter()
-                .zip(&self.w)
-                .filter(|(&zz, &w)| w <= zero && zz == zero)
-                .count();
-            eprintln!("step alpha {alpha:.3e} tau {tau:.3e} zero {nzero} fixed {nfix} rel {:.3e} total {:.4e}", self.rel_residual(), before);
-        }
         if alpha <= tau || tau >= 0.5 * alpha {
             // Inside, or close enough to stop at the first bound.
             let step = alpha.min(tau);
@@ -573,7 +561,7 @@ impl<'a, T: Real> Solver<'a, T> {
         };
         let f0 = self.f;
         let (s1, pred1) = at(1.0);
-        if !(pred1 < 0.0) {
+        if pred1.is_nan() || pred1 >= 0.0 {
             self.hinv = None;
             self.last_t = None;
             return false;
@@ -610,8 +598,7 @@ impl<'a, T: Real> Solver<'a, T> {
 
     /// Runs the alternating scheme until a stopping rule fires.
     pub fn run(mut self, start: Instant, mut on_progress: impl FnMut(&Progress)) -> Solution<T> {
-        let mut trace = Vec::new();
-        let mut record = |s: &Self, it: usize, trace: &mut Vec<Progress>| {
+        let mut record = |s: &Self, it: usize| {
             let pr = Progress {
                 iteration: it,
                 weight_steps: s.weight_steps,
@@ -621,9 +608,8 @@ impl<'a, T: Real> Solver<'a, T> {
                 seconds: start.elapsed().as_secs_f64(),
             };
             on_progress(&pr);
-            trace.push(pr);
         };
-        record(&self, 0, &mut trace);
+        record(&self, 0);
         let mut stop = StopReason::MaxIterations;
         let mut it = 0;
         while it < self.set.max_outer {
@@ -636,10 +622,8 @@ impl<'a, T: Real> Solver<'a, T> {
             for _ in 0..self.set.weight_steps {
                 self.weight_step();
             }
-            if self.set.optimise_sigma {
-                self.sigma_step();
-            }
-            record(&self, it, &mut trace);
+            self.sigma_step();
+            record(&self, it);
             let total_before = f_before + 0.5 * self.set.dropped_energy;
             let total_after = self.total() + 0.5 * self.set.dropped_energy;
             if total_before - total_after < self.set.min_progress * total_before {
@@ -659,7 +643,6 @@ impl<'a, T: Real> Solver<'a, T> {
             iterations: it,
             weight_steps: self.weight_steps,
             stop,
-            trace,
             w: self.w,
         }
     }

@@ -28,8 +28,6 @@ use rustfft::FftPlanner;
 
 pub struct Precond<T: Real> {
     ng: usize,
-    /// Mean diagonal of the symbols: the typical curvature per weight.
-    mean_diag: f64,
     prior: Prior,
     /// Packed upper triangle of `H̃(ω)⁻¹` per half-spectrum bin.
     inv: Vec<T>,
@@ -159,9 +157,9 @@ impl<T: Real> Precond<T> {
         for h in 0..ng {
             for h2 in h..ng {
                 let mut acc = 0.0;
-                for ky in 0..py {
-                    for kx in 0..px {
-                        acc += s_at(kx, ky) * spx[h][kx] * spy[h][ky] * spx[h2][kx] * spy[h2][ky];
+                for (ky, (&a, &b)) in spy[h].iter().zip(&spy[h2]).enumerate() {
+                    for (kx, (&c, &d)) in spx[h].iter().zip(&spx[h2]).enumerate() {
+                        acc += s_at(kx, ky) * c * d * a * b;
                     }
                 }
                 t4[tri(h, h2, ng)] = acc;
@@ -237,16 +235,10 @@ impl<T: Real> Precond<T> {
             .collect();
         Precond {
             ng,
-            mean_diag,
             prior,
             inv,
             scale,
         }
-    }
-
-    /// The typical curvature of the data term per weight.
-    pub fn curvature(&self) -> f64 {
-        self.mean_diag
     }
 
     /// The absolute prior this preconditioner was built with.
