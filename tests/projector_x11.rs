@@ -717,12 +717,16 @@ fn child_closed_loop() {
                 "{id}: the frame equals the previous pattern's"
             );
         }
-        let mean =
-            frame.pixels.iter().map(|&v| f64::from(v)).sum::<f64>() / frame.pixels.len() as f64;
+        // Over the sensor pixels that see the pattern region: the rest of
+        // the sensor sees only the unlit surround.
+        let mean = mean_over(&frame.pixels, frame.width, PATTERN_ON_SENSOR);
         means.push(mean);
         io.say(
             "FRAME",
-            format!("{id} frame {} mean {mean:.1} DN", frame.meta.frame_id),
+            format!(
+                "{id} frame {} mean {mean:.1} DN over the pattern",
+                frame.meta.frame_id
+            ),
         );
         previous = Some(frame.pixels);
     }
@@ -734,6 +738,18 @@ fn child_closed_loop() {
     );
     projector.close().unwrap();
     io.say("DONE", "");
+}
+
+/// hw-sim's default rig images the projector's pattern region onto these
+/// sensor pixels (x, y, width, height).
+const PATTERN_ON_SENSOR: (usize, usize, usize, usize) = (192, 112, 256, 256);
+
+fn mean_over(pixels: &[u16], width: usize, (x, y, w, h): (usize, usize, usize, usize)) -> f64 {
+    let sum: f64 = (y..y + h)
+        .flat_map(|row| &pixels[row * width + x..row * width + x + w])
+        .map(|&v| f64::from(v))
+        .sum();
+    sum / (w * h) as f64
 }
 
 #[test]

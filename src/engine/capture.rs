@@ -271,9 +271,7 @@ async fn run_inner(
         Ok::<_, SessionError>(writer)
     })
     .await??;
-    if let Err(e) = result {
-        return Err(e);
-    }
+    result?;
     tracing::info!(state = ?state, "capture ended");
     if state != JobState::Completed {
         return Ok(state);

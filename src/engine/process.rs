@@ -168,7 +168,6 @@ pub struct Processor {
     images: ImageWriter,
     dir: PathBuf,
     sensor: SensorModel,
-    beta: f64,
     dark: Option<Vec<RawFrame>>,
     pending: HashMap<String, HdrImage>,
 }
@@ -183,7 +182,6 @@ impl Processor {
     ) -> Result<Processor, ProcessError> {
         Ok(Processor {
             sensor: sensor_model(session)?,
-            beta: session.rig().projector_black_leakage,
             plan,
             images,
             dir: session.dir().to_path_buf(),
@@ -278,8 +276,11 @@ impl Processor {
                 }
             }
         }
+        // Every HDR image is dark-subtracted (projector black), which already
+        // removes the projector's leakage: separating with β > 0 on top would
+        // correct it twice (docs/hdr-and-separation.md, "Which β to pass").
         let sep =
-            separation::separate(&four, self.beta).map_err(|source| ProcessError::Separation {
+            separation::separate(&four, 0.0).map_err(|source| ProcessError::Separation {
                 pattern: group.estimation.clone(),
                 source,
             })?;

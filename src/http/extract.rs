@@ -58,16 +58,15 @@ where
 /// Syntax errors are 400 `invalid_json`; well-formed JSON of the wrong shape
 /// (unknown field, wrong type) is 422 `invalid_field`.
 pub fn parse_json<T: DeserializeOwned>(text: &[u8]) -> Result<T, ApiError> {
-    serde_json::from_slice(text).map_err(|e| {
-        use serde_json::error::Category;
-        match e.classify() {
-            Category::Data => ApiError::invalid_field(format!("request body: {e}")),
-            Category::Syntax | Category::Eof | Category::Io => ApiError::bad_request(
-                "invalid_json",
-                format!("request body is not valid JSON: {e}"),
-            ),
-        }
-    })
+    // Syntax first, so a truncated document is reported as such even when
+    // its first value already has the wrong type.
+    let value: serde_json::Value = serde_json::from_slice(text).map_err(|e| {
+        ApiError::bad_request(
+            "invalid_json",
+            format!("request body is not valid JSON: {e}"),
+        )
+    })?;
+    serde_json::from_value(value).map_err(|e| ApiError::invalid_field(format!("request body: {e}")))
 }
 
 /// An id in the path: letters, digits, `-`, `_`, `.`, at most 128 of them,

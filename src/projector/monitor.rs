@@ -10,24 +10,19 @@ use serde::{Deserialize, Serialize};
 use super::ProjectorError;
 
 /// How the projector's monitor is named.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(try_from = "String", into = "String")]
 pub enum MonitorChoice {
     /// The primary monitor ("primary").
     Primary,
     /// The only monitor that is not the primary one ("non-primary"): the
     /// usual lab setup of a desk monitor plus a projector.
+    #[default]
     NonPrimary,
     /// Position in the backend's monitor list, from 0 ("1").
     Index(usize),
     /// Output name as the display server reports it ("DUMMY1", "HDMI-1").
     Name(String),
-}
-
-impl Default for MonitorChoice {
-    fn default() -> Self {
-        MonitorChoice::NonPrimary
-    }
 }
 
 impl FromStr for MonitorChoice {

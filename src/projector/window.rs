@@ -568,8 +568,8 @@ mod xlib_io {
         // SAFETY: XSetIOErrorHandler only swaps a process-wide function
         // pointer; `on_io_error` has the signature Xlib calls.
         let previous = unsafe { (xlib.XSetIOErrorHandler)(Some(on_io_error)) };
-        // The handler lives in libX11, which must stay loaded with it.
-        std::mem::forget(xlib);
+        // The handler lives in libX11, which x11-dl keeps loaded for the
+        // life of the process (it caches the library in a static).
         let _ = PREVIOUS.set(previous);
         Ok(())
     }
@@ -984,11 +984,11 @@ impl ApplicationHandler<Request> for DisplayApp {
                     }
                 }
             }
-            WindowEvent::RedrawRequested => {
-                if w.shared.lost.lock().map(|l| l.is_none()).unwrap_or(false) {
-                    if let Err(e) = w.draw(gpu) {
-                        tracing::warn!(error = %e, "redraw failed");
-                    }
+            WindowEvent::RedrawRequested
+                if w.shared.lost.lock().map(|l| l.is_none()).unwrap_or(false) =>
+            {
+                if let Err(e) = w.draw(gpu) {
+                    tracing::warn!(error = %e, "redraw failed");
                 }
             }
             _ => {}
