@@ -162,6 +162,33 @@ fn files_under(root: &Path) -> Vec<PathBuf> {
     out
 }
 
+/// The example config with the edits docs/lab-setup.md gives for a quick
+/// first look at the simulated rig.
+fn quick_first_look(example: &str) -> String {
+    let mut edited = String::new();
+    for line in example.lines() {
+        let line = match line.split('=').next().map(str::trim) {
+            Some("default_roi_size") => "default_roi_size = 64",
+            Some("gaussians") => "gaussians = 4",
+            Some("max_outer_iterations") => "max_outer_iterations = 10",
+            _ => line,
+        };
+        edited.push_str(line);
+        edited.push('\n');
+    }
+    for setting in [
+        "default_roi_size = 64",
+        "gaussians = 4",
+        "max_outer_iterations = 10",
+    ] {
+        assert!(
+            edited.contains(setting),
+            "the example config has no {setting:?} line to edit"
+        );
+    }
+    edited
+}
+
 #[test]
 fn lab_setup_walkthrough_on_the_simulated_rig() {
     let tmp = tempfile::tempdir().unwrap();
@@ -202,7 +229,9 @@ fn lab_setup_walkthrough_on_the_simulated_rig() {
     );
 
     // An edited config survives a reinstall (the new example goes beside it).
-    let edited = format!("{example}\n# edited by the lab\n");
+    // The edit is the quick first look "Trying it all on the simulated rig"
+    // suggests: a small ROI and a short fit.
+    let edited = quick_first_look(&example);
     std::fs::write(&config, &edited).unwrap();
     sh(
         "scripts/install.sh",

@@ -279,11 +279,10 @@ impl Processor {
         // Every HDR image is dark-subtracted (projector black), which already
         // removes the projector's leakage: separating with β > 0 on top would
         // correct it twice (docs/hdr-and-separation.md, "Which β to pass").
-        let sep =
-            separation::separate(&four, 0.0).map_err(|source| ProcessError::Separation {
-                pattern: group.estimation.clone(),
-                source,
-            })?;
+        let sep = separation::separate(&four, 0.0).map_err(|source| ProcessError::Separation {
+            pattern: group.estimation.clone(),
+            source,
+        })?;
         let planes = separated_planes(&sep);
         self.images
             .write_separated(&group.estimation, &as_refs(&planes))?;
