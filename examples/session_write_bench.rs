@@ -144,6 +144,7 @@ fn main() {
         projector_black_leakage: 0.01,
         sensor_model: serde_json::Value::Null,
         software_version: "bench".into(),
+        projector_calibration: None,
     };
     let frames_data: Vec<Vec<u16>> = (0..4).map(|s| pixels(w, h, s + 1)).collect();
     println!("\nPer frame, through the store:");

@@ -4,6 +4,7 @@
 //! `systemd/scatterscan.toml`.
 
 use crate::image::Rect;
+use crate::projector::calibrate::ProjectorCalibration;
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -50,6 +51,9 @@ pub struct Config {
     pub camera: CameraConfig,
     pub projector: ProjectorConfig,
     pub sim: SimConfig,
+    /// The file `projector.calibration` names, read when the config is.
+    #[serde(skip)]
+    pub projector_calibration: Option<ProjectorCalibration>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -248,6 +252,10 @@ pub struct ProjectorConfig {
     /// Projector black relative to white (β, in [0, 1)), for separation;
     /// measured by `scatterscan calibrate`. The simulated rig knows its own.
     pub black_leakage: f64,
+    /// JSON file `scatterscan calibrate --out` wrote (relative paths: from
+    /// the config file's directory). Recorded in every session; its
+    /// recommended settle time is the shortest a capture may use.
+    pub calibration: Option<PathBuf>,
 }
 
 impl Default for ProjectorConfig {
@@ -259,6 +267,7 @@ impl Default for ProjectorConfig {
             height: 800,
             pattern_rect: None,
             black_leakage: 0.0,
+            calibration: None,
         }
     }
 }
@@ -310,12 +319,37 @@ impl Default for SimConfig {
 impl Config {
     /// Parse TOML text; `origin` names the source in errors.
     pub fn from_toml(text: &str, origin: &Path) -> Result<Config, ConfigError> {
-        let config: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let mut config: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
             path: origin.to_path_buf(),
             message: e.to_string(),
         })?;
         config.validate()?;
+        if let Some(file) = &config.projector.calibration {
+            let path = origin.parent().unwrap_or(Path::new(".")).join(file);
+            config.projector_calibration = Some(read_calibration(&path)?);
+        }
         Ok(config)
+    }
+
+    /// The settle time a capture uses unless it asks for another:
+    /// `capture.settle_s`, or the calibrated one where that is longer.
+    pub fn default_settle_s(&self) -> f64 {
+        self.capture.settle_s.max(self.calibrated_settle_s())
+    }
+
+    /// The projector calibration's recommended settle time (0 without one):
+    /// a shorter wait could capture a pattern before the projector shows it.
+    pub fn calibrated_settle_s(&self) -> f64 {
+        self.projector_calibration
+            .as_ref()
+            .map_or(0.0, |c| c.recommended_settle_s)
+    }
+
+    /// The calibration as sessions record it.
+    pub fn calibration_record(&self) -> Option<serde_json::Value> {
+        self.projector_calibration
+            .as_ref()
+            .and_then(|c| serde_json::to_value(c).ok())
     }
 
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
@@ -639,4 +673,28 @@ mod tests {
             "the token must not be echoed: {e}"
         );
     }
+}
+
+/// Reads a projector calibration; errors name the file and the field.
+fn read_calibration(path: &Path) -> Result<ProjectorCalibration, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut de = serde_json::Deserializer::from_str(&text);
+    let calibration: ProjectorCalibration =
+        serde_path_to_error::deserialize(&mut de).map_err(|e| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: format!("projector calibration field `{}`: {}", e.path(), e.inner()),
+        })?;
+    let settle = calibration.recommended_settle_s;
+    if !(settle.is_finite() && (0.0..=MAX_SETTLE_S).contains(&settle)) {
+        return Err(ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: format!(
+                "recommended_settle_s = {settle} must be in [0, {MAX_SETTLE_S}] seconds"
+            ),
+        });
+    }
+    Ok(calibration)
 }

@@ -194,6 +194,7 @@ impl Rig {
             projector_black_leakage: leakage,
             sensor_model: serde_json::to_value(&sensor_model).unwrap_or(Value::Null),
             software_version: format!("scatterscan {}", env!("CARGO_PKG_VERSION")),
+            projector_calibration: config.calibration_record(),
         };
         let description = format!(
             "simulated (hw-sim {}, {} clock, seed {}, ROI {}x{})",
@@ -317,6 +318,7 @@ impl Rig {
             projector_black_leakage: config.projector.black_leakage,
             sensor_model: serde_json::to_value(&sensor_model).unwrap_or(Value::Null),
             software_version: format!("scatterscan {}", env!("CARGO_PKG_VERSION")),
+            projector_calibration: config.calibration_record(),
         };
         let description = format!(
             "{} {} ({}) with projector {}",

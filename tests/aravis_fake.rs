@@ -550,3 +550,34 @@ fn in_process_fake_interface() {
         "{ids:?}"
     );
 }
+
+/// `scatterscan cameras --json`, the binary a lab runs, finds the fake GigE
+/// camera through Aravis beside the simulated one, and names the backends.
+#[test]
+fn cameras_command_lists_the_fake_gige_camera() {
+    let fake = FakeGv::start("cli");
+    let out = Command::new(env!("CARGO_BIN_EXE_scatterscan"))
+        .args(["cameras", "--json"])
+        .output()
+        .expect("run scatterscan cameras");
+    assert!(out.status.success(), "{out:?}");
+    let report: serde_json::Value =
+        serde_json::from_slice(&out.stdout).expect("cameras --json prints JSON");
+    let cameras = report["cameras"].as_array().expect("a cameras list");
+    let ours = cameras
+        .iter()
+        .find(|c| c["id"] == fake.id.as_str())
+        .unwrap_or_else(|| panic!("{} not listed: {report}", fake.id));
+    assert_eq!(ours["backend"], "aravis", "{ours}");
+    assert_eq!(ours["serial"], fake.serial.as_str(), "{ours}");
+    assert!(
+        cameras.iter().any(|c| c["backend"] == "sim"),
+        "the simulated camera is always listed: {report}"
+    );
+    assert!(
+        report["not_compiled"]
+            .as_array()
+            .is_some_and(|v| v.is_empty()),
+        "this build has every backend: {report}"
+    );
+}

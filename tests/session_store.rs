@@ -60,6 +60,7 @@ fn rig(w: usize, h: usize, bits: u8, bracket: Vec<f64>) -> Rig {
         projector_black_leakage: 0.012_345_678_901_234_567,
         sensor_model: serde_json::json!({"read_noise_dn": 2.3, "dn_per_electron": 0.27}),
         software_version: "scatterscan 0.1.0".into(),
+        projector_calibration: None,
     }
 }
 

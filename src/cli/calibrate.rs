@@ -208,7 +208,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     let json = serde_json::to_string_pretty(&calibration)?;
     match &args.out {
-        Some(path) => std::fs::write(path, json + "\n")
+        Some(path) => crate::session::atomic::write_atomic(path, (json + "\n").as_bytes())
             .with_context(|| format!("writing {}", path.display()))?,
         None => println!("{json}"),
     }

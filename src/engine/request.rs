@@ -160,8 +160,19 @@ pub fn resolve_timing(
         .clone()
         .unwrap_or_else(|| config.capture.exposures_s.clone());
     config::validate_bracket("exposures_s", &bracket)?;
-    let settle = settle_s.unwrap_or(config.capture.settle_s);
+    let settle = settle_s.unwrap_or_else(|| config.default_settle_s());
     config::validate_settle("settle_s", settle)?;
+    let calibrated = config.calibrated_settle_s();
+    if settle < calibrated {
+        return Err(ConfigError::Invalid {
+            field: "settle_s",
+            value: settle.to_string(),
+            why: format!(
+                "below the projector's calibrated settle time {calibrated} s \
+                 (projector.calibration): a pattern could be captured before it is shown"
+            ),
+        });
+    }
     Ok((bracket, settle))
 }
 

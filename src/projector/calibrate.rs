@@ -420,8 +420,9 @@ pub struct ProjectorCalibration {
     pub taken_at: chrono::DateTime<chrono::Utc>,
     pub latency: LatencyCalibration,
     pub response: ResponseCalibration,
-    /// `latency.recommended_settle(margin)`, seconds: the value for
-    /// `capture.settle_s`.
+    /// `latency.recommended_settle(margin)`, seconds: the shortest settle
+    /// time captures use once the config names this calibration
+    /// (`projector.calibration`).
     pub recommended_settle_s: f64,
 }
 

@@ -140,6 +140,10 @@ pub struct Rig {
     pub sensor_model: serde_json::Value,
     /// scatterscan version (or the tool) that wrote the session.
     pub software_version: String,
+    /// The projector calibration in use (`scatterscan calibrate`'s output),
+    /// where the rig has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub projector_calibration: Option<serde_json::Value>,
 }
 
 fn one() -> f64 {
