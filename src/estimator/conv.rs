@@ -69,6 +69,72 @@ const BLOCK: usize = 8;
 /// the same cache set.
 const PAD: usize = 8;
 
+/// Where a kernel spectrum is not negligible: bins `kx < cols`, and within
+/// column `kx` the bins `|ky| < rows[kx]` (`ky` taken modulo `py`). Outside
+/// it the spectrum is treated as exactly zero: transforms skip those
+/// columns and bins. Wide Gaussians keep only a small corner of the
+/// spectrum, so this saves most of their column transforms; it also keeps
+/// the products of tiny spectral values out of the subnormal range, where
+/// floating-point arithmetic is many times slower.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Band {
+    pub cols: usize,
+    pub rows: Vec<usize>,
+}
+
+impl Band {
+    /// The whole half spectrum.
+    #[cfg(test)]
+    pub fn full(nkx: usize, py: usize) -> Band {
+        Band {
+            cols: nkx,
+            rows: vec![py / 2 + 1; nkx],
+        }
+    }
+
+    /// The bins where the separable envelope `ex[kx]·ey[ky]` reaches
+    /// `floor` (`ex`: `nkx` values; `ey`: `py` values, symmetric).
+    pub fn of(ex: &[f64], ey: &[f64], floor: f64) -> Band {
+        let py = ey.len();
+        let half = py / 2;
+        // Largest |ky| with ey at least v, as a function of v: scan once.
+        let ymax = ey.iter().take(half + 1).fold(0.0f64, |m, v| m.max(v.abs()));
+        let rows: Vec<usize> = ex
+            .iter()
+            .map(|&e| {
+                let e = e.abs();
+                if e * ymax < floor {
+                    return 0;
+                }
+                let mut b = 0;
+                for (m, &v) in ey.iter().enumerate().take(half + 1) {
+                    if e * v.abs() >= floor {
+                        b = m + 1;
+                    }
+                }
+                b
+            })
+            .collect();
+        let cols = rows.iter().rposition(|&b| b > 0).map_or(0, |k| k + 1);
+        Band {
+            cols,
+            rows: rows[..cols].to_vec(),
+        }
+    }
+
+    /// The two index ranges of column `kx` inside the band.
+    fn ranges(&self, kx: usize, py: usize) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+        let b = self.rows[kx].min(py / 2 + 1);
+        if b == 0 {
+            return (0..0, 0..0);
+        }
+        // |ky| < b: 0..b and py-b+1..py, without overlap when b covers all.
+        let lo = 0..b;
+        let hi_start = (py + 1 - b).max(b);
+        (lo, hi_start..py)
+    }
+}
+
 impl<T: Real> Conv2<T> {
     /// An engine for a `w x h` region and kernels of radius up to `rx`, `ry`.
     pub fn new(w: usize, h: usize, rx: usize, ry: usize) -> Conv2<T> {
@@ -144,16 +210,18 @@ impl<T: Real> Conv2<T> {
         }
     }
 
-    /// Column pass of the forward transform: unpacks the row pairs into
-    /// blocks of columns, transforms them and hands each block to `sink`
-    /// as `(k0, buffer, stride, count)`: column `k0 + c` is
-    /// `buffer[c·stride..c·stride + py]`.
+    /// Column pass of the forward transform for columns `0..ncols`:
+    /// unpacks the row pairs into blocks of columns, transforms them and
+    /// hands each block to `sink` as `(k0, buffer, stride, count)`: column
+    /// `k0 + c` is `buffer[c·stride..c·stride + py]`.
     fn columns_forward(
         &self,
         ws: &mut Workspace<T>,
+        ncols: usize,
         mut sink: impl FnMut(usize, &[Complex<T>], usize, usize),
     ) {
-        let (h, px, py, nkx) = (self.h, self.px, self.py, self.nkx);
+        let (h, px, py) = (self.h, self.px, self.py);
+        let nkx = ncols.min(self.nkx);
         let pairs = h.div_ceil(2);
         let half = T::of(0.5);
         let Workspace {
@@ -194,35 +262,40 @@ impl<T: Real> Conv2<T> {
         debug_assert_eq!(out.len(), self.spec_len());
         let py = self.py;
         self.rows_forward(x, ws);
-        self.columns_forward(ws, |k0, buf, cs, count| {
+        self.columns_forward(ws, self.nkx, |k0, buf, cs, count| {
             for c in 0..count {
                 out[(k0 + c) * py..(k0 + c + 1) * py].copy_from_slice(&buf[c * cs..c * cs + py]);
             }
         });
     }
 
-    /// `acc += F(x) · (gx ⊗ gy)`: the transform of `x` times a separable real
-    /// kernel spectrum, accumulated without storing the transform.
+    /// `acc += F(x) · (gx ⊗ gy)` on `band`: the transform of `x` times a
+    /// separable real kernel spectrum, accumulated without storing the
+    /// transform.
     pub fn forward_mul_add(
         &self,
         x: &[T],
         acc: &mut [Complex<T>],
         gx: &[T],
         gy: &[T],
+        band: &Band,
         ws: &mut Workspace<T>,
     ) {
         let py = self.py;
         self.rows_forward(x, ws);
-        self.columns_forward(ws, |k0, buf, cs, count| {
+        self.columns_forward(ws, band.cols, |k0, buf, cs, count| {
             for c in 0..count {
                 let col = &buf[c * cs..c * cs + py];
                 let k = k0 + c;
                 let gk = gx[k];
                 let a = &mut acc[k * py..(k + 1) * py];
-                for ((av, bv), &g) in a.iter_mut().zip(col).zip(gy) {
-                    let f = gk * g;
-                    av.re += bv.re * f;
-                    av.im += bv.im * f;
+                let (r0, r1) = band.ranges(k, py);
+                for r in [r0, r1] {
+                    for ((av, bv), &g) in a[r.clone()].iter_mut().zip(&col[r.clone()]).zip(&gy[r]) {
+                        let f = gk * g;
+                        av.re += bv.re * f;
+                        av.im += bv.im * f;
+                    }
                 }
             }
         });
@@ -238,13 +311,14 @@ impl<T: Real> Conv2<T> {
         x: &[T],
         b: &[Complex<T>],
         k: [&[T]; 4],
+        band: &Band,
         ws: &mut Workspace<T>,
     ) -> f64 {
         let [gx, gy, dgx, dgy] = k;
         let (py, px) = (self.py, self.px);
         let mut total = 0.0f64;
         self.rows_forward(x, ws);
-        self.columns_forward(ws, |k0, buf, cs, count| {
+        self.columns_forward(ws, band.cols, |k0, buf, cs, count| {
             for c in 0..count {
                 let col = &buf[c * cs..c * cs + py];
                 let kx = k0 + c;
@@ -252,10 +326,18 @@ impl<T: Real> Conv2<T> {
                 let bv = &b[kx * py..(kx + 1) * py];
                 let mut sg = T::zero();
                 let mut sd = T::zero();
-                for (((u, v), &g), &dg) in col.iter().zip(bv).zip(gy).zip(dgy) {
-                    let re = u.re * v.re + u.im * v.im;
-                    sg += re * g;
-                    sd += re * dg;
+                let (r0, r1) = band.ranges(kx, py);
+                for r in [r0, r1] {
+                    for (((u, v), &g), &dg) in col[r.clone()]
+                        .iter()
+                        .zip(&bv[r.clone()])
+                        .zip(&gy[r.clone()])
+                        .zip(&dgy[r])
+                    {
+                        let re = u.re * v.re + u.im * v.im;
+                        sg += re * g;
+                        sd += re * dg;
+                    }
                 }
                 total += mult * (dgx[kx].f64() * sg.f64() + gx[kx].f64() * sd.f64());
             }
@@ -263,15 +345,19 @@ impl<T: Real> Conv2<T> {
         total
     }
 
-    /// Inverse transform: `source(k, column)` fills the `py` values of
-    /// column `k`; the region image goes to `x`, unnormalised.
+    /// Inverse transform of a spectrum that is zero beyond column `ncols`:
+    /// `source(k, column)` fills the `py` values of column `k < ncols`; the
+    /// region image goes to `x`, unnormalised.
     fn inverse_with(
         &self,
         x: &mut [T],
         ws: &mut Workspace<T>,
+        ncols: usize,
         mut source: impl FnMut(usize, &mut [Complex<T>]),
     ) {
-        let (w, h, px, py, nkx) = (self.w, self.h, self.px, self.py, self.nkx);
+        let (w, h, px, py) = (self.w, self.h, self.px, self.py);
+        let nkx = self.nkx;
+        let ncols = ncols.min(nkx);
         debug_assert_eq!(x.len(), w * h);
         let pairs = h.div_ceil(2);
         let Workspace {
@@ -280,8 +366,15 @@ impl<T: Real> Conv2<T> {
             scratch,
         } = ws;
         let (rs, cs) = (px + PAD, py + PAD);
-        for k0 in (0..nkx).step_by(BLOCK) {
-            let count = BLOCK.min(nkx - k0);
+        if ncols < nkx {
+            // Bins ncols..=px-ncols are zero (the unpacking below writes
+            // only the others).
+            for p in 0..pairs {
+                rows[p * rs + ncols..p * rs + px + 1 - ncols.max(1)].fill(Complex::default());
+            }
+        }
+        for k0 in (0..ncols).step_by(BLOCK) {
+            let count = BLOCK.min(ncols - k0);
             for c in 0..count {
                 let col = &mut cols[c * cs..c * cs + py];
                 source(k0 + c, col);
@@ -325,27 +418,34 @@ impl<T: Real> Conv2<T> {
     /// The region image of spectrum `s` into `x`, unnormalised.
     pub fn inverse(&self, s: &[Complex<T>], x: &mut [T], ws: &mut Workspace<T>) {
         let py = self.py;
-        self.inverse_with(x, ws, |k, col| {
+        self.inverse_with(x, ws, self.nkx, |k, col| {
             col.copy_from_slice(&s[k * py..(k + 1) * py]);
         });
     }
 
-    /// The region image of `s · (gx ⊗ gy)` into `x`, unnormalised.
+    /// The region image of `s · (gx ⊗ gy)` on `band` into `x`,
+    /// unnormalised.
+    #[allow(clippy::too_many_arguments)]
     pub fn inverse_mul(
         &self,
         s: &[Complex<T>],
         gx: &[T],
         gy: &[T],
+        band: &Band,
         x: &mut [T],
         ws: &mut Workspace<T>,
     ) {
         let py = self.py;
-        self.inverse_with(x, ws, |k, col| {
+        self.inverse_with(x, ws, band.cols, |k, col| {
             let gk = gx[k];
             let b = &s[k * py..(k + 1) * py];
-            for ((av, bv), &g) in col.iter_mut().zip(b).zip(gy) {
-                let f = gk * g;
-                *av = Complex::new(bv.re * f, bv.im * f);
+            col.fill(Complex::default());
+            let (r0, r1) = band.ranges(k, py);
+            for r in [r0, r1] {
+                for ((av, bv), &g) in col[r.clone()].iter_mut().zip(&b[r.clone()]).zip(&gy[r]) {
+                    let f = gk * g;
+                    *av = Complex::new(bv.re * f, bv.im * f);
+                }
             }
         });
     }
@@ -417,7 +517,7 @@ mod tests {
             .collect();
         let mut acc = c.zero_spectrum();
         let mut ws = c.workspace();
-        c.forward_mul_add(&x, &mut acc, &gx, &gy, &mut ws);
+        c.forward_mul_add(&x, &mut acc, &gx, &gy, &Band::full(c.nkx, c.py), &mut ws);
         let mut y = vec![0.0; w * h];
         c.inverse(&acc, &mut y, &mut ws);
         let n = (c.px * c.py) as f64;
@@ -442,7 +542,8 @@ mod tests {
         // With dg = g in x and dg = 0 in y the weight is exactly gx ⊗ gy.
         let zero = vec![0.0; gy.len()];
         let k = [&gx[..], &gy[..], &gx[..], &zero[..]];
-        let got = c.forward_inner_deriv(&a, &sb, k, &mut ws) / (c.px * c.py) as f64;
+        let band = Band::full(c.nkx, c.py);
+        let got = c.forward_inner_deriv(&a, &sb, k, &band, &mut ws) / (c.px * c.py) as f64;
         let ga = direct_conv(&a, w, h, &g);
         let want: f64 = ga.iter().zip(&b).map(|(x, y)| x * y).sum();
         assert!((got - want).abs() < 1e-10, "{got} vs {want}");

@@ -3,6 +3,7 @@
 
 use super::gaussian::support_radius;
 use super::optimise::{Settings, Solution, Solver};
+use super::precond::Precond;
 use super::prepare::{mask_of, prepare};
 use super::relight::predict;
 use super::{
@@ -53,8 +54,11 @@ pub fn estimate(
             fit,
             radius,
             cfg,
-            &sigma0,
-            None,
+            Start {
+                sigmas: sigma0.clone(),
+                w: None,
+                precond: None,
+            },
             Stage::HeldOut,
             &mut trace,
         );
@@ -70,13 +74,20 @@ pub fn estimate(
             rel_rmse = heldout.as_ref().map(|h| h.rel_rmse),
             "held-out check"
         );
-        warm = Some((w, sol.sigmas));
+        // The final fit starts where this one ended, with its
+        // preconditioner.
+        warm = Some(Start {
+            sigmas: sol.sigmas,
+            w: Some(w),
+            precond: Some(sol.precond),
+        });
     }
     let all: Vec<usize> = (0..nl).collect();
-    let (sigma_start, w_start) = match warm {
-        Some((w, s)) => (s, Some(w)),
-        None => (sigma0, None),
-    };
+    let start = warm.unwrap_or(Start {
+        sigmas: sigma0,
+        w: None,
+        precond: None,
+    });
     let _s = tracing::info_span!("final_fit", patterns = nl).entered();
     let (w, sol, rank) = run_fit(
         data,
@@ -84,8 +95,7 @@ pub fn estimate(
         fit,
         radius,
         cfg,
-        &sigma_start,
-        w_start,
+        start,
         Stage::Final,
         &mut trace,
     );
@@ -134,6 +144,14 @@ pub fn estimate_channels(
         .collect()
 }
 
+/// Where a fit starts: widths, and optionally weights (camera units, fit
+/// region) and a preconditioner from an earlier fit of the same region.
+struct Start {
+    sigmas: Vec<f64>,
+    w: Option<Vec<f32>>,
+    precond: Option<Precond<f32>>,
+}
+
 /// One fit on the patterns `used`; returns weights in camera units (fit
 /// region, `NG` planes), the solver's solution and the pattern rank.
 #[allow(clippy::too_many_arguments)]
@@ -143,8 +161,7 @@ fn run_fit(
     fit: Rect,
     radius: usize,
     cfg: &EstimatorConfig,
-    sigmas: &[f64],
-    w_start: Option<Vec<f32>>,
+    from: Start,
     stage: Stage,
     trace: &mut Vec<TracePoint>,
 ) -> (Vec<f32>, Solution<f32>, usize) {
@@ -168,8 +185,8 @@ fn run_fit(
         dropped_energy: prep.dropped_energy,
     };
     let scale = prep.weight_scale as f32;
-    let w0 = w_start.map(|w| w.into_iter().map(|v| v / scale).collect());
-    let solver = Solver::new(&prep.problem, settings, sigmas, w0);
+    let w0 = from.w.map(|w| w.into_iter().map(|v| v / scale).collect());
+    let solver = Solver::new(&prep.problem, settings, &from.sigmas, w0, from.precond);
     let sol = solver.run(start, |p| {
         tracing::debug!(
             ?stage,

@@ -131,8 +131,9 @@ pub struct EstimatorConfig {
     pub heldout: HeldOut,
     /// Stop when the relative residual of the fit falls to this.
     pub target_rel_residual: f64,
-    /// Stop when one outer iteration lowers the objective by less than this
-    /// fraction.
+    /// Stop when one outer iteration lowers the data misfit `½ Σ D²` by
+    /// less than this fraction (with noisy data the residual levels off at
+    /// the noise and the target is never reached).
     pub min_progress: f64,
     /// Cap on outer iterations (each: a few weight steps and a width step).
     pub max_outer_iterations: usize,
@@ -154,7 +155,7 @@ impl Default for EstimatorConfig {
             margin_px: 0,
             heldout: HeldOut::Spread(4),
             target_rel_residual: 2e-4,
-            min_progress: 1e-3,
+            min_progress: 1e-2,
             max_outer_iterations: 60,
             rank_tolerance: 1e-5,
             priors: Priors::default(),

@@ -16,7 +16,7 @@
 //! order, and every reduction summed per plane then in index order, so
 //! results are bit-identical whatever the number of threads.
 
-use super::conv::{Conv2, Workspace};
+use super::conv::{Band, Conv2, Workspace};
 use super::gaussian;
 use super::real::Real;
 use rayon::prelude::*;
@@ -33,6 +33,11 @@ pub struct Kernels<T> {
     pub gy: Vec<Vec<T>>,
     pub dgx: Vec<Vec<T>>,
     pub dgy: Vec<Vec<T>>,
+    /// Per Gaussian: the bins where `g` or `σ ∂g/∂σ` is not negligible.
+    pub band: Vec<Band>,
+    /// Per Gaussian: the centre tap `G(0, 0)` and `Σ G²` of the 2-D kernel.
+    pub centre: Vec<f64>,
+    pub energy: Vec<f64>,
 }
 
 /// The pattern data of one fit, after compression and scaling.
@@ -123,8 +128,10 @@ impl<T: Real> Problem<T> {
         self.conv.spec_len()
     }
 
-    /// Kernel spectra for `sigmas`, with `scale` folded into `g` (the
-    /// derivative spectra get the same scale).
+    /// Kernel spectra for `sigmas`, with the inverse transform's `1/(px·py)`
+    /// folded into the x spectra (of `g` and of `∂g/∂σ`). Bins where the
+    /// spectra fall below `ε/100` of their peak (`ε` the precision of `T`)
+    /// are dropped: they change no result beyond rounding.
     pub fn kernels(&self, sigmas: &[f64]) -> Kernels<T> {
         let c = &self.conv;
         let rx = self.radius.min(self.w.saturating_sub(1));
@@ -136,15 +143,38 @@ impl<T: Real> Problem<T> {
             gy: vec![],
             dgx: vec![],
             dgy: vec![],
+            band: vec![],
+            centre: vec![],
+            energy: vec![],
         };
+        let floor = T::epsilon().f64() * 1e-2;
         for &s in sigmas {
             let tx = gaussian::taps(s, rx);
             let ty = gaussian::taps(s, ry);
-            let cv = |v: Vec<f64>, f: f64| v.into_iter().map(|x| T::of(x * f)).collect::<Vec<T>>();
-            k.gx.push(cv(gaussian::spectrum(&tx.g, c.px, c.nkx), inv));
-            k.dgx.push(cv(gaussian::spectrum(&tx.dg, c.px, c.nkx), inv));
-            k.gy.push(cv(gaussian::spectrum(&ty.g, c.py, c.py), 1.0));
-            k.dgy.push(cv(gaussian::spectrum(&ty.dg, c.py, c.py), 1.0));
+            let sq = |g: &[f64]| g[0] * g[0] + 2.0 * g[1..].iter().map(|v| v * v).sum::<f64>();
+            k.centre.push(tx.g[0] * ty.g[0]);
+            k.energy.push(sq(&tx.g) * sq(&ty.g));
+            let cv = |v: &[f64], f: f64| v.iter().map(|&x| T::of(x * f)).collect::<Vec<T>>();
+            let (sx, dsx) = (
+                gaussian::spectrum(&tx.g, c.px, c.nkx),
+                gaussian::spectrum(&tx.dg, c.px, c.nkx),
+            );
+            let (sy, dsy) = (
+                gaussian::spectrum(&ty.g, c.py, c.py),
+                gaussian::spectrum(&ty.dg, c.py, c.py),
+            );
+            let env = |g: &[f64], dg: &[f64]| -> Vec<f64> {
+                g.iter()
+                    .zip(dg)
+                    .map(|(a, b)| a.abs().max((s * b).abs()))
+                    .collect()
+            };
+            k.band
+                .push(Band::of(&env(&sx, &dsx), &env(&sy, &dsy), floor));
+            k.gx.push(cv(&sx, inv));
+            k.dgx.push(cv(&dsx, inv));
+            k.gy.push(cv(&sy, 1.0));
+            k.dgy.push(cv(&dsy, 1.0));
         }
         k
     }
@@ -176,12 +206,38 @@ impl<T: Real> Problem<T> {
                     plane(&self.e_hat, l, spec),
                     &k.gx[h],
                     &k.gy[h],
+                    &k.band[h],
                     out,
                     &mut s.ws,
                 );
             },
         );
         c
+    }
+
+    /// The mean over weights of the diagonal of the data term's Hessian
+    /// `AᵀA`: for weight `(h, x)`, `Σ_l ¼ Ê_l(x)² ΣG_h² + ½ M(x) G_h(0)
+    /// Ê_l(x) C_hl(x) + ¼ M(x) C_hl(x)²` (the region's border ignored).
+    /// The scale priors are measured in.
+    pub fn mean_curvature(&self, k: &Kernels<T>, c: &[T]) -> f64 {
+        let (n, r, ng) = (self.n, self.r, self.ng);
+        let per: Vec<f64> = (0..ng * r)
+            .into_par_iter()
+            .map(|i| {
+                let (h, l) = (i / r, i % r);
+                let e = plane(&self.e, l, n);
+                let ch = plane(c, i, n);
+                let (mut ee, mut ec, mut cc) = (0.0, 0.0, 0.0);
+                for ((&ev, &cv), &m) in e.iter().zip(ch).zip(&self.mask) {
+                    let (ev, cv, m) = (ev.f64(), cv.f64(), m.f64());
+                    ee += ev * ev;
+                    ec += m * ev * cv;
+                    cc += m * cv * cv;
+                }
+                0.25 * ee * k.energy[h] + 0.5 * k.centre[h] * ec + 0.25 * cc
+            })
+            .collect();
+        per.iter().sum::<f64>() / (ng * n) as f64
     }
 
     /// `out = M ⊙ A(w)` (the masked model, linear in `w`) and its spectra.
@@ -210,7 +266,8 @@ impl<T: Real> Problem<T> {
                         for ((xv, &p), &q) in x.iter_mut().zip(wh).zip(el) {
                             *xv = p * q;
                         }
-                        self.conv.forward_mul_add(x, a, &k.gx[hh], &k.gy[hh], ws);
+                        self.conv
+                            .forward_mul_add(x, a, &k.gx[hh], &k.gy[hh], &k.band[hh], ws);
                     }
                     self.conv.inverse(a, o, ws);
                     for v in o.iter_mut() {
@@ -242,8 +299,14 @@ impl<T: Real> Problem<T> {
                 g.fill(T::zero());
                 let Scratch { ws, x, .. } = &mut **s;
                 for l in 0..r {
-                    self.conv
-                        .inverse_mul(plane(d_hat, l, spec), &k.gx[hh], &k.gy[hh], x, ws);
+                    self.conv.inverse_mul(
+                        plane(d_hat, l, spec),
+                        &k.gx[hh],
+                        &k.gy[hh],
+                        &k.band[hh],
+                        x,
+                        ws,
+                    );
                     let el = plane(&self.e, l, n);
                     let dl = plane(d, l, n);
                     let ch = plane(c, hh * r + l, n);
@@ -284,15 +347,23 @@ impl<T: Real> Problem<T> {
                         for ((xv, &a), &b) in x.iter_mut().zip(wh).zip(el) {
                             *xv = a * b;
                         }
-                        let blur = self
-                            .conv
-                            .forward_inner_deriv(x, plane(d_hat, l, spec), kd, ws);
+                        let blur = self.conv.forward_inner_deriv(
+                            x,
+                            plane(d_hat, l, spec),
+                            kd,
+                            &k.band[hh],
+                            ws,
+                        );
                         for ((xv, &a), &b) in x.iter_mut().zip(wh).zip(dl) {
                             *xv = a * b;
                         }
-                        let local =
-                            self.conv
-                                .forward_inner_deriv(x, plane(&self.e_hat, l, spec), kd, ws);
+                        let local = self.conv.forward_inner_deriv(
+                            x,
+                            plane(&self.e_hat, l, spec),
+                            kd,
+                            &k.band[hh],
+                            ws,
+                        );
                         // The kernels carry 1/(px·py), which is exactly
                         // Parseval's factor for an unnormalised DFT.
                         total += 0.5 * (blur + local);

@@ -1,24 +1,29 @@
 //! The solver: alternating weight and width steps (as the paper found
 //! best), each exploiting its structure.
 //!
-//! Weight step (σ fixed): `F(W) = ½‖A W - I‖²` is a convex quadratic under
-//! `W ≥ 0`: projected preconditioned conjugate gradients. The
-//! preconditioner is the block-circulant model of the Hessian (`precond`).
-//! Each step works on the free variables (`w > 0`, or `w = 0` with a
-//! descent direction into the interior); the step length is the exact
-//! minimiser of the quadratic along the direction (one forward model
-//! evaluation gives it). When that step would cross `w = 0`, the point is
-//! projected onto `W ≥ 0`, its residual recomputed for the clipped part,
-//! and the conjugate directions restart.
+//! Weight phase (σ fixed): `F(W) + ½ Wᵀ Q W` (data misfit plus quadratic
+//! prior) is a convex quadratic, to be minimised under `W ≥ 0`: a
+//! non-negative least-squares problem with ~10⁶ unknowns. Linear
+//! preconditioned conjugate gradients on a face of the constraints: the
+//! weights in the binding set (at zero, gradient pushing down) stay fixed,
+//! the others are free. On a face the objective is an exact quadratic, so
+//! each step length is exact (one model evaluation gives the curvature) and
+//! conjugacy holds; nothing restarts when a weight crosses zero. After the
+//! phase, negative weights are set to zero and the binding set is updated
+//! (a primal-dual active-set iteration). The first phases run with every
+//! weight free: the least-squares iterate crosses zero in many places on
+//! its way and comes back, and clamping it early loses most of the progress.
+//! The preconditioner is the block-circulant model of the Hessian
+//! (`precond`).
 //!
 //! Width step (W fixed): a projected quasi-Newton (BFGS) step on `t = ln σ`
 //! from the analytic gradient. Between width steps the weights are nearly
 //! re-converged, so successive gradients sample the reduced objective
 //! `min_W F(W, σ)` and BFGS models its curvature (variable projection in
 //! spirit). A parabolic line search on the true objective accepts a step
-//! only if it lowers `F`, so `F` never increases. Widths are projected onto
-//! `σ_min ≤ σ_NG`, `σ_h ≥ ρ σ_{h+1}`, `σ_1 ≤ σ_max` (ρ = `min_sigma_ratio`
-//! > 1): strictly descending, never merging.
+//! only if it lowers `F`. Widths are projected onto `σ_min ≤ σ_NG`,
+//! `σ_h ≥ ρ σ_{h+1}`, `σ_1 ≤ σ_max` (ρ = `min_sigma_ratio` > 1): strictly
+//! descending, never merging.
 //!
 //! Everything is deterministic: a fixed iteration structure, no timing in
 //! any decision, and thread-count independent reductions (see `model`).
@@ -75,12 +80,20 @@ pub struct Progress {
     pub seconds: f64,
 }
 
-pub struct Solution<T> {
+/// A preconditioner for nearby widths is still a good one: rebuilt only
+/// when a width moved by more than ~10%.
+fn near(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x / y).ln().abs() <= 0.1)
+}
+
+pub struct Solution<T: Real> {
     pub w: Vec<T>,
     pub sigmas: Vec<f64>,
     pub iterations: usize,
     pub weight_steps: usize,
     pub stop: StopReason,
+    /// For a later fit of the same region.
+    pub precond: Precond<T>,
 }
 
 /// Projects `s` (any order) onto `{lo ≤ s_NG, s_h ≥ ρ s_{h+1}, s_1 ≤ hi}` in
@@ -139,7 +152,6 @@ const INIT_RIDGE: f64 = 1e-3;
 /// Conjugate-gradient state between weight steps.
 struct Cg<T> {
     p: Vec<T>,
-    r: Vec<T>,
     rz: f64,
 }
 
@@ -158,7 +170,6 @@ pub struct Solver<'a, T: Real> {
     kern: Kernels<T>,
     c: Vec<T>,
     precond: Precond<T>,
-    precond_sigmas: Vec<f64>,
     target_hat: Vec<Complex<T>>,
     pub w: Vec<T>,
     d: Vec<T>,
@@ -166,6 +177,10 @@ pub struct Solver<'a, T: Real> {
     grad: Vec<T>,
     pub f: f64,
     cg: Option<Cg<T>>,
+    /// Weights the current weight phase may move (see `update_free`).
+    free: Vec<bool>,
+    /// Started from an earlier fit's (non-negative, converged) weights.
+    warm: bool,
     /// The prior in absolute units (fixed for the fit).
     prior: Prior,
     weight_steps: usize,
@@ -176,29 +191,34 @@ pub struct Solver<'a, T: Real> {
 
 impl<'a, T: Real> Solver<'a, T> {
     /// A solver at widths `sigmas`; weights `w0` (or, if `None`, the
-    /// per-pixel local initialisation, see [`Solver::local_init`]).
+    /// per-pixel local initialisation, see [`Solver::local_init`]); a
+    /// preconditioner from an earlier fit of the same region, if any.
     pub fn new(
         p: &'a Problem<T>,
         set: Settings,
         sigmas: &[f64],
         w0: Option<Vec<T>>,
+        precond: Option<Precond<T>>,
     ) -> Solver<'a, T> {
         let kern = p.kernels(sigmas);
         let c = p.gathered(&kern);
         let rel = set.prior;
-        let precond = Precond::new(p, sigmas, set.precond_ridge, |md| Prior {
+        let md = p.mean_curvature(&kern, &c);
+        let prior = Prior {
             ridge: rel.ridge * md,
             spatial: rel.spatial * md,
             across: rel.across * md,
-        });
-        let prior = precond.prior();
+        };
+        let precond = match precond {
+            Some(pc) if near(pc.sigmas(), sigmas) => pc,
+            _ => Precond::new(p, sigmas, set.precond_ridge, prior),
+        };
         let mut s = Solver {
             p,
             set,
             kern,
             c,
             precond,
-            precond_sigmas: sigmas.to_vec(),
             target_hat: p.target_spectra(),
             w: vec![],
             d: vec![T::zero(); p.r * p.n],
@@ -206,6 +226,8 @@ impl<'a, T: Real> Solver<'a, T> {
             grad: vec![T::zero(); p.ng * p.n],
             f: 0.0,
             cg: None,
+            free: vec![true; p.ng * p.n],
+            warm: w0.is_some(),
             prior,
             weight_steps: 0,
             hinv: None,
@@ -219,6 +241,12 @@ impl<'a, T: Real> Solver<'a, T> {
         let trial = s.evaluate(s.kern.clone(), c, &s.w);
         s.install(trial);
         s
+    }
+
+    /// The data misfit `½ Σ_l ‖D_l‖²` over all patterns, dropped
+    /// directions included.
+    pub fn objective(&self) -> f64 {
+        self.f + 0.5 * self.set.dropped_energy
     }
 
     pub fn rel_residual(&self) -> f64 {
@@ -331,20 +359,13 @@ impl<'a, T: Real> Solver<'a, T> {
             .adjoint(&self.kern, &self.c, &self.d, &self.d_hat, &mut self.grad);
         self.add_prior_gradient();
         self.cg = None;
-        // A preconditioner for nearby widths is still a good one; rebuild
-        // only when a width moved by more than ~10%.
-        let moved = self
-            .kern
-            .sigmas
-            .iter()
-            .zip(&self.precond_sigmas)
-            .map(|(a, b)| (a / b).ln().abs())
-            .fold(0.0f64, f64::max);
-        if moved > 0.1 {
-            let prior = self.prior;
-            self.precond =
-                Precond::new(self.p, &self.kern.sigmas, self.set.precond_ridge, |_| prior);
-            self.precond_sigmas = self.kern.sigmas.clone();
+        if !near(self.precond.sigmas(), &self.kern.sigmas) {
+            self.precond = Precond::new(
+                self.p,
+                &self.kern.sigmas,
+                self.set.precond_ridge,
+                self.prior,
+            );
         }
     }
 
@@ -354,56 +375,84 @@ impl<'a, T: Real> Solver<'a, T> {
         self.prior.apply_add(&self.w, &mut self.grad, ng, w, h);
     }
 
-    /// The objective the weight step minimises: data term plus prior.
-    pub fn total(&self) -> f64 {
-        self.f + 0.5 * self.prior.quad(&self.w, self.p.ng, self.p.w, self.p.h)
+    /// The binding set of `w ≥ 0`: weights at zero whose gradient pushes
+    /// them further down. They stay fixed during a weight phase; the others
+    /// form the face the conjugate gradients work on.
+    fn update_free(&mut self) {
+        let zero = T::zero();
+        self.free
+            .par_iter_mut()
+            .zip(self.w.par_iter().zip(self.grad.par_iter()))
+            .for_each(|(f, (&w, &g))| *f = w > zero || g < zero);
     }
 
-    /// One projected preconditioned conjugate-gradient step (Polak–Ribière+)
-    /// on the weights; returns the decrease of [`Solver::total`].
-    pub fn weight_step(&mut self) -> f64 {
+    /// One weight phase: `steps` preconditioned conjugate-gradient steps
+    /// on the face of the free weights (the quadratic is exact there, so
+    /// conjugacy holds and no line search is needed), then the weights
+    /// that went negative are set to zero and the model re-evaluated.
+    pub fn weight_phase(&mut self, steps: usize, projected: bool) {
+        if projected {
+            self.update_free();
+        } else {
+            self.free.par_iter_mut().for_each(|f| *f = true);
+        }
+        self.cg = None;
+        for _ in 0..steps {
+            if !self.cg_step() {
+                break;
+            }
+        }
+        if projected {
+            self.clamp();
+        }
+    }
+
+    /// Sets negative weights to zero; recomputes residual and gradient if
+    /// any changed.
+    fn clamp(&mut self) {
+        let zero = T::zero();
+        if !self.w.par_iter().any(|&w| w < zero) {
+            return;
+        }
+        self.w.par_iter_mut().for_each(|w| *w = w.max(zero));
+        let c = std::mem::take(&mut self.c);
+        let t = self.evaluate(self.kern.clone(), c, &self.w);
+        self.install(t);
+    }
+
+    /// One preconditioned conjugate-gradient step on the free face; false
+    /// when no descent direction is left.
+    fn cg_step(&mut self) -> bool {
         let (r, n, ng) = (self.p.r, self.p.n, self.p.ng);
         let spec = self.p.spec_len();
         let zero = T::zero();
-        // Free variables: positive, or at zero with the gradient pointing
-        // into the interior.
+        let free = &self.free;
         let res: Vec<T> = self
             .grad
             .par_iter()
-            .zip(self.w.par_iter())
-            .map(|(&g, &w)| if w > zero || g < zero { -g } else { zero })
+            .zip(free.par_iter())
+            .map(|(&g, &f)| if f { -g } else { zero })
             .collect();
         let mut z = vec![zero; ng * n];
         self.precond.apply(self.p, &res, &mut z);
-        // Two-metric rule: a variable at zero moves only if the scaled
-        // direction points into the interior too.
-        z.par_iter_mut()
-            .zip(res.par_iter().zip(self.w.par_iter()))
-            .for_each(|(z, (&rv, &w))| {
-                if w <= zero && (rv == zero || *z < zero) {
-                    *z = zero;
-                }
-            });
+        z.par_iter_mut().zip(free.par_iter()).for_each(|(z, &f)| {
+            if !f {
+                *z = zero;
+            }
+        });
         let rz = dot(&res, &z);
         if rz.is_nan() || rz <= 0.0 {
             self.cg = None;
-            return 0.0;
+            return false;
         }
         let p = match self.cg.take() {
             Some(Cg {
-                mut p,
-                r: r_old,
-                rz: rz_old,
+                mut p, rz: rz_old, ..
             }) => {
-                let beta = ((rz - dot(&z, &r_old)) / rz_old).max(0.0);
-                let tb = T::of(beta);
-                // Keep the old direction only where the variable may move.
+                let tb = T::of(rz / rz_old);
                 p.par_iter_mut()
-                    .zip(z.par_iter().zip(self.w.par_iter()))
-                    .for_each(|(p, (&z, &w))| {
-                        let v = z + tb * *p;
-                        *p = if w <= zero && v < zero { zero } else { v };
-                    });
+                    .zip(z.par_iter())
+                    .for_each(|(p, &z)| *p = z + tb * *p);
                 p
             }
             None => z,
@@ -411,76 +460,23 @@ impl<'a, T: Real> Solver<'a, T> {
         let mut q = vec![zero; r * n];
         let mut q_hat = vec![Complex::default(); r * spec];
         self.p.apply(&self.kern, &self.c, &p, &mut q, &mut q_hat);
-        let (wd, hd) = (self.p.w, self.p.h);
         let gp = -dot(&res, &p);
-        let curv = dot(&q, &q) + self.prior.quad(&p, ng, wd, hd);
+        let curv = dot(&q, &q) + self.prior.quad(&p, ng, self.p.w, self.p.h);
         if gp.is_nan() || curv.is_nan() || gp >= 0.0 || curv <= 0.0 {
             self.cg = None;
-            return 0.0;
+            return false;
         }
-        let before = self.total();
-        let alpha = -gp / curv;
-        let (tau, limit) = max_step(&self.w, &p);
-        if alpha <= tau || tau >= 0.5 * alpha {
-            // Inside, or close enough to stop at the first bound.
-            let step = alpha.min(tau);
-            let ts = T::of(step);
-            axpy(&mut self.w, ts, &p);
-            if step < alpha {
-                if let Some(i) = limit {
-                    self.w[i] = zero;
-                }
-            }
-            self.w.par_iter_mut().for_each(|w| *w = w.max(T::zero()));
-            axpy(&mut self.d, ts, &q);
-            axpy_c(&mut self.d_hat, ts, &q_hat);
-        } else {
-            // Project the minimiser along p onto W ≥ 0; the clipped part
-            // c = P(w + αp) - (w + αp) ≥ 0 needs its own model evaluation.
-            let ta = T::of(alpha);
-            let clip: Vec<T> = self
-                .w
-                .par_iter()
-                .zip(p.par_iter())
-                .map(|(&w, &v)| (-(w + ta * v)).max(zero))
-                .collect();
-            let mut qc = vec![zero; r * n];
-            let mut qc_hat = vec![Complex::default(); r * spec];
-            self.p
-                .apply(&self.kern, &self.c, &clip, &mut qc, &mut qc_hat);
-            let w_old = self.w.clone();
-            let d_old = self.d.clone();
-            let dh_old = self.d_hat.clone();
-            axpy(&mut self.w, ta, &p);
-            self.w.par_iter_mut().for_each(|w| *w = w.max(T::zero()));
-            axpy(&mut self.d, ta, &q);
-            axpy(&mut self.d, T::one(), &qc);
-            axpy_c(&mut self.d_hat, ta, &q_hat);
-            axpy_c(&mut self.d_hat, T::one(), &qc_hat);
-            self.f = 0.5 * dot(&self.d, &self.d);
-            // The quadratic along p predicts the value at the first bound.
-            let at_tau = before + tau * gp + 0.5 * tau * tau * curv;
-            if self.total() > at_tau {
-                let tt = T::of(tau);
-                self.w = w_old;
-                axpy(&mut self.w, tt, &p);
-                if let Some(i) = limit {
-                    self.w[i] = zero;
-                }
-                self.w.par_iter_mut().for_each(|w| *w = w.max(T::zero()));
-                self.d = d_old;
-                self.d_hat = dh_old;
-                axpy(&mut self.d, tt, &q);
-                axpy_c(&mut self.d_hat, tt, &q_hat);
-            }
-        }
+        let ta = T::of(-gp / curv);
+        axpy(&mut self.w, ta, &p);
+        axpy(&mut self.d, ta, &q);
+        axpy_c(&mut self.d_hat, ta, &q_hat);
         self.f = 0.5 * dot(&self.d, &self.d);
         self.p
             .adjoint(&self.kern, &self.c, &self.d, &self.d_hat, &mut self.grad);
         self.add_prior_gradient();
-        self.cg = Some(Cg { p, r: res, rz });
+        self.cg = Some(Cg { p, rz });
         self.weight_steps += 1;
-        before - self.total()
+        true
     }
 
     /// `∂F/∂σ` at the current state.
@@ -570,7 +566,7 @@ impl<'a, T: Real> Solver<'a, T> {
         // Parabola through F(0), F'(0) and F(1) along the (projected) step.
         let kappa = 2.0 * (t1.f - f0 - pred1);
         let best = if kappa > 0.0 {
-            let a = (-pred1 / kappa).clamp(0.1, 2.0);
+            let a = (-pred1 / kappa).clamp(1e-3, 2.0);
             if (a - 1.0).abs() > 0.3 {
                 let (s2, _) = at(a);
                 let t2 = self.trial(&s2);
@@ -602,7 +598,7 @@ impl<'a, T: Real> Solver<'a, T> {
             let pr = Progress {
                 iteration: it,
                 weight_steps: s.weight_steps,
-                objective: s.f + 0.5 * s.set.dropped_energy,
+                objective: s.objective(),
                 rel_residual: s.rel_residual(),
                 sigmas: s.kern.sigmas.clone(),
                 seconds: start.elapsed().as_secs_f64(),
@@ -610,23 +606,35 @@ impl<'a, T: Real> Solver<'a, T> {
             on_progress(&pr);
         };
         record(&self, 0);
+        // Unconstrained phases first (the least-squares iterate crosses
+        // w = 0 in many places on its way and comes back), then projected
+        // phases (active set) until the stopping rule holds for
+        // non-negative weights. A warm start that is feasible and good
+        // enough stops at once.
+        let mut projected = self.warm;
         let mut stop = StopReason::MaxIterations;
         let mut it = 0;
         while it < self.set.max_outer {
-            if self.rel_residual() <= self.set.target_rel_residual {
+            if projected && self.rel_residual() <= self.set.target_rel_residual {
                 stop = StopReason::Target;
                 break;
             }
             it += 1;
-            let f_before = self.total();
-            for _ in 0..self.set.weight_steps {
-                self.weight_step();
-            }
+            let before = self.objective();
+            self.weight_phase(self.set.weight_steps, projected);
             self.sigma_step();
             record(&self, it);
-            let total_before = f_before + 0.5 * self.set.dropped_energy;
-            let total_after = self.total() + 0.5 * self.set.dropped_energy;
-            if total_before - total_after < self.set.min_progress * total_before {
+            let after = self.objective();
+            let stalled = before - after < self.set.min_progress * before;
+            if !projected {
+                if stalled
+                    || self.rel_residual() <= self.set.target_rel_residual
+                    || 2 * it >= self.set.max_outer
+                {
+                    projected = true;
+                    self.clamp();
+                }
+            } else if stalled {
                 stop = if self.rel_residual() <= self.set.target_rel_residual {
                     StopReason::Target
                 } else {
@@ -635,7 +643,9 @@ impl<'a, T: Real> Solver<'a, T> {
                 break;
             }
         }
-        if it == self.set.max_outer && self.rel_residual() <= self.set.target_rel_residual {
+        // Ends feasible whatever stopped the loop.
+        self.clamp();
+        if self.rel_residual() <= self.set.target_rel_residual {
             stop = StopReason::Target;
         }
         Solution {
@@ -644,34 +654,9 @@ impl<'a, T: Real> Solver<'a, T> {
             weight_steps: self.weight_steps,
             stop,
             w: self.w,
+            precond: self.precond,
         }
     }
-}
-
-/// Largest `τ ≥ 0` with `w + τ p ≥ 0` everywhere (∞ if `p ≥ 0`), and the
-/// index that limits it. Ties go to the lowest index (deterministic).
-fn max_step<T: Real>(w: &[T], p: &[T]) -> (f64, Option<usize>) {
-    const CHUNK: usize = 1 << 14;
-    let parts: Vec<(f64, Option<usize>)> = w
-        .par_chunks(CHUNK)
-        .zip(p.par_chunks(CHUNK))
-        .enumerate()
-        .map(|(c, (wc, pc))| {
-            let mut best = (f64::INFINITY, None);
-            for (i, (&wv, &pv)) in wc.iter().zip(pc).enumerate() {
-                if pv < T::zero() {
-                    let t = wv.f64().max(0.0) / -pv.f64();
-                    if t < best.0 {
-                        best = (t, Some(c * CHUNK + i));
-                    }
-                }
-            }
-            best
-        })
-        .collect();
-    parts
-        .into_iter()
-        .fold((f64::INFINITY, None), |a, b| if b.0 < a.0 { b } else { a })
 }
 
 fn axpy<T: Real>(y: &mut [T], a: T, x: &[T]) {

@@ -24,11 +24,13 @@ use super::prior::Prior;
 use super::real::Real;
 use rayon::prelude::*;
 use rustfft::num_complex::Complex;
-use rustfft::FftPlanner;
+use rustfft::{Fft, FftPlanner};
+use std::sync::Arc;
 
 pub struct Precond<T: Real> {
     ng: usize,
-    prior: Prior,
+    /// The widths it was built for.
+    sigmas: Vec<f64>,
     /// Packed upper triangle of `H̃(ω)⁻¹` per half-spectrum bin.
     inv: Vec<T>,
     /// `D^{-½}` per pixel.
@@ -40,27 +42,68 @@ fn tri(i: usize, j: usize, ng: usize) -> usize {
     i * ng - i * (i + 1) / 2 + j
 }
 
-/// Full-grid complex 2-D FFT (forward, unnormalised), row-major `px x py`.
-fn fft2(buf: &mut [Complex<f64>], px: usize, py: usize, inverse: bool) {
-    let mut planner = FftPlanner::<f64>::new();
-    let (fx, fy) = if inverse {
-        (planner.plan_fft_inverse(px), planner.plan_fft_inverse(py))
-    } else {
-        (planner.plan_fft_forward(px), planner.plan_fft_forward(py))
-    };
-    buf.par_chunks_mut(px).for_each(|row| fx.process(row));
-    let mut t = vec![Complex::default(); px * py];
-    t.par_chunks_mut(py).enumerate().for_each(|(x, col)| {
-        for (y, c) in col.iter_mut().enumerate() {
-            *c = buf[y * px + x];
+/// Plans for full-grid complex 2-D transforms of `px x py` (row-major, x
+/// fastest), unnormalised.
+struct Fft2 {
+    px: usize,
+    py: usize,
+    fx: Arc<dyn Fft<f64>>,
+    fy: Arc<dyn Fft<f64>>,
+    ix: Arc<dyn Fft<f64>>,
+    iy: Arc<dyn Fft<f64>>,
+}
+
+impl Fft2 {
+    fn new(px: usize, py: usize) -> Fft2 {
+        let mut planner = FftPlanner::<f64>::new();
+        Fft2 {
+            px,
+            py,
+            fx: planner.plan_fft_forward(px),
+            fy: planner.plan_fft_forward(py),
+            ix: planner.plan_fft_inverse(px),
+            iy: planner.plan_fft_inverse(py),
         }
-        fy.process(col);
-    });
-    buf.par_chunks_mut(px).enumerate().for_each(|(y, row)| {
-        for (x, v) in row.iter_mut().enumerate() {
-            *v = t[x * py + y];
+    }
+
+    /// Transforms of two real even functions at once: `f(i)` and `g(i)` on
+    /// the grid go in as the real and imaginary parts; as the transform of
+    /// a real even function is real (and even), the real and imaginary
+    /// parts of the result are the two transforms. Single-threaded (callers
+    /// run several in parallel).
+    fn even_pair(
+        &self,
+        f: impl Fn(usize) -> f64,
+        g: impl Fn(usize) -> f64,
+        inverse: bool,
+    ) -> (Vec<f64>, Vec<f64>) {
+        let (px, py) = (self.px, self.py);
+        let (rows, cols) = if inverse {
+            (&self.ix, &self.iy)
+        } else {
+            (&self.fx, &self.fy)
+        };
+        let mut buf: Vec<Complex<f64>> = (0..px * py).map(|i| Complex::new(f(i), g(i))).collect();
+        for row in buf.chunks_mut(px) {
+            rows.process(row);
         }
-    });
+        let mut t = vec![Complex::default(); px * py];
+        for (x, col) in t.chunks_mut(py).enumerate() {
+            for (y, c) in col.iter_mut().enumerate() {
+                *c = buf[y * px + x];
+            }
+            cols.process(col);
+        }
+        let mut a = vec![0.0; px * py];
+        let mut b = vec![0.0; px * py];
+        for (x, col) in t.chunks(py).enumerate() {
+            for (y, c) in col.iter().enumerate() {
+                a[y * px + x] = c.re;
+                b[y * px + x] = c.im;
+            }
+        }
+        (a, b)
+    }
 }
 
 /// Periodised symmetric 1-D taps on a grid of `p`.
@@ -90,16 +133,11 @@ fn circ_conv(a: &[f64], b: &[f64]) -> Vec<f64> {
 }
 
 impl<T: Real> Precond<T> {
-    /// Builds the preconditioner for `problem` at widths `sigmas`. `prior`
-    /// maps the mean curvature per weight to the (absolute) prior whose
-    /// symbol is added; `ridge` is a further ridge relative to the mean
-    /// curvature, for directions neither data nor prior determine.
-    pub fn new(
-        problem: &Problem<T>,
-        sigmas: &[f64],
-        ridge: f64,
-        prior: impl FnOnce(f64) -> Prior,
-    ) -> Precond<T> {
+    /// Builds the preconditioner for `problem` at widths `sigmas`. The
+    /// symbol of `prior` (absolute) is added; `ridge` is a further ridge
+    /// relative to the mean curvature, for directions neither data nor
+    /// prior determine.
+    pub fn new(problem: &Problem<T>, sigmas: &[f64], ridge: f64, prior: Prior) -> Precond<T> {
         let conv = &problem.conv;
         let (px, py, nkx) = (conv.px, conv.py, conv.nkx);
         let np = (px * py) as f64;
@@ -140,87 +178,119 @@ impl<T: Real> Precond<T> {
         let gx: Vec<Vec<f64>> = taps_x.iter().map(|t| periodise(t, px)).collect();
         let gy: Vec<Vec<f64>> = taps_y.iter().map(|t| periodise(t, py)).collect();
         // Buffers are row-major px (x fastest) by py.
-        let to_space = |f: &dyn Fn(usize, usize) -> f64| -> Vec<f64> {
-            let mut b: Vec<Complex<f64>> = (0..py)
-                .flat_map(|ky| (0..px).map(move |kx| (kx, ky)))
-                .map(|(kx, ky)| Complex::new(f(kx, ky), 0.0))
-                .collect();
-            fft2(&mut b, px, py, true);
-            b.iter().map(|c| c.re / np).collect()
-        };
-        let s_space = to_space(&|kx, ky| s_at(kx, ky));
-        let u: Vec<Vec<f64>> = (0..ng)
-            .map(|h| to_space(&|kx, ky| s_at(kx, ky) * spx[h][kx] * spy[h][ky]))
-            .collect();
-        let nt = ng * (ng + 1) / 2;
-        let mut t4 = vec![0.0; nt];
-        for h in 0..ng {
-            for h2 in h..ng {
-                let mut acc = 0.0;
-                for (ky, (&a, &b)) in spy[h].iter().zip(&spy[h2]).enumerate() {
-                    for (kx, (&c, &d)) in spx[h].iter().zip(&spx[h2]).enumerate() {
-                        acc += s_at(kx, ky) * c * d * a * b;
-                    }
-                }
-                t4[tri(h, h2, ng)] = acc;
+        let plans = Fft2::new(px, py);
+        let s_full: Vec<f64> = (0..px * py).map(|i| s_at(i % px, i / px)).collect();
+        // In space: S and S·Ĝ_h (all real and even), two per transform.
+        let spectral = |k: usize, i: usize| -> f64 {
+            let (kx, ky) = (i % px, i / px);
+            match k {
+                0 => s_full[i],
+                h if h <= ng => s_full[i] * spx[h - 1][kx] * spy[h - 1][ky],
+                _ => 0.0,
             }
-        }
-        // Symbols on the half grid, per pair.
+        };
+        let spaces: Vec<(Vec<f64>, Vec<f64>)> = (0..(ng + 1).div_ceil(2))
+            .into_par_iter()
+            .map(|j| {
+                plans.even_pair(
+                    |i| spectral(2 * j, i) / np,
+                    |i| spectral(2 * j + 1, i) / np,
+                    true,
+                )
+            })
+            .collect();
+        let space = |k: usize| -> &[f64] {
+            if k % 2 == 0 {
+                &spaces[k / 2].0
+            } else {
+                &spaces[k / 2].1
+            }
+        };
+        let s_space = space(0);
+        let u = |h: usize| space(h + 1);
+        let nt = ng * (ng + 1) / 2;
         let pairs: Vec<(usize, usize)> = (0..ng)
             .flat_map(|h| (h..ng).map(move |h2| (h, h2)))
             .collect();
-        let symbols: Vec<Vec<f64>> = pairs
-            .iter()
+        let t4: Vec<f64> = pairs
+            .par_iter()
             .map(|&(h, h2)| {
-                let kx1 = circ_conv(&gx[h], &gx[h2]);
-                let ky1 = circ_conv(&gy[h], &gy[h2]);
-                let mut b: Vec<Complex<f64>> = (0..py)
-                    .flat_map(|y| (0..px).map(move |x| (x, y)))
-                    .map(|(x, y)| {
-                        let i = y * px + x;
-                        let v = s_space[i] * kx1[x] * ky1[y]
-                            + u[h][i] * gx[h2][x] * gy[h2][y]
-                            + u[h2][i] * gx[h][x] * gy[h][y];
-                        Complex::new(v, 0.0)
-                    })
-                    .collect();
-                fft2(&mut b, px, py, false);
-                let c = 0.25 / (np * np);
-                let mut out = vec![0.0; spec];
-                for kx in 0..nkx {
-                    for ky in 0..py {
-                        out[kx * py + ky] = c * (np * b[ky * px + kx].re + t4[tri(h, h2, ng)]);
+                let mut acc = 0.0;
+                for (ky, (&a, &b)) in spy[h].iter().zip(&spy[h2]).enumerate() {
+                    let row = &s_full[ky * px..(ky + 1) * px];
+                    for ((&sv, &c), &d) in row.iter().zip(&spx[h]).zip(&spx[h2]) {
+                        acc += sv * c * d * a * b;
                     }
                 }
-                out
+                acc
             })
             .collect();
+        // Symbols on the half grid, two pairs per transform.
+        let kx1: Vec<Vec<f64>> = pairs
+            .iter()
+            .map(|&(h, h2)| circ_conv(&gx[h], &gx[h2]))
+            .collect();
+        let ky1: Vec<Vec<f64>> = pairs
+            .iter()
+            .map(|&(h, h2)| circ_conv(&gy[h], &gy[h2]))
+            .collect();
+        let in_space = |k: usize, i: usize| -> f64 {
+            let Some(&(h, h2)) = pairs.get(k) else {
+                return 0.0;
+            };
+            let (x, y) = (i % px, i / px);
+            s_space[i] * kx1[k][x] * ky1[k][y]
+                + u(h)[i] * gx[h2][x] * gy[h2][y]
+                + u(h2)[i] * gx[h][x] * gy[h][y]
+        };
+        let c = 0.25 / (np * np);
+        let half = |k: usize, b: &[f64]| -> Vec<f64> {
+            let mut out = vec![0.0; spec];
+            for kx in 0..nkx {
+                for ky in 0..py {
+                    out[kx * py + ky] = c * (np * b[ky * px + kx] + t4[k]);
+                }
+            }
+            out
+        };
+        let mut symbols: Vec<Vec<f64>> = Vec::with_capacity(nt);
+        let transformed: Vec<(Vec<f64>, Vec<f64>)> = (0..nt.div_ceil(2))
+            .into_par_iter()
+            .map(|j| plans.even_pair(|i| in_space(2 * j, i), |i| in_space(2 * j + 1, i), false))
+            .collect();
+        for (j, (a, b)) in transformed.iter().enumerate() {
+            symbols.push(half(2 * j, a));
+            if 2 * j + 1 < nt {
+                symbols.push(half(2 * j + 1, b));
+            }
+        }
         // Invert per bin.
         let mean_diag: f64 = (0..ng)
             .map(|h| symbols[tri(h, h, ng)].iter().sum::<f64>() / spec as f64)
             .sum::<f64>()
             / ng as f64;
-        let prior = prior(mean_diag);
         let mut inv = vec![T::zero(); spec * nt];
-        inv.par_chunks_mut(nt).enumerate().for_each(|(bin, out)| {
-            let (kx, ky) = (bin / py, bin % py);
-            let wx = std::f64::consts::TAU * kx as f64 / px as f64;
-            let wy = std::f64::consts::TAU * ky as f64 / py as f64;
-            let q = prior.symbol(ng, wx, wy);
-            let mut a = vec![0.0; ng * ng];
-            for i in 0..ng {
-                for j in 0..ng {
-                    a[i * ng + j] = symbols[tri(i, j, ng)][bin] + q[i * ng + j];
+        inv.par_chunks_mut(nt).enumerate().for_each_init(
+            || vec![0.0; ng * ng],
+            |a, (bin, out)| {
+                let (kx, ky) = (bin / py, bin % py);
+                let wx = std::f64::consts::TAU * kx as f64 / px as f64;
+                let wy = std::f64::consts::TAU * ky as f64 / py as f64;
+                let q = prior.symbol(ng, wx, wy);
+                for i in 0..ng {
+                    for j in 0..ng {
+                        a[i * ng + j] = symbols[tri(i, j, ng)][bin] + q[i * ng + j];
+                    }
+                    a[i * ng + i] += ridge * mean_diag;
                 }
-                a[i * ng + i] += ridge * mean_diag;
-            }
-            let ainv = super::linalg::spd_inverse(&a, ng);
-            for i in 0..ng {
-                for j in i..ng {
-                    out[tri(i, j, ng)] = T::of(ainv[i * ng + j]);
+                let ainv = super::linalg::spd_inverse(a, ng);
+                for i in 0..ng {
+                    for j in i..ng {
+                        out[tri(i, j, ng)] = T::of(ainv[i * ng + j]);
+                    }
                 }
-            }
-        });
+            },
+        );
         // Local energy relative to the mean: irradiance squared.
         let mut energy = vec![0.0f64; n];
         for l in 0..r {
@@ -235,15 +305,15 @@ impl<T: Real> Precond<T> {
             .collect();
         Precond {
             ng,
-            prior,
+            sigmas: sigmas.to_vec(),
             inv,
             scale,
         }
     }
 
-    /// The absolute prior this preconditioner was built with.
-    pub fn prior(&self) -> Prior {
-        self.prior
+    /// The widths this preconditioner was built for.
+    pub fn sigmas(&self) -> &[f64] {
+        &self.sigmas
     }
 
     /// `z = P⁻¹ g` (both `NG` planes of the region).
