@@ -143,7 +143,19 @@ fn every_commented_out_alternative_is_valid_on_its_own() {
     );
     for s in alternatives {
         let doc = format!("[{}]\n{}\n", s.section, s.assignment);
-        if let Err(e) = Config::from_toml(&doc, Path::new(EXAMPLE_PATH)) {
+        let result = Config::from_toml(&doc, Path::new(EXAMPLE_PATH));
+        if s.key == "calibration" {
+            // Names a file `scatterscan calibrate` writes on the lab PC: the
+            // key and value are accepted, and the missing file is named.
+            let e = result.expect_err("no calibration file sits beside the example");
+            assert!(
+                e.to_string()
+                    .contains("cannot read config file systemd/projector-calibration.json"),
+                "{e}"
+            );
+            continue;
+        }
+        if let Err(e) = result {
             panic!(
                 "{EXAMPLE_PATH}:{}: enabling `{}` gives: {e}",
                 s.line_no, s.assignment
