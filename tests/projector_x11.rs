@@ -338,8 +338,11 @@ fn window_lost_when_another_client_destroys_it() {
     child.send("go");
     let lost = child.expect("LOST", CHILD_TIMEOUT);
     eprintln!("show() after DestroyWindow: {lost}");
+    // winit either reports the window destroyed, or (when the X error for
+    // the dead window reaches Xlib first) loses the whole connection: both
+    // must say so rather than hang or panic.
     assert!(
-        lost.contains("destroyed"),
+        lost.contains("destroyed") || lost.contains("display connection closed"),
         "the reason says what happened: {lost}"
     );
     child.expect("DONE", CHILD_TIMEOUT);
