@@ -46,13 +46,13 @@ pub struct EstimatorArgs {
     #[arg(long, default_value_t = 1e-3)]
     pub target: f64,
     /// Ridge prior weight (see docs/estimator.md).
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = Priors::default().ridge)]
     pub ridge: f64,
     /// Spatial smoothness prior weight (see docs/estimator.md).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = Priors::default().spatial)]
     pub spatial_prior: f64,
     /// Across-scales smoothness prior weight.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = Priors::default().across_scales)]
     pub scale_prior: f64,
     /// Seed of the synthetic material.
     #[arg(long, default_value_t = 1)]
@@ -91,6 +91,9 @@ struct Report {
     line_rel_rmse: f64,
     disc_rel_rmse: f64,
     peak_rss_mib: Option<f64>,
+    /// The machine's 1-minute load average when the fit started: other
+    /// work on a shared machine slows the fit down.
+    load_average: Option<f64>,
     pattern_rank: usize,
     stop: estimator::StopReason,
     sigmas_px: Vec<Vec<f64>>,
@@ -138,12 +141,41 @@ fn rel_rmse(pred: &Plane<f32>, truth: &Field) -> f64 {
     (num / den.max(f64::MIN_POSITIVE)).sqrt()
 }
 
+/// The 1-minute load average, from /proc (Linux).
+fn load_average() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/loadavg").ok()?;
+    s.split_whitespace().next()?.parse().ok()
+}
+
+/// Resets this process's peak resident memory (Linux: `clear_refs` 5).
+fn reset_peak_rss() {
+    // Without it (older kernels, other systems) the peak includes the
+    // generator's; nothing else depends on it.
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
 /// Peak resident memory of this process, from /proc (Linux).
 pub fn peak_rss_mib() -> Option<f64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb / 1024.0)
+}
+
+/// Outer iterations (or weight steps) of the held-out and final fits
+/// together: the last trace point of each stage.
+fn stage_total(e: &estimator::Estimate, f: fn(&estimator::TracePoint) -> usize) -> usize {
+    [estimator::Stage::HeldOut, estimator::Stage::Final]
+        .iter()
+        .map(|&s| {
+            e.trace
+                .iter()
+                .filter(|t| t.stage == s)
+                .map(f)
+                .max()
+                .unwrap_or(0)
+        })
+        .sum()
 }
 
 fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
@@ -215,9 +247,14 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
         ..EstimatorConfig::default()
     };
     let roi = Rect::new(0, 0, a.size, a.size);
+    let load_average = load_average();
+    // The peak should be the estimation's (inputs resident), not the
+    // synthetic generator's: reset the high-water mark first.
+    reset_peak_rss();
     let t0 = Instant::now();
     let estimates = estimator::estimate_channels(&inputs, roi, &cfg).context("estimating")?;
     let seconds = t0.elapsed().as_secs_f64();
+    let peak_rss = peak_rss_mib();
     let lights = synthetic::standard_lights(a.size, a.size);
     let mut errs = [0.0f64; 3];
     for (est, ds) in estimates.iter().zip(&datasets) {
@@ -280,8 +317,14 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
         seconds,
         seconds_heldout_fit: heldout_time,
         seconds_to_1e3: to_target,
-        iterations: estimates.iter().map(|e| e.iterations).sum(),
-        weight_steps: estimates.iter().map(|e| e.weight_steps).sum(),
+        iterations: estimates
+            .iter()
+            .map(|e| stage_total(e, |t| t.iteration))
+            .sum(),
+        weight_steps: estimates
+            .iter()
+            .map(|e| stage_total(e, |t| t.weight_steps))
+            .sum(),
         rel_residual: worst(|e| e.rel_residual),
         heldout_rel_rmse: estimates
             .iter()
@@ -291,7 +334,8 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
         uniform_rel_rmse: errs[0],
         line_rel_rmse: errs[1],
         disc_rel_rmse: errs[2],
-        peak_rss_mib: peak_rss_mib(),
+        peak_rss_mib: peak_rss,
+        load_average,
         pattern_rank: estimates.iter().map(|e| e.pattern_rank).max().unwrap_or(0),
         stop: estimates
             .last()

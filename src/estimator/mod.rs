@@ -100,7 +100,7 @@ impl Default for Priors {
     fn default() -> Self {
         Priors {
             ridge: 1e-3,
-            spatial: 0.0,
+            spatial: 1e-2,
             across_scales: 0.0,
         }
     }

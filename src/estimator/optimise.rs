@@ -155,6 +155,33 @@ struct Cg<T> {
     rz: f64,
 }
 
+/// Largest change of a width in one width step, in `ln σ`: within the
+/// range over which the preconditioner is kept (see [`near`]).
+const MAX_SIGMA_STEP: f64 = 0.09;
+
+/// Weight steps that re-fit the weights at trial widths.
+const REFIT_STEPS: usize = 2;
+
+/// The state a rejected width step returns to.
+struct Saved<T: Real> {
+    w: Vec<T>,
+    grad: Vec<T>,
+    kern: Kernels<T>,
+    c: Vec<T>,
+    d: Vec<T>,
+    d_hat: Vec<Complex<T>>,
+    f: f64,
+}
+
+/// A feasible state of the fit, kept while later phases try to improve on
+/// it.
+struct Snapshot<T> {
+    /// Its data misfit ([`Solver::objective`]).
+    f: f64,
+    w: Vec<T>,
+    sigmas: Vec<f64>,
+}
+
 /// The model evaluated at trial widths (kept to install on acceptance).
 struct Trial<T: Real> {
     kern: Kernels<T>,
@@ -186,6 +213,8 @@ pub struct Solver<'a, T: Real> {
     weight_steps: usize,
     // BFGS inverse Hessian in t = ln σ, and the last (t, ∇_t F).
     hinv: Option<Vec<f64>>,
+    /// Trust radius of the width step, in ln σ.
+    sigma_radius: f64,
     last_t: Option<(Vec<f64>, Vec<f64>)>,
 }
 
@@ -231,6 +260,7 @@ impl<'a, T: Real> Solver<'a, T> {
             prior,
             weight_steps: 0,
             hinv: None,
+            sigma_radius: MAX_SIGMA_STEP,
             last_t: None,
         };
         s.w = match w0 {
@@ -241,6 +271,26 @@ impl<'a, T: Real> Solver<'a, T> {
         let trial = s.evaluate(s.kern.clone(), c, &s.w);
         s.install(trial);
         s
+    }
+
+    fn snapshot(&self) -> Snapshot<T> {
+        Snapshot {
+            f: self.objective(),
+            w: self.w.clone(),
+            sigmas: self.kern.sigmas.clone(),
+        }
+    }
+
+    /// Makes a snapshot the current state again.
+    fn restore(&mut self, b: Snapshot<T>) {
+        self.w = b.w;
+        let t = if b.sigmas == self.kern.sigmas {
+            let c = std::mem::take(&mut self.c);
+            self.evaluate(self.kern.clone(), c, &self.w)
+        } else {
+            self.trial(&b.sigmas)
+        };
+        self.install(t);
     }
 
     /// The data misfit `½ Σ_l ‖D_l‖²` over all patterns, dropped
@@ -375,6 +425,11 @@ impl<'a, T: Real> Solver<'a, T> {
         self.prior.apply_add(&self.w, &mut self.grad, ng, w, h);
     }
 
+    /// What the weight phase minimises: data misfit plus prior.
+    fn total(&self) -> f64 {
+        self.f + 0.5 * self.prior.quad(&self.w, self.p.ng, self.p.w, self.p.h)
+    }
+
     /// The binding set of `w ≥ 0`: weights at zero whose gradient pushes
     /// them further down. They stay fixed during a weight phase; the others
     /// form the face the conjugate gradients work on.
@@ -492,9 +547,15 @@ impl<'a, T: Real> Solver<'a, T> {
         self.evaluate(kern, c, &self.w)
     }
 
-    /// One projected quasi-Newton step on `t = ln σ` with the weights fixed.
-    /// Returns whether the widths changed.
-    pub fn sigma_step(&mut self) -> bool {
+    /// One width step: a projected quasi-Newton (BFGS) step on `t = ln σ`
+    /// from the analytic gradient, judged on the reduced objective
+    /// `min_W F(W, σ)`: the weights are re-fitted with [`REFIT_STEPS`]
+    /// conjugate-gradient steps at the new widths before the comparison.
+    /// (With the weights held fixed almost any change of width looks worse,
+    /// as the weights compensate for the widths.) A rejected step restores
+    /// the state and forgets the curvature. Returns whether the widths
+    /// changed.
+    pub fn sigma_step(&mut self, projected: bool) -> bool {
         let ng = self.p.ng;
         let sig = self.kern.sigmas.clone();
         let t: Vec<f64> = sig.iter().map(|s| s.ln()).collect();
@@ -521,75 +582,79 @@ impl<'a, T: Real> Solver<'a, T> {
                 bfgs_update(h, &s, &y, ng);
             }
         }
-        const MAX_STEP: f64 = 0.25;
         let mut p: Vec<f64> = match &self.hinv {
             Some(h) => (0..ng)
                 .map(|i| -(0..ng).map(|j| h[i * ng + j] * g[j]).sum::<f64>())
                 .collect(),
-            // No curvature yet: a steepest-descent step of 0.1 in ln σ.
-            None => g.iter().map(|v| -0.1 * v / gnorm).collect(),
+            // No curvature yet: steepest descent.
+            None => g.iter().map(|v| -v / gnorm).collect(),
         };
+        // Trust region: at most `sigma_radius` in ln σ, and a first-order
+        // decrease of at most half the misfit (the widths are strongly
+        // coupled to the weights, so the linear model holds only close by).
         let pmax = p.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        if pmax > MAX_STEP {
-            for v in &mut p {
-                *v *= MAX_STEP / pmax;
-            }
+        let lin: f64 = -p.iter().zip(&g).map(|(a, b)| a * b).sum::<f64>();
+        let scale = (self.sigma_radius / pmax)
+            .min(if lin > 0.0 { 0.5 * self.f / lin } else { 1.0 })
+            .min(1.0);
+        for v in &mut p {
+            *v *= scale;
         }
-        let at = |alpha: f64| -> (Vec<f64>, f64) {
-            let mut s: Vec<f64> = t
-                .iter()
-                .zip(&p)
-                .map(|(a, b)| (a + alpha * b).exp())
-                .collect();
-            project_sigmas(
-                &mut s,
-                self.set.sigma_min,
-                self.set.sigma_max,
-                self.set.min_ratio,
-            );
-            let pred: f64 = s
-                .iter()
-                .zip(&t)
-                .zip(&g)
-                .map(|((a, b), gg)| (a.ln() - b) * gg)
-                .sum();
-            (s, pred)
-        };
-        let f0 = self.f;
-        let (s1, pred1) = at(1.0);
-        if pred1.is_nan() || pred1 >= 0.0 {
+        let mut s1: Vec<f64> = t.iter().zip(&p).map(|(a, b)| (a + b).exp()).collect();
+        project_sigmas(
+            &mut s1,
+            self.set.sigma_min,
+            self.set.sigma_max,
+            self.set.min_ratio,
+        );
+        let pred: f64 = s1
+            .iter()
+            .zip(&t)
+            .zip(&g)
+            .map(|((a, b), gg)| (a.ln() - b) * gg)
+            .sum();
+        if pred.is_nan() || pred >= 0.0 {
             self.hinv = None;
             self.last_t = None;
             return false;
         }
-        let t1 = self.trial(&s1);
-        // Parabola through F(0), F'(0) and F(1) along the (projected) step.
-        let kappa = 2.0 * (t1.f - f0 - pred1);
-        let best = if kappa > 0.0 {
-            let a = (-pred1 / kappa).clamp(1e-3, 2.0);
-            if (a - 1.0).abs() > 0.3 {
-                let (s2, _) = at(a);
-                let t2 = self.trial(&s2);
-                if t2.f < t1.f {
-                    t2
-                } else {
-                    t1
-                }
-            } else {
-                t1
-            }
-        } else {
-            t1
+        let before = self.total();
+        let saved = Saved {
+            w: self.w.clone(),
+            grad: self.grad.clone(),
+            kern: self.kern.clone(),
+            c: std::mem::take(&mut self.c),
+            d: std::mem::take(&mut self.d),
+            d_hat: std::mem::take(&mut self.d_hat),
+            f: self.f,
         };
-        if best.f < f0 {
-            self.last_t = Some((t, g));
-            self.install(best);
-            true
-        } else {
-            self.hinv = None;
-            self.last_t = None;
-            false
+        let trial = self.trial(&s1);
+        self.install(trial);
+        for _ in 0..REFIT_STEPS {
+            if !self.cg_step() {
+                break;
+            }
         }
+        if projected {
+            self.clamp();
+        }
+        if self.total() < before {
+            self.last_t = Some((t, g));
+            self.sigma_radius = (2.0 * self.sigma_radius).min(MAX_SIGMA_STEP);
+            return true;
+        }
+        self.sigma_radius *= 0.25;
+        self.w = saved.w;
+        self.grad = saved.grad;
+        self.kern = saved.kern;
+        self.c = saved.c;
+        self.d = saved.d;
+        self.d_hat = saved.d_hat;
+        self.f = saved.f;
+        self.cg = None;
+        self.hinv = None;
+        self.last_t = None;
+        false
     }
 
     /// Runs the alternating scheme until a stopping rule fires.
@@ -612,6 +677,11 @@ impl<'a, T: Real> Solver<'a, T> {
         // non-negative weights. A warm start that is feasible and good
         // enough stops at once.
         let mut projected = self.warm;
+        // Projected phases need not lower the misfit (setting weights to
+        // zero can raise it): the best feasible state is kept, and the fit
+        // stalls after two phases in a row that do not improve on it.
+        let mut best = projected.then(|| self.snapshot());
+        let mut idle = 0;
         let mut stop = StopReason::MaxIterations;
         let mut it = 0;
         while it < self.set.max_outer {
@@ -622,29 +692,42 @@ impl<'a, T: Real> Solver<'a, T> {
             it += 1;
             let before = self.objective();
             self.weight_phase(self.set.weight_steps, projected);
-            self.sigma_step();
+            self.sigma_step(projected);
             record(&self, it);
             let after = self.objective();
-            let stalled = before - after < self.set.min_progress * before;
             if !projected {
+                let stalled = before - after < self.set.min_progress * before;
                 if stalled
                     || self.rel_residual() <= self.set.target_rel_residual
                     || 2 * it >= self.set.max_outer
                 {
                     projected = true;
                     self.clamp();
+                    best = Some(self.snapshot());
                 }
-            } else if stalled {
-                stop = if self.rel_residual() <= self.set.target_rel_residual {
-                    StopReason::Target
-                } else {
-                    StopReason::Stalled
-                };
+                continue;
+            }
+            let best_f = best.as_ref().map_or(f64::INFINITY, |b| b.f);
+            if after < (1.0 - self.set.min_progress) * best_f {
+                idle = 0;
+            } else {
+                idle += 1;
+            }
+            if after < best_f {
+                best = Some(self.snapshot());
+            }
+            if idle >= 2 {
+                stop = StopReason::Stalled;
                 break;
             }
         }
-        // Ends feasible whatever stopped the loop.
+        // Ends feasible whatever stopped the loop, at the best state seen.
         self.clamp();
+        if let Some(b) = best {
+            if b.f < self.objective() {
+                self.restore(b);
+            }
+        }
         if self.rel_residual() <= self.set.target_rel_residual {
             stop = StopReason::Target;
         }

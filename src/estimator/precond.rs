@@ -69,13 +69,16 @@ impl Fft2 {
     /// Transforms of two real even functions at once: `f(i)` and `g(i)` on
     /// the grid go in as the real and imaginary parts; as the transform of
     /// a real even function is real (and even), the real and imaginary
-    /// parts of the result are the two transforms. Single-threaded (callers
-    /// run several in parallel).
+    /// parts of the result are the two transforms. With `half`, only bins
+    /// `kx < nkx` come back, laid out `[kx·py + ky]` (the half spectrum);
+    /// otherwise the whole grid, row-major. Single-threaded (callers run
+    /// several in parallel).
     fn even_pair(
         &self,
         f: impl Fn(usize) -> f64,
         g: impl Fn(usize) -> f64,
         inverse: bool,
+        half: Option<usize>,
     ) -> (Vec<f64>, Vec<f64>) {
         let (px, py) = (self.px, self.py);
         let (rows, cols) = if inverse {
@@ -87,12 +90,21 @@ impl Fft2 {
         for row in buf.chunks_mut(px) {
             rows.process(row);
         }
-        let mut t = vec![Complex::default(); px * py];
+        let ncols = half.unwrap_or(px);
+        // Column-major from here: t[x·py + y].
+        let mut t = vec![Complex::default(); ncols * py];
         for (x, col) in t.chunks_mut(py).enumerate() {
             for (y, c) in col.iter_mut().enumerate() {
                 *c = buf[y * px + x];
             }
             cols.process(col);
+        }
+        drop(buf);
+        if half.is_some() {
+            return (
+                t.iter().map(|c| c.re).collect(),
+                t.iter().map(|c| c.im).collect(),
+            );
         }
         let mut a = vec![0.0; px * py];
         let mut b = vec![0.0; px * py];
@@ -196,11 +208,12 @@ impl<T: Real> Precond<T> {
                     |i| spectral(2 * j, i) / np,
                     |i| spectral(2 * j + 1, i) / np,
                     true,
+                    None,
                 )
             })
             .collect();
         let space = |k: usize| -> &[f64] {
-            if k % 2 == 0 {
+            if k.is_multiple_of(2) {
                 &spaces[k / 2].0
             } else {
                 &spaces[k / 2].1
@@ -244,25 +257,32 @@ impl<T: Real> Precond<T> {
                 + u(h2)[i] * gx[h][x] * gy[h][y]
         };
         let c = 0.25 / (np * np);
-        let half = |k: usize, b: &[f64]| -> Vec<f64> {
-            let mut out = vec![0.0; spec];
-            for kx in 0..nkx {
-                for ky in 0..py {
-                    out[kx * py + ky] = c * (np * b[ky * px + kx] + t4[k]);
-                }
+        // The half spectrum of pair k, from its transform.
+        let finish = |k: usize, mut b: Vec<f64>| -> Vec<f64> {
+            for v in &mut b {
+                *v = c * (np * *v + t4[k]);
             }
-            out
+            b
         };
         let mut symbols: Vec<Vec<f64>> = Vec::with_capacity(nt);
-        let transformed: Vec<(Vec<f64>, Vec<f64>)> = (0..nt.div_ceil(2))
+        let transformed: Vec<(Vec<f64>, Option<Vec<f64>>)> = (0..nt.div_ceil(2))
             .into_par_iter()
-            .map(|j| plans.even_pair(|i| in_space(2 * j, i), |i| in_space(2 * j + 1, i), false))
+            .map(|j| {
+                let (a, b) = plans.even_pair(
+                    |i| in_space(2 * j, i),
+                    |i| in_space(2 * j + 1, i),
+                    false,
+                    Some(nkx),
+                );
+                (
+                    finish(2 * j, a),
+                    (2 * j + 1 < nt).then(|| finish(2 * j + 1, b)),
+                )
+            })
             .collect();
-        for (j, (a, b)) in transformed.iter().enumerate() {
-            symbols.push(half(2 * j, a));
-            if 2 * j + 1 < nt {
-                symbols.push(half(2 * j + 1, b));
-            }
+        for (a, b) in transformed {
+            symbols.push(a);
+            symbols.extend(b);
         }
         // Invert per bin.
         let mean_diag: f64 = (0..ng)

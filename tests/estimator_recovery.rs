@@ -1,0 +1,230 @@
+//! Recovery of a known truth at small sizes. The data come from hw-sim's
+//! direct summation of eqs. 4 and 7 (a dense transport matrix: no FFT, no
+//! code shared with the estimator), so a pass is not by construction.
+//!
+//! - In the model family (the truth has as many Gaussians as the fit, at
+//!   widths the fit does not start from): the fit reaches its target, the
+//!   held-out patterns and a uniform light are predicted within 2e-3.
+//! - Outside it (more Gaussians than the fit, widths varying across the
+//!   image): relaxed targets.
+//! - With 1% noise: the residual settles at the noise level.
+//! - Light from outside the ROI: fitting a margin removes the border bias.
+
+use hw_sim::synthetic::{self, DatasetConfig, Field, Light, Region, Renderer};
+use scatterscan::estimator::{self, ChannelData, Estimate, EstimatorConfig, HeldOut};
+use scatterscan::image::{Plane, Rect};
+
+fn plane(f: &Field) -> Plane<f32> {
+    Plane {
+        width: f.width,
+        height: f.height,
+        data: f.data.clone(),
+    }
+}
+
+fn planes(v: &[Field]) -> Vec<Plane<f32>> {
+    v.iter().map(plane).collect()
+}
+
+/// `sqrt(Σ (a-b)² / Σ b²)` over the rectangle `r` of two same-size images.
+fn rel_rmse(a: &[f32], b: &[f32], width: usize, r: Rect) -> f64 {
+    let (mut num, mut den) = (0.0, 0.0);
+    for y in r.y..r.y + r.height {
+        for x in r.x..r.x + r.width {
+            let (p, t) = (f64::from(a[y * width + x]), f64::from(b[y * width + x]));
+            num += (p - t).powi(2);
+            den += t * t;
+        }
+    }
+    (num / den).sqrt()
+}
+
+struct Outcome {
+    est: Estimate,
+    heldout: f64,
+    uniform: f64,
+}
+
+/// Fits `ds` on its whole scene and relights the estimate and the truth
+/// under uniform light.
+fn fit_whole(ds: &synthetic::Dataset, cfg: &EstimatorConfig) -> Outcome {
+    let (e, i) = (planes(&ds.irradiance), planes(&ds.observed));
+    let data = ChannelData {
+        irradiance: &e,
+        observed: &i,
+        valid: None,
+    };
+    let (w, h) = (ds.config.width, ds.config.height);
+    let est = estimator::estimate(&data, Rect::new(0, 0, w, h), cfg).expect("valid input");
+    let truth =
+        synthetic::relight_truth(&ds.truth, Light::Uniform, Renderer::Direct).expect("truth relit");
+    let pred = estimator::relight(&est.model(), &Plane::filled(w, h, 1.0f32)).expect("relit");
+    let uniform = rel_rmse(&pred.data, &truth.data, w, Rect::new(0, 0, w, h));
+    let heldout = est.heldout.as_ref().expect("held-out check").rel_rmse;
+    eprintln!(
+        "rel_residual {:.2e} held-out {heldout:.2e} uniform {uniform:.2e} stop {:?} iterations {} σ {:?} (truth {:?})",
+        est.rel_residual, est.stop, est.iterations, est.sigmas_px, ds.truth.sigmas
+    );
+    for p in &est.weights {
+        assert!(p.data.iter().all(|v| v.is_finite() && *v >= 0.0));
+    }
+    for s in est.sigmas_px.windows(2) {
+        assert!(s[0] > s[1], "widths not descending: {:?}", est.sigmas_px);
+    }
+    Outcome {
+        est,
+        heldout,
+        uniform,
+    }
+}
+
+fn config(gaussians: usize) -> EstimatorConfig {
+    EstimatorConfig {
+        gaussians,
+        target_rel_residual: 1e-3,
+        heldout: HeldOut::Spread(4),
+        ..EstimatorConfig::default()
+    }
+}
+
+/// Four widths spread like the benchmark's (0.5 to 12 px on 64 px).
+const TRUTH: [f64; 4] = [12.0, 4.0, 1.4, 0.5];
+
+#[test]
+fn in_family_truth_is_recovered() {
+    let ds = synthetic::generate(&DatasetConfig::square(64, TRUTH.to_vec(), Renderer::Direct))
+        .expect("synthetic data");
+    let cfg = config(4);
+    let start = estimator::default_sigma_init(&cfg, Rect::new(0, 0, 64, 64));
+    assert!(
+        start
+            .iter()
+            .zip(&TRUTH)
+            .all(|(a, b)| (a / b).ln().abs() > 0.15),
+        "the fit must not start at the truth: {start:?}"
+    );
+    let out = fit_whole(&ds, &cfg);
+    assert!(
+        out.est.rel_residual <= 1e-3,
+        "rel_residual {}",
+        out.est.rel_residual
+    );
+    assert!(out.heldout <= 2e-3, "held-out {}", out.heldout);
+    assert!(out.uniform <= 2e-3, "uniform {}", out.uniform);
+}
+
+#[test]
+fn out_of_family_truth_is_approximated() {
+    // Six Gaussians in the truth, four in the fit; every width varies by
+    // ±25% across the image.
+    let mut dc = DatasetConfig::square(64, vec![16.0, 8.0, 4.0, 2.0, 1.0, 0.5], Renderer::Direct);
+    dc.sigma_variation = 0.25;
+    let ds = synthetic::generate(&dc).expect("synthetic data");
+    let out = fit_whole(&ds, &config(4));
+    assert!(
+        out.est.rel_residual <= 1e-2,
+        "rel_residual {}",
+        out.est.rel_residual
+    );
+    assert!(out.heldout <= 1.5e-2, "held-out {}", out.heldout);
+    assert!(out.uniform <= 5e-3, "uniform {}", out.uniform);
+}
+
+#[test]
+fn noisy_data_fit_to_the_noise_level() {
+    let mut dc = DatasetConfig::square(64, TRUTH.to_vec(), Renderer::Direct);
+    dc.irradiance_noise = 0.01;
+    dc.observed_noise = 0.01;
+    let ds = synthetic::generate(&dc).expect("synthetic data");
+    let out = fit_whole(&ds, &config(4));
+    // 1% noise on each observation: the residual can go a little below
+    // (the fit follows part of the noise) and must not stay far above.
+    assert!(
+        out.est.rel_residual <= 1.2e-2 && out.est.rel_residual >= 0.5e-2,
+        "rel_residual {}",
+        out.est.rel_residual
+    );
+    assert!(out.heldout <= 2e-2, "held-out {}", out.heldout);
+    assert!(out.uniform <= 5e-3, "uniform {}", out.uniform);
+}
+
+/// Mean absolute error of the total albedo `Σ_h W_h` against the truth's,
+/// over ROI pixels within `band` of the ROI's border (`inner` false) or
+/// farther (`inner` true).
+fn albedo_error(
+    est: &Estimate,
+    truth: &synthetic::Truth,
+    roi: Rect,
+    band: usize,
+    inner: bool,
+) -> f64 {
+    let (mut sum, mut count) = (0.0, 0usize);
+    for y in 0..roi.height {
+        for x in 0..roi.width {
+            let d = x.min(y).min(roi.width - 1 - x).min(roi.height - 1 - y);
+            if (d >= band) != inner {
+                continue;
+            }
+            let got: f64 = est.weights.iter().map(|p| f64::from(p.get(x, y))).sum();
+            let want: f64 = truth
+                .weights
+                .iter()
+                .map(|f| f64::from(f.get(roi.x + x, roi.y + y)))
+                .sum();
+            sum += (got - want).abs();
+            count += 1;
+        }
+    }
+    sum / count as f64
+}
+
+#[test]
+fn fitting_a_margin_removes_the_border_bias() {
+    // The projector lights a 64x64 scene; the ROI is its central 40x40.
+    // Light entering outside the ROI scatters into it.
+    let roi = Rect::new(12, 12, 40, 40);
+    let mut dc = DatasetConfig::square(64, vec![4.0, 1.5, 0.6], Renderer::Direct);
+    dc.region = Region::new(roi.x, roi.y, roi.width, roi.height);
+    let ds = synthetic::generate(&dc).expect("synthetic data");
+    let (e, i) = (planes(&ds.irradiance), planes(&ds.observed));
+    let data = ChannelData {
+        irradiance: &e,
+        observed: &i,
+        valid: None,
+    };
+    let fit = |margin: usize| {
+        let cfg = EstimatorConfig {
+            margin_px: margin,
+            ..config(3)
+        };
+        estimator::estimate(&data, roi, &cfg).expect("valid input")
+    };
+    let plain = fit(0);
+    let margin = fit(12);
+    assert_eq!(margin.fit_rect, Rect::new(0, 0, 64, 64));
+    assert_eq!(margin.roi, roi);
+    assert_eq!(
+        (margin.weights[0].width, margin.weights[0].height),
+        (40, 40),
+        "weights are reported on the ROI only"
+    );
+    // Border band: within 2σ_1 of the ROI's edge.
+    let band = 8;
+    let border_plain = albedo_error(&plain, &ds.truth, roi, band, false);
+    let border_margin = albedo_error(&margin, &ds.truth, roi, band, false);
+    let inner_plain = albedo_error(&plain, &ds.truth, roi, band, true);
+    let inner_margin = albedo_error(&margin, &ds.truth, roi, band, true);
+    eprintln!(
+        "albedo error: border {border_plain:.2e} -> {border_margin:.2e}, interior {inner_plain:.2e} -> {inner_margin:.2e}; rel_residual {:.2e} / {:.2e}",
+        plain.rel_residual, margin.rel_residual
+    );
+    // Without a margin the border absorbs the light from outside.
+    assert!(
+        border_plain > 2.0 * inner_plain,
+        "no border effect to remove: border {border_plain} interior {inner_plain}"
+    );
+    assert!(
+        border_margin < 0.5 * border_plain,
+        "margin did not reduce the border error: {border_plain} -> {border_margin}"
+    );
+}
