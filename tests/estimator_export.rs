@@ -124,9 +124,9 @@ fn sss_layout_follows_linsss() {
     // β = 1/σ² per Gaussian and channel.
     let base = 16 + w * h * 6 * 8;
     for g in 0..2 {
-        for c in 0..3 {
+        for (c, s) in sig.iter().enumerate() {
             let beta = f64_at(&bytes, base + (g * 3 + c) * 8);
-            assert!((beta - 1.0 / (sig[c][g] * sig[c][g])).abs() < 1e-15);
+            assert!((beta - 1.0 / (s[g] * s[g])).abs() < 1e-15);
         }
     }
 }
