@@ -166,14 +166,18 @@ pub struct EstimatorConfig {
     pub min_progress: f64,
 }
 
+/// The defaults are the estimator library's own
+/// ([`crate::estimator::EstimatorConfig::default`]), so the service and the
+/// library never disagree.
 impl Default for EstimatorConfig {
     fn default() -> Self {
+        let lib = crate::estimator::EstimatorConfig::default();
         EstimatorConfig {
-            gaussians: 8,
-            heldout: 4,
-            max_outer_iterations: 60,
-            target_rel_residual: 2e-4,
-            min_progress: 1e-3,
+            gaussians: lib.gaussians,
+            heldout: lib.heldout.indices(crate::patterns::estimation_patterns().len()).len(),
+            max_outer_iterations: lib.max_outer_iterations,
+            target_rel_residual: lib.target_rel_residual,
+            min_progress: lib.min_progress,
         }
     }
 }
