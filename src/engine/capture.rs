@@ -49,7 +49,17 @@ pub struct CaptureSpec {
     pub label: Option<String>,
     /// Estimate after a material scan with these settings.
     pub estimate: Option<EstimatorParams>,
+    /// Resume the existing session `session_id` (take only its missing
+    /// frames) instead of creating one.
+    pub resume: bool,
 }
+
+/// Key of the manifest's `extra` under which a material scan records the
+/// estimator settings it was started with (`null`: no estimate), so a
+/// resume finishes it the same way.
+pub const EXTRA_ESTIMATE: &str = "estimate";
+/// Key of the manifest's `extra` holding the settle time, seconds.
+pub const EXTRA_SETTLE: &str = "settle_s";
 
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {
@@ -123,7 +133,28 @@ pub fn check_reference(
             m.status
         ));
     }
-    let r = &m.rig;
+    check_rig(&m.rig, template)?;
+    if let Some(b) = bracket {
+        let r = &m.rig;
+        if b != r.exposure_bracket_s.as_slice() {
+            return Err(format!(
+                "its exposure bracket {:?} differs from the requested {:?}",
+                r.exposure_bracket_s, b
+            ));
+        }
+    }
+    for p in patterns::reference_sequence() {
+        if !reference.has_hdr(&p.to_string()) {
+            return Err(format!("its HDR image of {p} is missing"));
+        }
+    }
+    Ok(())
+}
+
+/// Why images taken on the rig `r` records cannot be combined with images
+/// from the rig `template` describes: camera, pixel format, ROI, pattern
+/// region, gain (the bracket and the plate albedo are per capture).
+pub fn check_rig(r: &session::Rig, template: &session::Rig) -> Result<(), String> {
     let cam = |c: &session::CameraRecord| {
         format!("{} {} {} ({})", c.vendor, c.model, c.serial, c.backend)
     };
@@ -165,19 +196,6 @@ pub fn check_reference(
             "its gain {} differs from this rig's {}",
             r.gain, template.gain
         ));
-    }
-    if let Some(b) = bracket {
-        if b != r.exposure_bracket_s.as_slice() {
-            return Err(format!(
-                "its exposure bracket {:?} differs from the requested {:?}",
-                r.exposure_bracket_s, b
-            ));
-        }
-    }
-    for p in patterns::reference_sequence() {
-        if !reference.has_hdr(&p.to_string()) {
-            return Err(format!("its HDR image of {p} is missing"));
-        }
     }
     Ok(())
 }
@@ -223,7 +241,13 @@ async fn run_inner(
     if let Some(l) = &spec.label {
         extra.insert("label".into(), l.clone().into());
     }
-    extra.insert("settle_s".into(), spec.settle_s.into());
+    extra.insert(EXTRA_SETTLE.into(), spec.settle_s.into());
+    if spec.kind == JobKind::Material {
+        extra.insert(
+            EXTRA_ESTIMATE.into(),
+            serde_json::to_value(&spec.estimate).unwrap_or(serde_json::Value::Null),
+        );
+    }
     let start = SessionStart {
         id: spec.session_id.clone(),
         kind: match spec.kind {
@@ -238,12 +262,37 @@ async fn run_inner(
         extra,
     };
     let root = service.state_dir().to_path_buf();
-    let writer = blocking(move || SessionWriter::create(&root, start)).await??;
-    rig.prepare(spec.kind)
-        .await
-        .map_err(|e| EngineError::Internal(e.to_string()))?;
+    let writer = if spec.resume {
+        let dir = root.join(&spec.session_id);
+        blocking(move || {
+            let mut w = SessionWriter::reopen(&dir)?;
+            w.start_run(Utc::now())?;
+            Ok::<_, SessionError>(w)
+        })
+        .await??
+    } else {
+        blocking(move || SessionWriter::create(&root, start)).await??
+    };
+    let prepared = async {
+        if spec.resume {
+            rig.reconnect_camera().await?;
+        }
+        rig.prepare(spec.kind).await
+    }
+    .await;
+    if let Err(e) = prepared {
+        let why = format!("preparing the rig: {e}");
+        let mut writer = writer;
+        let reason = why.clone();
+        blocking(move || writer.finish(Status::Failed { reason }, Utc::now())).await??;
+        return Err(EngineError::Internal(why));
+    }
 
-    let steps = plan.steps();
+    let steps = if spec.resume {
+        missing_steps(&plan, writer.session())
+    } else {
+        plan.steps()
+    };
     let outcome = execute(service, rig, job, &plan, steps, writer).await;
     let (writer, result) = match outcome {
         Ok((w, r)) => (w, r),
@@ -298,6 +347,33 @@ async fn run_inner(
     Ok(state)
 }
 
+/// The steps of `plan` whose frames `session` has not recorded, in plan order.
+fn missing_steps(plan: &Plan, session: &Session) -> Vec<Step> {
+    let missing: std::collections::HashSet<(String, usize)> = session
+        .missing_frames()
+        .into_iter()
+        .map(|f| (f.pattern, f.exposure_index))
+        .collect();
+    plan.steps()
+        .into_iter()
+        .filter(|s| missing.contains(&(s.pattern.clone(), s.exposure_index)))
+        .collect()
+}
+
+type Processed = Result<Vec<(String, &'static str)>, ProcessError>;
+
+/// Run `work` on `processor` on a blocking thread; hands the processor back.
+async fn on_worker(
+    mut processor: Processor,
+    work: impl FnOnce(&mut Processor) -> Processed + Send + 'static,
+) -> Result<(Processor, Processed), EngineError> {
+    blocking(move || {
+        let done = work(&mut processor);
+        (processor, done)
+    })
+    .await
+}
+
 /// Run blocking work off the async threads.
 async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> T + Send + 'static,
@@ -344,22 +420,22 @@ pub async fn execute(
     let proc_metrics = metrics.clone();
     let process_task = tokio::spawn(
         async move {
-            let mut processor = processor;
-            while let Some((pattern, frames)) = bracket_rx.recv().await {
-                proc_metrics.queue_leave();
-                let (p, result) = tokio::task::spawn_blocking(move || {
-                    let r = processor.add(&pattern, frames);
-                    (processor, r)
-                })
-                .await
-                .map_err(|e| EngineError::Internal(format!("processing thread stopped: {e}")))?;
-                processor = p;
-                for (pattern, stage) in result? {
+            let emit = |done: Vec<(String, &'static str)>| {
+                for (pattern, stage) in done {
                     proc_job.emit(JobEvent::Processed {
                         pattern,
                         stage: stage.to_string(),
                     });
                 }
+            };
+            // First what an earlier run recorded but did not get to process.
+            let (mut processor, done) = on_worker(processor, Processor::catch_up).await?;
+            emit(done?);
+            while let Some((pattern, frames)) = bracket_rx.recv().await {
+                proc_metrics.queue_leave();
+                let (p, done) = on_worker(processor, move |p| p.add(&pattern, frames)).await?;
+                processor = p;
+                emit(done?);
             }
             Ok::<(), EngineError>(())
         }

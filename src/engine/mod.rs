@@ -22,7 +22,7 @@ use crate::rig::{Rig, RigError};
 use crate::session::{self, Session, SessionError, SessionKind, Status};
 use chrono::Utc;
 use job::{JobHandle, JobKind, JobState, JobStatus, Progress, StopReason};
-use request::{EstimateRequest, ReferenceRequest, ScanRequest};
+use request::{EstimateRequest, ReferenceRequest, ResumeRequest, ScanRequest};
 use serde_json::{json, Value};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -36,6 +36,8 @@ pub enum ServiceError {
     Busy { running: String, kind: JobKind },
     #[error("no completed reference capture compatible with this rig: capture one first (POST /v1/references)")]
     NoReference,
+    #[error("session {id:?} cannot be resumed: {why}")]
+    NotResumable { id: String, why: String },
     #[error("{what} {id:?} does not exist")]
     NotFound { what: &'static str, id: String },
     #[error("session {id:?} cannot be used yet: {why}")]
@@ -312,6 +314,7 @@ impl Service {
             plate_albedo: albedo,
             label: req.label,
             estimate: None,
+            resume: false,
         };
         Ok(self.launch_capture(spec))
     }
@@ -348,6 +351,7 @@ impl Service {
             } else {
                 None
             },
+            resume: false,
         };
         Ok(self.launch_capture(spec))
     }
@@ -407,6 +411,115 @@ impl Service {
             service.notify_status("idle");
         });
         snapshot
+    }
+
+    /// Resume an interrupted, failed or cancelled capture: the same session
+    /// takes only the frames it lacks (after processing what it already
+    /// holds), on this rig, with the bracket, settle time and estimator
+    /// settings it was started with; it then ends like an uninterrupted one.
+    pub fn resume(
+        self: &Arc<Self>,
+        id: &str,
+        req: ResumeRequest,
+    ) -> Result<JobStatus, ServiceError> {
+        let session = self.open_session(id)?;
+        let refuse = |why: String| ServiceError::NotResumable {
+            id: id.to_string(),
+            why,
+        };
+        let m = session.manifest();
+        match &m.status {
+            Status::Completed => {
+                return Err(refuse(format!(
+                    "its capture is already completed (to estimate it again: POST /v1/sessions/{id}/estimate)"
+                )))
+            }
+            Status::Running if self.running_capture().as_deref() == Some(id) => {
+                return Err(ServiceError::Busy {
+                    running: id.to_string(),
+                    kind: self
+                        .job(id)
+                        .map_or(JobKind::Material, |j| j.snapshot().kind),
+                })
+            }
+            Status::Running if session.writer_alive() => {
+                return Err(refuse("another process is capturing it".into()))
+            }
+            _ => {}
+        }
+        if m.replay_from != session::ReplayFrom::Raw {
+            return Err(refuse(
+                "it was built from HDR or separated images, not captured".into(),
+            ));
+        }
+        capture::check_rig(&m.rig, &self.template)
+            .map_err(|why| refuse(format!("this rig differs from the one that took it: {why}")))?;
+        let kind = match m.kind {
+            SessionKind::Reference => JobKind::Reference,
+            SessionKind::Material => JobKind::Material,
+        };
+        let settle_s = m
+            .extra
+            .get(capture::EXTRA_SETTLE)
+            .and_then(Value::as_f64)
+            .ok_or_else(|| refuse(format!("its manifest records no {}", capture::EXTRA_SETTLE)))?;
+        let bracket = m.rig.exposure_bracket_s.clone();
+        let plan = capture::plan_for(kind, bracket.clone(), settle_s)
+            .map_err(|e| refuse(format!("its plan cannot be rebuilt: {e}")))?;
+        if !plan.all_patterns().eq(m.plan.iter()) {
+            return Err(refuse(
+                "its plan differs from the plan this version captures".into(),
+            ));
+        }
+        let reference = match (&m.reference, kind) {
+            (Some(r), JobKind::Material) => {
+                let rs = self
+                    .open_session(r)
+                    .map_err(|_| refuse(format!("its reference session {r:?} is gone")))?;
+                capture::check_reference(&rs, &self.template, Some(&bracket)).map_err(|why| {
+                    ServiceError::Incompatible {
+                        reference: r.clone(),
+                        why,
+                    }
+                })?;
+                Some(r.clone())
+            }
+            (None, JobKind::Material) => return Err(refuse("it names no reference".into())),
+            _ => None,
+        };
+        let recorded: Option<request::EstimatorParams> = m
+            .extra
+            .get(capture::EXTRA_ESTIMATE)
+            .cloned()
+            .and_then(|v| serde_json::from_value(v).ok())
+            .flatten();
+        let estimate = match (kind, req.estimate) {
+            (JobKind::Material, Some(false)) => None,
+            (JobKind::Material, Some(true)) => match recorded {
+                Some(p) => Some(p),
+                None => Some(request::EstimatorSettings::default().resolve(&self.config)?),
+            },
+            (JobKind::Material, None) => recorded,
+            _ => None,
+        };
+        let label = m
+            .extra
+            .get("label")
+            .and_then(Value::as_str)
+            .map(str::to_string);
+        self.claim_rig(id)?;
+        let spec = capture::CaptureSpec {
+            kind,
+            session_id: id.to_string(),
+            reference,
+            exposures_s: bracket,
+            settle_s,
+            plate_albedo: Some(m.rig.plate_albedo),
+            label,
+            estimate,
+            resume: true,
+        };
+        Ok(self.launch_capture(spec))
     }
 
     /// The reference a scan uses: the one named (checked), else the newest

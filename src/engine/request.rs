@@ -70,6 +70,15 @@ impl EstimateRequest {
     }
 }
 
+/// Body of `POST /v1/scans/{id}/resume`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ResumeRequest {
+    /// Run the estimator once a resumed material scan completes. Default:
+    /// what the scan was started with.
+    pub estimate: Option<bool>,
+}
+
 /// Fully resolved estimator settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EstimatorParams {

@@ -59,6 +59,7 @@ impl From<crate::engine::ServiceError> for ApiError {
             E::Busy { .. } => ApiError::new(StatusCode::CONFLICT, "busy", message),
             E::NoReference => ApiError::new(StatusCode::CONFLICT, "no_reference", message),
             E::NotFinished { .. } => ApiError::new(StatusCode::CONFLICT, "not_finished", message),
+            E::NotResumable { .. } => ApiError::new(StatusCode::CONFLICT, "not_resumable", message),
             E::Incompatible { .. } => ApiError::new(
                 StatusCode::UNPROCESSABLE_ENTITY,
                 "incompatible_reference",

@@ -10,7 +10,7 @@ pub mod extract;
 pub mod openapi;
 pub mod sse;
 
-use crate::engine::request::{EstimateRequest, ReferenceRequest, ScanRequest};
+use crate::engine::request::{EstimateRequest, ReferenceRequest, ResumeRequest, ScanRequest};
 use crate::engine::Service;
 use axum::body::Body;
 use axum::extract::{DefaultBodyLimit, Path, Request, State};
@@ -39,6 +39,7 @@ pub fn router(state: AppState, max_body_bytes: usize) -> Router {
         .route("/v1/scans/{id}", get(get_scan))
         .route("/v1/scans/{id}/events", get(get_events))
         .route("/v1/scans/{id}/cancel", post(post_cancel))
+        .route("/v1/scans/{id}/resume", post(post_resume))
         .route("/v1/sessions", get(get_sessions))
         .route("/v1/sessions/{id}", get(get_session))
         .route("/v1/sessions/{id}/files/{*name}", get(get_session_file))
@@ -150,6 +151,19 @@ async fn post_cancel(
     PathId(id): PathId,
 ) -> Result<(StatusCode, Json<crate::engine::job::JobStatus>), ApiError> {
     let status = st.service.cancel(&id)?;
+    Ok((StatusCode::ACCEPTED, Json(status)))
+}
+
+async fn post_resume(
+    State(st): State<AppState>,
+    PathId(id): PathId,
+    JsonBody(req): JsonBody<ResumeRequest>,
+) -> Result<(StatusCode, Json<crate::engine::job::JobStatus>), ApiError> {
+    let service = st.service.clone();
+    // Opening the session reads its journal: off the async threads.
+    let status = tokio::task::spawn_blocking(move || service.resume(&id, req))
+        .await
+        .map_err(|e| ApiError::internal(format!("resuming: {e}")))??;
     Ok((StatusCode::ACCEPTED, Json(status)))
 }
 

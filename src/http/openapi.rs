@@ -113,6 +113,12 @@ pub fn document() -> Value {
                 "EstimateRequest": {
                     "type": "object", "additionalProperties": false, "properties": estimate_props
                 },
+                "ResumeRequest": {
+                    "type": "object", "additionalProperties": false,
+                    "properties": {
+                        "estimate": {"type": "boolean", "description": "Run the estimator once a resumed material scan completes (default: as the scan was started)."}
+                    }
+                },
                 "Progress": {
                     "type": "object",
                     "properties": {
@@ -198,6 +204,17 @@ pub fn document() -> Value {
                     "202": job_response("Cancel requested (or the job had already ended)."),
                     "400": error_response("Malformed id."), "401": auth_responses["401"].clone(), "404": error_response("No such job.")
                 }
+            }},
+            "/v1/scans/{id}/resume": {"post": {
+                "summary": "Continue an interrupted, failed or cancelled capture in the same session: only the missing frames are taken, with the settings it was started with.",
+                "parameters": [id_param("id", "Job (session) id.")],
+                "requestBody": body("ResumeRequest"),
+                "responses": std_errors(json!({
+                    "202": job_response("Resumed; follow its events."),
+                    "404": error_response("No such session."),
+                    "409": error_response("A capture runs, or the session cannot be resumed (completed, built by hand, its reference is gone)."),
+                    "422": error_response("The rig or the reference no longer fits the session.")
+                }))
             }},
             "/v1/sessions": {"get": {
                 "summary": "Every recorded session, newest first.",

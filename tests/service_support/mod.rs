@@ -12,7 +12,10 @@ use std::time::{Duration, Instant};
 pub struct Server {
     child: Child,
     pub base: String,
-    pub dir: tempfile::TempDir,
+    /// Holds the config and `sessions/`.
+    root: PathBuf,
+    /// The temporary directory `root` is, when the server made it.
+    _temp: Option<tempfile::TempDir>,
     pub client: reqwest::Client,
 }
 
@@ -26,8 +29,16 @@ impl Server {
     /// As [`Server::start`], with `server_lines` added to the `[server]` table.
     pub fn start_with_server_table(server_lines: &str, config: &str) -> Server {
         let dir = tempfile::tempdir().expect("tempdir");
-        let state = dir.path().join("sessions");
-        let cfg_path = dir.path().join("scatterscan.toml");
+        let mut server = Self::start_at(dir.path(), server_lines, config);
+        server._temp = Some(dir);
+        server
+    }
+
+    /// Start `serve` keeping its config and `sessions/` in `root` (which
+    /// outlives it: a later server can start on the same sessions).
+    pub fn start_at(root: &Path, server_lines: &str, config: &str) -> Server {
+        let state = root.join("sessions");
+        let cfg_path = root.join("scatterscan.toml");
         let text = format!(
             "[server]\nstate_dir = {:?}\n{server_lines}\n{config}",
             state.display().to_string()
@@ -56,13 +67,39 @@ impl Server {
         Server {
             child,
             base,
-            dir,
+            root: root.to_path_buf(),
+            _temp: None,
             client: reqwest::Client::new(),
         }
     }
 
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
     pub fn state_dir(&self) -> PathBuf {
-        self.dir.path().join("sessions")
+        self.root.join("sessions")
+    }
+
+    /// Send `signal` (e.g. `libc::SIGTERM`) to the server process.
+    pub fn signal(&self, signal: i32) {
+        // SAFETY: kill(2) on our own, not yet reaped child.
+        let r = unsafe { libc::kill(self.child.id() as i32, signal) };
+        assert_eq!(r, 0, "kill({}, {signal})", self.child.id());
+    }
+
+    /// Wait up to `limit` for the server to exit; its exit status, if it did.
+    pub fn wait_exit(&mut self, limit: Duration) -> Option<std::process::ExitStatus> {
+        let deadline = Instant::now() + limit;
+        loop {
+            if let Some(status) = self.child.try_wait().expect("try_wait") {
+                return Some(status);
+            }
+            if Instant::now() >= deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
 
     pub fn url(&self, path: &str) -> String {
