@@ -13,6 +13,8 @@
 //! lifetime.
 #![cfg(feature = "aravis")]
 
+mod service_support;
+
 use std::fs::{File, OpenOptions};
 use std::io::Read;
 use std::os::fd::AsRawFd;
@@ -91,23 +93,40 @@ impl FakeGv {
             );
         }
         let serial = unique_serial(tag);
-        let child = Command::new(FAKE_BIN)
-            .args(["-i", "127.0.0.1", "-s", &serial])
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap_or_else(|e| {
-                panic!("cannot start {FAKE_BIN} (Debian package aravis-tools): {e}")
-            });
         let mut fake = FakeGv {
-            child,
+            child: Self::spawn(&serial),
             id: format!("Aravis-Fake-{serial}"),
             serial,
             _lock: lock,
         };
         fake.wait_discoverable();
         fake
+    }
+
+    fn spawn(serial: &str) -> Child {
+        Command::new(FAKE_BIN)
+            .args(["-i", "127.0.0.1", "-s", serial])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap_or_else(|e| {
+                panic!("cannot start {FAKE_BIN} (Debian package aravis-tools): {e}")
+            })
+    }
+
+    /// Kill the camera process (it drops off the network).
+    fn kill_process(&mut self) {
+        FakeGv::kill(self.pid());
+        let _ = self.child.wait();
+    }
+
+    /// Power the camera back on: a new process with the same serial, still
+    /// under this camera's lock.
+    fn restart(&mut self) {
+        self.kill_process();
+        self.child = Self::spawn(&self.serial);
+        self.wait_discoverable();
     }
 
     fn pid(&self) -> i32 {
@@ -160,8 +179,7 @@ impl FakeGv {
 
 impl Drop for FakeGv {
     fn drop(&mut self) {
-        FakeGv::kill(self.pid());
-        let _ = self.child.wait();
+        self.kill_process();
     }
 }
 
@@ -580,4 +598,89 @@ fn cameras_command_lists_the_fake_gige_camera() {
             .is_some_and(|v| v.is_empty()),
         "this build has every backend: {report}"
     );
+}
+
+/// The fake camera's process killed mid-capture under the service: the
+/// capture fails within 10 s naming the frame and the lost camera, every
+/// frame taken so far is intact, and once the camera is back
+/// `POST /v1/scans/{id}/resume` reopens it and takes only what is missing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn camera_killed_mid_scan_fails_it_and_resume_completes_it() {
+    use scatterscan::session::{Session, Status};
+    use service_support::{final_status, Server};
+
+    let mut fake = FakeGv::start("svc");
+    let server = Server::start(&format!(
+        r#"
+[capture]
+default_roi_size = 64
+exposures_s = [0.001, 0.002]
+settle_s = 0.0
+
+[camera]
+backend = "aravis"
+id = "{}"
+bits = 8
+"#,
+        fake.id
+    ));
+    let (s, job) = server.post("/v1/references", "{}").await;
+    assert_eq!(s, 202, "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    let mut killed_at = None;
+    let mut done_at_kill = 0;
+    let events = server
+        .follow(&id, |e, v| {
+            if e == "frame" && killed_at.is_none() && v["frames_done"].as_u64() >= Some(20) {
+                done_at_kill = v["frames_done"].as_u64().unwrap();
+                FakeGv::kill(fake.pid());
+                killed_at = Some(Instant::now());
+            }
+            true
+        })
+        .await;
+    let latency = killed_at.expect("the camera was killed").elapsed();
+    let end = final_status(&events);
+    assert_eq!(end["state"], "failed", "{end}");
+    assert!(
+        latency < Duration::from_secs(10),
+        "failed {latency:?} after the kill"
+    );
+    let error = end["error"].as_str().unwrap();
+    assert!(
+        error.contains("exposure") && error.contains(&fake.id),
+        "{error}"
+    );
+
+    let dir = server.state_dir().join(&id);
+    let session = Session::open(&dir).unwrap();
+    assert!(matches!(session.status(), Status::Failed { .. }));
+    let taken = session.journal().len();
+    assert!(
+        taken as u64 >= done_at_kill,
+        "{taken} recorded, {done_at_kill} reported before the kill"
+    );
+    for r in session.journal() {
+        assert_eq!(session.read_raw_frame(r).unwrap().pixels.len(), 64 * 64);
+    }
+
+    fake.restart();
+    let (s, job) = server.post(&format!("/v1/scans/{id}/resume"), "{}").await;
+    assert_eq!(s, 202, "{job}");
+    let events = server.follow(&id, |_, _| true).await;
+    let end = final_status(&events);
+    assert_eq!(end["state"], "completed", "{end}");
+    let first = events
+        .iter()
+        .find(|(e, _)| e == "frame")
+        .and_then(|(_, v)| v["frames_done"].as_u64());
+    assert_eq!(
+        first,
+        Some(taken as u64 + 1),
+        "only the missing frames are taken"
+    );
+    let session = Session::open(&dir).unwrap();
+    assert_eq!(session.status(), &Status::Completed);
+    assert_eq!(session.journal().len(), 33 * 2);
+    assert_eq!(session.manifest().runs.len(), 2);
 }
