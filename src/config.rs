@@ -174,7 +174,10 @@ impl Default for EstimatorConfig {
         let lib = crate::estimator::EstimatorConfig::default();
         EstimatorConfig {
             gaussians: lib.gaussians,
-            heldout: lib.heldout.indices(crate::patterns::estimation_patterns().len()).len(),
+            heldout: lib
+                .heldout
+                .indices(crate::patterns::estimation_patterns().len())
+                .len(),
             max_outer_iterations: lib.max_outer_iterations,
             target_rel_residual: lib.target_rel_residual,
             min_progress: lib.min_progress,

@@ -10,7 +10,8 @@
 use super::plan::Plan;
 use super::request::EstimatorParams;
 use crate::camera::RawFrame;
-use crate::estimator::{self, ChannelData, EstimateError, HeldOut};
+use crate::estimator::sss::{default_ksize, write_sss, SssError};
+use crate::estimator::{self, ChannelData, EstimateError, HeldOut, ScatteringModel};
 use crate::hdr::{self, Channel, HdrChannel, HdrError, HdrImage, PixelState, SensorModel};
 use crate::image::{Plane, Rect};
 use crate::separation::{self, Separated, SeparationError};
@@ -26,6 +27,9 @@ pub const SUMMARY_FILE: &str = "results/estimate.json";
 pub const WEIGHTS_FILE: &str = "results/weights.exr";
 /// Wall times of the run that produced the results (differs between runs).
 pub const TIMING_FILE: &str = "results/timing.json";
+/// The estimate as a LinSSS `.sss` file (the authors' real-time renderer;
+/// layout in [`crate::estimator::sss`]).
+pub const SSS_FILE: &str = "results/estimate.sss";
 
 #[derive(Debug, thiserror::Error)]
 pub enum ProcessError {
@@ -38,6 +42,8 @@ pub enum ProcessError {
     },
     #[error("estimation: {0}")]
     Estimate(#[from] EstimateError),
+    #[error("LinSSS export: {0}")]
+    Sss(#[from] SssError),
     #[error(transparent)]
     Session(#[from] SessionError),
     #[error("session {session}: {why}")]
@@ -542,7 +548,16 @@ pub fn estimate(
     })
 }
 
-/// Store an estimation in `images` (the material session's, or a replay's).
+/// `models` (one: mono, or three: R, G, B) as the bytes of a LinSSS `.sss`
+/// file, with LinSSS's own kernel-size hint ([`default_ksize`]).
+pub fn sss_bytes(models: &[ScatteringModel]) -> Result<Vec<u8>, SssError> {
+    let mut bytes = Vec::new();
+    write_sss(&mut bytes, models, default_ksize(models))?;
+    Ok(bytes)
+}
+
+/// Store an estimation in `images` (the material session's, or a replay's):
+/// [`WEIGHTS_FILE`], [`SSS_FILE`], [`SUMMARY_FILE`], [`TIMING_FILE`].
 pub fn store_estimate(
     images: &ImageWriter,
     out: &EstimationOutput,
@@ -554,7 +569,10 @@ pub fn store_estimate(
             planes.push((format!("w{h}.{c}"), w.clone()));
         }
     }
+    let models: Vec<ScatteringModel> = out.estimates.iter().map(|e| e.model()).collect();
+    let sss = sss_bytes(&models)?;
     images.write_planes(WEIGHTS_FILE, &as_refs(&planes))?;
+    images.write_file(SSS_FILE, &sss)?;
     images.write_json(SUMMARY_FILE, &out.summary)?;
     let timing = json!({
         "estimator_seconds": out.seconds,
@@ -562,6 +580,73 @@ pub fn store_estimate(
     });
     images.write_json(TIMING_FILE, &timing)?;
     Ok(())
+}
+
+/// The fields of [`SUMMARY_FILE`] a stored estimate is read back with.
+#[derive(Deserialize)]
+struct StoredSummary {
+    channels: Vec<StoredChannel>,
+}
+
+#[derive(Deserialize)]
+struct StoredChannel {
+    channel: String,
+    sigmas_px: Vec<f64>,
+}
+
+/// An estimate as a session stores it ([`store_estimate`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct StoredEstimate {
+    /// Colour channels: `Y`, or `R`, `G`, `B`.
+    pub channels: Vec<String>,
+    /// One model per channel, all the same size (the ROI).
+    pub models: Vec<ScatteringModel>,
+}
+
+/// Reads the estimate stored in `session` (a material session or a
+/// replay's): the widths of each colour channel from [`SUMMARY_FILE`], the
+/// weight maps `w<h>.<C>` from [`WEIGHTS_FILE`]; checked (channels `Y` or
+/// `R, G, B`, every map present, finite, widths finite and > 0).
+pub fn read_estimate(session: &Session) -> Result<StoredEstimate, ProcessError> {
+    let bad = |why: String| ProcessError::Input {
+        session: session.dir().display().to_string(),
+        why,
+    };
+    let summary: StoredSummary = session.read_json(SUMMARY_FILE)?;
+    let channels: Vec<String> = summary.channels.iter().map(|c| c.channel.clone()).collect();
+    if channels != ["Y"] && channels != ["R", "G", "B"] {
+        return Err(bad(format!(
+            "{SUMMARY_FILE}: channels {channels:?}; an estimate has [\"Y\"] or [\"R\", \"G\", \"B\"]"
+        )));
+    }
+    let mut planes = session.read_planes(WEIGHTS_FILE)?;
+    let models = summary
+        .channels
+        .into_iter()
+        .map(|c| {
+            let weights = (0..c.sigmas_px.len())
+                .map(|h| {
+                    let name = format!("w{h}.{}", c.channel);
+                    planes.take(&name).ok_or_else(|| {
+                        bad(format!(
+                            "{WEIGHTS_FILE} lacks channel {name} ({SUMMARY_FILE} lists {} widths for channel {})",
+                            c.sigmas_px.len(),
+                            c.channel
+                        ))
+                    })
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            let model = ScatteringModel {
+                sigmas_px: c.sigmas_px,
+                weights,
+            };
+            model
+                .check()
+                .map_err(|e| bad(format!("the estimate of channel {}: {e}", c.channel)))?;
+            Ok(model)
+        })
+        .collect::<Result<Vec<_>, ProcessError>>()?;
+    Ok(StoredEstimate { channels, models })
 }
 
 /// Estimate and store the results in the material session; returns the

@@ -630,6 +630,15 @@ impl ImageWriter {
         self.write_encoded(name, planes, false).map(|_| ())
     }
 
+    /// Writes `bytes` to `name` (relative, e.g. `results/estimate.sss`),
+    /// atomically, creating its directory.
+    pub fn write_file(&self, name: &str, bytes: &[u8]) -> Result<()> {
+        validate_relative_path(name)?;
+        let path = self.dir.join(name);
+        self.ensure_parent(&path)?;
+        self.write_bytes(&path, bytes)
+    }
+
     /// Writes a JSON document to `name` (relative), atomically.
     pub fn write_json<T: serde::Serialize>(&self, name: &str, value: &T) -> Result<()> {
         validate_relative_path(name)?;
