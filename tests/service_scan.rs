@@ -6,6 +6,7 @@
 
 mod service_support;
 
+use scatterscan::estimator::sss::read_sss;
 use scatterscan::patterns::PatternId;
 use scatterscan::session::exr_io::decode_planes;
 use scatterscan::session::Manifest;
@@ -243,9 +244,56 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
         );
     }
 
-    // Replay offline: identical HDR, separated images and results.
-    let out = server.dir.path().join("replay");
+    // The LinSSS export is stored beside the weights, listed and served:
+    // the stored widths (as β = 1/σ²) and weights, mono in all of R, G, B.
+    let (s, session) = server.get(&format!("/v1/sessions/{mat_id}")).await;
+    assert_eq!(s, 200);
+    assert!(
+        session["files"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|f| f == "results/estimate.sss"),
+        "{session}"
+    );
+    let (s, sss_bytes) = server
+        .get_bytes(&format!("/v1/sessions/{mat_id}/files/results/estimate.sss"))
+        .await;
+    assert_eq!(s, 200, "download results/estimate.sss");
+    let sss = read_sss(&sss_bytes[..]).expect("a valid .sss file");
+    assert_eq!(sss.channels.len(), 3);
+    for c in &sss.channels {
+        assert_eq!((c.width(), c.height()), (64, 64));
+        for (got, want) in c.sigmas_px.iter().zip(&sigmas) {
+            assert!((got - want).abs() <= 1e-12 * want, "σ {got}, stored {want}");
+        }
+        for (h, w) in c.weights.iter().enumerate() {
+            assert_eq!(Some(w), weights.get(&format!("w{h}.Y")), "weight map {h}");
+        }
+    }
+
+    // Relit from the stored estimate by the `render` command.
     let src = server.state_dir().join(&mat_id);
+    let relit = server.root().join("relit.exr");
+    let (ok, stdout, stderr) = run_cli(
+        &[
+            "render",
+            src.to_str().unwrap(),
+            "--light",
+            "disc",
+            "--out",
+            relit.to_str().unwrap(),
+        ],
+        server.root(),
+    );
+    assert!(ok, "render failed:\n{stdout}\n{stderr}");
+    let relit = scatterscan::session::read_planes_file(&relit).expect("relit EXR");
+    let y = relit.get("Y").expect("channel Y");
+    assert!(y.data.iter().all(|v| v.is_finite()) && y.get(32, 32) > 0.0);
+    assert!(server.root().join("relit.png").is_file());
+
+    // Replay offline: identical HDR, separated images and results.
+    let out = server.root().join("replay");
     let (ok, stdout, stderr) = run_cli(
         &[
             "replay",
@@ -253,7 +301,7 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
             "--out",
             out.to_str().unwrap(),
         ],
-        server.dir.path(),
+        server.root(),
     );
     assert!(ok, "replay failed:\n{stdout}\n{stderr}");
     let last: Value =
@@ -261,4 +309,8 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
     assert_eq!(last["identical"], true, "{stdout}");
     // 32 reference HDR + 128 material HDR + 32 separated + summary + weights.
     assert_eq!(last["compared"], 32 + 128 + 32 + 2, "{stdout}");
+    // The replay stores the same LinSSS export.
+    let replayed = std::fs::read(out.join(&mat_id).join("results/estimate.sss"))
+        .expect("the replay has results/estimate.sss");
+    assert!(replayed == sss_bytes, "the replayed .sss differs");
 }

@@ -7,6 +7,7 @@
 //! `relit_rel_rmse` (uniform light over the ROI), `session` (the material session's
 //! directory), and the other figures printed above it.
 
+use crate::cli::render::Light;
 use crate::config::{ClockKind, Config};
 use crate::engine::job::{JobState, JobStatus};
 use crate::engine::process;
@@ -53,36 +54,10 @@ pub fn rel_rmse(pred: &[f32], truth: &[f32]) -> f64 {
     }
 }
 
-/// The estimate stored in a material session, as a model to relight
-/// (channel `Y`).
-pub fn stored_model(material: &Session) -> anyhow::Result<ScatteringModel> {
-    let summary: Value = material
-        .read_json(process::SUMMARY_FILE)
-        .context("reading the estimate summary")?;
-    let chan = &summary["channels"][0];
-    let c = chan["channel"]
-        .as_str()
-        .context("summary names no channel")?;
-    let sigmas: Vec<f64> =
-        serde_json::from_value(chan["sigmas_px"].clone()).context("summary sigmas_px")?;
-    let planes = material.read_planes(process::WEIGHTS_FILE)?;
-    let weights = (0..sigmas.len())
-        .map(|h| {
-            planes
-                .get(&format!("w{h}.{c}"))
-                .cloned()
-                .with_context(|| format!("{} lacks w{h}.{c}", process::WEIGHTS_FILE))
-        })
-        .collect::<anyhow::Result<Vec<Plane<f32>>>>()?;
-    Ok(ScatteringModel {
-        sigmas_px: sigmas,
-        weights,
-    })
-}
-
 /// Relit error of `model` against the simulation under lights that lie
-/// inside the ROI: `uniform` (1 over the whole ROI), `line` (a vertical
-/// line through its centre), `disc` (radius ROI/8 at its centre); and
+/// inside the ROI, `render`'s defaults ([`Light`]): `uniform` (1 over the
+/// whole ROI), `line` (a vertical line through its centre), `disc` (radius
+/// ROI/8 at its centre); and
 /// `uniform_everywhere`: unit light also beyond the ROI, where the model
 /// knows neither weights nor light, so light scattering in from outside
 /// is missing from its prediction near the border.
@@ -92,22 +67,6 @@ pub fn relit_errors(
     roi: Rect,
 ) -> anyhow::Result<Value> {
     let (w, h) = (roi.width, roi.height);
-    let inside = |x: f64, y: f64| {
-        let (i, j) = (
-            x.floor() as i64 - roi.x as i64,
-            y.floor() as i64 - roi.y as i64,
-        );
-        i >= 0 && j >= 0 && (i as usize) < w && (j as usize) < h
-    };
-    let cx = (w / 2) as i64;
-    let cy = (h / 2) as i64;
-    let r = (w.min(h) / 8) as f64;
-    let line = move |i: i64, _j: i64| i == cx;
-    let disc = move |i: i64, j: i64| {
-        let (dx, dy) = ((i - cx) as f64, (j - cy) as f64);
-        dx * dx + dy * dy <= r * r
-    };
-    let all = move |_: i64, _: i64| true;
     let mut out = serde_json::Map::new();
     let everywhere = sim.truth_uniform();
     let pred = relight(model, &Plane::filled(w, h, 1.0f32))?;
@@ -115,28 +74,31 @@ pub fn relit_errors(
         "uniform_everywhere".into(),
         json!(rel_rmse(&pred.data, &everywhere.bands[0])),
     );
-    for (name, f) in [
-        ("uniform", &all as &(dyn Fn(i64, i64) -> bool + Sync)),
-        ("line", &line as &(dyn Fn(i64, i64) -> bool + Sync)),
-        ("disc", &disc as &(dyn Fn(i64, i64) -> bool + Sync)),
+    for (name, light) in [
+        ("uniform", Light::Uniform),
+        ("line", Light::Line { x: None, y: None }),
+        (
+            "disc",
+            Light::Disc {
+                r: None,
+                cx: None,
+                cy: None,
+            },
+        ),
     ] {
+        let light = light.planes(w, h)?.remove(0);
         let e = |x: f64, y: f64| {
             let (i, j) = (
                 x.floor() as i64 - roi.x as i64,
                 y.floor() as i64 - roi.y as i64,
             );
-            if inside(x, y) && f(i, j) {
-                1.0
+            if i >= 0 && j >= 0 && (i as usize) < w && (j as usize) < h {
+                f64::from(light.get(i as usize, j as usize))
             } else {
                 0.0
             }
         };
         let truth = sim.truth_under(&e);
-        let light = Plane::from_fn(
-            w,
-            h,
-            |i, j| if f(i as i64, j as i64) { 1.0f32 } else { 0.0 },
-        );
         let pred = relight(model, &light)?;
         out.insert(name.into(), json!(rel_rmse(&pred.data, &truth.bands[0])));
     }
@@ -226,7 +188,7 @@ async fn demo(config: Config) -> anyhow::Result<()> {
     );
 
     let material = Session::open_in(service.state_dir(), &scan.session)?;
-    let model = stored_model(&material)?;
+    let model = process::read_estimate(&material)?.models.remove(0);
     let sim = service.sim_rig().context("the demo rig is not simulated")?;
     let relit = relit_errors(&model, &sim, material.rig().roi)?;
     println!(

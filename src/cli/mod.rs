@@ -7,7 +7,9 @@ pub mod bench;
 pub mod calibrate;
 pub mod cameras;
 pub mod demo;
+pub mod export_sss;
 pub mod patterns;
+pub mod render;
 pub mod replay;
 pub mod scan;
 pub mod serve;
@@ -36,6 +38,10 @@ pub enum Command {
     Scan(scan::Args),
     /// Re-run HDR, separation and estimation offline from a recorded session.
     Replay(replay::Args),
+    /// Predict the subsurface image under a light from a stored estimate (EXR + PNG preview).
+    Render(render::Args),
+    /// Write a session's stored estimate as a LinSSS `.sss` file.
+    ExportSss(export_sss::Args),
     /// Put one pattern on the projector and hold it (rig alignment).
     Show(show::Args),
     /// Measure the projector's latency and response; recommend the settle time.
@@ -53,6 +59,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(args) => serve::run(args),
         Command::Scan(args) => scan::run(args),
         Command::Replay(args) => replay::run(args),
+        Command::Render(args) => render::run(args),
+        Command::ExportSss(args) => export_sss::run(args),
         Command::Show(args) => show::run(args),
         Command::Calibrate(args) => calibrate::run(args),
         Command::Bench(args) => bench::run(args),

@@ -1,0 +1,452 @@
+//! `scatterscan render SESSION --light SPEC --out FILE.exr`: the subsurface
+//! image a stored estimate predicts under an incident light
+//! ([`crate::estimator::relight`], eq. 8 on the ROI, no light or material
+//! outside it).
+//!
+//! `SESSION` is a session directory holding an estimate (`results/` of a
+//! material session, of a replayed one, or of a re-estimate). Lights, in
+//! ROI pixel coordinates (origin at the top-left pixel, x to the right, y
+//! down; the centre is `(width/2, height/2)`, integer division), value 1
+//! where lit and 0 elsewhere:
+//!
+//! - `uniform`: every pixel of the ROI;
+//! - `line`, `line:x=X`, `line:y=Y`: a one-pixel line, vertical at column X
+//!   or horizontal at row Y (default: the vertical line through the centre);
+//! - `disc`, `disc:r=R,cx=X,cy=Y` (any subset): the pixels whose centre
+//!   lies within R of (X, Y) (defaults: R = min(width, height)/8, at least
+//!   1, integer division; the centre);
+//! - `point`, `point:x=X,y=Y` (either or both): one pixel (default: the
+//!   centre);
+//! - `image:PATH`: an ROI-sized `.exr` (channel `Y`, or `R`, `G`, `B`, or a
+//!   single channel of any name) or `.png` (grey or RGB, 8 or 16 bit, alpha
+//!   ignored; samples taken as linear intensities `v / max`, as the rig's
+//!   projector shows them, with no sRGB decoding). A one-channel light lights
+//!   every colour channel; an RGB light needs an RGB estimate. Values must
+//!   be finite and ≥ 0.
+//!
+//! Writes `FILE.exr` (one FLOAT channel per colour channel of the estimate,
+//! `Y` or `R`, `G`, `B`) and the preview `FILE.png` beside it: each value
+//! divided by the 99.5th percentile of all values of the image (all
+//! channels; the maximum if that is 0), clipped to [0, 1], sRGB-encoded
+//! (IEC 61966-2-1), 8 bit, grey or RGB. Both files are encoded before either
+//! is written, and each is written atomically (temp, fsync, rename), so a
+//! failure leaves no partial file. The last output line is one JSON object:
+//! `out`, `preview`, `preview_white` (the value shown as white), `channels`,
+//! `width`, `height`, `light`, `session`.
+
+use crate::engine::process::{self, StoredEstimate};
+use crate::estimator::relight;
+use crate::image::Plane;
+use crate::session::atomic::write_atomic;
+use crate::session::exr_io::encode_planes;
+use crate::session::{read_planes_file, Session};
+use anyhow::{bail, Context};
+use serde_json::json;
+use std::fs::File;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Session directory holding an estimate (material, replayed or re-estimated).
+    pub session: PathBuf,
+    /// uniform | line[:x=X|y=Y] | disc[:r=R,cx=X,cy=Y] | point[:x=X,y=Y] |
+    /// image:PATH (ROI pixel coordinates; default: the ROI's centre).
+    #[arg(long, default_value = "uniform")]
+    pub light: String,
+    /// Output EXR; the PNG preview goes beside it with the extension `.png`.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// An incident light, as `--light` gives it; defaults (`None`) are
+/// resolved against the ROI by [`Light::planes`].
+#[derive(Clone, Debug, PartialEq)]
+pub enum Light {
+    Uniform,
+    /// Vertical at column `x`, or horizontal at row `y` (at most one given).
+    Line {
+        x: Option<usize>,
+        y: Option<usize>,
+    },
+    Disc {
+        r: Option<f64>,
+        cx: Option<f64>,
+        cy: Option<f64>,
+    },
+    Point {
+        x: Option<usize>,
+        y: Option<usize>,
+    },
+    Image(PathBuf),
+}
+
+/// `key=value` pairs of a light spec, each key at most once and one of `keys`.
+fn params<'a>(
+    kind: &str,
+    list: Option<&'a str>,
+    keys: &[&str],
+) -> Result<Vec<(&'a str, &'a str)>, String> {
+    let Some(list) = list else {
+        return Ok(Vec::new());
+    };
+    let mut out: Vec<(&str, &str)> = Vec::new();
+    for item in list.split(',') {
+        let (k, v) = item
+            .split_once('=')
+            .ok_or_else(|| format!("{kind} parameter {item:?} is not key=value"))?;
+        if !keys.contains(&k) {
+            return Err(format!(
+                "{kind} has no parameter {k:?} (it takes {})",
+                keys.join(", ")
+            ));
+        }
+        if out.iter().any(|(seen, _)| *seen == k) {
+            return Err(format!("{kind} parameter {k} is given twice"));
+        }
+        out.push((k, v));
+    }
+    Ok(out)
+}
+
+fn pixel(kind: &str, key: &str, v: &str) -> Result<usize, String> {
+    v.parse()
+        .map_err(|_| format!("{kind} {key} = {v:?} is not a pixel index (a whole number from 0)"))
+}
+
+fn number(kind: &str, key: &str, v: &str) -> Result<f64, String> {
+    match v.parse::<f64>() {
+        Ok(n) if n.is_finite() => Ok(n),
+        _ => Err(format!("{kind} {key} = {v:?} is not a finite number")),
+    }
+}
+
+impl std::str::FromStr for Light {
+    type Err = String;
+
+    fn from_str(spec: &str) -> Result<Light, String> {
+        let (kind, list) = match spec.split_once(':') {
+            Some((k, rest)) => (k, Some(rest)),
+            None => (spec, None),
+        };
+        let get = |pairs: &[(&str, &str)], key: &str| {
+            pairs
+                .iter()
+                .find(|(k, _)| *k == key)
+                .map(|(_, v)| v.to_string())
+        };
+        match kind {
+            "uniform" => match list {
+                None => Ok(Light::Uniform),
+                Some(_) => Err("uniform takes no parameters".into()),
+            },
+            "line" => {
+                let p = params(kind, list, &["x", "y"])?;
+                if p.len() > 1 {
+                    return Err(
+                        "line takes x=COLUMN (vertical) or y=ROW (horizontal), not both".into(),
+                    );
+                }
+                Ok(Light::Line {
+                    x: get(&p, "x").map(|v| pixel(kind, "x", &v)).transpose()?,
+                    y: get(&p, "y").map(|v| pixel(kind, "y", &v)).transpose()?,
+                })
+            }
+            "point" => {
+                let p = params(kind, list, &["x", "y"])?;
+                Ok(Light::Point {
+                    x: get(&p, "x").map(|v| pixel(kind, "x", &v)).transpose()?,
+                    y: get(&p, "y").map(|v| pixel(kind, "y", &v)).transpose()?,
+                })
+            }
+            "disc" => {
+                let p = params(kind, list, &["r", "cx", "cy"])?;
+                let r = get(&p, "r").map(|v| number(kind, "r", &v)).transpose()?;
+                if let Some(r) = r.filter(|r| *r <= 0.0) {
+                    return Err(format!("disc r = {r} must be > 0"));
+                }
+                Ok(Light::Disc {
+                    r,
+                    cx: get(&p, "cx").map(|v| number(kind, "cx", &v)).transpose()?,
+                    cy: get(&p, "cy").map(|v| number(kind, "cy", &v)).transpose()?,
+                })
+            }
+            "image" => match list {
+                Some(path) if !path.is_empty() => Ok(Light::Image(PathBuf::from(path))),
+                _ => Err("image needs a file: image:PATH".into()),
+            },
+            _ => Err(format!(
+                "unknown light {kind:?}: use uniform, line, disc, point or image:PATH"
+            )),
+        }
+    }
+}
+
+impl Light {
+    /// The light on a `width x height` ROI: one plane (every colour channel)
+    /// or three (R, G, B, from an RGB image).
+    pub fn planes(&self, width: usize, height: usize) -> anyhow::Result<Vec<Plane<f32>>> {
+        let (cx, cy) = (width / 2, height / 2);
+        let inside = |what: &str, v: usize, side: usize, axis: &str| {
+            if v < side {
+                Ok(v)
+            } else {
+                Err(anyhow::anyhow!(
+                    "{what} {axis} = {v} lies outside the {width}x{height} ROI ({axis} is 0 to {})",
+                    side - 1
+                ))
+            }
+        };
+        let lit = |f: &dyn Fn(usize, usize) -> bool| {
+            Plane::from_fn(width, height, |x, y| if f(x, y) { 1.0f32 } else { 0.0 })
+        };
+        Ok(match self {
+            Light::Uniform => vec![Plane::filled(width, height, 1.0)],
+            Light::Line { x: _, y: Some(y) } => {
+                let y = inside("line", *y, height, "y")?;
+                vec![lit(&|_, j| j == y)]
+            }
+            Light::Line { x, y: None } => {
+                let x = inside("line", x.unwrap_or(cx), width, "x")?;
+                vec![lit(&|i, _| i == x)]
+            }
+            Light::Point { x, y } => {
+                let x = inside("point", x.unwrap_or(cx), width, "x")?;
+                let y = inside("point", y.unwrap_or(cy), height, "y")?;
+                vec![lit(&|i, j| (i, j) == (x, y))]
+            }
+            Light::Disc { r, cx: dx, cy: dy } => {
+                let r = r.unwrap_or((width.min(height) / 8).max(1) as f64);
+                let (ox, oy) = (dx.unwrap_or(cx as f64), dy.unwrap_or(cy as f64));
+                let plane = lit(&|i, j| {
+                    let (u, v) = (i as f64 - ox, j as f64 - oy);
+                    u * u + v * v <= r * r
+                });
+                if plane.data.iter().all(|&v| v == 0.0) {
+                    bail!(
+                        "disc r = {r} at ({ox}, {oy}) lights no pixel of the {width}x{height} ROI"
+                    );
+                }
+                vec![plane]
+            }
+            Light::Image(path) => read_light_image(path, width, height)?,
+        })
+    }
+}
+
+/// A light image's planes: `Y`, `R, G, B`, or its only channel.
+fn exr_light(path: &Path) -> anyhow::Result<Vec<Plane<f32>>> {
+    let mut planes = read_planes_file(path)?;
+    if let Some(y) = planes.take("Y") {
+        return Ok(vec![y]);
+    }
+    if ["R", "G", "B"].iter().all(|c| planes.get(c).is_some()) {
+        return Ok(["R", "G", "B"]
+            .iter()
+            .filter_map(|c| planes.take(c))
+            .collect());
+    }
+    if planes.channels.len() == 1 {
+        return Ok(planes.channels.into_iter().map(|(_, p)| p).collect());
+    }
+    let names: Vec<&str> = planes.names().collect();
+    bail!(
+        "light image {} has channels {names:?}; a light has Y, or R, G, B, or a single channel",
+        path.display()
+    )
+}
+
+/// A PNG light image as linear intensities `v / max` (grey: one plane, RGB:
+/// three; alpha ignored).
+fn png_light(path: &Path) -> anyhow::Result<Vec<Plane<f32>>> {
+    let file =
+        File::open(path).with_context(|| format!("opening light image {}", path.display()))?;
+    let mut decoder = png::Decoder::new(BufReader::new(file));
+    decoder.set_transformations(png::Transformations::EXPAND);
+    let decode = || format!("decoding light image {} as PNG", path.display());
+    let mut reader = decoder.read_info().with_context(decode)?;
+    let mut buf = vec![0u8; reader.output_buffer_size()];
+    let frame = reader.next_frame(&mut buf).with_context(decode)?;
+    let (w, h) = (frame.width as usize, frame.height as usize);
+    let colours = match frame.color_type {
+        png::ColorType::Grayscale | png::ColorType::GrayscaleAlpha => 1,
+        png::ColorType::Rgb | png::ColorType::Rgba => 3,
+        png::ColorType::Indexed => bail!(
+            "light image {}: an indexed PNG was not expanded",
+            path.display()
+        ),
+    };
+    let samples = frame.color_type.samples();
+    let sample: Box<dyn Fn(usize) -> f32> = match frame.bit_depth {
+        png::BitDepth::Sixteen => {
+            Box::new(|i| f32::from(u16::from_be_bytes([buf[2 * i], buf[2 * i + 1]])) / 65535.0)
+        }
+        png::BitDepth::Eight => Box::new(|i| f32::from(buf[i]) / 255.0),
+        other => bail!(
+            "light image {}: {other:?} samples after expansion (8 or 16 bit expected)",
+            path.display()
+        ),
+    };
+    let row = frame.line_size
+        / if frame.bit_depth == png::BitDepth::Sixteen {
+            2
+        } else {
+            1
+        };
+    Ok((0..colours)
+        .map(|c| Plane::from_fn(w, h, |x, y| sample(y * row + x * samples + c)))
+        .collect())
+}
+
+fn read_light_image(path: &Path, width: usize, height: usize) -> anyhow::Result<Vec<Plane<f32>>> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    let planes = match ext.as_deref() {
+        Some("exr") => exr_light(path)?,
+        Some("png") => png_light(path)?,
+        _ => bail!(
+            "light image {}: give an .exr or a .png file",
+            path.display()
+        ),
+    };
+    let (w, h) = (planes[0].width, planes[0].height);
+    if (w, h) != (width, height) {
+        bail!(
+            "light image {} is {w}x{h}; the estimate (the session's ROI) is {width}x{height}",
+            path.display()
+        );
+    }
+    for (c, p) in planes.iter().enumerate() {
+        if let Some(i) = p.data.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
+            bail!(
+                "light image {}: channel {c}, pixel ({}, {}) is {}; light must be finite and >= 0",
+                path.display(),
+                i % w,
+                i / w,
+                p.data[i]
+            );
+        }
+    }
+    Ok(planes)
+}
+
+/// The estimate stored in the session at `dir`, with context naming it.
+pub fn stored_estimate(dir: &Path) -> anyhow::Result<StoredEstimate> {
+    let session =
+        Session::open(dir).with_context(|| format!("opening session {}", dir.display()))?;
+    process::read_estimate(&session)
+        .with_context(|| format!("reading the estimate stored in {}", dir.display()))
+}
+
+/// What the preview shows as white: the 99.5th percentile of all values
+/// (the value of rank ⌈0.995 n⌉ in ascending order), or the maximum if that
+/// is not positive, or 1 for an all-black image.
+pub fn preview_white(images: &[Plane<f32>]) -> f32 {
+    let mut v: Vec<f32> = images.iter().flat_map(|p| p.data.iter().copied()).collect();
+    if v.is_empty() {
+        return 1.0;
+    }
+    v.sort_by(f32::total_cmp);
+    let rank = ((0.995 * v.len() as f64).ceil() as usize).clamp(1, v.len());
+    let max = v[v.len() - 1];
+    [v[rank - 1], max, 1.0]
+        .into_iter()
+        .find(|w| w.is_finite() && *w > 0.0)
+        .unwrap_or(1.0)
+}
+
+/// Linear [0, 1] to the sRGB transfer curve, 8 bit.
+fn srgb8(v: f32) -> u8 {
+    let v = v.clamp(0.0, 1.0);
+    let e = if v <= 0.003_130_8 {
+        12.92 * v
+    } else {
+        1.055 * v.powf(1.0 / 2.4) - 0.055
+    };
+    (e * 255.0).round() as u8
+}
+
+/// The tone-mapped preview (grey for one image, RGB for three) as PNG bytes.
+fn preview_png(images: &[Plane<f32>], white: f32) -> anyhow::Result<Vec<u8>> {
+    let (w, h) = (images[0].width, images[0].height);
+    let mut data = Vec::with_capacity(w * h * images.len());
+    for i in 0..w * h {
+        data.extend(images.iter().map(|p| srgb8(p.data[i] / white)));
+    }
+    let mut bytes = Vec::new();
+    let mut encoder = png::Encoder::new(&mut bytes, w.try_into()?, h.try_into()?);
+    encoder.set_color(if images.len() == 3 {
+        png::ColorType::Rgb
+    } else {
+        png::ColorType::Grayscale
+    });
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_source_srgb(png::SrgbRenderingIntent::Perceptual);
+    let mut writer = encoder.write_header()?;
+    writer.write_image_data(&data)?;
+    writer.finish()?;
+    Ok(bytes)
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let light: Light = args
+        .light
+        .parse()
+        .map_err(|why| anyhow::anyhow!("--light {:?}: {why}", args.light))?;
+    if args.out.extension().and_then(|e| e.to_str()) != Some("exr") {
+        bail!(
+            "--out {}: the output must be an .exr file (the preview goes beside it as .png)",
+            args.out.display()
+        );
+    }
+    let preview = args.out.with_extension("png");
+    let estimate = stored_estimate(&args.session)?;
+    let (w, h) = (estimate.models[0].width(), estimate.models[0].height());
+    let lights = light
+        .planes(w, h)
+        .with_context(|| format!("--light {:?}", args.light))?;
+    if lights.len() == 3 && estimate.channels.len() == 1 {
+        bail!(
+            "--light {:?}: the light image has R, G, B but the estimate is mono (Y); give a one-channel image",
+            args.light
+        );
+    }
+    let images = estimate
+        .models
+        .iter()
+        .zip(&estimate.channels)
+        .enumerate()
+        .map(|(i, (model, c))| {
+            relight(model, &lights[i % lights.len()])
+                .with_context(|| format!("relighting channel {c}"))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let named: Vec<(&str, &Plane<f32>)> = estimate
+        .channels
+        .iter()
+        .map(String::as_str)
+        .zip(&images)
+        .collect();
+    let exr = encode_planes(&args.out, &named)?;
+    let white = preview_white(&images);
+    let png = preview_png(&images, white)
+        .with_context(|| format!("encoding the preview {}", preview.display()))?;
+    write_atomic(&args.out, &exr)?;
+    write_atomic(&preview, &png)?;
+    println!(
+        "{}",
+        json!({
+            "out": args.out,
+            "preview": preview,
+            "preview_white": white,
+            "channels": estimate.channels,
+            "width": w,
+            "height": h,
+            "light": args.light,
+            "session": args.session,
+        })
+    );
+    Ok(())
+}

@@ -1,0 +1,705 @@
+//! `scatterscan render` and `scatterscan export-sss`, run as the real binary
+//! on hand-built sessions whose estimate (weights and widths) is chosen
+//! here. Every expected value is computed in this file from the model's
+//! definition (eq. 8 with unit-sum sampled Gaussians, `docs/estimator.md`),
+//! by a direct sum over the lit pixels, never by the code under test.
+
+use scatterscan::estimator::sss::read_sss;
+use scatterscan::image::Plane;
+use serde_json::{json, Value};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+const W: usize = 64;
+const H: usize = 64;
+
+/// The discrete Gaussian of `docs/estimator.md`: `exp(-k²/2σ²)` normalised
+/// to unit sum over the integers.
+fn g1(sigma: f64, k: i64) -> f64 {
+    let e = |j: i64| (-((j * j) as f64) / (2.0 * sigma * sigma)).exp();
+    let n = (12.0 * sigma).ceil() as i64 + 1;
+    let z: f64 = (-n..=n).map(e).sum();
+    e(k) / z
+}
+
+/// One colour channel of a hand-built estimate.
+struct Chan {
+    name: &'static str,
+    sigmas: Vec<f64>,
+    weights: Vec<Plane<f32>>,
+}
+
+/// Eq. 8 summed directly: `L(p) = Σ_h Σ_q ½ G_h(p - q) E(q) (W_h(q) + W_h(p))`.
+fn expected(c: &Chan, light: &Plane<f32>) -> Vec<f64> {
+    let lit: Vec<(usize, usize, f64)> = (0..H)
+        .flat_map(|y| (0..W).map(move |x| (x, y)))
+        .filter(|&(x, y)| light.get(x, y) != 0.0)
+        .map(|(x, y)| (x, y, f64::from(light.get(x, y))))
+        .collect();
+    let tables: Vec<Vec<f64>> = c
+        .sigmas
+        .iter()
+        .map(|&s| (0..W.max(H) as i64).map(|k| g1(s, k)).collect())
+        .collect();
+    let mut out = vec![0.0; W * H];
+    for py in 0..H {
+        for px in 0..W {
+            let mut sum = 0.0;
+            for (h, t) in tables.iter().enumerate() {
+                let wp = f64::from(c.weights[h].get(px, py));
+                for &(qx, qy, e) in &lit {
+                    let g = t[px.abs_diff(qx)] * t[py.abs_diff(qy)];
+                    sum += 0.5 * g * e * (f64::from(c.weights[h].get(qx, qy)) + wp);
+                }
+            }
+            out[py * W + px] = sum;
+        }
+    }
+    out
+}
+
+/// Writes a material session `root/id` by hand (`docs/session-format.md`):
+/// the manifest, `results/estimate.json` with each channel's widths and
+/// `results/weights.exr` with `w<h>.<C>`.
+fn make_session(root: &Path, id: &str, chans: &[Chan]) -> PathBuf {
+    let dir = root.join(id);
+    std::fs::create_dir_all(dir.join("results")).unwrap();
+    let manifest = json!({
+        "format_version": 1,
+        "id": id,
+        "kind": "material",
+        "reference": "ref-hand-built",
+        "created": "2025-03-01T12:00:00Z",
+        "finished": "2025-03-01T12:00:00Z",
+        "status": { "state": "completed" },
+        "replay_from": "separated",
+        "rig": {
+            "camera": {
+                "vendor": "hand", "model": "built", "backend": "renderer",
+                "sensor_width": 256, "sensor_height": 256,
+                "pixel_format": { "kind": "mono", "bits": 16 }
+            },
+            "projector": { "output": "virtual", "width": 1280, "height": 800 },
+            "pattern_region": { "x": 256, "y": 16, "width": 768, "height": 768 },
+            "roi": { "x": 0, "y": 0, "width": W, "height": H },
+            "exposure_bracket_s": [1.0],
+            "plate_albedo": 0.99,
+            "pixel_pitch_mm": 0.05,
+            "software_version": "tests/render_cli.rs"
+        },
+        "plan": ["est-x-c04-p000+sep-y-s000"]
+    });
+    std::fs::write(
+        dir.join("manifest.json"),
+        serde_json::to_vec_pretty(&manifest).unwrap(),
+    )
+    .unwrap();
+    let summary = json!({
+        "channels": chans
+            .iter()
+            .map(|c| json!({ "channel": c.name, "sigmas_px": c.sigmas }))
+            .collect::<Vec<_>>(),
+    });
+    std::fs::write(
+        dir.join("results/estimate.json"),
+        serde_json::to_vec_pretty(&summary).unwrap(),
+    )
+    .unwrap();
+    let names: Vec<String> = chans
+        .iter()
+        .flat_map(|c| (0..c.weights.len()).map(move |h| format!("w{h}.{}", c.name)))
+        .collect();
+    let planes: Vec<(&str, &Plane<f32>)> = names
+        .iter()
+        .map(String::as_str)
+        .zip(chans.iter().flat_map(|c| c.weights.iter()))
+        .collect();
+    scatterscan::session::write_planes_file(&dir.join("results/weights.exr"), &planes).unwrap();
+    dir
+}
+
+/// A mono estimate whose weights rise linearly from left to right.
+fn mono() -> Vec<Chan> {
+    let a = [0.5f32, 0.3, 0.15];
+    vec![Chan {
+        name: "Y",
+        sigmas: vec![3.0, 1.2, 0.5],
+        weights: a
+            .iter()
+            .map(|&a| Plane::from_fn(W, H, |x, _| a * (1.0 + x as f32 / W as f32)))
+            .collect(),
+    }]
+}
+
+/// An RGB estimate: constant weights, different widths per channel.
+fn rgb() -> Vec<Chan> {
+    let chan = |name, sigmas: Vec<f64>, w: &[f32]| Chan {
+        name,
+        sigmas,
+        weights: w.iter().map(|&v| Plane::filled(W, H, v)).collect(),
+    };
+    vec![
+        chan("R", vec![4.0, 1.0], &[0.6, 0.2]),
+        chan("G", vec![2.5, 0.8], &[0.3, 0.25]),
+        chan("B", vec![1.5, 0.6], &[0.1, 0.4]),
+    ]
+}
+
+fn run(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_scatterscan"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run scatterscan");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// `render SESSION --light LIGHT --out OUT`, which must succeed; returns
+/// its JSON line.
+fn render(session: &Path, light: &str, out: &Path) -> Value {
+    let (ok, stdout, stderr) = run(&[
+        "render",
+        session.to_str().unwrap(),
+        "--light",
+        light,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "render --light {light} failed:\n{stdout}\n{stderr}");
+    serde_json::from_str(stdout.lines().last().expect("output")).expect("last line is JSON")
+}
+
+/// The EXR's channels, read with the `exr` crate (not scatterscan's reader).
+fn read_exr(path: &Path) -> Vec<(String, Vec<f32>)> {
+    use exr::prelude::*;
+    let image = read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .all_channels()
+        .first_valid_layer()
+        .all_attributes()
+        .from_file(path)
+        .expect("readable EXR");
+    let layer = image.layer_data;
+    assert_eq!((layer.size.0, layer.size.1), (W, H), "EXR size");
+    layer
+        .channel_data
+        .list
+        .iter()
+        .map(|c| {
+            let FlatSamples::F32(v) = &c.sample_data else {
+                panic!("channel {} is not FLOAT", c.name);
+            };
+            (c.name.to_string(), v.clone())
+        })
+        .collect()
+}
+
+fn channel<'a>(exr: &'a [(String, Vec<f32>)], name: &str) -> &'a [f32] {
+    &exr.iter()
+        .find(|(n, _)| n == name)
+        .unwrap_or_else(|| panic!("no channel {name}"))
+        .1
+}
+
+fn assert_close(got: &[f32], want: &[f64], what: &str) {
+    let peak = want.iter().cloned().fold(0.0f64, f64::max);
+    assert!(peak > 0.0, "{what}: nothing lit");
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (f64::from(g) - w).abs() <= 5e-5 * peak,
+            "{what}: pixel ({}, {}) is {g}, expected {w} (peak {peak})",
+            i % W,
+            i / W
+        );
+    }
+}
+
+fn light_plane(f: impl Fn(usize, usize) -> f32) -> Plane<f32> {
+    Plane::from_fn(W, H, f)
+}
+
+#[test]
+fn lights_predict_eq8_over_the_whole_roi() {
+    let dir = tempfile::tempdir().unwrap();
+    let chans = mono();
+    let session = make_session(dir.path(), "mat-hand-mono", &chans);
+    let c = &chans[0];
+
+    // Uniform light: away from the border (32 px ≥ 10 σ_max) a linear weight
+    // map convolves to itself, so the centre is Σ_h W_h(centre).
+    let out = dir.path().join("uniform.exr");
+    let line = render(&session, "uniform", &out);
+    assert_eq!(line["channels"], json!(["Y"]));
+    assert_eq!(
+        (line["width"].as_u64(), line["height"].as_u64()),
+        (Some(64), Some(64))
+    );
+    let exr = read_exr(&out);
+    assert_eq!(exr.len(), 1, "one channel for a mono estimate");
+    let y = channel(&exr, "Y");
+    let centre: f64 = [0.5, 0.3, 0.15].iter().map(|a| a * 1.5).sum();
+    let got = f64::from(y[32 * W + 32]);
+    assert!(
+        (got - centre).abs() < 1e-5 * centre,
+        "uniform centre {got}, expected {centre}"
+    );
+    assert_close(y, &expected(c, &light_plane(|_, _| 1.0)), "uniform");
+
+    // Point light at the default centre (32, 32): the profile, with the
+    // symmetric weights of eq. 8: L(p) = Σ_h ½ G_h(p - c) (W_h(c) + W_h(p)).
+    let out = dir.path().join("point.exr");
+    render(&session, "point", &out);
+    let y = read_exr(&out).remove(0).1;
+    for d in [0usize, 1, 3, 7] {
+        let want: f64 = c
+            .sigmas
+            .iter()
+            .zip(&c.weights)
+            .map(|(&s, w)| {
+                0.5 * g1(s, d as i64) * g1(s, 0) * f64::from(w.get(32, 32) + w.get(32 + d, 32))
+            })
+            .sum();
+        let got = f64::from(y[32 * W + 32 + d]);
+        assert!(
+            (got - want).abs() <= 5e-5 * want.max(1e-3),
+            "point light at offset {d}: {got}, expected {want}"
+        );
+    }
+    assert_close(
+        &y,
+        &expected(c, &light_plane(|x, y| ((x, y) == (32, 32)) as u8 as f32)),
+        "point",
+    );
+
+    // A horizontal line: across it, the 1-D Gaussian times the weights.
+    let out = dir.path().join("line.exr");
+    render(&session, "line:y=20", &out);
+    let y = read_exr(&out).remove(0).1;
+    for d in 0..8usize {
+        let want: f64 = c
+            .sigmas
+            .iter()
+            .zip(&c.weights)
+            .map(|(&s, w)| g1(s, d as i64) * f64::from(w.get(32, 0)))
+            .sum();
+        let got = f64::from(y[(20 + d) * W + 32]);
+        assert!(
+            (got - want).abs() <= 5e-5 * want.max(1e-3),
+            "line light at row offset {d}: {got}, expected {want}"
+        );
+    }
+    assert_close(
+        &y,
+        &expected(c, &light_plane(|_, y| (y == 20) as u8 as f32)),
+        "line:y=20",
+    );
+
+    // The default line (vertical through the centre) and an explicit one.
+    for (spec, lit) in [
+        (
+            "line",
+            Box::new(|x: usize, _: usize| x == 32) as Box<dyn Fn(usize, usize) -> bool>,
+        ),
+        ("line:x=5", Box::new(|x: usize, _: usize| x == 5)),
+        (
+            "point:x=10,y=50",
+            Box::new(|x: usize, y: usize| (x, y) == (10, 50)),
+        ),
+        // Default disc: r = 64/8 = 8 at the centre.
+        (
+            "disc",
+            Box::new(|x: usize, y: usize| {
+                let (u, v) = (x as f64 - 32.0, y as f64 - 32.0);
+                u * u + v * v <= 64.0
+            }),
+        ),
+        (
+            "disc:r=5.5,cx=12,cy=40.5",
+            Box::new(|x: usize, y: usize| {
+                let (u, v) = (x as f64 - 12.0, y as f64 - 40.5);
+                u * u + v * v <= 5.5 * 5.5
+            }),
+        ),
+    ] {
+        let out = dir.path().join("light.exr");
+        render(&session, spec, &out);
+        let y = read_exr(&out).remove(0).1;
+        assert_close(
+            &y,
+            &expected(c, &light_plane(|x, y| lit(x, y) as u8 as f32)),
+            spec,
+        );
+    }
+
+    // An image light, as EXR (any values ≥ 0) and as 16-bit grey PNG (v / 65535).
+    let ramp = light_plane(|x, y| if y < 40 { (x % 7) as f32 * 0.25 } else { 0.0 });
+    let exr_light = dir.path().join("ramp.exr");
+    scatterscan::session::write_planes_file(&exr_light, &[("Y", &ramp)]).unwrap();
+    let out = dir.path().join("image.exr");
+    render(&session, &format!("image:{}", exr_light.display()), &out);
+    assert_close(
+        &read_exr(&out).remove(0).1,
+        &expected(c, &ramp),
+        "EXR image light",
+    );
+
+    let codes: Vec<u16> = (0..W * H)
+        .map(|i| {
+            if i % W > 40 {
+                65535
+            } else {
+                (i % 13) as u16 * 4000
+            }
+        })
+        .collect();
+    let png_light = dir.path().join("light16.png");
+    write_png(
+        &png_light,
+        W,
+        H,
+        png::ColorType::Grayscale,
+        png::BitDepth::Sixteen,
+        &{
+            codes
+                .iter()
+                .flat_map(|c| c.to_be_bytes())
+                .collect::<Vec<u8>>()
+        },
+    );
+    let out = dir.path().join("image-png.exr");
+    render(&session, &format!("image:{}", png_light.display()), &out);
+    let light = light_plane(|x, y| f32::from(codes[y * W + x]) / 65535.0);
+    assert_close(
+        &read_exr(&out).remove(0).1,
+        &expected(c, &light),
+        "16-bit PNG light",
+    );
+}
+
+fn write_png(
+    path: &Path,
+    w: usize,
+    h: usize,
+    colour: png::ColorType,
+    depth: png::BitDepth,
+    data: &[u8],
+) {
+    let file = std::fs::File::create(path).unwrap();
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
+    enc.set_color(colour);
+    enc.set_depth(depth);
+    let mut wr = enc.write_header().unwrap();
+    wr.write_image_data(data).unwrap();
+    wr.finish().unwrap();
+}
+
+/// The sRGB transfer curve (IEC 61966-2-1), as the preview is documented.
+fn srgb(v: f64) -> f64 {
+    if v <= 0.0031308 {
+        12.92 * v
+    } else {
+        1.055 * v.powf(1.0 / 2.4) - 0.055
+    }
+}
+
+/// Decodes a PNG: (width, height, colour type, 8-bit samples).
+fn read_png(path: &Path) -> (u32, u32, png::ColorType, Vec<u8>) {
+    let decoder = png::Decoder::new(std::fs::File::open(path).expect("preview exists"));
+    let mut reader = decoder.read_info().expect("a valid PNG");
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).expect("a valid PNG");
+    assert_eq!(info.bit_depth, png::BitDepth::Eight);
+    buf.truncate(info.buffer_size());
+    (info.width, info.height, info.color_type, buf)
+}
+
+/// Checks the preview against the documented tone mapping: values over the
+/// 99.5th percentile of all values (rank ⌈0.995 n⌉), clipped, sRGB, 8 bit.
+fn check_preview(preview: &Path, exr: &[(String, Vec<f32>)], names: &[&str], reported_white: f64) {
+    let mut all: Vec<f32> = names
+        .iter()
+        .flat_map(|n| channel(exr, n).iter().copied())
+        .collect();
+    all.sort_by(f32::total_cmp);
+    let white = f64::from(all[(0.995 * all.len() as f64).ceil() as usize - 1]);
+    assert!(
+        (white - reported_white).abs() <= 1e-6 * white,
+        "preview white {reported_white}, the 99.5th percentile is {white}"
+    );
+    let (w, h, colour, data) = read_png(preview);
+    assert_eq!((w, h), (W as u32, H as u32), "preview size");
+    let want_colour = if names.len() == 3 {
+        png::ColorType::Rgb
+    } else {
+        png::ColorType::Grayscale
+    };
+    assert_eq!(colour, want_colour);
+    let mut clipped = 0;
+    for i in 0..W * H {
+        for (k, n) in names.iter().enumerate() {
+            let v = f64::from(channel(exr, n)[i]) / white;
+            clipped += usize::from(v > 1.0);
+            let want = (srgb(v.clamp(0.0, 1.0)) * 255.0).round();
+            let got = f64::from(data[i * names.len() + k]);
+            assert!(
+                (got - want).abs() <= 1.0,
+                "preview pixel {i} channel {n}: {got}, expected {want}"
+            );
+        }
+    }
+    assert!(
+        clipped <= all.len() / 200,
+        "at most 0.5% of the values are clipped, {clipped} were"
+    );
+}
+
+#[test]
+fn rgb_estimate_renders_three_channels_and_an_rgb_preview() {
+    let dir = tempfile::tempdir().unwrap();
+    let chans = rgb();
+    let session = make_session(dir.path(), "mat-hand-rgb", &chans);
+
+    let out = dir.path().join("relit.exr");
+    let line = render(&session, "uniform", &out);
+    assert_eq!(line["channels"], json!(["R", "G", "B"]));
+    let preview = dir.path().join("relit.png");
+    assert_eq!(line["preview"], json!(preview));
+    let exr = read_exr(&out);
+    let mut names: Vec<&str> = exr.iter().map(|(n, _)| n.as_str()).collect();
+    names.sort_unstable();
+    assert_eq!(names, ["B", "G", "R"]);
+    // Constant weights under uniform light: the centre is the albedo Σ_h w_h.
+    for (c, albedo) in [("R", 0.8), ("G", 0.55), ("B", 0.5)] {
+        let got = f64::from(channel(&exr, c)[32 * W + 32]);
+        assert!(
+            (got - albedo).abs() < 1e-5,
+            "{c}: centre {got}, expected {albedo}"
+        );
+    }
+    check_preview(
+        &preview,
+        &exr,
+        &["R", "G", "B"],
+        line["preview_white"].as_f64().unwrap(),
+    );
+
+    // An RGB light image (8-bit PNG, v / 255): each channel lit by its own.
+    let rgb_light: Vec<[u8; 3]> = (0..W * H)
+        .map(|i| {
+            let (x, y) = (i % W, i / W);
+            [
+                if x < 20 { 255 } else { 0 },
+                if (x + y) % 9 == 0 { 128 } else { 0 },
+                if (x, y) == (40, 12) { 255 } else { 0 },
+            ]
+        })
+        .collect();
+    let png_light = dir.path().join("rgb-light.png");
+    write_png(
+        &png_light,
+        W,
+        H,
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        &rgb_light.concat(),
+    );
+    let out = dir.path().join("rgb-lit.exr");
+    let line = render(&session, &format!("image:{}", png_light.display()), &out);
+    let exr = read_exr(&out);
+    for (k, c) in chans.iter().enumerate() {
+        let light = light_plane(|x, y| f32::from(rgb_light[y * W + x][k]) / 255.0);
+        assert_close(channel(&exr, c.name), &expected(c, &light), c.name);
+    }
+    check_preview(
+        &dir.path().join("rgb-lit.png"),
+        &exr,
+        &["R", "G", "B"],
+        line["preview_white"].as_f64().unwrap(),
+    );
+}
+
+#[test]
+fn mono_preview_is_tone_mapped_as_documented() {
+    let dir = tempfile::tempdir().unwrap();
+    let session = make_session(dir.path(), "mat-hand-mono", &mono());
+    let out = dir.path().join("disc.exr");
+    let line = render(&session, "disc:r=12", &out);
+    let exr = read_exr(&out);
+    check_preview(
+        &dir.path().join("disc.png"),
+        &exr,
+        &["Y"],
+        line["preview_white"].as_f64().unwrap(),
+    );
+}
+
+#[test]
+fn export_sss_writes_the_stored_weights_and_widths() {
+    let dir = tempfile::tempdir().unwrap();
+    for (id, chans) in [("mat-hand-mono", mono()), ("mat-hand-rgb", rgb())] {
+        let session = make_session(dir.path(), id, &chans);
+        let file = dir.path().join(format!("{id}.sss"));
+        let (ok, stdout, stderr) = run(&[
+            "export-sss",
+            session.to_str().unwrap(),
+            "--out",
+            file.to_str().unwrap(),
+        ]);
+        assert!(ok, "export-sss failed:\n{stdout}\n{stderr}");
+        let bytes = std::fs::read(&file).unwrap();
+        // Header: width, height, n_gauss, ksize = 2 min(19, ⌈3 σ_max⌉) + 1.
+        let u = |i: usize| u32::from_le_bytes(bytes[4 * i..4 * i + 4].try_into().unwrap());
+        let ng = chans[0].sigmas.len();
+        let smax = chans
+            .iter()
+            .flat_map(|c| c.sigmas.iter().copied())
+            .fold(0.0, f64::max);
+        assert_eq!(
+            [u(0), u(1), u(2), u(3)],
+            [
+                W as u32,
+                H as u32,
+                ng as u32,
+                2 * (3.0 * smax).ceil().min(19.0) as u32 + 1
+            ]
+        );
+        let sss = read_sss(&bytes[..]).expect("read_sss");
+        assert_eq!(sss.channels.len(), 3);
+        for (k, got) in sss.channels.iter().enumerate() {
+            // A mono estimate fills R, G and B.
+            let want = &chans[k % chans.len()];
+            for (g, w) in got.sigmas_px.iter().zip(&want.sigmas) {
+                assert!(
+                    (g - w).abs() < 1e-12 * w,
+                    "{id} channel {k}: σ {g}, stored {w}"
+                );
+            }
+            assert_eq!(got.weights, want.weights, "{id} channel {k}: weights");
+        }
+    }
+}
+
+/// Runs `render` expecting failure: the message must contain every one of
+/// `needles`, and no output may be left behind.
+fn fails(args: &[&str], out: &Path, needles: &[&str]) {
+    let (ok, stdout, stderr) = run(args);
+    assert!(!ok, "{args:?} succeeded:\n{stdout}");
+    assert!(!stderr.contains("panicked"), "{args:?} panicked:\n{stderr}");
+    for n in needles {
+        assert!(
+            stderr.contains(n),
+            "{args:?}: {n:?} not in the message:\n{stderr}"
+        );
+    }
+    assert!(!out.exists(), "{args:?} left {}", out.display());
+    assert!(
+        !out.with_extension("png").exists(),
+        "{args:?} left a preview"
+    );
+}
+
+#[test]
+fn bad_input_fails_naming_the_problem_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let session = make_session(dir.path(), "mat-hand-mono", &mono());
+    let s = session.to_str().unwrap();
+    let out = dir.path().join("never.exr");
+    let o = out.to_str().unwrap();
+    let small = dir.path().join("small.png");
+    write_png(
+        &small,
+        10,
+        8,
+        png::ColorType::Grayscale,
+        png::BitDepth::Eight,
+        &[7u8; 80],
+    );
+    let small_light = format!("image:{}", small.display());
+    let missing_light = format!("image:{}", dir.path().join("nowhere.exr").display());
+    let text = dir.path().join("light.txt");
+    std::fs::write(&text, "1 2 3").unwrap();
+    let text_light = format!("image:{}", text.display());
+    for (light, needles) in [
+        ("blob", &["blob"][..]),
+        ("disc:r=-2", &["r", "-2"]),
+        ("disc:r=abc", &["r", "abc"]),
+        ("disc:radius=3", &["radius"]),
+        ("point:x=64", &["x = 64", "64x64"]),
+        ("point:x=1,x=2", &["x", "twice"]),
+        ("line:x=1,y=2", &["not both"]),
+        ("line:y=-1", &["y", "-1"]),
+        ("uniform:x=1", &["uniform"]),
+        ("disc:r=2,cx=500", &["lights no pixel"]),
+        (small_light.as_str(), &["small.png", "10x8", "64x64"]),
+        (missing_light.as_str(), &["nowhere.exr"]),
+        (text_light.as_str(), &["light.txt"]),
+    ] {
+        fails(&["render", s, "--light", light, "--out", o], &out, needles);
+    }
+    // Not an .exr output.
+    let jpg = dir.path().join("out.jpg");
+    fails(
+        &["render", s, "--out", jpg.to_str().unwrap()],
+        &jpg,
+        &["out.jpg", ".exr"],
+    );
+    // No such session.
+    let nowhere = dir.path().join("no-such-session");
+    fails(
+        &["render", nowhere.to_str().unwrap(), "--out", o],
+        &out,
+        &["no-such-session"],
+    );
+    // The summary lists three widths, the weights file has two maps.
+    let broken = make_session(dir.path(), "mat-hand-broken", &mono());
+    let w = mono().remove(0).weights;
+    scatterscan::session::write_planes_file(
+        &broken.join("results/weights.exr"),
+        &[("w0.Y", &w[0]), ("w1.Y", &w[1])],
+    )
+    .unwrap();
+    fails(
+        &["render", broken.to_str().unwrap(), "--out", o],
+        &out,
+        &["w2.Y", "weights.exr"],
+    );
+    // A negative width in the summary.
+    let negative = make_session(dir.path(), "mat-hand-negative", &mono());
+    std::fs::write(
+        negative.join("results/estimate.json"),
+        r#"{"channels": [{"channel": "Y", "sigmas_px": [3.0, -1.0, 0.5]}]}"#,
+    )
+    .unwrap();
+    fails(
+        &["render", negative.to_str().unwrap(), "--out", o],
+        &out,
+        &["-1"],
+    );
+    // An RGB light for a mono estimate.
+    let rgb_png = dir.path().join("rgb.png");
+    write_png(
+        &rgb_png,
+        W,
+        H,
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        &vec![9u8; W * H * 3],
+    );
+    fails(
+        &[
+            "render",
+            s,
+            "--light",
+            &format!("image:{}", rgb_png.display()),
+            "--out",
+            o,
+        ],
+        &out,
+        &["mono"],
+    );
+}
