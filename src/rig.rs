@@ -56,12 +56,33 @@ fn v4l2_backend() -> Result<Box<dyn CameraBackend>, RigError> {
 
 /// The rig in use.
 pub struct Rig {
-    camera: CameraWorker,
+    /// `None` only while a lost camera is being reopened.
+    camera: Option<CameraWorker>,
+    /// How to open a real camera again after it was lost.
+    reopen: Option<CameraReopen>,
     projector: Arc<Mutex<Box<dyn Projector>>>,
     clock: Arc<dyn Clock>,
     template: session::Rig,
     description: String,
     sim: Option<(hw_sim::Rig, SimScene)>,
+}
+
+/// A real camera's backend, id and settings, kept to reopen it.
+struct CameraReopen {
+    backend: Box<dyn CameraBackend>,
+    id: String,
+    settings: CameraSettings,
+}
+
+/// Open camera `id` on `backend` and apply `settings`.
+fn open_configured(
+    backend: &dyn CameraBackend,
+    id: &str,
+    settings: &CameraSettings,
+) -> Result<Box<dyn Camera>, CameraError> {
+    let mut camera = backend.open(id)?;
+    camera.configure(settings)?;
+    Ok(camera)
 }
 
 /// Bits per sample the simulated camera uses for a configured depth (it
@@ -208,7 +229,8 @@ impl Rig {
             roi.height
         );
         Ok(Rig {
-            camera: CameraWorker::spawn(Box::new(camera))?,
+            camera: Some(CameraWorker::spawn(Box::new(camera))?),
+            reopen: None,
             projector: Arc::new(Mutex::new(Box::new(projector))),
             clock,
             template,
@@ -246,13 +268,14 @@ impl Rig {
                 info.sensor_height,
             )
         });
-        camera.configure(&CameraSettings {
+        let settings = CameraSettings {
             roi: Some(roi),
             binning: 1,
             pixel_format: format,
             gain: config.camera.gain,
             black_level: config.camera.black_level_dn,
-        })?;
+        };
+        camera.configure(&settings)?;
         let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
         let projector: Box<dyn Projector> = match config.projector.backend {
             ProjectorBackendKind::Memory => Box::new(MemoryProjector::new(
@@ -325,7 +348,12 @@ impl Rig {
             info.vendor, info.model, info.backend, pinfo.name
         );
         Ok(Rig {
-            camera: CameraWorker::spawn(camera)?,
+            camera: Some(CameraWorker::spawn(camera)?),
+            reopen: Some(CameraReopen {
+                backend,
+                id: info.id.clone(),
+                settings,
+            }),
             projector: Arc::new(Mutex::new(projector)),
             clock,
             template,
@@ -407,6 +435,52 @@ impl Rig {
 
     /// One frame at `exposure_s`.
     pub async fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, CameraError> {
-        self.camera.capture(exposure_s).await
+        match &self.camera {
+            Some(c) => c.capture(exposure_s).await,
+            None => Err(CameraError::Disconnected {
+                camera: self.template.camera.serial.clone(),
+                why: "the camera was lost and could not be opened again".into(),
+            }),
+        }
+    }
+
+    /// Before a resumed capture: plug the simulated camera back in, or close
+    /// the real camera and open it again (it may have been lost, e.g. the
+    /// cable pulled or the device power-cycled), with the same settings.
+    pub async fn reconnect_camera(&mut self) -> Result<(), RigError> {
+        if let Some((sim, _)) = &self.sim {
+            sim.reconnect();
+            return Ok(());
+        }
+        let Some(reopen) = self.reopen.take() else {
+            return Ok(());
+        };
+        if let Some(old) = self.camera.take() {
+            if let Err(e) = old.shutdown().await {
+                tracing::warn!(error = %e, "the lost camera did not close cleanly");
+            }
+        }
+        let id = reopen.id.clone();
+        let (reopen, opened) = tokio::task::spawn_blocking(move || {
+            let opened = open_configured(reopen.backend.as_ref(), &reopen.id, &reopen.settings);
+            (reopen, opened)
+        })
+        .await
+        .map_err(|e| CameraError::Device {
+            camera: id.clone(),
+            why: format!("the thread opening it stopped: {e}"),
+        })?;
+        self.reopen = Some(reopen);
+        let camera = opened?;
+        let serial = &camera.info().serial;
+        if *serial != self.template.camera.serial {
+            return Err(RigError::Config(format!(
+                "camera {id} now reports serial {serial:?}, the rig was opened with {:?}",
+                self.template.camera.serial
+            )));
+        }
+        self.camera = Some(CameraWorker::spawn(camera)?);
+        tracing::info!(camera = %id, "camera opened again");
+        Ok(())
     }
 }

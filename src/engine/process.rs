@@ -295,6 +295,44 @@ impl Processor {
         done.push((group.estimation.clone(), "separation"));
         Ok(done)
     }
+
+    /// Process what the session already holds but an earlier run did not
+    /// get to (a resume after a crash, a failure or a cancel): brackets
+    /// recorded in full without their HDR image, and separation groups whose
+    /// four HDR images exist without the separated one. Returns what was
+    /// stored, like [`Processor::add`].
+    pub fn catch_up(&mut self) -> Result<Vec<(String, &'static str)>, ProcessError> {
+        let exposures = self.plan.exposures_s.len();
+        let session = self.reopen()?;
+        let recorded = |p: &str| (0..exposures).all(|k| session.frame(p, k).is_some());
+        if !recorded(&self.plan.dark) {
+            return Ok(Vec::new());
+        }
+        let mut done = Vec::new();
+        for p in self.plan.patterns.clone() {
+            if session.has_hdr(&p) || !recorded(&p) {
+                continue;
+            }
+            let frames = (0..exposures)
+                .map(|k| session.read_raw(&p, k))
+                .collect::<Result<Vec<_>, _>>()?;
+            done.extend(self.add(&p, frames)?);
+        }
+        for group in self.plan.separation.clone() {
+            let session = self.reopen()?;
+            let Some(last) = group.shifts.last() else {
+                continue;
+            };
+            if session.has_separated(&group.estimation)
+                || !group.shifts.iter().all(|s| session.has_hdr(s))
+            {
+                continue;
+            }
+            let img = hdr_from_planes(&session.read_hdr(last)?, exposures);
+            done.extend(self.add_hdr(last, img, false)?);
+        }
+        Ok(done)
+    }
 }
 
 /// Why a reference and a material session cannot be estimated together.
