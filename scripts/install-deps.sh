@@ -2,7 +2,8 @@
 # Installs every Debian package the full build (features aravis,v4l) and the
 # test suite need: libaravis + its fake GigE camera, libclang for v4l's
 # bindgen, Xvfb + Mesa lavapipe for the projector window tests, the Xorg dummy
-# driver for multi-monitor tests, and systemd-analyze for the unit checks.
+# driver for multi-monitor tests, systemd-analyze for the unit checks, and
+# schemathesis (in a venv under /opt) to fuzz the HTTP API.
 # Run as root on Debian 12. The demo (`cargo run --release -- demo`) needs none of it.
 set -euo pipefail
 export DEBIAN_FRONTEND=noninteractive
@@ -14,3 +15,11 @@ apt-get install -y -q --no-install-recommends \
   xvfb xauth mesa-vulkan-drivers libvulkan1 x11-apps x11-xserver-utils \
   xserver-xorg-core xserver-xorg-video-dummy \
   systemd
+
+# schemathesis (PyPI) fuzzes the HTTP API from its /openapi.json
+# (tests/http_fuzz.rs); a venv, since Debian's Python is externally managed.
+apt-get install -y -q --no-install-recommends python3 python3-venv
+if ! /opt/schemathesis/bin/schemathesis --version 2>/dev/null | grep -q "4.32.5"; then
+  python3 -m venv /opt/schemathesis
+  /opt/schemathesis/bin/pip install -q "schemathesis==4.32.5"
+fi

@@ -66,17 +66,38 @@ pub fn parse_json<T: DeserializeOwned>(text: &[u8]) -> Result<T, ApiError> {
             format!("request body is not valid JSON: {e}"),
         )
     })?;
+    // serde reads a struct from an array too (fields by position): only an
+    // object is a request body.
+    if !value.is_object() {
+        return Err(ApiError::invalid_field(format!(
+            "request body must be a JSON object, not {}",
+            json_kind(&value)
+        )));
+    }
     serde_json::from_value(value).map_err(|e| ApiError::invalid_field(format!("request body: {e}")))
 }
 
+fn json_kind(v: &serde_json::Value) -> &'static str {
+    match v {
+        serde_json::Value::Null => "null",
+        serde_json::Value::Bool(_) => "a boolean",
+        serde_json::Value::Number(_) => "a number",
+        serde_json::Value::String(_) => "a string",
+        serde_json::Value::Array(_) => "an array",
+        serde_json::Value::Object(_) => "an object",
+    }
+}
+
 /// An id in the path: letters, digits, `-`, `_`, `.`, at most 128 of them,
-/// not starting with `.` (so it can never name a parent or hidden path).
+/// not starting with `.` (so it can never name a parent or hidden path) or
+/// `-` (so it never reads as an option); `openapi::ID_PATTERN` says the same.
 pub struct PathId(pub String);
 
 pub fn check_id(what: &str, id: &str) -> Result<(), ApiError> {
     let ok = !id.is_empty()
         && id.len() <= 128
         && !id.starts_with('.')
+        && !id.starts_with('-')
         && id
             .bytes()
             .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.'));
@@ -127,11 +148,25 @@ mod tests {
         assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY);
         assert!(e.message.contains("unknown field `y`"), "{}", e.message);
         assert!(parse_json::<Body>(b"{}").is_ok());
+        for not_object in ["[null, null]", "null", "3", "\"x\"", "true"] {
+            let e = parse_json::<Body>(not_object.as_bytes()).unwrap_err();
+            assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY, "{not_object}");
+            assert!(e.message.contains("must be a JSON object"), "{}", e.message);
+        }
     }
 
     #[test]
     fn ids_that_could_escape_a_directory_are_refused() {
-        for bad in ["..", ".hidden", "a/b", "a\\b", "", "a b", &"x".repeat(129)] {
+        for bad in [
+            "..",
+            ".hidden",
+            "-x",
+            "a/b",
+            "a\\b",
+            "",
+            "a b",
+            &"x".repeat(129),
+        ] {
             assert!(check_id("session", bad).is_err(), "{bad:?}");
         }
         for good in ["20260101T120000Z-ref-1", "scan_2.estimate-1"] {

@@ -20,11 +20,14 @@ fn job_response(description: &str) -> Value {
     })
 }
 
+/// Job and session ids, as `extract::check_id` accepts them.
+pub const ID_PATTERN: &str = "^[A-Za-z0-9_][A-Za-z0-9._-]{0,127}$";
+
 fn id_param(name: &str, what: &str) -> Value {
     json!({
         "name": name, "in": "path", "required": true,
         "description": what,
-        "schema": {"type": "string", "pattern": "^[A-Za-z0-9_-][A-Za-z0-9._-]{0,127}$"}
+        "schema": {"type": "string", "pattern": ID_PATTERN}
     })
 }
 
@@ -51,7 +54,7 @@ pub fn document() -> Value {
         "target_rel_residual": {"type": "number", "minimum": 0, "exclusiveMaximum": true, "maximum": 1}
     });
     let mut estimate_props = estimator_props.clone();
-    estimate_props["reference"] = json!({"type": "string", "description": "Reference session; default: the one the scan used."});
+    estimate_props["reference"] = json!({"type": "string", "pattern": ID_PATTERN, "description": "Reference session; default: the one the scan used."});
 
     let auth_responses = json!({
         "401": error_response("A bearer token is configured and the request lacks it.")
@@ -72,7 +75,7 @@ pub fn document() -> Value {
         r
     };
 
-    json!({
+    let mut doc = json!({
         "openapi": "3.0.3",
         "info": {
             "title": "scatterscan",
@@ -102,7 +105,7 @@ pub fn document() -> Value {
                 "ScanRequest": {
                     "type": "object", "additionalProperties": false,
                     "properties": {
-                        "reference": {"type": "string", "description": "Reference session; default: latest compatible."},
+                        "reference": {"type": "string", "pattern": ID_PATTERN, "description": "Reference session; default: latest compatible."},
                         "exposures_s": exposures,
                         "settle_s": settle,
                         "estimate": {"type": "boolean", "description": "Run the estimator after capture (default true)."},
@@ -193,7 +196,10 @@ pub fn document() -> Value {
                 "summary": "The job's progress as Server-Sent Events: status, then state/frame/retry/processed events, then end.",
                 "parameters": [id_param("id", "Job id.")],
                 "responses": {
-                    "200": {"description": "text/event-stream", "content": {"text/event-stream": {"schema": {"type": "string"}}}},
+                    "200": {"description": "Server-Sent Events; each event's data is one JSON object (docs/http-api.md).",
+                        "content": {"text/event-stream": {"schema": {"type": "object", "required": ["event", "data"],
+                            "properties": {"event": {"type": "string", "enum": ["status", "state", "frame", "retry", "processed", "end"]},
+                                "data": {"type": "string"}}}}}},
                     "400": error_response("Malformed id."), "401": auth_responses["401"].clone(), "404": error_response("No such job.")
                 }
             }},
@@ -247,7 +253,30 @@ pub fn document() -> Value {
                 }))
             }}
         }
-    })
+    });
+    optional_fields_accept_null(&mut doc);
+    doc
+}
+
+/// Every request field is optional, and `null` reads as leaving it out
+/// (serde's `Option`): say so, so clients and fuzzers know `null` is valid.
+fn optional_fields_accept_null(doc: &mut Value) {
+    for name in [
+        "ReferenceRequest",
+        "ScanRequest",
+        "EstimateRequest",
+        "ResumeRequest",
+        "EstimatorSettings",
+    ] {
+        let props = &mut doc["components"]["schemas"][name]["properties"];
+        if let Some(props) = props.as_object_mut() {
+            for prop in props.values_mut() {
+                if prop.get("$ref").is_none() {
+                    prop["nullable"] = json!(true);
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]
