@@ -287,7 +287,7 @@ mod tests {
     fn every_operation_documents_its_responses_and_refs_resolve() {
         let doc = document();
         let paths = doc["paths"].as_object().unwrap();
-        assert_eq!(paths.len(), 12);
+        assert_eq!(paths.len(), 13);
         let text = doc.to_string();
         for r in text.split("\"$ref\":\"#/components/schemas/").skip(1) {
             let name = r.split('"').next().unwrap();
