@@ -640,6 +640,7 @@ bits = 8
         })
         .await;
     let latency = killed_at.expect("the camera was killed").elapsed();
+    eprintln!("capture failed {latency:?} after the camera process was killed");
     let end = final_status(&events);
     assert_eq!(end["state"], "failed", "{end}");
     assert!(

@@ -302,6 +302,19 @@ async fn a_configured_token_is_required_and_wrong_ones_refused() {
         .await
         .unwrap();
     assert_eq!(r.status().as_u16(), 200);
+    // No CORS: a page from another origin gets no permission to read.
+    let r = server
+        .client
+        .get(server.url("/healthz"))
+        .header("origin", "http://evil.example")
+        .send()
+        .await
+        .unwrap();
+    assert!(
+        r.headers().get("access-control-allow-origin").is_none(),
+        "{:?}",
+        r.headers()
+    );
     // Health and the API description stay open (monitoring, fuzzers).
     assert_eq!(server.get("/healthz").await.0, 200);
     assert_eq!(server.get("/openapi.json").await.0, 200);

@@ -137,6 +137,44 @@ pub fn replay_images(
                 out_root.display()
             )
         })?;
+    // A replay that stops on bad input is recorded as failed, with the
+    // reason, so its partial output is never taken for a complete one.
+    if let Err(e) = replay_into(src, &plan, &writer) {
+        let reason = format!("{e:#}");
+        if let Err(f) = writer.finish(Status::Failed { reason }, chrono::Utc::now()) {
+            tracing::warn!(error = %f, "could not mark the replay failed");
+        }
+        return Err(e);
+    }
+    writer.finish(Status::Completed, chrono::Utc::now())?;
+    let out = Session::open(writer.session().dir())?;
+    if from == ReplayFrom::Raw {
+        for p in &plan.patterns {
+            if src.has_hdr(p) {
+                let same = planes_identical(&src.read_hdr(p)?, &out.read_hdr(p)?);
+                report
+                    .compared
+                    .push((format!("{}/hdr/{p}.exr", src.id()), same));
+            }
+        }
+        for g in &plan.separation {
+            if src.has_separated(&g.estimation) {
+                let same = planes_identical(
+                    &src.read_separated(&g.estimation)?,
+                    &out.read_separated(&g.estimation)?,
+                );
+                report
+                    .compared
+                    .push((format!("{}/separated/{}.exr", src.id(), g.estimation), same));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Merge, separate or copy `src`'s images into `writer`'s session.
+fn replay_into(src: &Session, plan: &Plan, writer: &SessionWriter) -> anyhow::Result<()> {
+    let from = src.manifest().replay_from;
     let mut processor = Processor::new(plan.clone(), writer.images(), writer.session())?;
     let bracket_len = plan.exposures_s.len();
     match from {
@@ -181,30 +219,7 @@ pub fn replay_images(
             }
         }
     }
-    writer.finish(Status::Completed, chrono::Utc::now())?;
-    let out = Session::open(writer.session().dir())?;
-    if from == ReplayFrom::Raw {
-        for p in &plan.patterns {
-            if src.has_hdr(p) {
-                let same = planes_identical(&src.read_hdr(p)?, &out.read_hdr(p)?);
-                report
-                    .compared
-                    .push((format!("{}/hdr/{p}.exr", src.id()), same));
-            }
-        }
-        for g in &plan.separation {
-            if src.has_separated(&g.estimation) {
-                let same = planes_identical(
-                    &src.read_separated(&g.estimation)?,
-                    &out.read_separated(&g.estimation)?,
-                );
-                report
-                    .compared
-                    .push((format!("{}/separated/{}.exr", src.id(), g.estimation), same));
-            }
-        }
-    }
-    Ok(out)
+    Ok(())
 }
 
 /// The estimator settings a session's results were made with.

@@ -1,0 +1,174 @@
+//! `scatterscan replay` on recorded sessions that were damaged or edited by
+//! hand: each is a clear error naming the file (and the field or line), a
+//! non-zero exit and no panic. The output directory then holds nothing, or a
+//! replay marked failed with that reason, never one that looks complete.
+
+mod service_support;
+
+use service_support::{final_status, run_cli, Server};
+use std::path::{Path, PathBuf};
+
+const CONFIG: &str = r#"
+[capture]
+default_roi_size = 32
+exposures_s = [0.16, 3.0]
+
+[sim]
+clock = "virtual"
+"#;
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap().map_while(Result::ok) {
+        let target = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), &target).unwrap();
+        }
+    }
+}
+
+fn edit_json(path: &Path, f: impl FnOnce(&mut serde_json::Value)) {
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    f(&mut v);
+    std::fs::write(path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+}
+
+fn first_raw(dir: &Path) -> PathBuf {
+    let mut raws: Vec<PathBuf> = std::fs::read_dir(dir.join("raw"))
+        .unwrap()
+        .map_while(Result::ok)
+        .map(|e| e.path())
+        .collect();
+    raws.sort();
+    raws.remove(0)
+}
+
+type Damage = Box<dyn Fn(&Path)>;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn damaged_or_hand_edited_sessions_are_clear_errors_naming_file_and_field() {
+    let server = Server::start(CONFIG);
+    let (s, job) = server.post("/v1/references", "{}").await;
+    assert_eq!(s, 202, "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    let events = server.follow(&id, |_, _| true).await;
+    assert_eq!(final_status(&events)["state"], "completed");
+    let good = server.state_dir().join(&id);
+    let work = tempfile::tempdir().unwrap();
+
+    // The undamaged copy replays, identical: the cases below fail for their
+    // damage alone.
+    let copy = work.path().join("good").join(&id);
+    copy_dir(&good, &copy);
+    let out = work.path().join("good-out");
+    let (ok, stdout, stderr) = run_cli(
+        &[
+            "replay",
+            copy.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        work.path(),
+    );
+    assert!(ok, "{stdout}{stderr}");
+
+    let cases: Vec<(&str, Damage, &[&str])> = vec![
+        (
+            "manifest not JSON",
+            Box::new(|d| std::fs::write(d.join("manifest.json"), "{\"id\": ").unwrap()),
+            &["manifest.json"],
+        ),
+        (
+            "manifest field of the wrong type",
+            Box::new(|d| {
+                edit_json(&d.join("manifest.json"), |v| {
+                    v["rig"]["roi"]["width"] = "wide".into()
+                })
+            }),
+            &["manifest.json", "width"],
+        ),
+        (
+            "manifest with an unknown field",
+            Box::new(|d| {
+                edit_json(&d.join("manifest.json"), |v| {
+                    v["rig"]["colour"] = "blue".into()
+                })
+            }),
+            &["manifest.json", "colour"],
+        ),
+        (
+            "negative exposure in the bracket",
+            Box::new(|d| {
+                edit_json(&d.join("manifest.json"), |v| {
+                    v["rig"]["exposure_bracket_s"][0] = (-1.0).into()
+                })
+            }),
+            &["manifest.json", "exposure_bracket_s"],
+        ),
+        (
+            "journal line cut in the middle",
+            Box::new(|d| {
+                let p = d.join("frames.jsonl");
+                let text = std::fs::read_to_string(&p).unwrap();
+                let mut lines: Vec<&str> = text.lines().collect();
+                let cut = &lines[3][..lines[3].len() / 2];
+                lines[3] = cut;
+                std::fs::write(&p, lines.join("\n") + "\n").unwrap();
+            }),
+            &["frames.jsonl", "line 4"],
+        ),
+        (
+            "raw frame truncated",
+            Box::new(|d| {
+                let p = first_raw(d);
+                let bytes = std::fs::read(&p).unwrap();
+                std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
+            }),
+            &["raw/"],
+        ),
+        (
+            "raw frame missing",
+            Box::new(|d| std::fs::remove_file(first_raw(d)).unwrap()),
+            &["raw/"],
+        ),
+    ];
+    for (what, damage, mentions) in cases {
+        let dir = work.path().join(what.replace(' ', "-")).join(&id);
+        copy_dir(&good, &dir);
+        damage(&dir);
+        let out = work.path().join(format!("{}-out", what.replace(' ', "-")));
+        let (ok, stdout, stderr) = run_cli(
+            &[
+                "replay",
+                dir.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+            ],
+            work.path(),
+        );
+        assert!(!ok, "{what}: replay must fail: {stdout}");
+        assert!(!stderr.contains("panicked"), "{what}: {stderr}");
+        for m in mentions {
+            assert!(
+                stderr.contains(m),
+                "{what}: the error should name {m:?}: {stderr}"
+            );
+        }
+        if let Ok(replayed) = scatterscan::session::Session::open(&out.join(&id)) {
+            match replayed.status() {
+                scatterscan::session::Status::Failed { reason } => {
+                    for m in mentions {
+                        assert!(reason.contains(m), "{what}: recorded reason {reason:?}");
+                    }
+                }
+                other => panic!("{what}: the partial replay is marked {other:?}"),
+            }
+        } else {
+            let written = std::fs::read_dir(&out).map(|d| d.count()).unwrap_or(0);
+            assert_eq!(written, 0, "{what}: replay wrote into {}", out.display());
+        }
+    }
+}
