@@ -153,6 +153,20 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
             "not_found",
             "ref-nope",
         ),
+        (
+            "/v1/scans/ref-nope/resume",
+            "{}",
+            404,
+            "not_found",
+            "ref-nope",
+        ),
+        (
+            "/v1/references",
+            "[0.16, 3.0]",
+            422,
+            "invalid_field",
+            "JSON object",
+        ),
     ];
     for &(path, body, want, code, mention) in cases {
         let (s, v) = server.post(path, body).await;
