@@ -35,6 +35,9 @@ use super::monitor::{describe_monitors, select_monitor, MonitorChoice, MonitorDe
 use super::x11_screen::{ScreenRegion, X11Screen};
 use super::{Projector, ProjectorError, ProjectorImage, ProjectorInfo};
 use crate::clock::Clock;
+use x11rb::errors::ReplyError;
+use x11rb::protocol::xproto::ConnectionExt as _;
+use x11rb::rust_connection::RustConnection;
 
 /// Which windowing protocol the display thread speaks.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -165,6 +168,14 @@ impl WindowProjector {
     /// Whether `show` confirms frames by reading the screen back.
     pub fn confirms_on_screen(&self) -> bool {
         self.readback.is_some()
+    }
+
+    /// A new `GetImage` reader of the window's monitor on the X server:
+    /// what the projector really shows there (the simulated camera watches
+    /// the window through it). Only meaningful where frames are confirmed
+    /// on screen (X11).
+    pub fn screen(&self) -> Result<X11Screen, ProjectorError> {
+        X11Screen::connect(None, Some(region_of(&self.monitor)?))
     }
 
     /// Close the window; an error says why it could not be closed cleanly
@@ -612,6 +623,33 @@ struct ProjectorWindow {
     renderer: PatternRenderer,
     monitor: MonitorDesc,
     shared: Arc<WindowShared>,
+    /// On X11: the window as the server knows it.
+    x11: Option<X11Window>,
+}
+
+/// An X11 window, asked about over a connection of its own: winit's
+/// `inner_size` unwraps its `GetGeometry` reply, so it panics once another
+/// client has destroyed the window (before winit reports `Destroyed`).
+struct X11Window {
+    conn: RustConnection,
+    id: u32,
+}
+
+impl X11Window {
+    fn connect(id: u32) -> Result<Self, ProjectorError> {
+        let (conn, _) = x11rb::connect(None).map_err(|e| {
+            ProjectorError::NoDisplay(format!("second X11 connection for the window: {e}"))
+        })?;
+        Ok(X11Window { conn, id })
+    }
+}
+
+/// Why a window destroyed from outside is lost.
+fn destroyed_reason(monitor: &MonitorDesc) -> String {
+    format!(
+        "the projector window on {} was destroyed by another X client or the window manager",
+        monitor.name
+    )
 }
 
 fn monitor_list(event_loop: &ActiveEventLoop) -> Vec<(MonitorDesc, MonitorHandle)> {
@@ -662,10 +700,16 @@ impl DisplayApp {
             ProjectorError::Backend(format!("creating the window on {chosen}: {e}"))
         })?);
         window.set_cursor_visible(false);
-        let x11 = matches!(
-            window.window_handle().map(|h| h.as_raw()),
-            Ok(RawWindowHandle::Xlib(_) | RawWindowHandle::Xcb(_))
-        );
+        let xid = match window.window_handle().map(|h| h.as_raw()) {
+            Ok(RawWindowHandle::Xlib(h)) => u32::try_from(h.window).ok(),
+            Ok(RawWindowHandle::Xcb(h)) => Some(h.window.get()),
+            _ => None,
+        };
+        let x11 = xid.is_some();
+        let x11_window = match xid {
+            Some(id) => Some(X11Window::connect(id)?),
+            None => None,
+        };
 
         let surface = {
             let instance = match (&self.gpu, &self.instance) {
@@ -755,6 +799,7 @@ impl DisplayApp {
                 renderer,
                 monitor: chosen.clone(),
                 shared: shared.clone(),
+                x11: x11_window,
             },
         );
         Ok(Opened {
@@ -817,10 +862,31 @@ impl DisplayApp {
 }
 
 impl ProjectorWindow {
+    /// The window's size now; `Lost` (and marked so) once it is gone.
+    fn inner_size(&self) -> Result<PhysicalSize<u32>, ProjectorError> {
+        let Some(x) = &self.x11 else {
+            return Ok(self.window.inner_size());
+        };
+        let reply = x
+            .conn
+            .get_geometry(x.id)
+            .map_err(ReplyError::from)
+            .and_then(|cookie| cookie.reply());
+        let reason = match reply {
+            Ok(g) => return Ok(PhysicalSize::new(g.width.into(), g.height.into())),
+            Err(ReplyError::X11Error(_)) => destroyed_reason(&self.monitor),
+            Err(ReplyError::ConnectionError(e)) => {
+                format!("the connection to the X server broke: {e}")
+            }
+        };
+        self.shared.mark_lost(reason.clone());
+        Err(ProjectorError::Lost(reason))
+    }
+
     /// Draw the current pattern and present it, then wait until the GPU is
     /// done with it.
     fn draw(&mut self, gpu: &GpuContext) -> Result<(), ProjectorError> {
-        let size = self.window.inner_size();
+        let size = self.inner_size()?;
         if (size.width, size.height) != (self.surface_config.width, self.surface_config.height)
             && size.width > 0
             && size.height > 0
@@ -835,7 +901,7 @@ impl ProjectorWindow {
                 | wgpu::CurrentSurfaceTexture::Suboptimal(t) => t,
                 wgpu::CurrentSurfaceTexture::Outdated => {
                     tracing::debug!(attempt, "window surface outdated; reconfiguring");
-                    self.reconfigure(gpu, self.window.inner_size())?;
+                    self.reconfigure(gpu, self.inner_size()?)?;
                     continue;
                 }
                 wgpu::CurrentSurfaceTexture::Timeout => continue,
@@ -964,10 +1030,7 @@ impl ApplicationHandler<Request> for DisplayApp {
                 ));
             }
             WindowEvent::Destroyed => {
-                w.shared.mark_lost(format!(
-                    "the projector window on {} was destroyed by another X client or the window manager",
-                    w.monitor.name
-                ));
+                w.shared.mark_lost(destroyed_reason(&w.monitor));
             }
             WindowEvent::Resized(size) => {
                 tracing::debug!(
