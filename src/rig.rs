@@ -2,7 +2,10 @@
 //! (driven from a thread of its own), a projector and the clock they share.
 //! With the default configuration it is the simulated rig (hw-sim): a
 //! simulated camera looking, through hw-sim's optics, at whatever the
-//! in-memory projector shows, on a virtual clock.
+//! in-memory projector shows, on a virtual clock. The simulated camera can
+//! also watch the offscreen projector or the real projector window (what
+//! the X server shows on its monitor), so the whole chain runs on a real
+//! display.
 
 use crate::camera::sim::{RigClock, SimCamera, SimCameraOptions};
 use crate::camera::worker::CameraWorker;
@@ -14,7 +17,10 @@ use crate::hdr::SensorModel;
 use crate::image::Rect;
 use crate::patterns::PatternId;
 use crate::projector::memory::{MemoryProjector, MemoryTiming};
-use crate::projector::{Projector, ProjectorImage};
+use crate::projector::monitor::MonitorChoice;
+use crate::projector::offscreen::OffscreenProjector;
+use crate::projector::window::{WindowConfig, WindowProjector};
+use crate::projector::{Projector, ProjectorImage, Screen};
 use crate::session::{self, CameraRecord, ProjectorRecord};
 use serde_json::{json, Value};
 use std::sync::{Arc, Mutex};
@@ -101,6 +107,75 @@ fn centred(size: usize, w: usize, h: usize) -> Rect {
     Rect::new((w - s) / 2, (h - s) / 2, s, s)
 }
 
+/// The projector `projector.backend` names, opened on the rig's clock.
+enum OpenedProjector {
+    Memory(MemoryProjector),
+    Offscreen(Box<OffscreenProjector>),
+    Window(Box<WindowProjector>),
+}
+
+impl OpenedProjector {
+    fn open(config: &Config, clock: Arc<dyn Clock>) -> Result<Self, RigError> {
+        let p = &config.projector;
+        Ok(match p.backend {
+            ProjectorBackendKind::Memory => OpenedProjector::Memory(MemoryProjector::with_timing(
+                p.width,
+                p.height,
+                MemoryTiming::default(),
+                clock,
+            )),
+            ProjectorBackendKind::Offscreen => {
+                OpenedProjector::Offscreen(Box::new(OffscreenProjector::new(p.width, p.height)?))
+            }
+            ProjectorBackendKind::Window => {
+                let monitor = if p.monitor.is_empty() {
+                    MonitorChoice::default()
+                } else {
+                    p.monitor.parse()?
+                };
+                // The engine waits the settle time itself, on the rig's clock.
+                let wc = WindowConfig {
+                    monitor,
+                    settle: Duration::ZERO,
+                    ..Default::default()
+                };
+                OpenedProjector::Window(Box::new(WindowProjector::open(wc, clock)?))
+            }
+        })
+    }
+
+    fn info(&self) -> &crate::projector::ProjectorInfo {
+        match self {
+            OpenedProjector::Memory(p) => p.info(),
+            OpenedProjector::Offscreen(p) => p.info(),
+            OpenedProjector::Window(p) => p.info(),
+        }
+    }
+
+    /// What a simulated camera sees of the projector: the in-memory
+    /// raster, the offscreen target read back, or the X server's pixels
+    /// where the window is.
+    fn screen(&self) -> Result<Arc<dyn Screen>, RigError> {
+        match self {
+            OpenedProjector::Memory(p) => Ok(p.screen()),
+            OpenedProjector::Offscreen(p) => Ok(p.screen()),
+            OpenedProjector::Window(p) if p.confirms_on_screen() => Ok(Arc::new(p.screen()?)),
+            OpenedProjector::Window(p) => Err(RigError::Config(format!(
+                "the simulated camera watches the projector window on {} by reading the X server's screen, which this display does not allow (not X11: Wayland?); run the window on X11, or use projector.backend = \"memory\"",
+                p.monitor()
+            ))),
+        }
+    }
+
+    fn into_projector(self) -> Box<dyn Projector> {
+        match self {
+            OpenedProjector::Memory(p) => Box::new(p),
+            OpenedProjector::Offscreen(p) => p,
+            OpenedProjector::Window(p) => p,
+        }
+    }
+}
+
 impl Rig {
     /// Build the rig `config` describes (blocking: cameras take a while to open).
     pub fn open(config: &Config) -> Result<Rig, RigError> {
@@ -134,7 +209,13 @@ impl Rig {
                 "capture.roi {roi:?} does not fit the simulated {sw}x{sh} sensor"
             )));
         }
-        let (pw, ph) = (cfg.projector.width, cfg.projector.height);
+        // hw-sim's projector is the configured one: the memory or offscreen
+        // raster, or the window on its monitor (at the monitor's size).
+        let projector = OpenedProjector::open(config, clock.clone())?;
+        let pinfo = projector.info().clone();
+        let (pw, ph) = (pinfo.width, pinfo.height);
+        cfg.projector.width = pw;
+        cfg.projector.height = ph;
         // The projector region that lights the ROI: its sides are the ROI's
         // rounded up to a multiple of 256 projector pixels, so the 64-cycle
         // separation stripes have whole-pixel periods divisible by 4 (see
@@ -147,7 +228,8 @@ impl Rig {
         });
         if !region.fits_in(pw, ph) {
             return Err(RigError::Config(format!(
-                "projector.pattern_rect {region:?} does not fit the simulated {pw}x{ph} projector"
+                "projector.pattern_rect {region:?} does not fit the {pw}x{ph} projector {}",
+                pinfo.name
             )));
         }
         cfg.map_pattern_region(
@@ -156,9 +238,7 @@ impl Rig {
             0.4,
         );
         let sim = hw_sim::Rig::new(cfg, sim_clock).map_err(|e| RigError::Sim(e.to_string()))?;
-        let projector =
-            MemoryProjector::with_timing(pw, ph, MemoryTiming::default(), clock.clone());
-        let screen = projector.screen();
+        let screen = projector.screen()?;
         let bits = sim_bits(config.camera.bits);
         let sc = &sim.config().sensor;
         let black = f64::from((1u32 << bits) / 64);
@@ -202,7 +282,7 @@ impl Rig {
                 black_level: Some(black),
             },
             projector: ProjectorRecord {
-                output: "memory".into(),
+                output: pinfo.name.clone(),
                 width: pw,
                 height: ph,
             },
@@ -218,7 +298,7 @@ impl Rig {
             projector_calibration: config.calibration_record(),
         };
         let description = format!(
-            "simulated (hw-sim {}, {} clock, seed {}, ROI {}x{})",
+            "simulated (hw-sim {}, {} clock, seed {}, ROI {}x{}) with projector {}",
             sim.config().serial,
             match config.sim.clock {
                 ClockKind::Virtual => "virtual",
@@ -226,12 +306,13 @@ impl Rig {
             },
             config.sim.seed,
             roi.width,
-            roi.height
+            roi.height,
+            pinfo.name
         );
         Ok(Rig {
             camera: Some(CameraWorker::spawn(Box::new(camera))?),
             reopen: None,
-            projector: Arc::new(Mutex::new(Box::new(projector))),
+            projector: Arc::new(Mutex::new(projector.into_projector())),
             clock,
             template,
             description,
@@ -277,34 +358,7 @@ impl Rig {
         };
         camera.configure(&settings)?;
         let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
-        let projector: Box<dyn Projector> = match config.projector.backend {
-            ProjectorBackendKind::Memory => Box::new(MemoryProjector::new(
-                config.projector.width,
-                config.projector.height,
-            )),
-            ProjectorBackendKind::Offscreen => {
-                Box::new(crate::projector::offscreen::OffscreenProjector::new(
-                    config.projector.width,
-                    config.projector.height,
-                )?)
-            }
-            ProjectorBackendKind::Window => {
-                let monitor = if config.projector.monitor.is_empty() {
-                    crate::projector::monitor::MonitorChoice::default()
-                } else {
-                    config.projector.monitor.parse()?
-                };
-                let wc = crate::projector::window::WindowConfig {
-                    monitor,
-                    settle: Duration::ZERO,
-                    ..Default::default()
-                };
-                Box::new(crate::projector::window::WindowProjector::open(
-                    wc,
-                    clock.clone(),
-                )?)
-            }
-        };
+        let projector = OpenedProjector::open(config, clock.clone())?.into_projector();
         let pinfo = projector.info().clone();
         let region = config
             .projector
