@@ -157,6 +157,63 @@ fn offscreen_odd_sizes_read_back_exactly() {
     assert_eq!(projector.screen().capture_screen().unwrap(), image);
 }
 
+/// The simulated camera on the offscreen projector (`projector.backend =
+/// "offscreen"`) sees what the GPU drew: the projector's black is dark, its
+/// white bright, and a stripe pattern's phase shift shows in the frame.
+#[test]
+fn simulated_camera_watches_the_offscreen_projector() {
+    use scatterscan::rig::Rig;
+
+    let config = scatterscan::config::Config::from_toml(
+        "[capture]\ndefault_roi_size = 64\n[projector]\nbackend = \"offscreen\"\n",
+        std::path::Path::new("offscreen-rig.toml"),
+    )
+    .unwrap();
+    let Some(mut rig) = prerequisite(
+        "a wgpu adapter",
+        Rig::open(&config).map_err(|e| e.to_string()),
+    ) else {
+        return;
+    };
+    assert_eq!(rig.template().projector.output, "offscreen");
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let frames: Vec<Vec<f32>> = runtime.block_on(async {
+        // The white plate, as for a reference capture.
+        rig.prepare(scatterscan::engine::job::JobKind::Reference)
+            .await
+            .unwrap();
+        let mut out = Vec::new();
+        for id in ["black", "white", "est-x-c04-p000", "est-x-c04-p090"] {
+            rig.show(id, 0.0).await.unwrap();
+            let frame = rig.capture(0.1).await.unwrap();
+            assert_eq!((frame.width, frame.height), (64, 64));
+            out.push(frame.pixels.iter().map(|&v| f32::from(v)).collect());
+        }
+        out
+    });
+    let black = rig.template().camera.black_level.unwrap_or(0.0);
+    let signal = |f: &[f32]| f.iter().map(|&v| f64::from(v)).sum::<f64>() / f.len() as f64 - black;
+    assert!(
+        signal(&frames[1]) > 10.0 * signal(&frames[0]).max(1.0),
+        "white {:.1} DN vs black {:.1} DN",
+        signal(&frames[1]),
+        signal(&frames[0])
+    );
+    let (p000, _) = phase_and_depth(&profile(&frames[2], 64, 'x'), 4);
+    let (p090, depth) = phase_and_depth(&profile(&frames[3], 64, 'x'), 4);
+    assert!(depth > 0.5, "stripes at {depth:.2} modulation");
+    // On the projector raster this DFT measures p090 at +90 deg from p000
+    // (the HDR checks below compare with the rendered raster itself).
+    assert!(
+        (angle_diff(p090, p000) - 90.0).abs() < 3.0,
+        "stripes shifted {:.1} deg, the projector shifted them 90",
+        angle_diff(p090, p000)
+    );
+}
+
 // ------------------------------------------------------------------ windows
 
 fn window_config(args: &str) -> WindowConfig {
@@ -764,4 +821,399 @@ fn closed_loop_short_scan_through_the_real_window() {
     child.expect("DONE", CHILD_TIMEOUT);
     let transcript = child.finish(CHILD_TIMEOUT);
     assert_eq!(transcript.matches("@FRAME").count(), 10, "{transcript}");
+}
+
+// ------------------------------------------- engine scans through the window
+
+/// The simulated rig with its camera watching the real projector window: a
+/// lab config with `projector.backend = "window"`, shrunk to the quick first
+/// look of `docs/lab-setup.md` (64 px ROI, short fit) and one exposure.
+fn window_rig_config(state_dir: &str) -> String {
+    format!(
+        r#"
+[server]
+state_dir = {state_dir:?}
+
+[capture]
+default_roi_size = 64
+exposures_s = [0.1]
+settle_s = 0.0
+
+[estimator]
+gaussians = 2
+max_outer_iterations = 3
+
+[camera]
+backend = "sim"
+
+[projector]
+backend = "window"
+monitor = "primary"
+
+[sim]
+seed = 5
+"#
+    )
+}
+
+/// Any panic on any thread of this process becomes an `@PANIC` line, so the
+/// parent sees one even where a thread's panic would otherwise be caught
+/// (tokio tasks) or lost.
+fn report_panics() {
+    use std::io::Write as _;
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let line = info.to_string().replace('\n', " | ");
+        let _ = writeln!(std::io::stdout(), "\n@PANIC {line}");
+        default_hook(info);
+    }));
+}
+
+/// Child: the service on the window rig (args `MODE STATE_DIR`): a reference
+/// capture, then a material scan with estimation, each reported as its final
+/// `JobStatus` in JSON. In mode `lose` it says `@MIDSCAN` once the scan has
+/// taken 20 frames and goes on waiting for the scan's end (the parent
+/// destroys the window meanwhile).
+#[test]
+#[ignore = "child process entry: run by the engine_* tests through ChildSession"]
+fn child_engine_scan() {
+    use scatterscan::engine::job::JobEvent;
+    use scatterscan::engine::Service;
+
+    let Some(io) = ChildIo::get() else { return };
+    report_panics();
+    let (mode, state_dir) = io.args.split_once(' ').expect("args: MODE STATE_DIR");
+    let config = scatterscan::config::Config::from_toml(
+        &window_rig_config(state_dir),
+        std::path::Path::new("window-rig.toml"),
+    )
+    .expect("the window rig config is valid");
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    runtime.block_on(async {
+        let service = Service::start(config)
+            .await
+            .unwrap_or_else(|e| panic!("start the service on the window rig: {e}"));
+        io.say("RIG", &service.health()["rig"]);
+        let reference = service.start_reference(Default::default()).unwrap();
+        let reference = service.job(&reference.id).unwrap().wait().await;
+        io.say("REFERENCE", serde_json::to_string(&reference).unwrap());
+        let scan = service.start_scan(Default::default()).unwrap();
+        let job = service.job(&scan.id).unwrap();
+        if mode == "lose" {
+            let (mut events, _) = job.follow();
+            loop {
+                match events.recv().await {
+                    Ok(JobEvent::Frame { frames_done, .. }) if frames_done >= 20 => break,
+                    Ok(JobEvent::End { status }) => {
+                        panic!("the scan ended before 20 frames: {status:?}")
+                    }
+                    Ok(_) | Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {}
+                    Err(e) => panic!("scan events: {e}"),
+                }
+            }
+            io.say("MIDSCAN", "");
+        }
+        let scan = job.wait().await;
+        io.say("SCAN", serde_json::to_string(&scan).unwrap());
+        service.shutdown().await;
+    });
+    io.say("DONE", "");
+}
+
+/// Run `child_engine_scan` in `mode` on a fresh 1280x800 Xvfb (calling
+/// `mid_scan` with the display at `@MIDSCAN`); returns the final status
+/// of the reference and of the scan, and the sessions directory.
+fn engine_scan(
+    mode: &str,
+    mid_scan: impl FnOnce(&str),
+) -> Option<(
+    scatterscan::engine::job::JobStatus,
+    scatterscan::engine::job::JobStatus,
+    tempfile::TempDir,
+)> {
+    let server = prerequisite("Xvfb", XServer::xvfb(1280, 800))?;
+    let state = tempfile::tempdir().unwrap();
+    let t0 = Instant::now();
+    let mut child = ChildSession::start(
+        "child_engine_scan",
+        &server.display(),
+        &format!("{mode} {}", state.path().display()),
+    );
+    let rig: serde_json::Value = serde_json::from_str(&child.expect("RIG", CHILD_TIMEOUT)).unwrap();
+    assert_eq!(rig["simulated"], true, "{rig}");
+    assert_eq!(
+        (&rig["projector"]["width"], &rig["projector"]["height"]),
+        (&1280.into(), &800.into()),
+        "the simulated projector is the window's monitor: {rig}"
+    );
+    // Xvfb's one output, as winit names it: the window, not a raster.
+    assert_eq!(rig["projector"]["output"], "screen", "{rig}");
+    let reference = serde_json::from_str(&child.expect("REFERENCE", CHILD_TIMEOUT)).unwrap();
+    if mode == "lose" {
+        child.expect("MIDSCAN", CHILD_TIMEOUT);
+        mid_scan(&server.display());
+    }
+    let scan = serde_json::from_str(&child.expect("SCAN", CHILD_TIMEOUT)).unwrap();
+    child.expect("DONE", CHILD_TIMEOUT);
+    let transcript = child.finish(CHILD_TIMEOUT);
+    assert!(!transcript.contains("@PANIC"), "{transcript}");
+    eprintln!("{mode}: {:.1} s", t0.elapsed().as_secs_f64());
+    Some((reference, scan, state))
+}
+
+/// Phase (degrees) and modulation depth of the `cycles`-per-length
+/// component of `profile`.
+fn phase_and_depth(profile: &[f64], cycles: u32) -> (f64, f64) {
+    let n = profile.len() as f64;
+    let (mut re, mut im) = (0.0, 0.0);
+    for (i, v) in profile.iter().enumerate() {
+        let a = std::f64::consts::TAU * f64::from(cycles) * (i as f64 + 0.5) / n;
+        re += v * a.cos();
+        im -= v * a.sin();
+    }
+    let mean = profile.iter().sum::<f64>() / n;
+    (im.atan2(re).to_degrees(), 2.0 * re.hypot(im) / n / mean)
+}
+
+/// The mean of `data` (row-major, `width` wide) across the axis the
+/// stripes of an `axis`-pattern run along: a profile across the stripes.
+fn profile(data: &[f32], width: usize, axis: char) -> Vec<f64> {
+    let height = data.len() / width;
+    let (n, m) = if axis == 'x' {
+        (width, height)
+    } else {
+        (height, width)
+    };
+    (0..n)
+        .map(|i| {
+            let sum: f64 = (0..m)
+                .map(|j| {
+                    let (x, y) = if axis == 'x' { (i, j) } else { (j, i) };
+                    f64::from(data[y * width + x])
+                })
+                .sum();
+            sum / m as f64
+        })
+        .collect()
+}
+
+/// Angle `a - b` in (-180, 180].
+fn angle_diff(a: f64, b: f64) -> f64 {
+    let d = (a - b).rem_euclid(360.0);
+    if d > 180.0 {
+        d - 360.0
+    } else {
+        d
+    }
+}
+
+/// The stripes of every coarse estimation pattern (4 and 8 cycles) in
+/// `plane` of each image `read` gives are visible (modulation above
+/// `min_depth`) and, relative to the pattern at phase 0 of the same axis
+/// and frequency, have the phase the projector was given, within
+/// `tolerance_deg`: below the 22.5 degrees that would let a stale or
+/// neighbouring pattern (45 degrees off) pass.
+fn check_stripe_phases(
+    session: &scatterscan::session::Session,
+    what: &str,
+    read: impl Fn(&str) -> scatterscan::session::Planes,
+    plane: &str,
+    (min_depth, tolerance_deg): (f64, f64),
+) {
+    let rig = session.rig();
+    let (pw, ph, region) = (
+        rig.projector.width,
+        rig.projector.height,
+        rig.pattern_region,
+    );
+    for axis in ['x', 'y'] {
+        for cycles in [4u32, 8] {
+            let measure = |phase: u32| {
+                let id = format!("est-{axis}-c{cycles:02}-p{phase:03}");
+                let planes = read(&id);
+                let p = planes
+                    .get(plane)
+                    .unwrap_or_else(|| panic!("{what} {id}: {plane}"));
+                let (camera, depth) = phase_and_depth(&profile(&p.data, p.width, axis), cycles);
+                assert!(
+                    depth > min_depth,
+                    "{what} {id}: stripes at {depth:.2} modulation, not visible"
+                );
+                let pattern: PatternId = id.parse().unwrap();
+                let raster = pattern.render(pw, ph, region).unwrap();
+                let inside: Vec<f32> = (region.y..region.y + region.height)
+                    .flat_map(|y| &raster.data[y * pw + region.x..y * pw + region.x + region.width])
+                    .map(|&v| f32::from(v))
+                    .collect();
+                let (shown, _) = phase_and_depth(&profile(&inside, region.width, axis), cycles);
+                (id, camera, shown)
+            };
+            let (_, camera0, shown0) = measure(0);
+            for phase in [45, 90, 135] {
+                let (id, camera, shown) = measure(phase);
+                let (seen, given) = (angle_diff(camera, camera0), angle_diff(shown, shown0));
+                assert!(
+                    angle_diff(seen, given).abs() < tolerance_deg,
+                    "{what} {id}: stripes {seen:.1} deg from phase 0 in the camera, {given:.1} deg on the projector"
+                );
+            }
+        }
+    }
+}
+
+/// Every frame of `session`'s journal is in plan order from the start,
+/// readable, and each lit pattern recorded has its HDR image (the dark
+/// bracket is subtracted from the others, it has none of its own).
+fn check_frames(session: &scatterscan::session::Session) -> usize {
+    let planned = session.planned_frames();
+    let journal = session.journal();
+    assert!(journal.len() <= planned.len());
+    for (record, plan) in journal.iter().zip(&planned) {
+        assert_eq!(
+            (record.pattern.as_str(), record.exposure_index),
+            (plan.pattern.as_str(), plan.exposure_index),
+            "{}: frames in plan order",
+            session.id()
+        );
+        let raw = session.read_raw_frame(record).unwrap();
+        assert_eq!((raw.width, raw.height), (64, 64));
+        assert!(
+            record.pattern == "black" || session.has_hdr(&record.pattern),
+            "{}: {} has no HDR image",
+            session.id(),
+            record.pattern
+        );
+    }
+    journal.len()
+}
+
+/// Mean DN of a raw frame above the black level.
+fn raw_signal(session: &scatterscan::session::Session, pattern: &str) -> f64 {
+    let raw = session.read_raw(pattern, 0).unwrap();
+    let black = session.rig().camera.black_level.unwrap_or(0.0);
+    raw.pixels.iter().map(|&v| f64::from(v)).sum::<f64>() / raw.pixels.len() as f64 - black
+}
+
+#[test]
+fn engine_scan_through_the_real_window() {
+    use scatterscan::engine::job::JobState;
+    use scatterscan::session::{Session, Status};
+
+    let Some((reference, scan, state)) = engine_scan("complete", |_| {}) else {
+        return;
+    };
+    assert_eq!(reference.state, JobState::Completed, "{reference:?}");
+    assert_eq!(scan.state, JobState::Completed, "{scan:?}");
+    assert_eq!(reference.progress.frames_done, 33);
+    assert_eq!(scan.progress.frames_done, 129);
+    let result = scan.result.as_ref().expect("an estimate");
+    let sigmas = result["channels"][0]["sigmas_px"].as_array().unwrap();
+    assert_eq!(sigmas.len(), 2, "{result}");
+    assert!(sigmas.iter().all(|s| s.as_f64().unwrap().is_finite()));
+
+    let reference = Session::open_in(state.path(), &reference.session).unwrap();
+    let scan = Session::open_in(state.path(), &scan.session).unwrap();
+    for (session, frames) in [(&reference, 33), (&scan, 129)] {
+        assert_eq!(*session.status(), Status::Completed);
+        assert_eq!(session.planned_frames().len(), frames);
+        assert_eq!(
+            check_frames(session),
+            frames,
+            "{}: every planned frame",
+            session.id()
+        );
+        assert!(session.missing_frames().is_empty());
+        assert_eq!(
+            (
+                session.rig().projector.width,
+                session.rig().projector.height
+            ),
+            (1280, 800)
+        );
+    }
+    // Lit patterns are far brighter than the projector's black.
+    let dark = raw_signal(&reference, "black");
+    for id in ["est-x-c04-p000", "est-y-c32-p135"] {
+        let lit = raw_signal(&reference, id);
+        assert!(
+            lit > 10.0 * dark.max(1.0),
+            "{id}: {lit:.1} DN vs black {dark:.1} DN"
+        );
+    }
+    let dark = raw_signal(&scan, "black");
+    let lit = raw_signal(&scan, "est-x-c04-p000+sep-y-s000");
+    assert!(
+        lit > 5.0 * dark.max(1.0),
+        "material: {lit:.1} DN vs black {dark:.1} DN"
+    );
+    // The HDR images of the plate, and the direct light separated from the
+    // material's, show each pattern's stripes where the projector put them
+    // (the plate within a degree or so; the heterogeneous material, whose
+    // albedo varies under the stripes, within 10).
+    check_stripe_phases(
+        &reference,
+        "reference HDR",
+        |id| reference.read_hdr(id).unwrap(),
+        "Y",
+        (0.8, 3.0),
+    );
+    check_stripe_phases(
+        &scan,
+        "material direct",
+        |id| scan.read_separated(id).unwrap(),
+        "direct.Y",
+        (0.15, 15.0),
+    );
+}
+
+#[test]
+fn engine_scan_fails_cleanly_when_the_window_is_destroyed_mid_scan() {
+    use scatterscan::engine::job::JobState;
+    use scatterscan::session::{Session, Status};
+
+    let destroy = |display: &str| {
+        let (conn, screen) = x11rb::connect(Some(display)).unwrap();
+        let root = conn.setup().roots[screen].root;
+        let windows = projector_windows(&conn, root);
+        assert_eq!(windows.len(), 1, "one projector window on the screen");
+        conn.destroy_window(windows[0]).unwrap();
+        // A round trip before the connection closes: a client that closes
+        // right after a request can have it dropped unprocessed.
+        assert_eq!(
+            projector_windows(&conn, root),
+            Vec::<u32>::new(),
+            "the window is destroyed"
+        );
+    };
+    let Some((reference, scan, state)) = engine_scan("lose", destroy) else {
+        return;
+    };
+    assert_eq!(reference.state, JobState::Completed, "{reference:?}");
+    assert_eq!(scan.state, JobState::Failed, "{scan:?}");
+    let error = scan.error.clone().unwrap_or_default();
+    eprintln!("scan failed: {error}");
+    assert!(
+        error.contains("projector") && error.contains("lost"),
+        "the error names the projector window: {error}"
+    );
+    let taken = scan.progress.frames_done;
+    assert!((20..129).contains(&taken), "{taken} frames");
+
+    let session = Session::open_in(state.path(), &scan.session).unwrap();
+    match session.status() {
+        Status::Failed { reason } => assert!(reason.contains("projector"), "{reason}"),
+        other => panic!("session status {other:?}"),
+    }
+    let run = session.manifest().runs.last().expect("a run");
+    assert!(matches!(run.exit, Some(Status::Failed { .. })), "{run:?}");
+    assert_eq!(
+        check_frames(&session),
+        taken,
+        "every frame the scan reported is in the journal"
+    );
+    assert_eq!(session.missing_frames().len(), 129 - taken);
 }
