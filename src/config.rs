@@ -622,6 +622,30 @@ pub fn validate_gaussians(field: &'static str, n: usize) -> Result<(), ConfigErr
     Ok(())
 }
 
+/// Reads a projector calibration; errors name the file and the field.
+fn read_calibration(path: &Path) -> Result<ProjectorCalibration, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut de = serde_json::Deserializer::from_str(&text);
+    let calibration: ProjectorCalibration =
+        serde_path_to_error::deserialize(&mut de).map_err(|e| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: format!("projector calibration field `{}`: {}", e.path(), e.inner()),
+        })?;
+    let settle = calibration.recommended_settle_s;
+    if !(settle.is_finite() && (0.0..=MAX_SETTLE_S).contains(&settle)) {
+        return Err(ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: format!(
+                "recommended_settle_s = {settle} must be in [0, {MAX_SETTLE_S}] seconds"
+            ),
+        });
+    }
+    Ok(calibration)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -680,28 +704,4 @@ mod tests {
             "the token must not be echoed: {e}"
         );
     }
-}
-
-/// Reads a projector calibration; errors name the file and the field.
-fn read_calibration(path: &Path) -> Result<ProjectorCalibration, ConfigError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let mut de = serde_json::Deserializer::from_str(&text);
-    let calibration: ProjectorCalibration =
-        serde_path_to_error::deserialize(&mut de).map_err(|e| ConfigError::Parse {
-            path: path.to_path_buf(),
-            message: format!("projector calibration field `{}`: {}", e.path(), e.inner()),
-        })?;
-    let settle = calibration.recommended_settle_s;
-    if !(settle.is_finite() && (0.0..=MAX_SETTLE_S).contains(&settle)) {
-        return Err(ConfigError::Parse {
-            path: path.to_path_buf(),
-            message: format!(
-                "recommended_settle_s = {settle} must be in [0, {MAX_SETTLE_S}] seconds"
-            ),
-        });
-    }
-    Ok(calibration)
 }

@@ -88,7 +88,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     if config.is_simulated() {
-        tracing::info!(clock = ?config.sim.clock, seed = config.sim.seed, "camera and projector are simulated (hw-sim)");
+        tracing::info!(
+            clock = ?config.sim.clock,
+            seed = config.sim.seed,
+            projector = ?config.projector.backend,
+            "the camera is simulated (hw-sim), watching the configured projector"
+        );
     }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
