@@ -4,11 +4,12 @@
 //! definition (eq. 8 with unit-sum sampled Gaussians, `docs/estimator.md`),
 //! by a direct sum over the lit pixels, never by the code under test.
 
+mod service_support;
+
 use scatterscan::estimator::sss::read_sss;
 use scatterscan::image::Plane;
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 const W: usize = 64;
 const H: usize = 64;
@@ -146,16 +147,7 @@ fn rgb() -> Vec<Chan> {
 }
 
 fn run(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_scatterscan"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run scatterscan");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    service_support::run_cli(args, Path::new("."))
 }
 
 /// `render SESSION --light LIGHT --out OUT`, which must succeed; returns

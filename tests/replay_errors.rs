@@ -5,17 +5,8 @@
 
 mod service_support;
 
-use service_support::{final_status, run_cli, Server};
+use service_support::{final_status, run_cli, Server, QUICK_RIG};
 use std::path::{Path, PathBuf};
-
-const CONFIG: &str = r#"
-[capture]
-default_roi_size = 32
-exposures_s = [0.16, 3.0]
-
-[sim]
-clock = "virtual"
-"#;
 
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
@@ -50,7 +41,7 @@ type Damage = Box<dyn Fn(&Path)>;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn damaged_or_hand_edited_sessions_are_clear_errors_naming_file_and_field() {
-    let server = Server::start(CONFIG);
+    let server = Server::start(QUICK_RIG);
     let (s, job) = server.post("/v1/references", "{}").await;
     assert_eq!(s, 202, "{job}");
     let id = job["id"].as_str().unwrap().to_string();

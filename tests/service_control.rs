@@ -5,20 +5,11 @@
 mod service_support;
 
 use scatterscan::session::{Session, Status};
-use service_support::{final_status, Server};
-
-const CONFIG: &str = r#"
-[capture]
-default_roi_size = 32
-exposures_s = [0.16, 3.0]
-
-[sim]
-clock = "virtual"
-"#;
+use service_support::{final_status, Server, QUICK_RIG};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn second_capture_is_409_and_cancel_leaves_a_consistent_cancelled_session() {
-    let server = Server::start(CONFIG);
+    let server = Server::start(QUICK_RIG);
 
     let (s, body) = server.post("/v1/scans", "{}").await;
     assert_eq!(s, 409, "a scan without any reference: {body}");

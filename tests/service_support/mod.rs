@@ -9,6 +9,17 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+/// The simulated rig at its quickest: a 32-pixel ROI, a 2-exposure bracket,
+/// the virtual clock.
+pub const QUICK_RIG: &str = r#"
+[capture]
+default_roi_size = 32
+exposures_s = [0.16, 3.0]
+
+[sim]
+clock = "virtual"
+"#;
+
 pub struct Server {
     child: Child,
     pub base: String,
