@@ -402,29 +402,13 @@ impl Config {
             }
         }
         let e = &self.estimator;
-        validate_gaussians("estimator.gaussians", e.gaussians)?;
-        if e.heldout > 16 {
-            return Err(invalid(
-                "estimator.heldout",
-                e.heldout,
-                "at most 16 of the 32 patterns",
-            ));
-        }
-        if e.max_outer_iterations == 0 || e.max_outer_iterations > 10_000 {
-            return Err(invalid(
-                "estimator.max_outer_iterations",
-                e.max_outer_iterations,
-                "must be 1..=10000",
-            ));
-        }
-        for (field, v) in [
-            ("estimator.target_rel_residual", e.target_rel_residual),
-            ("estimator.min_progress", e.min_progress),
-        ] {
-            if !(v.is_finite() && (0.0..1.0).contains(&v)) {
-                return Err(invalid(field, v, "must be in [0, 1)"));
-            }
-        }
+        validate_estimator(
+            e.gaussians,
+            e.heldout,
+            e.max_outer_iterations,
+            e.target_rel_residual,
+            e.min_progress,
+        )?;
         if !(self.camera.gain.is_finite() && self.camera.gain > 0.0) {
             return Err(invalid(
                 "camera.gain",
@@ -611,6 +595,41 @@ pub fn validate_settle(field: &'static str, settle_s: f64) -> Result<(), ConfigE
 pub fn validate_albedo(field: &'static str, albedo: f64) -> Result<(), ConfigError> {
     if !(albedo.is_finite() && albedo > 0.0 && albedo <= 1.0) {
         return Err(invalid(field, albedo, "must be in (0, 1]"));
+    }
+    Ok(())
+}
+
+/// The estimator settings' ranges, for the `[estimator]` section and for
+/// the settings a request resolves to alike.
+pub fn validate_estimator(
+    gaussians: usize,
+    heldout: usize,
+    max_outer_iterations: usize,
+    target_rel_residual: f64,
+    min_progress: f64,
+) -> Result<(), ConfigError> {
+    validate_gaussians("estimator.gaussians", gaussians)?;
+    if heldout > 16 {
+        return Err(invalid(
+            "estimator.heldout",
+            heldout,
+            "at most 16 of the 32 patterns",
+        ));
+    }
+    if max_outer_iterations == 0 || max_outer_iterations > 10_000 {
+        return Err(invalid(
+            "estimator.max_outer_iterations",
+            max_outer_iterations,
+            "must be 1..=10000",
+        ));
+    }
+    for (field, v) in [
+        ("estimator.target_rel_residual", target_rel_residual),
+        ("estimator.min_progress", min_progress),
+    ] {
+        if !(v.is_finite() && (0.0..1.0).contains(&v)) {
+            return Err(invalid(field, v, "must be in [0, 1)"));
+        }
     }
     Ok(())
 }

@@ -133,28 +133,13 @@ impl EstimatorSettings {
             target_rel_residual: self.target_rel_residual.unwrap_or(d.target_rel_residual),
             min_progress: d.min_progress,
         };
-        config::validate_gaussians("estimator.gaussians", p.gaussians)?;
-        if p.heldout > 16 {
-            return Err(invalid(
-                "estimator.heldout",
-                p.heldout,
-                "at most 16 of the 32 patterns",
-            ));
-        }
-        if p.max_outer_iterations == 0 || p.max_outer_iterations > 10_000 {
-            return Err(invalid(
-                "estimator.max_outer_iterations",
-                p.max_outer_iterations,
-                "must be 1..=10000",
-            ));
-        }
-        if !(p.target_rel_residual.is_finite() && (0.0..1.0).contains(&p.target_rel_residual)) {
-            return Err(invalid(
-                "estimator.target_rel_residual",
-                p.target_rel_residual,
-                "must be in [0, 1)",
-            ));
-        }
+        config::validate_estimator(
+            p.gaussians,
+            p.heldout,
+            p.max_outer_iterations,
+            p.target_rel_residual,
+            p.min_progress,
+        )?;
         Ok(p)
     }
 }
