@@ -195,9 +195,25 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
         "unsupported_media_type",
         "text/plain",
     );
+    // On its own connection: the server answers 413 without reading the
+    // rest of the body and then closes that connection, which a pooled
+    // client could otherwise pick for the next request.
     let big = format!(r#"{{"label": "{}"}}"#, "x".repeat(200_000));
-    let (s, v) = server.post("/v1/references", &big).await;
-    assert_json_error(s, &v, 413, "body_too_large", "200 kB body");
+    let r = reqwest::Client::new()
+        .post(server.url("/v1/references"))
+        .header("content-type", "application/json")
+        .body(big)
+        .send()
+        .await
+        .unwrap();
+    let s = r.status().as_u16();
+    assert_json_error(
+        s,
+        &r.json().await.unwrap(),
+        413,
+        "body_too_large",
+        "200 kB body",
+    );
 
     // Unknown ids, crafted names, unknown routes, wrong methods.
     for path in [
