@@ -178,42 +178,27 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
         );
     }
 
-    // Wrong content type, oversized body.
-    let r = server
-        .client
-        .post(server.url("/v1/references"))
-        .header("content-type", "text/plain")
-        .body("{}")
-        .send()
-        .await
-        .unwrap();
-    let s = r.status().as_u16();
-    assert_json_error(
-        s,
-        &r.json().await.unwrap(),
-        415,
-        "unsupported_media_type",
-        "text/plain",
-    );
-    // On its own connection: the server answers 413 without reading the
-    // rest of the body and then closes that connection, which a pooled
-    // client could otherwise pick for the next request.
+    // Wrong content type, oversized body. Each on a connection of its own:
+    // the server answers 413 without reading the rest of the body and then
+    // closes the connection, which a pooled client could pick again.
+    let raw = |content_type: &'static str, body: String| {
+        let url = server.url("/v1/references");
+        async move {
+            let r = reqwest::Client::new()
+                .post(url)
+                .header("content-type", content_type)
+                .body(body)
+                .send()
+                .await
+                .unwrap();
+            (r.status().as_u16(), r.json::<Value>().await.unwrap())
+        }
+    };
+    let (s, v) = raw("text/plain", "{}".into()).await;
+    assert_json_error(s, &v, 415, "unsupported_media_type", "text/plain");
     let big = format!(r#"{{"label": "{}"}}"#, "x".repeat(200_000));
-    let r = reqwest::Client::new()
-        .post(server.url("/v1/references"))
-        .header("content-type", "application/json")
-        .body(big)
-        .send()
-        .await
-        .unwrap();
-    let s = r.status().as_u16();
-    assert_json_error(
-        s,
-        &r.json().await.unwrap(),
-        413,
-        "body_too_large",
-        "200 kB body",
-    );
+    let (s, v) = raw("application/json", big).await;
+    assert_json_error(s, &v, 413, "body_too_large", "200 kB body");
 
     // Unknown ids, crafted names, unknown routes, wrong methods.
     for path in [
