@@ -487,6 +487,12 @@ impl Rig {
         .map_err(|e| format!("projector thread stopped: {e}"))?
     }
 
+    /// The camera's shortest and longest exposure, seconds, where it says.
+    pub fn exposure_range(&self) -> Option<(f64, f64)> {
+        let (lo, hi) = self.camera.as_ref()?.cached_info().exposure_range;
+        (hi > 0.0 && hi >= lo).then_some((lo, hi))
+    }
+
     /// One frame at `exposure_s`.
     pub async fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, CameraError> {
         match &self.camera {

@@ -46,6 +46,48 @@ fn schemathesis() -> Option<PathBuf> {
     candidates.into_iter().flatten().find(|p| p.is_file())
 }
 
+/// One schemathesis run over every operation with `phase_args`; its
+/// report. A run that fails only inside schemathesis itself (a "Runtime
+/// Error": CPython 3.11's `ast.parse` can raise "AST constructor recursion
+/// depth mismatch" in hypothesis's lambda descriptions) is tried again, up
+/// to three times; any failure found in the API fails the test at once.
+async fn fuzz(st: &std::path::Path, schema: &str, phase_args: &[&str]) -> String {
+    let mut last = String::new();
+    for attempt in 1..=3 {
+        let mut cmd = Command::new(st);
+        cmd.args(["run", schema])
+            .args([
+                "--checks",
+                "all",
+                "--exclude-checks",
+                "positive_data_acceptance",
+            ])
+            .args(["--workers", "1", "--seed", "20261213"])
+            .args(["--continue-on-failure", "--warnings", "off"])
+            .args(phase_args)
+            .env("NO_COLOR", "1");
+        let out = tokio::task::spawn_blocking(move || cmd.output().expect("run schemathesis"))
+            .await
+            .unwrap();
+        let report = String::from_utf8_lossy(&out.stdout).into_owned();
+        eprintln!("{report}");
+        if out.status.success() {
+            return report;
+        }
+        assert!(
+            !report.contains("Failures:"),
+            "schemathesis found failures:\n{report}"
+        );
+        assert!(
+            report.contains("Runtime Error"),
+            "schemathesis failed:\n{report}"
+        );
+        eprintln!("schemathesis stopped on an error of its own (attempt {attempt} of 3)");
+        last = report;
+    }
+    panic!("schemathesis kept failing on errors of its own:\n{last}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn fuzzing_the_api_from_its_openapi_document_finds_no_5xx_and_no_schema_violation() {
     let Some(st) = schemathesis() else {
@@ -64,37 +106,20 @@ async fn fuzzing_the_api_from_its_openapi_document_finds_no_5xx_and_no_schema_vi
     server.follow(&id, |_, _| true).await;
 
     let schema = server.url("/openapi.json");
+    // The coverage phase (boundary and wrong-type values, every operation)
+    // runs first and whole; then random fuzzing and stateful sequences for
+    // the time budget.
+    let coverage = fuzz(&st, &schema, &["--phases", "coverage"]).await;
     let seconds = budget().to_string();
-    let out = tokio::task::spawn_blocking(move || {
-        Command::new(&st)
-            .args(["run", &schema])
-            .args([
-                "--checks",
-                "all",
-                "--exclude-checks",
-                "positive_data_acceptance",
-            ])
-            .args([
-                "--max-time",
-                &seconds,
-                "--workers",
-                "2",
-                "--seed",
-                "20261213",
-            ])
-            .args(["--continue-on-failure", "--warnings", "off"])
-            .env("NO_COLOR", "1")
-            .output()
-            .expect("run schemathesis")
-    })
-    .await
-    .unwrap();
-    let report = String::from_utf8_lossy(&out.stdout);
-    eprintln!("{report}");
-    assert!(
-        out.status.success(),
-        "schemathesis found failures:\n{report}"
-    );
+    let random = fuzz(
+        &st,
+        &schema,
+        &["--phases", "fuzzing,stateful", "--max-time", &seconds],
+    )
+    .await;
+    for report in [&coverage, &random] {
+        assert!(report.contains("Test cases:"), "no summary:\n{report}");
+    }
 
     // The service is up and counted no 5xx.
     let (s, health) = server.get("/healthz").await;

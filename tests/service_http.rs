@@ -57,6 +57,13 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
         ),
         (
             "/v1/references",
+            r#"{"exposures_s": [1e-9, 0.5]}"#,
+            422,
+            "invalid_field",
+            "the camera exposes",
+        ),
+        (
+            "/v1/references",
             r#"{"exposures_s": []}"#,
             422,
             "invalid_field",

@@ -74,6 +74,8 @@ pub struct Service {
     /// What the rig records in every session (the bracket and albedo are
     /// filled per capture); fixed while the service runs.
     template: session::Rig,
+    /// The camera's exposure range, seconds, where it says.
+    exposure_range: Option<(f64, f64)>,
     clock: Arc<dyn crate::clock::Clock>,
     sim: Option<hw_sim::Rig>,
     table: Mutex<Table>,
@@ -131,6 +133,7 @@ impl Service {
         };
         let rig_summary = rig.summary();
         let template = rig.template().clone();
+        let exposure_range = rig.exposure_range();
         let clock = rig.clock();
         let sim = rig.sim().cloned();
         tracing::info!(rig = %rig.description(), sessions = %state_dir.display(), "rig ready");
@@ -148,6 +151,7 @@ impl Service {
             rig: tokio::sync::Mutex::new(rig),
             rig_summary,
             template,
+            exposure_range,
             clock,
             sim,
             table: Mutex::new(Table::default()),
@@ -296,6 +300,7 @@ impl Service {
         request::check_label(&req.label)?;
         let (bracket, settle) =
             request::resolve_timing(&req.exposures_s, req.settle_s, &self.config)?;
+        request::check_bracket_fits(&bracket, self.exposure_range)?;
         let albedo = match req.plate_albedo {
             Some(a) => {
                 crate::config::validate_albedo("plate_albedo", a)?;
@@ -336,6 +341,7 @@ impl Service {
         let reference =
             self.pick_reference(req.reference.as_deref(), req.exposures_s.as_deref())?;
         let bracket = reference.rig().exposure_bracket_s.clone();
+        request::check_bracket_fits(&bracket, self.exposure_range)?;
         let id = session::new_session_id(SessionKind::Material, Utc::now());
         self.claim_rig(&id)?;
         let spec = capture::CaptureSpec {
@@ -487,17 +493,24 @@ impl Service {
             (None, JobKind::Material) => return Err(refuse("it names no reference".into())),
             _ => None,
         };
-        let recorded: Option<request::EstimatorParams> = m
-            .extra
-            .get(capture::EXTRA_ESTIMATE)
-            .cloned()
-            .and_then(|v| serde_json::from_value(v).ok())
-            .flatten();
+        // What the scan was started with: settings, or `null` for no
+        // estimate; sessions from before this was recorded get the defaults.
+        let defaults = || request::EstimatorSettings::default().resolve(&self.config);
+        let recorded: Option<request::EstimatorParams> = match m.extra.get(capture::EXTRA_ESTIMATE)
+        {
+            Some(v) => serde_json::from_value(v.clone()).map_err(|e| {
+                refuse(format!(
+                    "its manifest's extra.{} is not estimator settings: {e}",
+                    capture::EXTRA_ESTIMATE
+                ))
+            })?,
+            None => Some(defaults()?),
+        };
         let estimate = match (kind, req.estimate) {
             (JobKind::Material, Some(false)) => None,
             (JobKind::Material, Some(true)) => match recorded {
                 Some(p) => Some(p),
-                None => Some(request::EstimatorSettings::default().resolve(&self.config)?),
+                None => Some(defaults()?),
             },
             (JobKind::Material, None) => recorded,
             _ => None,

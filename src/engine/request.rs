@@ -170,6 +170,23 @@ pub fn resolve_timing(
     Ok((bracket, settle))
 }
 
+/// Refuse a bracket the camera cannot expose, before any frame is taken:
+/// `range` is the camera's shortest and longest exposure, seconds (`None`
+/// where the camera does not say).
+pub fn check_bracket_fits(bracket: &[f64], range: Option<(f64, f64)>) -> Result<(), ConfigError> {
+    let Some((lo, hi)) = range else {
+        return Ok(());
+    };
+    match bracket.iter().find(|&&e| e < lo || e > hi) {
+        Some(e) => Err(ConfigError::Invalid {
+            field: "exposures_s",
+            value: format!("{e:?}"),
+            why: format!("the camera exposes from {lo:?} to {hi:?} s"),
+        }),
+        None => Ok(()),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
