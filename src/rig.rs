@@ -434,6 +434,7 @@ impl Rig {
             "projector": self.template.projector,
             "roi": self.template.roi,
             "pattern_region": self.template.pattern_region,
+            "exposure_range_s": self.exposure_range(),
         })
     }
 

@@ -277,6 +277,11 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
     let (s, h) = server.get("/healthz").await;
     assert_eq!((s, h["status"].as_str()), (200, Some("ok")));
     assert_eq!(h["rig"]["simulated"], true);
+    // hw-sim's sensor: 10 µs to 10 s.
+    assert_eq!(
+        h["rig"]["exposure_range_s"],
+        serde_json::json!([1e-5, 10.0])
+    );
     let (s, text) = server.get_bytes("/metrics").await;
     let text = String::from_utf8(text).unwrap();
     assert_eq!(s, 200);
