@@ -273,16 +273,8 @@ pub fn replay(
         },
     };
     let out = process::estimate(&replayed_ref, &material, &params)?;
-    let channels: Vec<String> = out.summary["channels"]
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .filter_map(|c| c["channel"].as_str().map(str::to_string))
-                .collect()
-        })
-        .unwrap_or_default();
     let writer = SessionWriter::reopen(material.dir())?;
-    process::store_estimate(&writer.images(), &out, &channels)?;
+    process::store_estimate(&writer.images(), &out)?;
     drop(writer);
     if let Ok(orig) = src.read_json::<Value>(process::SUMMARY_FILE) {
         report.compared.push((

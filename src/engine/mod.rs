@@ -493,27 +493,26 @@ impl Service {
             (None, JobKind::Material) => return Err(refuse("it names no reference".into())),
             _ => None,
         };
-        // What the scan was started with: settings, or `null` for no
+        // What a material scan was started with: settings, or `null` for no
         // estimate; sessions from before this was recorded get the defaults.
-        let defaults = || request::EstimatorSettings::default().resolve(&self.config);
-        let recorded: Option<request::EstimatorParams> = match m.extra.get(capture::EXTRA_ESTIMATE)
-        {
-            Some(v) => serde_json::from_value(v.clone()).map_err(|e| {
-                refuse(format!(
-                    "its manifest's extra.{} is not estimator settings: {e}",
-                    capture::EXTRA_ESTIMATE
-                ))
-            })?,
-            None => Some(defaults()?),
-        };
-        let estimate = match (kind, req.estimate) {
-            (JobKind::Material, Some(false)) => None,
-            (JobKind::Material, Some(true)) => match recorded {
-                Some(p) => Some(p),
-                None => Some(defaults()?),
-            },
-            (JobKind::Material, None) => recorded,
-            _ => None,
+        let estimate = if kind == JobKind::Material && req.estimate != Some(false) {
+            let defaults = || request::EstimatorSettings::default().resolve(&self.config);
+            let recorded: Option<request::EstimatorParams> =
+                match m.extra.get(capture::EXTRA_ESTIMATE) {
+                    Some(v) => serde_json::from_value(v.clone()).map_err(|e| {
+                        refuse(format!(
+                            "its manifest's extra.{} is not estimator settings: {e}",
+                            capture::EXTRA_ESTIMATE
+                        ))
+                    })?,
+                    None => Some(defaults()?),
+                };
+            match recorded {
+                None if req.estimate == Some(true) => Some(defaults()?),
+                recorded => recorded,
+            }
+        } else {
+            None
         };
         let label = m
             .extra

@@ -318,8 +318,9 @@ impl Processor {
                 .collect::<Result<Vec<_>, _>>()?;
             done.extend(self.add(&p, frames)?);
         }
+        // `has_hdr` and `has_separated` look at the files, so the session
+        // opened above sees what the loop before just stored.
         for group in self.plan.separation.clone() {
-            let session = self.reopen()?;
             let Some(last) = group.shifts.last() else {
                 continue;
             };
@@ -500,6 +501,8 @@ fn hdr_height(p: &Planes) -> usize {
 
 /// The result of one estimation, before it is stored.
 pub struct EstimationOutput {
+    /// Colour channel of each estimate: `Y`, or `R`, `G`, `B`.
+    pub channels: Vec<String>,
     pub summary: Value,
     pub estimates: Vec<estimator::Estimate>,
     pub seconds: f64,
@@ -580,6 +583,7 @@ pub fn estimate(
         "channels": channels,
     });
     Ok(EstimationOutput {
+        channels: input.channels.clone(),
         summary,
         estimates,
         seconds,
@@ -596,13 +600,9 @@ pub fn sss_bytes(models: &[ScatteringModel]) -> Result<Vec<u8>, SssError> {
 
 /// Store an estimation in `images` (the material session's, or a replay's):
 /// [`WEIGHTS_FILE`], [`SSS_FILE`], [`SUMMARY_FILE`], [`TIMING_FILE`].
-pub fn store_estimate(
-    images: &ImageWriter,
-    out: &EstimationOutput,
-    channels: &[String],
-) -> Result<(), ProcessError> {
+pub fn store_estimate(images: &ImageWriter, out: &EstimationOutput) -> Result<(), ProcessError> {
     let mut planes: Vec<(String, Plane<f32>)> = Vec::new();
-    for (e, c) in out.estimates.iter().zip(channels) {
+    for (e, c) in out.estimates.iter().zip(&out.channels) {
         for (h, w) in e.weights.iter().enumerate() {
             planes.push((format!("w{h}.{c}"), w.clone()));
         }
@@ -695,17 +695,8 @@ pub fn estimate_into(
     params: &EstimatorParams,
 ) -> Result<Value, ProcessError> {
     let out = estimate(reference, material, params)?;
-    let channels: Vec<String> = out.summary["channels"]
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .filter_map(|c| c["channel"].as_str().map(str::to_string))
-                .collect()
-        })
-        .unwrap_or_default();
     let writer = crate::session::SessionWriter::reopen(material.dir())?;
-    let images = writer.images();
-    store_estimate(&images, &out, &channels)?;
+    store_estimate(&writer.images(), &out)?;
     let mut summary = out.summary.clone();
     summary["estimator_seconds"] = json!(out.seconds);
     Ok(summary)
