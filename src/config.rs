@@ -150,9 +150,43 @@ impl Default for CaptureConfig {
     }
 }
 
+/// Which material images the estimator fits.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EstimatorInput {
+    /// The 128 product images as captured (surface plus subsurface light),
+    /// with a surface reflectance fitted beside the Gaussians and the
+    /// products' irradiance measured on the reference plate: no
+    /// separation step, so none of its bias (`docs/estimator.md`).
+    #[default]
+    Total,
+    /// The paper's path: the 32 global images of the fast direct/global
+    /// separation. Kept for comparison and for sessions without the
+    /// reference plate's product images.
+    Separated,
+}
+
+impl std::fmt::Display for EstimatorInput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            EstimatorInput::Total => "total",
+            EstimatorInput::Separated => "separated",
+        })
+    }
+}
+
+impl EstimatorInput {
+    /// What sessions estimated before the choice existed used.
+    pub fn recorded_default() -> Self {
+        EstimatorInput::Separated
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EstimatorConfig {
+    /// Which material images are fitted.
+    pub input: EstimatorInput,
     /// Number of Gaussians per profile (the paper's NG).
     pub gaussians: usize,
     /// Patterns held out of the fit to report a prediction error, then used.
@@ -173,6 +207,7 @@ impl Default for EstimatorConfig {
     fn default() -> Self {
         let lib = crate::estimator::EstimatorConfig::default();
         EstimatorConfig {
+            input: EstimatorInput::default(),
             gaussians: lib.gaussians,
             heldout: lib
                 .heldout

@@ -439,8 +439,17 @@ pub fn estimation_patterns() -> Vec<EstimationPattern> {
 }
 
 /// What the white reference plate is imaged under: the 32 estimation
-/// patterns alone, in [`estimation_patterns`] order.
+/// patterns in [`estimation_patterns`] order (the irradiance of the
+/// separated path), then the 128 products in [`material_sequence`] order
+/// (the irradiance of every image the joint fit of total images models).
 pub fn reference_sequence() -> Vec<PatternId> {
+    let mut out = estimation_sequence();
+    out.extend(material_sequence());
+    out
+}
+
+/// The 32 estimation patterns as ids, in [`estimation_patterns`] order.
+pub fn estimation_sequence() -> Vec<PatternId> {
     estimation_patterns()
         .into_iter()
         .map(PatternId::Estimation)
@@ -470,7 +479,7 @@ pub fn material_sequence() -> Vec<PatternId> {
 /// standalone separation patterns, the 128 products.
 pub fn all_patterns() -> Vec<PatternId> {
     let mut out = vec![PatternId::Black, PatternId::White];
-    out.extend(reference_sequence());
+    out.extend(estimation_sequence());
     out.extend(SEPARATION_SHIFTS_DEG.map(|shift_deg| {
         PatternId::Separation(SeparationPattern {
             axis: STANDALONE_SEPARATION_AXIS,
@@ -810,11 +819,12 @@ mod tests {
         assert_eq!(est_list[16].to_string(), "est-y-c04-p000");
         assert_eq!(est_list[31].to_string(), "est-y-c32-p135");
         let reference = reference_sequence();
-        assert_eq!(reference.len(), 32);
+        assert_eq!(reference.len(), 32 + 128);
         for (r, e) in reference.iter().zip(&est_list) {
             assert_eq!(r, &PatternId::Estimation(*e));
         }
         let material = material_sequence();
+        assert_eq!(&reference[32..], &material[..]);
         assert_eq!(material.len(), 128);
         for (g, group) in material.chunks(4).enumerate() {
             for (k, p) in group.iter().enumerate() {

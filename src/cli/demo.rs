@@ -8,10 +8,10 @@
 //! directory), and the other figures printed above it.
 
 use crate::cli::render::Light;
-use crate::config::{ClockKind, Config};
+use crate::config::{ClockKind, Config, EstimatorInput};
 use crate::engine::job::{JobState, JobStatus};
 use crate::engine::process;
-use crate::engine::request::{ReferenceRequest, ScanRequest};
+use crate::engine::request::{EstimatorSettings, ReferenceRequest, ScanRequest};
 use crate::engine::Service;
 use crate::estimator::{relight, ScatteringModel};
 use crate::image::{Plane, Rect};
@@ -188,16 +188,33 @@ async fn demo(config: Config) -> anyhow::Result<()> {
     );
 
     let material = Session::open_in(service.state_dir(), &scan.session)?;
+    let reference = Session::open_in(service.state_dir(), &reference.session)?;
     let model = process::read_estimate(&material)?.models.remove(0);
     let sim = service.sim_rig().context("the demo rig is not simulated")?;
-    let relit = relit_errors(&model, &sim, material.rig().roi)?;
-    println!(
-        "relit vs ground truth (rel. RMSE): uniform {:.3e}, line {:.3e}, disc {:.3e}; uniform also beyond the ROI {:.3e}",
-        relit["uniform"].as_f64().unwrap_or(f64::NAN),
-        relit["line"].as_f64().unwrap_or(f64::NAN),
-        relit["disc"].as_f64().unwrap_or(f64::NAN),
-        relit["uniform_everywhere"].as_f64().unwrap_or(f64::NAN)
-    );
+    let roi = material.rig().roi;
+    let relit = relit_errors(&model, &sim, roi)?;
+    print_relit(&format!("{} input", config_input(&service)), &relit);
+
+    // The paper's path on the same scan, for comparison (not stored: the
+    // session keeps the default path's estimate).
+    let separated = EstimatorSettings {
+        input: Some(EstimatorInput::Separated),
+        ..EstimatorSettings::default()
+    }
+    .resolve(service.config())?;
+    let (sep_out, sep_model) = {
+        let (reference, material) = (reference.clone(), material.clone());
+        tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
+            let mut out = process::estimate(&reference, &material, &separated)?;
+            let model = out.estimates.remove(0).model();
+            Ok((out, model))
+        })
+        .await??
+    };
+    let sep_relit = relit_errors(&sep_model, &sim, roi)?;
+    print_relit("separated input (the paper's)", &sep_relit);
+    let sep_chan = &sep_out.summary["channels"][0];
+
     let frames = service.metrics().frames_captured.load(Ordering::Relaxed);
     let seconds = t0.elapsed().as_secs_f64();
     println!(
@@ -205,18 +222,40 @@ async fn demo(config: Config) -> anyhow::Result<()> {
         json!({
             "seconds": seconds,
             "frames": frames,
+            "input": config_input(&service),
             "relit_rel_rmse": relit["uniform"],
             "relit_line_rel_rmse": relit["line"],
             "relit_disc_rel_rmse": relit["disc"],
             "relit_everywhere_rel_rmse": relit["uniform_everywhere"],
             "rel_residual": chan["rel_residual"],
             "heldout_rel_rmse": chan["heldout_rel_rmse"],
+            "separated_relit_rel_rmse": sep_relit["uniform"],
+            "separated_relit_line_rel_rmse": sep_relit["line"],
+            "separated_relit_disc_rel_rmse": sep_relit["disc"],
+            "separated_relit_everywhere_rel_rmse": sep_relit["uniform_everywhere"],
+            "separated_rel_residual": sep_chan["rel_residual"],
+            "separated_heldout_rel_rmse": sep_chan["heldout_rel_rmse"],
+            "separated_estimator_seconds": sep_out.seconds,
             "reference_seconds": reference_s,
             "scan_seconds": scan_s,
             "estimator_seconds": estimator_s,
             "session": material.dir(),
-            "reference": Session::open_in(service.state_dir(), &reference.session)?.dir(),
+            "reference": reference.dir(),
         })
     );
     Ok(())
+}
+
+fn config_input(service: &Service) -> String {
+    service.config().estimator.input.to_string()
+}
+
+fn print_relit(what: &str, relit: &Value) {
+    println!(
+        "relit vs ground truth, {what} (rel. RMSE): uniform {:.3e}, line {:.3e}, disc {:.3e}; uniform also beyond the ROI {:.3e}",
+        relit["uniform"].as_f64().unwrap_or(f64::NAN),
+        relit["line"].as_f64().unwrap_or(f64::NAN),
+        relit["disc"].as_f64().unwrap_or(f64::NAN),
+        relit["uniform_everywhere"].as_f64().unwrap_or(f64::NAN)
+    );
 }

@@ -22,6 +22,7 @@ use super::job::{JobEvent, JobHandle, JobKind, JobState, StopReason};
 use super::plan::{Plan, SeparationGroup, Step};
 use super::process::{self, ProcessError, Processor};
 use super::request::EstimatorParams;
+use crate::config::EstimatorInput;
 use super::Service;
 use crate::camera::{CameraError, RawFrame};
 use crate::patterns::{self, PatternId};
@@ -83,8 +84,9 @@ pub enum EngineError {
     Internal(String),
 }
 
-/// The plan of a reference capture (dark + 32 estimation patterns) or a
-/// material scan (dark + 128 products, grouped for separation).
+/// The plan of a reference capture (dark + 32 estimation patterns + 128
+/// products) or a material scan (dark + 128 products, grouped for
+/// separation).
 pub fn plan_for(
     kind: JobKind,
     exposures_s: Vec<f64>,
@@ -117,11 +119,13 @@ pub fn plan_for(
 }
 
 /// Why `reference` cannot serve a scan on a rig described by `template`
-/// (with `bracket`, if the scan names one).
+/// (with `bracket`, if the scan names one) whose estimate fits `input`
+/// (`None`: no estimate).
 pub fn check_reference(
     reference: &Session,
     template: &session::Rig,
     bracket: Option<&[f64]>,
+    input: Option<EstimatorInput>,
 ) -> Result<(), String> {
     let m = reference.manifest();
     if m.kind != SessionKind::Reference {
@@ -143,9 +147,16 @@ pub fn check_reference(
             ));
         }
     }
-    for p in patterns::reference_sequence() {
-        if !reference.has_hdr(&p.to_string()) {
-            return Err(format!("its HDR image of {p} is missing"));
+    for p in process::reference_patterns(input.unwrap_or(EstimatorInput::Separated)) {
+        if !reference.has_hdr(&p) {
+            return Err(format!(
+                "its HDR image of {p} is missing{}",
+                if input == Some(EstimatorInput::Total) {
+                    " (a fit of total images needs the plate under every product pattern:                      capture a new reference, or estimate with input = \"separated\")"
+                } else {
+                    ""
+                }
+            ));
         }
     }
     Ok(())

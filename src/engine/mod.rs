@@ -15,7 +15,7 @@ pub mod plan;
 pub mod process;
 pub mod request;
 
-use crate::config::{Config, ConfigError};
+use crate::config::{Config, ConfigError, EstimatorInput};
 use crate::metrics::Metrics;
 use crate::notify::{Notifier, Watchdog};
 use crate::rig::{Rig, RigError};
@@ -338,8 +338,12 @@ impl Service {
         // A running capture is the first thing to report: the reference it
         // may be taking is not complete yet.
         self.check_idle()?;
-        let reference =
-            self.pick_reference(req.reference.as_deref(), req.exposures_s.as_deref())?;
+        let estimate = req.estimate.unwrap_or(true).then_some(params);
+        let reference = self.pick_reference(
+            req.reference.as_deref(),
+            req.exposures_s.as_deref(),
+            estimate.as_ref().map(|p| p.input),
+        )?;
         let bracket = reference.rig().exposure_bracket_s.clone();
         request::check_bracket_fits(&bracket, self.exposure_range)?;
         let id = session::new_session_id(SessionKind::Material, Utc::now());
@@ -352,11 +356,7 @@ impl Service {
             settle_s: settle,
             plate_albedo: Some(reference.rig().plate_albedo),
             label: req.label,
-            estimate: if req.estimate.unwrap_or(true) {
-                Some(params)
-            } else {
-                None
-            },
+            estimate,
             resume: false,
         };
         Ok(self.launch_capture(spec))
@@ -477,22 +477,6 @@ impl Service {
                 "its plan differs from the plan this version captures".into(),
             ));
         }
-        let reference = match (&m.reference, kind) {
-            (Some(r), JobKind::Material) => {
-                let rs = self
-                    .open_session(r)
-                    .map_err(|_| refuse(format!("its reference session {r:?} is gone")))?;
-                capture::check_reference(&rs, &self.template, Some(&bracket)).map_err(|why| {
-                    ServiceError::Incompatible {
-                        reference: r.clone(),
-                        why,
-                    }
-                })?;
-                Some(r.clone())
-            }
-            (None, JobKind::Material) => return Err(refuse("it names no reference".into())),
-            _ => None,
-        };
         // What a material scan was started with: settings, or `null` for no
         // estimate; sessions from before this was recorded get the defaults.
         let estimate = if kind == JobKind::Material && req.estimate != Some(false) {
@@ -513,6 +497,27 @@ impl Service {
             }
         } else {
             None
+        };
+        let reference = match (&m.reference, kind) {
+            (Some(r), JobKind::Material) => {
+                let rs = self
+                    .open_session(r)
+                    .map_err(|_| refuse(format!("its reference session {r:?} is gone")))?;
+                capture::check_reference(
+                    &rs,
+                    &self.template,
+                    Some(&bracket),
+                    estimate.as_ref().map(|p| p.input),
+                ).map_err(|why| {
+                    ServiceError::Incompatible {
+                        reference: r.clone(),
+                        why,
+                    }
+                })?;
+                Some(r.clone())
+            }
+            (None, JobKind::Material) => return Err(refuse("it names no reference".into())),
+            _ => None,
         };
         let label = m
             .extra
@@ -540,6 +545,7 @@ impl Service {
         &self,
         named: Option<&str>,
         bracket: Option<&[f64]>,
+        input: Option<EstimatorInput>,
     ) -> Result<Session, ServiceError> {
         let template = &self.template;
         if let Some(id) = named {
@@ -553,7 +559,7 @@ impl Service {
                 }
                 Err(e) => return Err(e.into()),
             };
-            capture::check_reference(&s, template, bracket).map_err(|why| {
+            capture::check_reference(&s, template, bracket, input).map_err(|why| {
                 ServiceError::Incompatible {
                     reference: id.to_string(),
                     why,
@@ -569,7 +575,7 @@ impl Service {
                 continue;
             }
             let s = Session::open(&summary.dir)?;
-            match capture::check_reference(&s, template, bracket) {
+            match capture::check_reference(&s, template, bracket, input) {
                 Ok(()) => return Ok(s),
                 Err(why) => last_reason = Some((m.id.clone(), why)),
             }
@@ -622,7 +628,7 @@ impl Service {
             },
             other => other,
         })?;
-        process::check_pair(&reference, &material).map_err(|why| ServiceError::Incompatible {
+        process::check_pair(&reference, &material, params.input).map_err(|why| ServiceError::Incompatible {
             reference: reference_id.clone(),
             why,
         })?;

@@ -9,6 +9,8 @@
 
 use super::plan::Plan;
 use super::request::EstimatorParams;
+use crate::config::EstimatorInput;
+use crate::patterns;
 use crate::camera::RawFrame;
 use crate::estimator::sss::{default_ksize, write_sss, SssError};
 use crate::estimator::{self, ChannelData, EstimateError, HeldOut, ScatteringModel};
@@ -337,7 +339,11 @@ impl Processor {
 }
 
 /// Why a reference and a material session cannot be estimated together.
-pub fn check_pair(reference: &Session, material: &Session) -> Result<(), String> {
+pub fn check_pair(
+    reference: &Session,
+    material: &Session,
+    input: EstimatorInput,
+) -> Result<(), String> {
     let (r, m) = (reference.rig(), material.rig());
     if reference.manifest().kind != SessionKind::Reference {
         return Err(format!("{} is not a reference session", reference.id()));
@@ -358,6 +364,22 @@ pub fn check_pair(reference: &Session, material: &Session) -> Result<(), String>
         return Err(format!(
             "reference pixel format {:?} differs from the scan's {:?}",
             r.camera.pixel_format, m.camera.pixel_format
+        ));
+    }
+    if let Some(p) = reference_patterns(input)
+        .into_iter()
+        .find(|p| !reference.has_hdr(p))
+    {
+        return Err(format!(
+            "reference {} lacks hdr/{p}.exr, which an estimate with input = \"{}\" needs{}",
+            reference.id(),
+            input,
+            if input == EstimatorInput::Total {
+                " (references captured before the joint fit of total images hold only the 32 \
+                 estimation patterns: capture a new reference, or estimate with input = \"separated\")"
+            } else {
+                ""
+            }
         ));
     }
     Ok(())
@@ -382,26 +404,74 @@ pub struct ChannelSummary {
     pub trace: Vec<Value>,
 }
 
-/// The estimator's settings for `params` on an ROI-sized frame.
-pub fn estimator_config(params: &EstimatorParams) -> estimator::EstimatorConfig {
+/// The narrowest Gaussian a fit of total images may use, in separation
+/// periods: at `P/8` its response at the square waves' fundamental `1/P`
+/// is `exp(-2π²/64) = 0.73`, a 27 % contrast with the surface reflection's
+/// flat response, so the two stay distinguishable (`docs/estimator.md`,
+/// "Total images").
+pub const SIGMA_MIN_PER_SEPARATION_PERIOD: f64 = 1.0 / 8.0;
+
+/// The estimator's settings for `params` on an ROI-sized frame whose
+/// separation stripes are `period_px` camera pixels apart.
+pub fn estimator_config(params: &EstimatorParams, period_px: f64) -> estimator::EstimatorConfig {
+    let lib = estimator::EstimatorConfig::default();
+    let total = params.input == EstimatorInput::Total;
+    let heldout = match (params.heldout, total) {
+        (0, _) => HeldOut::None,
+        (n, false) => HeldOut::Spread(n),
+        // Whole separation groups: a held-out estimation pattern is then
+        // unseen under every shift.
+        (n, true) => HeldOut::Indices(
+            HeldOut::Spread(n)
+                .indices(patterns::estimation_patterns().len())
+                .into_iter()
+                .flat_map(|e| 4 * e..4 * e + 4)
+                .collect(),
+        ),
+    };
+    let envf = |k: &str, d: f64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+    let lib = estimator::EstimatorConfig {
+        priors: estimator::Priors {
+            ridge: envf("SS_RIDGE", lib.priors.ridge),
+            spatial: envf("SS_SPATIAL", lib.priors.spatial),
+            across_scales: 0.0,
+        },
+        noise_floor_factor: envf("SS_NOISE", lib.noise_floor_factor),
+        ..lib
+    };
+    let period_px = envf("SS_PERIOD", period_px);
     estimator::EstimatorConfig {
         gaussians: params.gaussians,
-        heldout: if params.heldout == 0 {
-            HeldOut::None
-        } else {
-            HeldOut::Spread(params.heldout)
-        },
+        heldout,
         target_rel_residual: params.target_rel_residual,
         min_progress: params.min_progress,
         max_outer_iterations: params.max_outer_iterations,
-        ..estimator::EstimatorConfig::default()
+        surface_reflection: total,
+        sigma_min_px: if total {
+            lib.sigma_min_px
+                .max(SIGMA_MIN_PER_SEPARATION_PERIOD * period_px)
+        } else {
+            lib.sigma_min_px
+        },
+        ..lib
     }
 }
 
+/// The reference plate's images an estimate fitting `input` needs.
+pub fn reference_patterns(input: EstimatorInput) -> Vec<String> {
+    let ids = match input {
+        EstimatorInput::Total => patterns::reference_sequence(),
+        EstimatorInput::Separated => patterns::estimation_sequence(),
+    };
+    ids.iter().map(|p| p.to_string()).collect()
+}
+
 /// The estimator's input from a reference and a material session:
-/// `Ê_l` = reference HDR / plate albedo, `I_l` = separated global light, per
-/// colour channel, over the 32 estimation patterns; a pixel counts where
-/// every input is valid.
+/// `Ê_l` = reference HDR / plate albedo and, per fitted pattern, `I_l` =
+/// the material's HDR image of the product (total input, 128 patterns) or
+/// its separated global light (separated input, the 32 estimation
+/// patterns), per colour channel; a pixel counts where every input is
+/// valid.
 pub struct EstimationInput {
     pub patterns: Vec<String>,
     pub channels: Vec<String>,
@@ -414,11 +484,15 @@ pub struct EstimationInput {
 pub fn load_input(
     reference: &Session,
     material: &Session,
+    input: EstimatorInput,
 ) -> Result<EstimationInput, ProcessError> {
-    let patterns: Vec<String> = crate::patterns::reference_sequence()
-        .iter()
-        .map(|p| p.to_string())
-        .collect();
+    let patterns: Vec<String> = match input {
+        EstimatorInput::Total => patterns::material_sequence(),
+        EstimatorInput::Separated => patterns::estimation_sequence(),
+    }
+    .iter()
+    .map(|p| p.to_string())
+    .collect();
     let albedo = reference.rig().plate_albedo as f32;
     let input_err = |s: &Session, why: String| ProcessError::Input {
         session: s.id().to_string(),
@@ -430,7 +504,14 @@ pub fn load_input(
     let mut valid: Option<Plane<bool>> = None;
     for p in &patterns {
         let hdr = reference.read_hdr(p)?;
-        let sep = material.read_separated(p)?;
+        let (sep, observed_name) = match input {
+            EstimatorInput::Total => (material.read_hdr(p)?, String::new()),
+            EstimatorInput::Separated => (material.read_separated(p)?, "global.".to_string()),
+        };
+        let observed_file = match input {
+            EstimatorInput::Total => format!("hdr/{p}.exr"),
+            EstimatorInput::Separated => format!("separated/{p}.exr"),
+        };
         let names: Vec<String> = if hdr.get("R").is_some() {
             vec!["R".into(), "G".into(), "B".into()]
         } else {
@@ -451,17 +532,17 @@ pub fn load_input(
             let e = hdr
                 .get(c)
                 .ok_or_else(|| input_err(reference, format!("hdr/{p}.exr lacks channel {c}")))?;
-            let g = sep.get(&format!("global.{c}")).ok_or_else(|| {
+            let g = sep.get(&format!("{observed_name}{c}")).ok_or_else(|| {
                 input_err(
                     material,
-                    format!("separated/{p}.exr lacks channel global.{c}"),
+                    format!("{observed_file} lacks channel {observed_name}{c}"),
                 )
             })?;
             if (e.width, e.height) != (g.width, g.height) {
                 return Err(input_err(
                     material,
                     format!(
-                        "separated/{p}.exr is {}x{}, the reference's hdr/{p}.exr {}x{}",
+                        "{observed_file} is {}x{}, the reference's hdr/{p}.exr {}x{}",
                         g.width, g.height, e.width, e.height
                     ),
                 ));
@@ -499,6 +580,15 @@ fn hdr_height(p: &Planes) -> usize {
     p.get("Y").or_else(|| p.get("R")).map_or(0, |x| x.height)
 }
 
+/// The separation stripes' period in camera pixels: the pattern region
+/// holds 64 periods and is imaged onto the ROI.
+pub fn separation_period_px(rig: &session::Rig) -> f64 {
+    rig.roi.width.min(rig.roi.height) as f64 / f64::from(patterns::SEPARATION_CYCLES)
+}
+
+/// Channel-name prefix of the surface reflectance in [`WEIGHTS_FILE`].
+pub const SURFACE_PREFIX: &str = "rho.";
+
 /// The result of one estimation, before it is stored.
 pub struct EstimationOutput {
     /// Colour channel of each estimate: `Y`, or `R`, `G`, `B`.
@@ -515,14 +605,14 @@ pub fn estimate(
     material: &Session,
     params: &EstimatorParams,
 ) -> Result<EstimationOutput, ProcessError> {
-    check_pair(reference, material).map_err(|why| ProcessError::Input {
+    check_pair(reference, material, params.input).map_err(|why| ProcessError::Input {
         session: material.id().to_string(),
         why,
     })?;
-    let input = load_input(reference, material)?;
+    let input = load_input(reference, material, params.input)?;
     let (w, h) = (input.valid.width, input.valid.height);
     let roi = Rect::new(0, 0, w, h);
-    let cfg = estimator_config(params);
+    let cfg = estimator_config(params, separation_period_px(material.rig()));
     let data: Vec<ChannelData> = (0..input.channels.len())
         .map(|c| ChannelData {
             irradiance: &input.irradiance[c],
@@ -579,7 +669,8 @@ pub fn estimate(
         "settings": params,
         "patterns": input.patterns,
         "weights_file": WEIGHTS_FILE,
-        "weights_channels": "w<h>.<C>: weight of Gaussian h (0 = widest) for colour channel C",
+        "input": params.input,
+        "weights_channels": "w<h>.<C>: weight of Gaussian h (0 = widest) for colour channel C; rho.<C>: surface reflectance (total input)",
         "channels": channels,
     });
     Ok(EstimationOutput {
@@ -605,6 +696,9 @@ pub fn store_estimate(images: &ImageWriter, out: &EstimationOutput) -> Result<()
     for (e, c) in out.estimates.iter().zip(&out.channels) {
         for (h, w) in e.weights.iter().enumerate() {
             planes.push((format!("w{h}.{c}"), w.clone()));
+        }
+        if let Some(rho) = &e.surface {
+            planes.push((format!("{SURFACE_PREFIX}{c}"), rho.clone()));
         }
     }
     let models: Vec<ScatteringModel> = out.estimates.iter().map(|e| e.model()).collect();
@@ -677,6 +771,7 @@ pub fn read_estimate(session: &Session) -> Result<StoredEstimate, ProcessError> 
             let model = ScatteringModel {
                 sigmas_px: c.sigmas_px,
                 weights,
+                surface: planes.take(&format!("{SURFACE_PREFIX}{}", c.channel)),
             };
             model
                 .check()

@@ -3,7 +3,7 @@
 //! always a valid request; values are range-checked here, before any job
 //! starts, with messages that name the field.
 
-use crate::config::{self, Config, ConfigError};
+use crate::config::{self, Config, ConfigError, EstimatorInput};
 use serde::{Deserialize, Serialize};
 
 /// Body of `POST /v1/references`.
@@ -24,6 +24,8 @@ pub struct ReferenceRequest {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EstimatorSettings {
+    /// `total` (default) or `separated`.
+    pub input: Option<EstimatorInput>,
     pub gaussians: Option<usize>,
     pub heldout: Option<usize>,
     pub max_outer_iterations: Option<usize>,
@@ -53,6 +55,7 @@ pub struct ScanRequest {
 pub struct EstimateRequest {
     /// Reference session. Default: the one the material scan used.
     pub reference: Option<String>,
+    pub input: Option<EstimatorInput>,
     pub gaussians: Option<usize>,
     pub heldout: Option<usize>,
     pub max_outer_iterations: Option<usize>,
@@ -62,6 +65,7 @@ pub struct EstimateRequest {
 impl EstimateRequest {
     pub fn settings(&self) -> EstimatorSettings {
         EstimatorSettings {
+            input: self.input,
             gaussians: self.gaussians,
             heldout: self.heldout,
             max_outer_iterations: self.max_outer_iterations,
@@ -82,6 +86,10 @@ pub struct ResumeRequest {
 /// Fully resolved estimator settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EstimatorParams {
+    /// Absent from settings recorded before the choice existed: those
+    /// estimates fitted the separated images.
+    #[serde(default = "EstimatorInput::recorded_default")]
+    pub input: EstimatorInput,
     pub gaussians: usize,
     pub heldout: usize,
     pub max_outer_iterations: usize,
@@ -127,6 +135,7 @@ impl EstimatorSettings {
     pub fn resolve(&self, config: &Config) -> Result<EstimatorParams, ConfigError> {
         let d = &config.estimator;
         let p = EstimatorParams {
+            input: self.input.unwrap_or(d.input),
             gaussians: self.gaussians.unwrap_or(d.gaussians),
             heldout: self.heldout.unwrap_or(d.heldout),
             max_outer_iterations: self.max_outer_iterations.unwrap_or(d.max_outer_iterations),

@@ -36,10 +36,14 @@ pub fn estimate(
     let radius = support_radius(cfg.sigma_max_px, fit.width, fit.height);
     let nl = data.irradiance.len();
     let held = cfg.heldout.indices(nl);
-    let sigma0 = cfg
+    let mut sigma0 = cfg
         .sigma_init_px
         .clone()
         .unwrap_or_else(|| default_sigma_init(cfg, roi));
+    if cfg.surface_reflection {
+        // The surface reflection is the last kernel, of width zero.
+        sigma0.push(0.0);
+    }
     let mask = mask_of(data, fit);
     let roi_in_fit = Rect::new(roi.x - fit.x, roi.y - fit.y, roi.width, roi.height);
     let mut trace = Vec::new();
@@ -101,19 +105,20 @@ pub fn estimate(
     );
     let per = evaluate(data, &all, fit, roi_in_fit, &mask, &w, &sol.sigmas);
     let n = fit.width * fit.height;
-    let weights = (0..cfg.gaussians)
-        .map(|h| {
-            let plane = &w[h * n..(h + 1) * n];
-            Plane::from_fn(roi.width, roi.height, |x, y| {
-                plane[(y + roi_in_fit.y) * fit.width + x + roi_in_fit.x]
-            })
+    let report = |h: usize| {
+        let plane = &w[h * n..(h + 1) * n];
+        Plane::from_fn(roi.width, roi.height, |x, y| {
+            plane[(y + roi_in_fit.y) * fit.width + x + roi_in_fit.x]
         })
-        .collect();
+    };
+    let weights = (0..cfg.gaussians).map(report).collect();
+    let surface = cfg.surface_reflection.then(|| report(cfg.gaussians));
     Ok(Estimate {
         roi,
         fit_rect: fit,
-        sigmas_px: sol.sigmas.clone(),
+        sigmas_px: sol.sigmas[..cfg.gaussians].to_vec(),
         weights,
+        surface,
         rel_residual: pooled(&per),
         per_pattern_rel_residual: per.iter().map(|p| p.rel()).collect(),
         heldout,
@@ -166,7 +171,15 @@ fn run_fit(
     trace: &mut Vec<TracePoint>,
 ) -> (Vec<f32>, Solution<f32>, usize) {
     let start = Instant::now();
-    let prep = prepare::<f32>(data, used, fit, cfg.gaussians, radius, cfg.rank_tolerance);
+    let prep = prepare::<f32>(
+        data,
+        used,
+        fit,
+        super::kernel_count(cfg),
+        radius,
+        cfg.rank_tolerance,
+        cfg.noise_floor_factor,
+    );
     let settings = Settings {
         sigma_min: cfg.sigma_min_px,
         sigma_max: cfg.sigma_max_px,
@@ -183,6 +196,7 @@ fn run_fit(
         },
         target_energy: prep.target_energy,
         dropped_energy: prep.dropped_energy,
+        fixed_widths: usize::from(cfg.surface_reflection),
     };
     let scale = prep.weight_scale as f32;
     let w0 = from.w.map(|w| w.into_iter().map(|v| v / scale).collect());
@@ -201,7 +215,7 @@ fn run_fit(
             weight_steps: p.weight_steps,
             objective: p.objective,
             rel_residual: p.rel_residual,
-            sigmas_px: p.sigmas.clone(),
+            sigmas_px: p.sigmas[..cfg.gaussians].to_vec(),
             seconds: p.seconds,
         });
     });

@@ -28,7 +28,17 @@ pub struct Taps {
     pub dg: Vec<f64>,
 }
 
+/// `sigma == 0` is the unit impulse (the surface reflection's kernel: it
+/// reflects light where it lands), with zero derivative.
 pub fn taps(sigma: f64, radius: usize) -> Taps {
+    if sigma == 0.0 {
+        let mut g = vec![0.0; radius + 1];
+        g[0] = 1.0;
+        return Taps {
+            g,
+            dg: vec![0.0; radius + 1],
+        };
+    }
     let s2 = sigma * sigma;
     let s3 = s2 * sigma;
     let e = |k: f64| (-0.5 * k * k / s2).exp();

@@ -9,7 +9,8 @@
 //!
 //! - [`estimate`] / [`estimate_channels`]: the whole fit, with held-out
 //!   check, margin and validity mask.
-//! - [`relight`]: predict the subsurface image under any light.
+//! - [`relight`]: predict the subsurface image under any light; [`relight_as`]
+//!   the total appearance too (surface reflection included).
 //! - [`sss`]: LinSSS `.sss` export and import.
 //! - [`objective`]: the objective and its analytic gradients, generic over
 //!   `f32`/`f64`, for checking and for callers that want their own solver.
@@ -30,7 +31,7 @@ pub mod sss;
 
 pub use fit::{estimate, estimate_channels};
 pub use optimise::StopReason;
-pub use relight::{relight, relight_planes, ScatteringModel};
+pub use relight::{relight, relight_as, relight_planes, Appearance, ScatteringModel};
 
 use crate::image::{Plane, Rect};
 use serde::{Deserialize, Serialize};
@@ -141,7 +142,18 @@ pub struct EstimatorConfig {
     /// this fraction of the largest are dropped (they carry no light; see
     /// `docs/estimator.md`, compression).
     pub rank_tolerance: f64,
+    /// Pattern-space directions whose irradiance singular value is below
+    /// this multiple of the noise floor (estimated from the smallest
+    /// quarter of the spectrum) are dropped as noise; 0 keeps them.
+    pub noise_floor_factor: f64,
     pub priors: Priors,
+    /// Fit a surface reflectance `ρ ≥ 0` beside the Gaussians: a kernel of
+    /// zero width, `ρ ⊙ Ê_l`, regularised like the weights. For total
+    /// images (surface plus subsurface light), where no separation step
+    /// removed the surface reflection (`docs/estimator.md`, "Total
+    /// images"). Keep `sigma_min_px` well above zero then, or the
+    /// narrowest Gaussian and `ρ` cannot be told apart.
+    pub surface_reflection: bool,
 }
 
 impl Default for EstimatorConfig {
@@ -158,7 +170,9 @@ impl Default for EstimatorConfig {
             min_progress: 1e-2,
             max_outer_iterations: 60,
             rank_tolerance: 1e-5,
+            noise_floor_factor: 3.0,
             priors: Priors::default(),
+            surface_reflection: false,
         }
     }
 }
@@ -214,6 +228,9 @@ pub struct Estimate {
     pub sigmas_px: Vec<f64>,
     /// One weight map per width, ROI-sized.
     pub weights: Vec<Plane<f32>>,
+    /// The surface reflectance `ρ`, ROI-sized, when it was fitted
+    /// ([`EstimatorConfig::surface_reflection`]).
+    pub surface: Option<Plane<f32>>,
     /// `sqrt(Σ D² / Σ I²)` of the final fit, all patterns, ROI valid pixels.
     pub rel_residual: f64,
     /// The same per input pattern (index as given).
@@ -234,6 +251,7 @@ impl Estimate {
         ScatteringModel {
             sigmas_px: self.sigmas_px.clone(),
             weights: self.weights.clone(),
+            surface: self.surface.clone(),
         }
     }
 }
@@ -317,7 +335,7 @@ pub(crate) fn validate(
     let Some(first) = data.irradiance.first() else {
         return Err(EstimateError::TooFewPatterns {
             got: 0,
-            needed: min_patterns(cfg.gaussians),
+            needed: min_patterns(kernel_count(cfg)),
             gaussians: cfg.gaussians,
             heldout: 0,
         });
@@ -362,7 +380,7 @@ pub(crate) fn validate(
         }
     }
     let held = cfg.heldout.indices(nl).len();
-    let needed = min_patterns(cfg.gaussians);
+    let needed = min_patterns(kernel_count(cfg));
     if nl < needed || nl - held < needed {
         return Err(EstimateError::TooFewPatterns {
             got: nl - held.min(nl),
@@ -407,6 +425,12 @@ pub(crate) fn validate(
         return Err(EstimateError::NoValidPixels { rect: fit });
     }
     Ok(())
+}
+
+/// Kernels the fit has per pixel: the Gaussians, and the surface
+/// reflection's zero-width one when it is fitted.
+pub(crate) fn kernel_count(cfg: &EstimatorConfig) -> usize {
+    cfg.gaussians + usize::from(cfg.surface_reflection)
 }
 
 /// The fewest patterns a fit accepts: as many as Gaussians (each pixel has
@@ -493,6 +517,7 @@ fn validate_config(cfg: &EstimatorConfig, roi: Rect) -> Result<(), EstimateError
         ("target_rel_residual", cfg.target_rel_residual),
         ("min_progress", cfg.min_progress),
         ("rank_tolerance", cfg.rank_tolerance),
+        ("noise_floor_factor", cfg.noise_floor_factor),
         ("priors.ridge", cfg.priors.ridge),
         ("priors.spatial", cfg.priors.spatial),
         ("priors.across_scales", cfg.priors.across_scales),
@@ -500,6 +525,13 @@ fn validate_config(cfg: &EstimatorConfig, roi: Rect) -> Result<(), EstimateError
         if !(v.is_finite() && v >= 0.0) {
             return Err(config_err(field, v, "must be finite and >= 0"));
         }
+    }
+    if cfg.surface_reflection && cfg.priors.across_scales != 0.0 {
+        return Err(config_err(
+            "priors.across_scales",
+            cfg.priors.across_scales,
+            "links neighbouring Gaussians only; it cannot be combined with surface_reflection",
+        ));
     }
     if cfg.rank_tolerance >= 1.0 {
         return Err(config_err(

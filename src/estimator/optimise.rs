@@ -68,6 +68,9 @@ pub struct Settings {
     /// `Σ M I²` and the constant from dropped pattern directions.
     pub target_energy: f64,
     pub dropped_energy: f64,
+    /// Trailing kernels whose width the width step leaves alone (the
+    /// surface reflection's zero-width kernel).
+    pub fixed_widths: usize,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -83,7 +86,11 @@ pub struct Progress {
 /// A preconditioner for nearby widths is still a good one: rebuilt only
 /// when a width moved by more than ~10%.
 fn near(a: &[f64], b: &[f64]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x / y).ln().abs() <= 0.1)
+    a.len() == b.len()
+        && a
+            .iter()
+            .zip(b)
+            .all(|(x, y)| x == y || (x / y).ln().abs() <= 0.1)
 }
 
 pub struct Solution<T: Real> {
@@ -556,10 +563,12 @@ impl<'a, T: Real> Solver<'a, T> {
     /// the state and forgets the curvature. Returns whether the widths
     /// changed.
     pub fn sigma_step(&mut self, projected: bool) -> bool {
-        let ng = self.p.ng;
-        let sig = self.kern.sigmas.clone();
+        let ng = self.p.ng - self.set.fixed_widths;
+        let fixed = self.kern.sigmas[ng..].to_vec();
+        let sig = self.kern.sigmas[..ng].to_vec();
         let t: Vec<f64> = sig.iter().map(|s| s.ln()).collect();
-        let gs = self.sigma_gradient();
+        let mut gs = self.sigma_gradient();
+        gs.truncate(ng);
         let g: Vec<f64> = gs.iter().zip(&sig).map(|(g, s)| g * s).collect();
         let gnorm = g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         if gnorm == 0.0 || !gnorm.is_finite() {
@@ -613,6 +622,7 @@ impl<'a, T: Real> Solver<'a, T> {
             .zip(&g)
             .map(|((a, b), gg)| (a.ln() - b) * gg)
             .sum();
+        s1.extend_from_slice(&fixed);
         if pred.is_nan() || pred >= 0.0 {
             self.hinv = None;
             self.last_t = None;

@@ -9,8 +9,13 @@
 //! their model term vanishes and they only add the constant `‖M I V_k‖²`.
 //! The 32 protocol sinusoids span 17 dimensions (DC plus a sine and a
 //! cosine per frequency and axis), so a noise-free fit works on 17 planes
-//! instead of 32, exactly. Noisy irradiance is full rank and is kept whole
-//! (`rank_tolerance` well below the noise).
+//! instead of 32, exactly. Measured irradiance is full rank: its noise
+//! fills every direction. Directions whose energy is within
+//! `noise_floor_factor` (in amplitude) of the noise floor carry no light
+//! the patterns put there, only noise, and their observations only the
+//! material's noise: they are dropped like the empty ones, which is what
+//! makes the 128-image fit of total images affordable (56 directions kept
+//! on the simulated rig).
 //!
 //! Scaling: irradiance and observations are divided by their RMS so that
 //! the solver works with weights of order one whatever the camera units;
@@ -32,6 +37,18 @@ pub struct Prepared<T: Real> {
     /// `Σ ‖M I V_k‖²` over the dropped directions, in solver units.
     pub dropped_energy: f64,
     pub rank: usize,
+}
+
+/// The Gram eigenvalue of a direction that holds only measurement noise:
+/// the median of the smallest quarter of the spectrum (descending
+/// `lambda`). The protocol's patterns span far fewer directions than there
+/// are patterns (17 of the 32 sinusoids, 53 of the 128 products, plus a few
+/// harmonics of the projector's gamma), so that quarter is noise; a
+/// noise-free spectrum ends near zero and drops nothing.
+fn noise_floor(lambda: &[f64]) -> f64 {
+    let quarter = (lambda.len() / 4).max(1);
+    let tail = &lambda[lambda.len() - quarter..];
+    tail[tail.len() / 2].max(0.0)
 }
 
 /// Crops the fit region of plane `p` into f64.
@@ -64,6 +81,7 @@ pub fn prepare<T: Real>(
     ng: usize,
     radius: usize,
     rank_tolerance: f64,
+    noise_floor_factor: f64,
 ) -> Prepared<T> {
     let n = rect.width * rect.height;
     let nl = use_patterns.len();
@@ -103,12 +121,9 @@ pub fn prepare<T: Real>(
         .copied()
         .unwrap_or(0.0)
         .max(f64::MIN_POSITIVE);
-    let tol2 = rank_tolerance * rank_tolerance;
-    let rank = lambda
-        .iter()
-        .take_while(|&&l| l > tol2 * top)
-        .count()
-        .max(1);
+    let floor = noise_floor_factor * noise_floor_factor * noise_floor(&lambda);
+    let keep = (rank_tolerance * rank_tolerance * top).max(floor);
+    let rank = lambda.iter().take_while(|&&l| l > keep).count().max(1);
     let s_e = (lambda.iter().map(|l| l.max(0.0)).sum::<f64>() / (n * nl) as f64)
         .sqrt()
         .max(f64::MIN_POSITIVE);

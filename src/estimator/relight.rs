@@ -15,6 +15,10 @@ pub struct ScatteringModel {
     pub sigmas_px: Vec<f64>,
     /// One weight map per width, all the same size.
     pub weights: Vec<Plane<f32>>,
+    /// Surface reflectance `ρ` (same size), where the fit had one: the
+    /// total appearance adds `ρ ⊙ E` to the subsurface light.
+    #[serde(default)]
+    pub surface: Option<Plane<f32>>,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -84,6 +88,24 @@ impl ScatteringModel {
                 });
             }
         }
+        if let Some(p) = &self.surface {
+            if p.width != w || p.height != h || p.data.len() != w * h {
+                return Err(RelightError::WeightSize {
+                    index: self.weights.len(),
+                    got_w: p.width,
+                    got_h: p.height,
+                    want_w: w,
+                    want_h: h,
+                });
+            }
+            if let Some(pixel) = p.data.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
+                return Err(RelightError::NonFinite {
+                    what: "surface reflectance",
+                    index: 0,
+                    pixel,
+                });
+            }
+        }
         for (index, &sigma) in self.sigmas_px.iter().enumerate() {
             if !(sigma.is_finite() && sigma > 0.0) {
                 return Err(RelightError::Sigma { index, sigma });
@@ -129,6 +151,36 @@ pub(crate) fn predict<T: Real>(
 pub fn relight(model: &ScatteringModel, light: &Plane<f32>) -> Result<Plane<f32>, RelightError> {
     let mut v = relight_planes(model, std::slice::from_ref(light))?;
     Ok(v.remove(0))
+}
+
+/// What a prediction holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Appearance {
+    /// Light that entered the material and left it elsewhere (eq. 8): what
+    /// the estimate is for, and what renderers take.
+    Subsurface,
+    /// Subsurface light plus the surface reflection `ρ ⊙ E` (the same as
+    /// `Subsurface` for a model without `ρ`): what a camera sees.
+    Total,
+}
+
+/// The images `model` predicts under several light images: subsurface
+/// light, or the total appearance.
+pub fn relight_as(
+    model: &ScatteringModel,
+    lights: &[Plane<f32>],
+    appearance: Appearance,
+) -> Result<Vec<Plane<f32>>, RelightError> {
+    let mut out = relight_planes(model, lights)?;
+    if let (Appearance::Total, Some(rho)) = (appearance, &model.surface) {
+        for (o, l) in out.iter_mut().zip(lights) {
+            for ((o, &e), &r) in o.data.iter_mut().zip(&l.data).zip(&rho.data) {
+                *o += r * e;
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// The subsurface images `model` predicts under several light images.

@@ -170,6 +170,7 @@ pub fn read_sss(mut input: impl Read) -> Result<SssFile, SssError> {
         .map(|_| ScatteringModel {
             sigmas_px: vec![0.0; ng],
             weights: (0..ng).map(|_| Plane::filled(w, h, 0.0f32)).collect(),
+            surface: None,
         })
         .collect();
     let mut i = 0;

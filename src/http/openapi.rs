@@ -48,6 +48,7 @@ pub fn document() -> Value {
         "description": "Wait after each pattern change, seconds."});
     let label = json!({"type": "string", "maxLength": MAX_LABEL_LEN, "description": "Free text kept in the session."});
     let estimator_props = json!({
+        "input": {"type": "string", "enum": ["total", "separated"], "description": "Material images fitted: total (the products as captured, with a surface reflectance; default) or separated (the paper's global images)."},
         "gaussians": {"type": "integer", "minimum": 1, "maximum": MAX_GAUSSIANS, "description": "Gaussians per profile (NG)."},
         "heldout": {"type": "integer", "minimum": 0, "maximum": 16, "description": "Patterns held out to report a prediction error."},
         "max_outer_iterations": {"type": "integer", "minimum": 1, "maximum": 10000},
