@@ -38,6 +38,40 @@
 //!   per cent for the heaviest tails; the truth uses the same kernels, so
 //!   it is exact for the simulated scene).
 //!
+//! # Default material (`Translucent::demo`)
+//! Scales, at scatterscan's default 0.05 mm a pixel, where the 64-cycle
+//! separation stripes have a 4-pixel (0.2 mm) period on the default rig:
+//! each material has a *multiple-scattering* part a few tenths of a
+//! millimetre wide (diffusion `d` = 4–8 px, Gaussians of 12–16 px) and a
+//! *low-order* part within about one mean free path of the entry point
+//! (exponentials of 0.5 and 0.7 px, a Gaussian of 0.5 px: 25–35 µm, what
+//! dense media with scattering coefficients of some 30 per mm give), which
+//! is shorter than the stripe period and holds 18–32 % of the subsurface
+//! albedo; surface reflection 3.5–4.5 % (Fresnel at normal incidence for
+//! n ≈ 1.46–1.54). "milky" (wax, soap): diffusion d = 7 px, 0.40;
+//! exponential ℓ = 0.5 px, 0.15; surface 0.035. "amber" (jade-like, the
+//! most translucent): diffusion d = 8 px, 0.35; Gaussian σ = 16 px, 0.10;
+//! exponential ℓ = 0.7 px, 0.10; surface 0.04. "dense" (marble-like):
+//! diffusion d = 4 px, 0.30; Gaussian σ = 0.5 px, 0.18; Gaussian
+//! σ = 12 px, 0.08; surface 0.045.
+//!
+//! Why: the material used to have diffusion lengths of 1.2–6 px
+//! (0.06–0.3 mm, short for multiple scattering) and little mass below one
+//! pixel. On the default rig Nayar's fast separation then lost only 6.5 %
+//! of the global light and 8, 10, 12 and 15 % of the 4-, 8-, 16- and
+//! 32-cycle sinusoid amplitude, and called 1.7x the surface reflection
+//! direct: milder and flatter in frequency than physically based
+//! acceptance data (10 % low; 12, 18, 30 and 47 % lost; 2.1x), so the
+//! simulation, scatterscan's only truth, understated the separation bias
+//! (measurement-physics.md §2). With the scales above it shows that kind
+//! of bias: 8.2 % low; 12, 16, 20 and 24 % of the amplitude lost; 2.0x
+//! (`tests/separation_truth.rs`, `docs/hdr-and-separation.md`). The
+//! material is not tuned to the acceptance figures: the remaining gap at
+//! 32 cycles is left as it is (part of it is the rig's optics: the
+//! defocus blur leaks direct light into the stripes' minimum). The widest
+//! lobes keep within the kernel support: d = 8 px loses 4 % of its mass
+//! beyond R = 64 px (9 % in the red of three bands, whose widths are 1.4x).
+//!
 //! How this differs from the estimator's model (eq. 8, NG = 8 Gaussians with
 //! shared widths, arithmetic-mean rule): profiles are not Gaussian sums
 //! (diffusion and exponential lobes, and Gaussians of widths the estimator
@@ -225,53 +259,62 @@ impl Translucent {
     /// Three materials with different profile families, blended over `area`
     /// (sensor coordinates). With `bands == 3`, red scatters wider and
     /// further than green, blue less (a typical translucent look).
+    ///
+    /// Scales and why: the module documentation, "Default material".
     pub fn demo(bands: usize, area: (f64, f64, f64, f64), seed: u64) -> Self {
         let base: Vec<(&str, Vec<Lobe>, f64)> = vec![
             (
+                // Wax or soap: one wide diffusion lobe and low-order light.
                 "milky",
                 vec![
                     Lobe::Diffusion {
-                        weight: 0.55,
-                        d_px: 2.5,
+                        weight: 0.40,
+                        d_px: 7.0,
+                    },
+                    Lobe::Exponential {
+                        weight: 0.15,
+                        length_px: 0.5,
+                    },
+                ],
+                0.035,
+            ),
+            (
+                // Jade-like: the most translucent, least low-order light.
+                "amber",
+                vec![
+                    Lobe::Diffusion {
+                        weight: 0.35,
+                        d_px: 8.0,
                     },
                     Lobe::Gaussian {
-                        weight: 0.12,
-                        sigma_px: 9.0,
+                        weight: 0.10,
+                        sigma_px: 16.0,
+                    },
+                    Lobe::Exponential {
+                        weight: 0.10,
+                        length_px: 0.7,
                     },
                 ],
                 0.04,
             ),
             (
-                "amber",
-                vec![
-                    Lobe::Diffusion {
-                        weight: 0.35,
-                        d_px: 6.0,
-                    },
-                    Lobe::Exponential {
-                        weight: 0.10,
-                        length_px: 1.0,
-                    },
-                ],
-                0.05,
-            ),
-            (
+                // Marble-like: dense, most of its light close to the entry.
                 "dense",
                 vec![
-                    Lobe::Gaussian {
-                        weight: 0.25,
-                        sigma_px: 0.9,
-                    },
                     Lobe::Diffusion {
                         weight: 0.30,
-                        d_px: 1.2,
+                        d_px: 4.0,
                     },
                     Lobe::Gaussian {
-                        weight: 0.06,
-                        sigma_px: 20.0,
+                        weight: 0.18,
+                        sigma_px: 0.5,
+                    },
+                    Lobe::Gaussian {
+                        weight: 0.08,
+                        sigma_px: 12.0,
                     },
                 ],
-                0.06,
+                0.045,
             ),
         ];
         let (width_scale, weight_scale): (Vec<f64>, Vec<f64>) = if bands == 3 {
