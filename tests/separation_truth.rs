@@ -228,6 +228,7 @@ async fn separation_bias_against_hw_sim_truth() {
     });
     let global_ratio = all.sep_global / all.true_global;
     let direct_ratio = all.sep_direct / all.true_direct;
+    let total_ratio = (all.sep_global + all.sep_direct) / (all.true_global + all.true_direct);
     let freq_ratio: Vec<f64> = per_freq
         .iter()
         .map(|s| s.sep_global / s.true_global)
@@ -246,6 +247,7 @@ async fn separation_bias_against_hw_sim_truth() {
             "global_rel_rmse_per_frequency": rel_rmse,
             "retained_amplitude_per_frequency": retained,
             "direct_ratio": direct_ratio,
+            "total_ratio": total_ratio,
             "frequencies": FREQUENCIES,
             "capture_seconds": capture_s,
             "seconds": t0.elapsed().as_secs_f64(),
@@ -259,31 +261,51 @@ async fn separation_bias_against_hw_sim_truth() {
     assert!((plate_ratio - 1.0).abs() < 5e-3, "plate: {plate_ratio}");
     assert!((hdr_ratio - 1.0).abs() < 5e-3, "products: {hdr_ratio}");
     // Short-range subsurface light carries the stripes, so `2·min` misses
-    // part of the global light and `max - min` counts it as direct.
+    // part of the global light and `max - min` counts it as direct
+    // (measured: 0.918 of the global, 2.04x the surface reflection; the
+    // physically based acceptance data: about 0.90 and 2.1x).
     assert!(
-        (0.80..0.97).contains(&global_ratio),
+        (0.85..0.96).contains(&global_ratio),
         "separated / true global = {global_ratio}: low by several per cent"
     );
     assert!(
-        freq_ratio.iter().all(|r| (0.80..0.97).contains(r)),
-        "per frequency: {freq_ratio:?}"
-    );
-    assert!(
-        rel_rmse.iter().all(|e| (0.03..0.25).contains(e)),
-        "relative RMSE of the global images: {rel_rmse:?}"
-    );
-    assert!(
-        (1.4..3.5).contains(&direct_ratio),
+        (1.6..3.0).contains(&direct_ratio),
         "separated direct / true surface reflection = {direct_ratio}"
     );
-    // The higher the estimation frequency, the more of the true global
-    // amplitude is short-range light, and the more of it is lost.
+    // Light is moved, not lost: max + min over four shifts equals half
+    // their sum up to the stripes' harmonics (measured: 1.0001).
     assert!(
-        retained.windows(2).all(|w| w[1] < w[0] - 0.01),
+        (total_ratio - 1.0).abs() < 0.02,
+        "separated / true global + direct = {total_ratio}"
+    );
+    // The mean of every estimation pattern is 1/2, so the loss of the mean
+    // is set by the stripes alone, whatever the sinusoid's frequency
+    // (measured: spread 0.0024).
+    let spread = freq_ratio.iter().cloned().fold(f64::MIN, f64::max)
+        - freq_ratio.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(spread < 0.01, "per frequency: {freq_ratio:?}");
+    // Relative RMSE: the bias plus the heterogeneous part of it (measured
+    // 0.115-0.123), far above the noise of one HDR image.
+    assert!(
+        rel_rmse.iter().all(|e| (0.06..0.20).contains(e)),
+        "relative RMSE of the global images: {rel_rmse:?}"
+    );
+    // The higher the estimation frequency, the larger the share of the true
+    // global amplitude that is short-range light, and the more of it is
+    // lost; at any frequency above 0 that share is at least the one in the
+    // mean (long-range light's response falls first), so every retention
+    // lies below the mean ratio (measured: 0.881, 0.843, 0.802, 0.759; the
+    // acceptance data: 0.88, 0.82, 0.70, 0.53).
+    assert!(
+        retained.windows(2).all(|w| w[1] < w[0] - 0.02),
         "retained amplitude must fall with frequency: {retained:?}"
     );
     assert!(
-        retained[0] < 0.97 && retained[3] < retained[0] - 0.05,
-        "retained amplitude: {retained:?}"
+        retained[0] < global_ratio && (0.80..0.95).contains(&retained[0]),
+        "retained amplitude at 4 cycles: {retained:?}"
+    );
+    assert!(
+        retained[3] < 0.85 && retained[3] < retained[0] - 0.08,
+        "retained amplitude at 32 cycles: {retained:?}"
     );
 }
