@@ -127,7 +127,7 @@ fn main() {
             backend: "sim".into(),
             sensor_width: w,
             sensor_height: h,
-            pixel_format: PixelFormat::Mono { bits: 12 },
+            pixel_format: Some(PixelFormat::Mono { bits: 12 }),
             black_level: None,
         },
         projector: ProjectorRecord {

@@ -278,7 +278,7 @@ impl Rig {
                 backend: camera.info().backend.clone(),
                 sensor_width: sw,
                 sensor_height: sh,
-                pixel_format: PixelFormat::Mono { bits },
+                pixel_format: Some(PixelFormat::Mono { bits }),
                 black_level: Some(black),
             },
             projector: ProjectorRecord {
@@ -378,7 +378,7 @@ impl Rig {
                 backend: info.backend.clone(),
                 sensor_width: info.sensor_width,
                 sensor_height: info.sensor_height,
-                pixel_format: format,
+                pixel_format: Some(format),
                 black_level: config.camera.black_level_dn,
             },
             projector: ProjectorRecord {

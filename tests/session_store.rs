@@ -43,7 +43,7 @@ fn rig(w: usize, h: usize, bits: u8, bracket: Vec<f64>) -> Rig {
             backend: "sim".into(),
             sensor_width: 2448,
             sensor_height: 2048,
-            pixel_format: PixelFormat::Mono { bits },
+            pixel_format: Some(PixelFormat::Mono { bits }),
             black_level: Some(64.0),
         },
         projector: ProjectorRecord {
@@ -115,13 +115,19 @@ fn frame(pattern: usize, k: usize, r: &Rig) -> RawFrame {
     RawFrame {
         width: r.roi.width,
         height: r.roi.height,
-        format: r.camera.pixel_format,
+        format: r
+            .camera
+            .pixel_format
+            .expect("a captured rig's pixel format"),
         pixels: pixels(
             pattern,
             k,
             r.roi.width,
             r.roi.height,
-            r.camera.pixel_format.bits(),
+            r.camera
+                .pixel_format
+                .expect("a captured rig's pixel format")
+                .bits(),
         ),
         meta: meta(pattern, k, &r.exposure_bracket_s),
     }
@@ -869,6 +875,58 @@ fn documented_example_builds_a_replayable_hdr_session() {
             (i * 1000 + 3) as f32 * 1e-3
         );
     }
+}
+
+/// A session built from processed images may leave `rig.camera.pixel_format`
+/// out (a renderer has none); one replayed from raw frames may not, and a
+/// black level (a raw sample value) needs it.
+#[test]
+fn pixel_format_is_needed_only_for_raw_frames() {
+    let root = tempfile::tempdir().unwrap();
+    let write = |id: &str, edit: &dyn Fn(&mut serde_json::Value)| {
+        let dir = root.path().join(id);
+        fs::create_dir_all(&dir).unwrap();
+        let mut v = serde_json::json!({
+            "format_version": 1, "id": id, "kind": "reference",
+            "created": "2025-03-01T12:00:00Z", "finished": "2025-03-01T12:00:00Z",
+            "status": { "state": "completed" }, "replay_from": "hdr",
+            "rig": {
+                "camera": { "backend": "renderer", "sensor_width": 8, "sensor_height": 8 },
+                "projector": { "width": 64, "height": 64 },
+                "pattern_region": { "x": 0, "y": 0, "width": 64, "height": 64 },
+                "roi": { "x": 0, "y": 0, "width": 8, "height": 8 },
+                "exposure_bracket_s": [1.0], "plate_albedo": 0.9, "pixel_pitch_mm": 0.1,
+                "software_version": "test"
+            },
+            "plan": ["est-x-c04-p000"]
+        });
+        edit(&mut v);
+        fs::write(dir.join("manifest.json"), v.to_string()).unwrap();
+        fs::write(dir.join("frames.jsonl"), "").unwrap();
+        Session::open(&dir)
+    };
+    let s = write("hdr-none", &|_| {}).unwrap();
+    assert_eq!(s.rig().camera.pixel_format, None);
+    let s = write("hdr-mono", &|v| {
+        v["rig"]["camera"]["pixel_format"] = serde_json::json!({"kind": "mono", "bits": 16})
+    })
+    .unwrap();
+    assert_eq!(
+        s.rig().camera.pixel_format,
+        Some(PixelFormat::Mono { bits: 16 })
+    );
+    let e = err_text(&write("raw-none", &|v| v["replay_from"] = "raw".into()).unwrap_err());
+    assert!(
+        e.contains("raw-none") && e.contains("field `rig.camera.pixel_format`"),
+        "{e}"
+    );
+    let e = err_text(
+        &write("black-none", &|v| {
+            v["rig"]["camera"]["black_level"] = 64.0.into()
+        })
+        .unwrap_err(),
+    );
+    assert!(e.contains("field `rig.camera.black_level`"), "{e}");
 }
 
 // ---------------------------------------------------------------- SIGKILL

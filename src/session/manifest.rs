@@ -97,7 +97,11 @@ pub struct CameraRecord {
     pub backend: String,
     pub sensor_width: usize,
     pub sensor_height: usize,
-    pub pixel_format: PixelFormat,
+    /// The raw samples' format. Absent (`None`) only in a session built from
+    /// HDR or separated images with no camera behind it (a renderer's float
+    /// images): raw frames need it, nothing else reads it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pixel_format: Option<PixelFormat>,
     /// Device black level (DN), where set.
     #[serde(default)]
     pub black_level: Option<f64>,
@@ -159,10 +163,23 @@ impl Rig {
         serde_path_to_error::deserialize(self.sensor_model.clone()).map_err(|e| {
             SessionError::field(
                 manifest_path,
-                format!("rig.sensor_model.{}", e.path()),
+                field_path("rig.sensor_model", e.path()),
                 e.inner().to_string(),
             )
         })
+    }
+}
+
+/// `prefix` followed by a path serde found inside it (`.` for the value
+/// itself): `rig.sensor_model`, `rig.sensor_model.black_level_dn`,
+/// `plan[3]`.
+pub fn field_path(prefix: &str, inner: &serde_path_to_error::Path) -> String {
+    let inner = inner.to_string();
+    match inner.as_str() {
+        "" | "." => prefix.to_string(),
+        i if prefix.is_empty() => i.to_string(),
+        i if i.starts_with('[') => format!("{prefix}{i}"),
+        i => format!("{prefix}.{i}"),
     }
 }
 
@@ -229,13 +246,15 @@ fn finite_in(
 impl Rig {
     pub fn validate(&self, path: &Path) -> Result<()> {
         let cam = &self.camera;
-        let bits = cam.pixel_format.bits();
-        check(
-            path,
-            "rig.camera.pixel_format.bits",
-            (1..=16).contains(&bits),
-            || format!("{bits} is outside 1..=16"),
-        )?;
+        if let Some(format) = cam.pixel_format {
+            let bits = format.bits();
+            check(
+                path,
+                "rig.camera.pixel_format.bits",
+                (1..=16).contains(&bits),
+                || format!("{bits} is outside 1..=16"),
+            )?;
+        }
         check(
             path,
             "rig.roi",
@@ -248,13 +267,20 @@ impl Rig {
             },
         )?;
         if let Some(b) = cam.black_level {
+            let Some(format) = cam.pixel_format else {
+                return Err(SessionError::field(
+                    path,
+                    "rig.camera.black_level",
+                    format!("{b} is a raw sample value, but rig.camera.pixel_format is absent"),
+                ));
+            };
             finite_in(
                 path,
                 "rig.camera.black_level",
                 b,
                 0.0,
                 true,
-                f64::from(cam.pixel_format.max_value()),
+                f64::from(format.max_value()),
                 true,
             )?;
         }
@@ -403,6 +429,16 @@ impl Manifest {
             )?;
         }
         self.rig.validate(path)?;
+        check(
+            path,
+            "rig.camera.pixel_format",
+            self.replay_from != ReplayFrom::Raw || self.rig.camera.pixel_format.is_some(),
+            || {
+                "is missing; a session replayed from raw frames needs it (only sessions \
+                 built from HDR or separated images may leave it out)"
+                    .into()
+            },
+        )?;
         let n = self.plan.len();
         check(path, "plan", (1..=MAX_PLAN_LEN).contains(&n), || {
             format!("has {n} patterns; 1 to {MAX_PLAN_LEN} are allowed")
@@ -510,4 +546,50 @@ pub(crate) fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<()> {
     let mut bytes = serde_json::to_vec_pretty(manifest).map_err(|e| json_error(&path, &e, None))?;
     bytes.push(b'\n');
     write_atomic(&path, &bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rig_with_sensor_model(model: serde_json::Value) -> Rig {
+        let mut v: serde_json::Value = serde_json::json!({
+            "camera": { "sensor_width": 4, "sensor_height": 4 },
+            "projector": { "width": 4, "height": 4 },
+            "pattern_region": { "x": 0, "y": 0, "width": 4, "height": 4 },
+            "roi": { "x": 0, "y": 0, "width": 4, "height": 4 },
+            "exposure_bracket_s": [1.0], "plate_albedo": 1.0, "pixel_pitch_mm": 1.0,
+            "software_version": "test"
+        });
+        v["sensor_model"] = model;
+        serde_json::from_value(v).unwrap()
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[allow(dead_code)]
+    struct Model {
+        gain: f64,
+        taps: Vec<f64>,
+    }
+
+    #[test]
+    fn sensor_model_errors_name_the_field_without_a_stray_dot() {
+        let path = Path::new("s/manifest.json");
+        let field = |model: serde_json::Value| match rig_with_sensor_model(model)
+            .sensor_model_as::<Model>(path)
+            .unwrap_err()
+        {
+            SessionError::Field { field, .. } => field,
+            other => panic!("{other}"),
+        };
+        assert_eq!(field(serde_json::Value::Null), "rig.sensor_model");
+        assert_eq!(
+            field(serde_json::json!({"gain": "x", "taps": []})),
+            "rig.sensor_model.gain"
+        );
+        assert_eq!(
+            field(serde_json::json!({"gain": 1.0, "taps": [1.0, "x"]})),
+            "rig.sensor_model.taps[1]"
+        );
+    }
 }

@@ -227,9 +227,22 @@ fn walk_temps(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) -> Result<()> {
 fn processed_sizes(rig: &Rig) -> Vec<(usize, usize)> {
     let (w, h) = (rig.roi.width, rig.roi.height);
     match rig.camera.pixel_format {
-        PixelFormat::Mono { .. } => vec![(w, h)],
-        PixelFormat::Bayer { .. } => vec![(w, h), (w / 2, h / 2)],
+        Some(PixelFormat::Bayer { .. }) => vec![(w, h), (w / 2, h / 2)],
+        Some(PixelFormat::Mono { .. }) | None => vec![(w, h)],
     }
+}
+
+/// The rig's raw pixel format; its absence is an error naming the manifest
+/// (only sessions built from processed images may leave it out, and those
+/// have no raw frames).
+fn raw_format(dir: &Path, rig: &Rig) -> Result<PixelFormat> {
+    rig.camera.pixel_format.ok_or_else(|| {
+        SessionError::field(
+            dir.join(MANIFEST_FILE),
+            "rig.camera.pixel_format",
+            "is missing; raw frames need it",
+        )
+    })
 }
 
 fn check_processed_size(path: &Path, rig: &Rig, w: usize, h: usize) -> Result<()> {
@@ -401,18 +414,19 @@ impl Session {
     pub fn read_raw_frame(&self, record: &FrameRecord) -> Result<RawFrame> {
         let _span = tracing::trace_span!("session.read_raw_frame", pattern = %record.pattern, exposure = record.exposure_index).entered();
         let rig = &self.manifest.rig;
+        let format = raw_format(&self.dir, rig)?;
         let path = self.dir.join(&record.file);
         let from = format!("rig.roi in {}", self.dir.join(MANIFEST_FILE).display());
         let pixels = read_raw_file(
             &path,
             (rig.roi.width, rig.roi.height),
             &from,
-            rig.camera.pixel_format.max_value(),
+            format.max_value(),
         )?;
         Ok(RawFrame {
             width: rig.roi.width,
             height: rig.roi.height,
-            format: rig.camera.pixel_format,
+            format,
             pixels,
             meta: record.meta.clone(),
         })
@@ -958,7 +972,7 @@ impl SessionWriter {
                 rig.roi.height
             )));
         }
-        if frame.format != rig.camera.pixel_format {
+        if Some(frame.format) != rig.camera.pixel_format {
             return Err(invalid(format!(
                 "frame format {:?} differs from the rig's {:?}",
                 frame.format, rig.camera.pixel_format
