@@ -3,6 +3,8 @@
 //! - `plan`: the (pattern, exposure) steps of a scan, computed up front (pure).
 //! - `job`: job status, events and stop requests (pure bookkeeping).
 //! - `request`: what clients may ask for, resolved against the config.
+//! - `settings`: estimator settings from session records, files and flags,
+//!   layered over the config (`replay`).
 //! - `capture`: running a plan on the rig, pipelined through bounded queues.
 //! - `process`: HDR merge, separation and estimation of recorded data; the
 //!   live pipeline and `replay` both call it, so they agree bit for bit.
@@ -14,6 +16,7 @@ pub mod job;
 pub mod plan;
 pub mod process;
 pub mod request;
+pub mod settings;
 
 use crate::config::{Config, ConfigError};
 use crate::metrics::Metrics;

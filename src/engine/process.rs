@@ -173,7 +173,9 @@ pub struct Processor {
     plan: Plan,
     images: ImageWriter,
     dir: PathBuf,
-    sensor: SensorModel,
+    /// What raw brackets are merged with; `None` where only HDR images come
+    /// in (a session built from HDR or separated images needs none).
+    sensor: Option<SensorModel>,
     dark: Option<Vec<RawFrame>>,
     pending: HashMap<String, HdrImage>,
 }
@@ -186,14 +188,27 @@ impl Processor {
         images: ImageWriter,
         session: &Session,
     ) -> Result<Processor, ProcessError> {
-        Ok(Processor {
-            sensor: sensor_model(session)?,
+        let sensor = sensor_model(session)?;
+        Ok(Processor::with_sensor(plan, images, session, Some(sensor)))
+    }
+
+    /// As [`Processor::new`], with the sensor model given (read from another
+    /// session, or `None` where no raw bracket will be added: then
+    /// [`Processor::add`] is an error and [`Processor::add_hdr`] works).
+    pub fn with_sensor(
+        plan: Plan,
+        images: ImageWriter,
+        session: &Session,
+        sensor: Option<SensorModel>,
+    ) -> Processor {
+        Processor {
+            sensor,
             plan,
             images,
             dir: session.dir().to_path_buf(),
             dark: None,
             pending: HashMap::new(),
-        })
+        }
     }
 
     fn reopen(&self) -> Result<Session, ProcessError> {
@@ -223,7 +238,14 @@ impl Processor {
             self.dark = Some(frames);
             return Ok(Vec::new());
         }
-        let sensor = self.sensor.clone();
+        let Some(sensor) = self.sensor.clone() else {
+            return Err(ProcessError::Input {
+                session: self.dir.display().to_string(),
+                why: format!(
+                    "raw bracket of {pattern:?}: no sensor model to merge it with (rig.sensor_model)"
+                ),
+            });
+        };
         let dark = self.dark()?.to_vec();
         let img =
             hdr::merge(&frames, Some(&dark), &sensor).map_err(|source| ProcessError::Hdr {
