@@ -1,7 +1,10 @@
 //! `scatterscan replay` on recorded sessions that were damaged or edited by
-//! hand: each is a clear error naming the file (and the field or line), a
-//! non-zero exit and no panic. The output directory then holds nothing, or a
-//! replay marked failed with that reason, never one that looks complete.
+//! hand: each is a clear error naming the input's file (and the field or
+//! line), never the copy being written, a non-zero exit and no panic. The
+//! output directory then holds nothing, or a replay marked failed with that
+//! reason, never one that looks complete; once the input is repaired, a
+//! rerun into the same `--out` succeeds. A directory in `--out` that is not
+//! an earlier replay is never replaced.
 
 mod service_support;
 
@@ -125,6 +128,34 @@ async fn damaged_or_hand_edited_sessions_are_clear_errors_naming_file_and_field(
             Box::new(|d| std::fs::remove_file(first_raw(d)).unwrap()),
             &["raw/"],
         ),
+        (
+            "sensor model missing",
+            Box::new(|d| {
+                edit_json(&d.join("manifest.json"), |v| {
+                    v["rig"]["sensor_model"] = serde_json::Value::Null
+                })
+            }),
+            &["manifest.json", "field `rig.sensor_model`:"],
+        ),
+        (
+            "sensor model field of the wrong type",
+            Box::new(|d| {
+                edit_json(&d.join("manifest.json"), |v| {
+                    v["rig"]["sensor_model"]["read_noise_e"] = "low".into()
+                })
+            }),
+            &["manifest.json", "field `rig.sensor_model.read_noise_e`:"],
+        ),
+        (
+            "pixel format missing",
+            Box::new(|d| {
+                edit_json(&d.join("manifest.json"), |v| {
+                    let camera = v["rig"]["camera"].as_object_mut().unwrap();
+                    camera.remove("pixel_format");
+                })
+            }),
+            &["manifest.json", "rig.camera.pixel_format"],
+        ),
     ];
     for (what, damage, mentions) in cases {
         let dir = work.path().join(what.replace(' ', "-")).join(&id);
@@ -142,6 +173,16 @@ async fn damaged_or_hand_edited_sessions_are_clear_errors_naming_file_and_field(
         );
         assert!(!ok, "{what}: replay must fail: {stdout}");
         assert!(!stderr.contains("panicked"), "{what}: {stderr}");
+        assert!(
+            stderr.contains(dir.to_str().unwrap()),
+            "{what}: the error should name the input session {}: {stderr}",
+            dir.display()
+        );
+        assert!(
+            !stderr.contains(out.to_str().unwrap()),
+            "{what}: the error names the replay being written: {stderr}"
+        );
+        assert!(!stderr.contains("..`"), "{what}: a stray `..` in {stderr}");
         for m in mentions {
             assert!(
                 stderr.contains(m),
@@ -161,5 +202,63 @@ async fn damaged_or_hand_edited_sessions_are_clear_errors_naming_file_and_field(
             let written = std::fs::read_dir(&out).map(|d| d.count()).unwrap_or(0);
             assert_eq!(written, 0, "{what}: replay wrote into {}", out.display());
         }
+        // Repaired, the session replays into the same --out.
+        copy_dir(&good, &dir);
+        let (ok, stdout, stderr) = run_cli(
+            &[
+                "replay",
+                dir.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+            ],
+            work.path(),
+        );
+        assert!(
+            ok,
+            "{what}: the rerun after repair failed: {stdout}{stderr}"
+        );
+        let replayed = scatterscan::session::Session::open(&out.join(&id)).unwrap();
+        assert_eq!(
+            replayed.status(),
+            &scatterscan::session::Status::Completed,
+            "{what}"
+        );
     }
+
+    // A session in --out that is not a replay is refused and left as it is,
+    // and so is an --out that would hold the input itself.
+    let blocked = work.path().join("blocked");
+    copy_dir(&good, &blocked.join(&id));
+    let before = std::fs::read(blocked.join(&id).join("manifest.json")).unwrap();
+    let (ok, _, stderr) = run_cli(
+        &[
+            "replay",
+            copy.to_str().unwrap(),
+            "--out",
+            blocked.to_str().unwrap(),
+        ],
+        work.path(),
+    );
+    assert!(!ok);
+    assert!(
+        stderr.contains("is not a replay") && stderr.contains("another --out"),
+        "{stderr}"
+    );
+    assert_eq!(
+        std::fs::read(blocked.join(&id).join("manifest.json")).unwrap(),
+        before
+    );
+    let (ok, _, stderr) = run_cli(
+        &[
+            "replay",
+            copy.to_str().unwrap(),
+            "--out",
+            copy.parent().unwrap().to_str().unwrap(),
+        ],
+        work.path(),
+    );
+    assert!(!ok);
+    assert!(stderr.contains("is a session being replayed"), "{stderr}");
+    let input = scatterscan::session::Session::open(&copy).unwrap();
+    assert_eq!(input.status(), &scatterscan::session::Status::Completed);
 }

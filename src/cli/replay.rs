@@ -1,16 +1,27 @@
 //! `scatterscan replay SESSION [--out DIR]`: run HDR merge, separation and
 //! estimation again, offline, from what a session recorded, through the
 //! same code the service runs ([`crate::engine::process`]), and compare the
-//! result with what the session holds.
+//! result with what the session holds. User guide: `docs/replay.md`.
 //!
 //! What replay starts from is the session's `replay_from`: `raw` (captured
 //! frames), `hdr` (HDR images, e.g. a hand-built session) or `separated`.
 //! The replayed session is written to `DIR/<id>` (manifest, images,
-//! `results/`), itself replayable from HDR.
+//! `results/`), itself replayable from HDR. An earlier replay of the same
+//! session in `DIR` is replaced; a replay's run ends (completed, or failed
+//! with the reason) only after its estimate is stored.
+//!
+//! Estimator settings, lowest first: the config's `[estimator]` section
+//! (`--config`, else the defaults), the session's `extra.estimate`, the
+//! `settings` of its stored results, `--estimator FILE`, `--gaussians`
+//! ([`crate::engine::settings`]).
 
+use crate::config::Config;
+use crate::engine::capture::EXTRA_ESTIMATE;
 use crate::engine::plan::{Plan, SeparationGroup};
 use crate::engine::process::{self, hdr_from_planes, Processor};
 use crate::engine::request::{EstimatorParams, EstimatorSettings};
+use crate::engine::settings::{layered, resolve_layers, SettingsLayer};
+use crate::hdr::SensorModel;
 use crate::patterns::{self, PatternId};
 use crate::session::{
     Planes, ReplayFrom, Session, SessionKind, SessionStart, SessionWriter, Status,
@@ -19,18 +30,40 @@ use anyhow::{bail, Context};
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 
+/// The `extra` key that marks a session as a replay (the directory it was
+/// replayed from); replay replaces only sessions that carry it.
+pub const REPLAYED_FROM: &str = "replayed_from";
+
 #[derive(clap::Args, Debug)]
+#[command(
+    after_help = "Writes DIR/<id> for the session (and for a material session DIR/<reference id> \
+too), replacing an earlier replay there. The last output line is JSON: session, out, compared, \
+identical, estimator. Exit status 0: replayed, and identical wherever compared; 1: refused, failed \
+(the replay is then marked failed with the reason) or differs. See docs/replay.md."
+)]
 pub struct Args {
     /// The session directory to replay.
     pub session: PathBuf,
-    /// Where the replayed session(s) go (default: `./replay`).
-    #[arg(long, default_value = "replay")]
+    /// Where the replayed session(s) go, as DIR/<id> (default: `./replay`).
+    /// An earlier replay there is replaced; any other directory of that
+    /// name is an error.
+    #[arg(long, default_value = "replay", value_name = "DIR")]
     pub out: PathBuf,
     /// Reference session directory for a material session (default: the
     /// one its manifest names, next to it).
-    #[arg(long)]
+    #[arg(long, value_name = "DIR")]
     pub reference: Option<PathBuf>,
-    /// Estimate with this many Gaussians instead of the recorded setting.
+    /// Service config (TOML) whose `[estimator]` section the settings start
+    /// from (default: the built-in defaults); the only source of
+    /// `min_progress`.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Estimator settings file, `.json` or `.toml`: the fields of a scan
+    /// request's `estimator` (gaussians, heldout, ...), over what the
+    /// session records.
+    #[arg(long, value_name = "FILE")]
+    pub estimator: Option<PathBuf>,
+    /// Estimate with this many Gaussians (over every other setting).
     #[arg(long)]
     pub gaussians: Option<usize>,
 }
@@ -92,6 +125,8 @@ pub struct ReplayReport {
     /// Files compared with the original, and whether they were identical.
     pub compared: Vec<(String, bool)>,
     pub summary: Option<Value>,
+    /// The settings a material session was estimated with.
+    pub estimator: Option<EstimatorParams>,
 }
 
 impl ReplayReport {
@@ -100,11 +135,20 @@ impl ReplayReport {
     }
 }
 
-fn start_for(src: &Session, replay_from: ReplayFrom, origin: &Path) -> SessionStart {
+fn start_for(
+    src: &Session,
+    replay_from: ReplayFrom,
+    origin: &Path,
+    estimate: Option<&EstimatorParams>,
+) -> anyhow::Result<SessionStart> {
     let m = src.manifest();
     let mut extra = m.extra.clone();
-    extra.insert("replayed_from".into(), json!(origin.display().to_string()));
-    SessionStart {
+    extra.insert(REPLAYED_FROM.into(), json!(origin.display().to_string()));
+    if let Some(params) = estimate {
+        // What the replay estimated with, recorded where a scan records it.
+        extra.insert(EXTRA_ESTIMATE.into(), serde_json::to_value(params)?);
+    }
+    Ok(SessionStart {
         id: m.id.clone(),
         kind: m.kind,
         reference: m.reference.clone(),
@@ -113,69 +157,97 @@ fn start_for(src: &Session, replay_from: ReplayFrom, origin: &Path) -> SessionSt
         plan: m.plan.clone(),
         replay_from,
         extra,
-    }
+    })
 }
 
-/// Replay one session's image processing into `out_root/<id>`. Returns the
-/// replayed session and the comparisons made.
-pub fn replay_images(
+/// Replay one session's image processing into `out_root/<id>`, then run
+/// `work` on it (the estimation of a material session). The replay's run
+/// ends only after `work`: completed, or failed with the reason of whatever
+/// stopped it, so partial output is never taken for a complete one.
+/// `estimate` is recorded in the replay's `extra.estimate`.
+fn replay_session<T>(
     src: &Session,
     out_root: &Path,
-    report: &mut ReplayReport,
-) -> anyhow::Result<Session> {
+    estimate: Option<&EstimatorParams>,
+    work: impl FnOnce(&SessionWriter) -> anyhow::Result<T>,
+) -> anyhow::Result<(Session, T)> {
     let plan = plan_of(src)?;
     let from = src.manifest().replay_from;
+    // Only raw frames need the sensor model; it is read from the session
+    // given, so an error names that session's manifest.
+    let sensor = match from {
+        ReplayFrom::Raw => Some(process::sensor_model(src)?),
+        _ => None,
+    };
     let out_from = match from {
         ReplayFrom::Separated => ReplayFrom::Separated,
         _ => ReplayFrom::Hdr,
     };
-    let mut writer = SessionWriter::create(out_root, start_for(src, out_from, src.dir()))
-        .with_context(|| {
-            format!(
-                "creating the replay of {} under {}",
-                src.id(),
-                out_root.display()
-            )
-        })?;
-    // A replay that stops on bad input is recorded as failed, with the
-    // reason, so its partial output is never taken for a complete one.
-    if let Err(e) = replay_into(src, &plan, &writer) {
-        let reason = format!("{e:#}");
-        if let Err(f) = writer.finish(Status::Failed { reason }, chrono::Utc::now()) {
-            tracing::warn!(error = %f, "could not mark the replay failed");
+    let mut writer =
+        SessionWriter::create(out_root, start_for(src, out_from, src.dir(), estimate)?)
+            .with_context(|| {
+                format!(
+                    "creating the replay of {} under {}",
+                    src.id(),
+                    out_root.display()
+                )
+            })?;
+    let done = replay_into(src, &plan, &writer, sensor).and_then(|()| work(&writer));
+    let value = match done {
+        Ok(v) => v,
+        Err(e) => {
+            let reason = format!("{e:#}");
+            if let Err(f) = writer.finish(Status::Failed { reason }, chrono::Utc::now()) {
+                tracing::warn!(error = %f, "could not mark the replay failed");
+            }
+            return Err(e);
         }
-        return Err(e);
-    }
+    };
     writer.finish(Status::Completed, chrono::Utc::now())?;
-    let out = Session::open(writer.session().dir())?;
-    if from == ReplayFrom::Raw {
-        for p in &plan.patterns {
-            if src.has_hdr(p) {
-                let same = planes_identical(&src.read_hdr(p)?, &out.read_hdr(p)?);
-                report
-                    .compared
-                    .push((format!("{}/hdr/{p}.exr", src.id()), same));
-            }
-        }
-        for g in &plan.separation {
-            if src.has_separated(&g.estimation) {
-                let same = planes_identical(
-                    &src.read_separated(&g.estimation)?,
-                    &out.read_separated(&g.estimation)?,
-                );
-                report
-                    .compared
-                    .push((format!("{}/separated/{}.exr", src.id(), g.estimation), same));
-            }
+    let dir = writer.session().dir().to_path_buf();
+    drop(writer);
+    Ok((Session::open(&dir)?, value))
+}
+
+/// Compare the HDR and separated images a raw session recorded with those
+/// its replay `out` made.
+fn compare_images(src: &Session, out: &Session, report: &mut ReplayReport) -> anyhow::Result<()> {
+    if src.manifest().replay_from != ReplayFrom::Raw {
+        return Ok(());
+    }
+    let plan = plan_of(src)?;
+    for p in &plan.patterns {
+        if src.has_hdr(p) {
+            let same = planes_identical(&src.read_hdr(p)?, &out.read_hdr(p)?);
+            report
+                .compared
+                .push((format!("{}/hdr/{p}.exr", src.id()), same));
         }
     }
-    Ok(out)
+    for g in &plan.separation {
+        if src.has_separated(&g.estimation) {
+            let same = planes_identical(
+                &src.read_separated(&g.estimation)?,
+                &out.read_separated(&g.estimation)?,
+            );
+            report
+                .compared
+                .push((format!("{}/separated/{}.exr", src.id(), g.estimation), same));
+        }
+    }
+    Ok(())
 }
 
 /// Merge, separate or copy `src`'s images into `writer`'s session.
-fn replay_into(src: &Session, plan: &Plan, writer: &SessionWriter) -> anyhow::Result<()> {
+fn replay_into(
+    src: &Session,
+    plan: &Plan,
+    writer: &SessionWriter,
+    sensor: Option<SensorModel>,
+) -> anyhow::Result<()> {
     let from = src.manifest().replay_from;
-    let mut processor = Processor::new(plan.clone(), writer.images(), writer.session())?;
+    let mut processor =
+        Processor::with_sensor(plan.clone(), writer.images(), writer.session(), sensor);
     let bracket_len = plan.exposures_s.len();
     match from {
         ReplayFrom::Raw => {
@@ -222,19 +294,109 @@ fn replay_into(src: &Session, plan: &Plan, writer: &SessionWriter) -> anyhow::Re
     Ok(())
 }
 
-/// The estimator settings a session's results were made with.
-pub fn recorded_params(material: &Session) -> Option<EstimatorParams> {
-    let v: Value = material.read_json(process::SUMMARY_FILE).ok()?;
-    serde_json::from_value(v["settings"].clone()).ok()
+/// The estimator settings a material session records, lowest first: its
+/// manifest's `extra.estimate` (what the scan was started with, or what a
+/// hand-built manifest asks for), then the `settings` its stored results
+/// were made with (so a re-estimated session replays to its results).
+pub fn recorded_layers(material: &Session) -> anyhow::Result<Vec<SettingsLayer>> {
+    let mut layers = Vec::new();
+    if let Some(v) = material.manifest().extra.get(EXTRA_ESTIMATE) {
+        let path = material.dir().join(crate::session::MANIFEST_FILE);
+        layers.extend(SettingsLayer::from_record(&path, "extra.estimate", v)?);
+    }
+    if material.dir().join(process::SUMMARY_FILE).is_file() {
+        let summary: Value = material.read_json(process::SUMMARY_FILE)?;
+        if let Some(v) = summary.get("settings") {
+            let path = material.dir().join(process::SUMMARY_FILE);
+            layers.extend(SettingsLayer::from_record(&path, "settings", v)?);
+        }
+    }
+    if let [manifest, results] = layers.as_slice() {
+        if layered(&manifest.settings, &results.settings)
+            != layered(&results.settings, &manifest.settings)
+        {
+            tracing::warn!(
+                "{} and {} record different estimator settings; the results' win (give --estimator FILE to choose)",
+                manifest.origin,
+                results.origin
+            );
+        }
+    }
+    Ok(layers)
+}
+
+/// Whether `out_root/<id>` holds an earlier replay that this one replaces
+/// (`true`), or nothing (`false`); anything else there is an error saying
+/// what to do.
+fn check_destination(out_root: &Path, id: &str, inputs: &[&Path]) -> anyhow::Result<bool> {
+    let dest = out_root.join(id);
+    if std::fs::symlink_metadata(&dest).is_err() {
+        return Ok(false);
+    }
+    let canonical = |p: &Path| std::fs::canonicalize(p).ok();
+    if inputs
+        .iter()
+        .any(|i| canonical(i).is_some() && canonical(i) == canonical(&dest))
+    {
+        bail!(
+            "--out {}: {} is a session being replayed; give another --out",
+            out_root.display(),
+            dest.display()
+        );
+    }
+    let earlier = Session::open(&dest).map_err(|e| {
+        anyhow::anyhow!(
+            "{} exists and is not a readable session ({e}); remove it or give another --out",
+            dest.display()
+        )
+    })?;
+    if !earlier.manifest().extra.contains_key(REPLAYED_FROM) {
+        bail!(
+            "{} exists and is not a replay (its manifest has no extra.{REPLAYED_FROM}), so replay \
+             leaves it alone; move it away or give another --out",
+            dest.display()
+        );
+    }
+    if earlier.writer_alive() {
+        bail!(
+            "{} is being written by another replay (its lock is held); wait for it or give another --out",
+            dest.display()
+        );
+    }
+    Ok(true)
+}
+
+/// Remove the earlier replay `out_root/<id>`: first renamed to a hidden
+/// name (so `out_root/<id>` is free at once and an interrupted removal
+/// leaves only a hidden directory), then deleted.
+fn remove_earlier_replay(out_root: &Path, id: &str) -> anyhow::Result<()> {
+    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let dest = out_root.join(id);
+    let aside = out_root.join(format!(
+        ".{id}.replaced-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    ));
+    std::fs::rename(&dest, &aside)
+        .with_context(|| format!("moving the earlier replay {} aside", dest.display()))?;
+    if let Err(e) = std::fs::remove_dir_all(&aside) {
+        tracing::warn!(dir = %aside.display(), error = %e, "could not delete the earlier replay");
+    }
+    Ok(())
 }
 
 /// Replay `session_dir` into `out_root`: its reference too when it is a
-/// material session, then the estimation.
+/// material session, then the estimation, with the settings `overrides`
+/// (lowest first) layered over what the session records, over `config`'s
+/// `[estimator]` section. Earlier replays of the same sessions in
+/// `out_root` are replaced; nothing is written when the input or the
+/// settings are refused before any image is read.
 pub fn replay(
     session_dir: &Path,
     out_root: &Path,
     reference_dir: Option<&Path>,
-    params_override: Option<EstimatorParams>,
+    config: &Config,
+    overrides: &[SettingsLayer],
 ) -> anyhow::Result<ReplayReport> {
     let src = Session::open(session_dir)
         .with_context(|| format!("opening session {}", session_dir.display()))?;
@@ -242,40 +404,58 @@ pub fn replay(
         out: out_root.join(src.id()),
         ..ReplayReport::default()
     };
-    if src.manifest().kind == SessionKind::Reference {
-        replay_images(&src, out_root, &mut report)?;
-        return Ok(report);
+    let reference = if src.manifest().kind == SessionKind::Reference {
+        None
+    } else {
+        let ref_dir = match reference_dir {
+            Some(d) => d.to_path_buf(),
+            None => {
+                let id = src
+                    .manifest()
+                    .reference
+                    .clone()
+                    .context("the material session names no reference")?;
+                session_dir.parent().unwrap_or(Path::new(".")).join(id)
+            }
+        };
+        let reference = Session::open(&ref_dir).with_context(|| {
+            format!(
+                "opening the reference session {} (give --reference DIR)",
+                ref_dir.display()
+            )
+        })?;
+        let mut layers = recorded_layers(&src)?;
+        layers.extend(overrides.iter().cloned());
+        let params = resolve_layers(&layers, config)?;
+        Some((reference, params))
+    };
+    let mut inputs: Vec<&Session> = vec![&src];
+    if let Some((r, _)) = &reference {
+        inputs.insert(0, r);
     }
-    let ref_dir = match reference_dir {
-        Some(d) => d.to_path_buf(),
-        None => {
-            let id = src
-                .manifest()
-                .reference
-                .clone()
-                .context("the material session names no reference")?;
-            session_dir.parent().unwrap_or(Path::new(".")).join(id)
+    let dirs: Vec<&Path> = inputs.iter().map(|s| s.dir()).collect();
+    let earlier = inputs
+        .iter()
+        .map(|s| check_destination(out_root, s.id(), &dirs))
+        .collect::<anyhow::Result<Vec<bool>>>()?;
+    for (s, earlier) in inputs.iter().zip(earlier) {
+        if earlier {
+            remove_earlier_replay(out_root, s.id())?;
         }
+    }
+    let Some((reference, params)) = reference else {
+        let (out, ()) = replay_session(&src, out_root, None, |_| Ok(()))?;
+        compare_images(&src, &out, &mut report)?;
+        return Ok(report);
     };
-    let reference = Session::open(&ref_dir).with_context(|| {
-        format!(
-            "opening the reference session {} (give --reference DIR)",
-            ref_dir.display()
-        )
+    let (replayed_ref, ()) = replay_session(&reference, out_root, None, |_| Ok(()))?;
+    compare_images(&reference, &replayed_ref, &mut report)?;
+    let (material, out) = replay_session(&src, out_root, Some(&params), |writer| {
+        let out = process::estimate(&replayed_ref, writer.session(), &params)?;
+        process::store_estimate(&writer.images(), &out)?;
+        Ok(out)
     })?;
-    let replayed_ref = replay_images(&reference, out_root, &mut report)?;
-    let material = replay_images(&src, out_root, &mut report)?;
-    let params = match params_override {
-        Some(p) => p,
-        None => match recorded_params(&src) {
-            Some(p) => p,
-            None => EstimatorSettings::default().resolve(&crate::config::Config::default())?,
-        },
-    };
-    let out = process::estimate(&replayed_ref, &material, &params)?;
-    let writer = SessionWriter::reopen(material.dir())?;
-    process::store_estimate(&writer.images(), &out)?;
-    drop(writer);
+    compare_images(&src, &material, &mut report)?;
     if let Ok(orig) = src.read_json::<Value>(process::SUMMARY_FILE) {
         report.compared.push((
             format!("{}/{}", src.id(), process::SUMMARY_FILE),
@@ -290,22 +470,34 @@ pub fn replay(
         ));
     }
     report.summary = Some(out.summary);
+    report.estimator = Some(params);
     Ok(report)
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     crate::cli::serve::init_logging(false);
-    let params = match args.gaussians {
-        Some(g) => {
-            let settings = EstimatorSettings {
-                gaussians: Some(g),
-                ..EstimatorSettings::default()
-            };
-            Some(settings.resolve(&crate::config::Config::default())?)
-        }
-        None => None,
+    let config = match &args.config {
+        Some(path) => Config::load(path)?,
+        None => Config::default(),
     };
-    let report = replay(&args.session, &args.out, args.reference.as_deref(), params)?;
+    let mut overrides = Vec::new();
+    if let Some(path) = &args.estimator {
+        overrides.push(SettingsLayer::from_file(path)?);
+    }
+    if let Some(g) = args.gaussians {
+        let settings = EstimatorSettings {
+            gaussians: Some(g),
+            ..EstimatorSettings::default()
+        };
+        overrides.push(SettingsLayer::new("--gaussians", settings));
+    }
+    let report = replay(
+        &args.session,
+        &args.out,
+        args.reference.as_deref(),
+        &config,
+        &overrides,
+    )?;
     for (file, same) in &report.compared {
         println!("{} {file}", if *same { "identical" } else { "DIFFERS  " });
     }
@@ -326,7 +518,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let identical = report.identical();
     println!(
         "{}",
-        json!({"session": args.session, "out": report.out, "compared": compared, "identical": identical})
+        json!({
+            "session": args.session,
+            "out": report.out,
+            "compared": compared,
+            "identical": identical,
+            "estimator": report.estimator,
+        })
     );
     if !identical {
         bail!("the replay differs from the recorded results (see the lines marked DIFFERS)");
