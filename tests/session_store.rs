@@ -867,6 +867,11 @@ fn documented_example_builds_a_replayable_hdr_session() {
     let s = Session::open(&dir).unwrap();
     assert_eq!(s.manifest().replay_from, ReplayFrom::Hdr);
     assert!(s.journal().is_empty());
+    assert_eq!(
+        s.rig().camera.pixel_format,
+        None,
+        "the renderer example has no pixel format"
+    );
     for (i, pattern) in s.manifest().plan.clone().iter().enumerate() {
         assert!(s.has_hdr(pattern));
         let hdr = s.read_hdr(pattern).unwrap();
