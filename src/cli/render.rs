@@ -22,7 +22,16 @@
 //!   ignored; samples taken as linear intensities `v / max`, as the rig's
 //!   projector shows them, with no sRGB decoding). A one-channel light lights
 //!   every colour channel; an RGB light needs an RGB estimate. Values must
-//!   be finite and ≥ 0.
+//!   be finite and ≥ 0. They are irradiance in the units the estimate was
+//!   fitted with ([`process::load_input`]): the reference plate's HDR
+//!   radiance divided by the plate albedo (DN per second at unit gain for a
+//!   captured session). 1 is unit irradiance, not the projector's white:
+//!   `uniform` relights to the total albedo `Σ_h W_h`; for the projector's
+//!   full white scale the image by the plate's full-white irradiance (an
+//!   estimation pattern's irradiance where it peaks, S = 1).
+//!
+//! The relit image is in the units of the material's separated global
+//! light the estimate was fitted to (light × albedo).
 //!
 //! Writes `FILE.exr` (one FLOAT channel per colour channel of the estimate,
 //! `Y` or `R`, `G`, `B`) and the preview `FILE.png` beside it: each value
@@ -51,7 +60,12 @@ pub struct Args {
     /// Session directory holding an estimate (material, replayed or re-estimated).
     pub session: PathBuf,
     /// uniform | line[:x=X|y=Y] | disc[:r=R,cx=X,cy=Y] | point[:x=X,y=Y] |
-    /// image:PATH (ROI pixel coordinates; default: the ROI's centre).
+    /// image:PATH (ROI pixel coordinates; default: the ROI's centre). Lit
+    /// pixels are 1; an image's values are irradiance in the estimate's
+    /// units: the reference plate's HDR radiance / plate albedo (DN/s at
+    /// unit gain for a captured session), so 1 is unit irradiance, not the
+    /// projector's white. The output is in the units of the separated
+    /// global light (see docs/estimator.md).
     #[arg(long, default_value = "uniform")]
     pub light: String,
     /// Output EXR; the PNG preview goes beside it with the extension `.png`.
