@@ -364,6 +364,7 @@ fn channel_errors_name_the_channel() {
 #[test]
 fn relighting_checks_its_input() {
     let model = ScatteringModel {
+        surface: None,
         sigmas_px: vec![2.0, 0.7],
         weights: vec![Plane::filled(8, 6, 0.2), Plane::filled(8, 6, 0.1)],
     };
@@ -373,11 +374,13 @@ fn relighting_checks_its_input() {
     light.set(1, 1, f32::NAN);
     assert!(relight(&model, &light).is_err());
     let bad = ScatteringModel {
+        surface: None,
         sigmas_px: vec![2.0, -1.0],
         ..model.clone()
     };
     assert!(relight(&bad, &Plane::filled(8, 6, 1.0)).is_err());
     let bad = ScatteringModel {
+        surface: None,
         sigmas_px: vec![2.0],
         ..model
     };

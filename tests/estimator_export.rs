@@ -9,6 +9,7 @@ use scatterscan::image::Plane;
 
 fn model(seed: u32, w: usize, h: usize, sigmas: &[f64]) -> ScatteringModel {
     ScatteringModel {
+        surface: None,
         sigmas_px: sigmas.to_vec(),
         weights: (0..sigmas.len())
             .map(|g| {
@@ -31,6 +32,7 @@ fn relighting_matches_the_independent_renderer() {
     ))
     .expect("synthetic data");
     let m = ScatteringModel {
+        surface: None,
         sigmas_px: ds.truth.sigmas.clone(),
         weights: ds
             .truth
@@ -77,6 +79,7 @@ fn relighting_matches_the_independent_renderer() {
     }
     // A homogeneous slab returns its albedo far from the border.
     let slab = ScatteringModel {
+        surface: None,
         sigmas_px: vec![1.5, 0.5],
         weights: vec![Plane::filled(40, 40, 0.3), Plane::filled(40, 40, 0.2)],
     };

@@ -228,3 +228,100 @@ fn fitting_a_margin_removes_the_border_bias() {
         "margin did not reduce the border error: {border_plain} -> {border_margin}"
     );
 }
+
+/// A surface reflection beside the subsurface light, under the protocol's
+/// products (each sinusoid times a 4-pixel square wave across it, 4
+/// shifts): the fit with `surface_reflection` recovers `ρ` and the
+/// subsurface light apart, while a fit without it takes the reflection
+/// for short-range scattering.
+#[test]
+fn surface_reflection_is_told_apart_from_the_narrowest_gaussian() {
+    let size = 64;
+    let mut cfg = DatasetConfig::square(size, TRUTH.to_vec(), Renderer::Fft);
+    cfg.sigmas = vec![12.0, 4.0, 1.4, 0.7];
+    let truth = synthetic::make_truth(&cfg);
+    let region = Region::new(0, 0, size, size);
+    let vig = synthetic::vignetting(size, size, 0.25);
+    let mut irradiance = Vec::new();
+    for s in synthetic::estimation_sinusoids() {
+        for shift in [0, 1, 2, 3] {
+            irradiance.push(Field::from_fn(size, size, |x, y| {
+                let k = match s.axis {
+                    synthetic::Axis::X => y,
+                    synthetic::Axis::Y => x,
+                };
+                let lit = (k + shift) % 4 < 2;
+                f64::from(vig.get(x, y)) * s.value(x, y, region) * if lit { 1.0 } else { 0.0 }
+            }));
+        }
+    }
+    // ρ varies smoothly around 0.05, about a tenth of the subsurface albedo.
+    let rho = Field::from_fn(size, size, |x, y| {
+        0.05 + 0.02 * ((x as f64) / 9.0).sin() * ((y as f64) / 13.0).cos()
+    });
+    let subsurface = synthetic::render(&truth, &irradiance, Renderer::Fft).expect("render");
+    let total: Vec<Field> = subsurface
+        .iter()
+        .zip(&irradiance)
+        .map(|(s, e)| {
+            Field::from_fn(size, size, |x, y| {
+                f64::from(s.get(x, y)) + f64::from(rho.get(x, y)) * f64::from(e.get(x, y))
+            })
+        })
+        .collect();
+    let (e, i) = (planes(&irradiance), planes(&total));
+    let data = ChannelData {
+        irradiance: &e,
+        observed: &i,
+        valid: None,
+    };
+    let roi = Rect::new(0, 0, size, size);
+    let uniform_truth =
+        synthetic::relight_truth(&truth, Light::Uniform, Renderer::Fft).expect("truth relit");
+    let uniform_error = |est: &Estimate| {
+        let pred =
+            estimator::relight(&est.model(), &Plane::filled(size, size, 1.0f32)).expect("relit");
+        rel_rmse(&pred.data, &uniform_truth.data, size, roi)
+    };
+    let joint_cfg = EstimatorConfig {
+        gaussians: 4,
+        surface_reflection: true,
+        sigma_min_px: 0.5,
+        target_rel_residual: 1e-3,
+        heldout: HeldOut::None,
+        ..EstimatorConfig::default()
+    };
+    let joint = estimator::estimate(&data, roi, &joint_cfg).expect("valid input");
+    let est_rho = joint
+        .surface
+        .as_ref()
+        .expect("a surface reflectance is fitted");
+    let rho_err = rel_rmse(&est_rho.data, &rho.data, size, roi);
+    let joint_uniform = uniform_error(&joint);
+    let plain = estimator::estimate(
+        &data,
+        roi,
+        &EstimatorConfig {
+            surface_reflection: false,
+            ..joint_cfg.clone()
+        },
+    )
+    .expect("valid input");
+    assert!(plain.surface.is_none());
+    let plain_uniform = uniform_error(&plain);
+    eprintln!(
+        "joint: rel_residual {:.2e}, ρ error {rho_err:.3}, uniform {joint_uniform:.2e}, σ {:?}; without ρ: rel_residual {:.2e}, uniform {plain_uniform:.2e}",
+        joint.rel_residual, joint.sigmas_px, plain.rel_residual
+    );
+    assert_eq!(joint.sigmas_px.len(), 4, "ρ is not one of the widths");
+    assert!(joint.sigmas_px.iter().all(|&s| s >= 0.5));
+    assert!(est_rho.data.iter().all(|v| v.is_finite() && *v >= 0.0));
+    assert!(rho_err < 0.1, "ρ recovered within {rho_err:.3}");
+    assert!(joint_uniform < 5e-3, "joint uniform {joint_uniform:.2e}");
+    // Without ρ the reflection is read as subsurface light: the flood is
+    // overestimated by about ρ / albedo.
+    assert!(
+        plain_uniform > 4.0 * joint_uniform && plain_uniform > 0.03,
+        "without ρ: uniform {plain_uniform:.2e} (joint {joint_uniform:.2e})"
+    );
+}

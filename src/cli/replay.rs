@@ -16,6 +16,7 @@
 //! ([`crate::engine::settings`]).
 
 use crate::config::Config;
+use crate::config::EstimatorInput;
 use crate::engine::capture::EXTRA_ESTIMATE;
 use crate::engine::plan::{Plan, SeparationGroup};
 use crate::engine::process::{self, hdr_from_planes, Processor};
@@ -269,9 +270,22 @@ fn replay_into(
         }
         ReplayFrom::Separated => {
             let images = writer.images();
-            for p in patterns::reference_sequence() {
+            // A material holds the 32 separated images; a reference the
+            // plate under the 32 estimation patterns and, when it was
+            // captured for the joint fit, the 128 products.
+            let material = src.manifest().kind == SessionKind::Material;
+            let wanted = if material {
+                patterns::estimation_sequence()
+            } else {
+                patterns::reference_sequence()
+            };
+            for (k, p) in wanted.iter().enumerate() {
                 let p = p.to_string();
-                let name = if src.manifest().kind == SessionKind::Material {
+                let optional = !material && k >= patterns::estimation_patterns().len();
+                if optional && !src.has_hdr(&p) {
+                    continue;
+                }
+                let name = if material {
                     format!("separated/{p}.exr")
                 } else {
                     format!("hdr/{p}.exr")
@@ -283,7 +297,7 @@ fn replay_into(
                     .collect();
                 let refs: Vec<(&str, &crate::image::Plane<f32>)> =
                     owned.iter().map(|(n, x)| (n.as_str(), x)).collect();
-                if src.manifest().kind == SessionKind::Material {
+                if material {
                     images.write_separated(&p, &refs)?;
                 } else {
                     images.write_hdr(&p, &refs)?;
@@ -426,7 +440,18 @@ pub fn replay(
         })?;
         let mut layers = recorded_layers(&src)?;
         layers.extend(overrides.iter().cloned());
-        let params = resolve_layers(&layers, config)?;
+        let mut params = resolve_layers(&layers, config)?;
+        if src.manifest().replay_from == ReplayFrom::Separated
+            && params.input == EstimatorInput::Total
+        {
+            // Only the separated images are there: the joint fit of the
+            // total images has nothing to fit.
+            eprintln!(
+                "note: {} holds separated images only: estimating with input = \"separated\"",
+                src.id()
+            );
+            params.input = EstimatorInput::Separated;
+        }
         Some((reference, params))
     };
     let mut inputs: Vec<&Session> = vec![&src];

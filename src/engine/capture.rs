@@ -22,9 +22,9 @@ use super::job::{JobEvent, JobHandle, JobKind, JobState, StopReason};
 use super::plan::{Plan, SeparationGroup, Step};
 use super::process::{self, ProcessError, Processor};
 use super::request::EstimatorParams;
-use crate::config::EstimatorInput;
 use super::Service;
 use crate::camera::{CameraError, RawFrame};
+use crate::config::EstimatorInput;
 use crate::patterns::{self, PatternId};
 use crate::rig::Rig;
 use crate::session::{

@@ -511,11 +511,10 @@ impl Service {
                     &self.template,
                     Some(&bracket),
                     estimate.as_ref().map(|p| p.input),
-                ).map_err(|why| {
-                    ServiceError::Incompatible {
-                        reference: r.clone(),
-                        why,
-                    }
+                )
+                .map_err(|why| ServiceError::Incompatible {
+                    reference: r.clone(),
+                    why,
                 })?;
                 Some(r.clone())
             }
@@ -631,9 +630,11 @@ impl Service {
             },
             other => other,
         })?;
-        process::check_pair(&reference, &material, params.input).map_err(|why| ServiceError::Incompatible {
-            reference: reference_id.clone(),
-            why,
+        process::check_pair(&reference, &material, params.input).map_err(|why| {
+            ServiceError::Incompatible {
+                reference: reference_id.clone(),
+                why,
+            }
         })?;
         {
             let mut t = lock(&self.table);

@@ -9,13 +9,13 @@
 
 use super::plan::Plan;
 use super::request::EstimatorParams;
-use crate::config::EstimatorInput;
-use crate::patterns;
 use crate::camera::RawFrame;
+use crate::config::EstimatorInput;
 use crate::estimator::sss::{default_ksize, write_sss, SssError};
 use crate::estimator::{self, ChannelData, EstimateError, HeldOut, ScatteringModel};
 use crate::hdr::{self, Channel, HdrChannel, HdrError, HdrImage, PixelState, SensorModel};
 use crate::image::{Plane, Rect};
+use crate::patterns;
 use crate::separation::{self, Separated, SeparationError};
 use crate::session::{self, ImageWriter, Planes, Session, SessionError, SessionKind};
 use serde::{Deserialize, Serialize};
@@ -451,17 +451,6 @@ pub fn estimator_config(params: &EstimatorParams, period_px: f64) -> estimator::
                 .collect(),
         ),
     };
-    let envf = |k: &str, d: f64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
-    let lib = estimator::EstimatorConfig {
-        priors: estimator::Priors {
-            ridge: envf("SS_RIDGE", lib.priors.ridge),
-            spatial: envf("SS_SPATIAL", lib.priors.spatial),
-            across_scales: 0.0,
-        },
-        noise_floor_factor: envf("SS_NOISE", lib.noise_floor_factor),
-        ..lib
-    };
-    let period_px = envf("SS_PERIOD", period_px);
     estimator::EstimatorConfig {
         gaussians: params.gaussians,
         heldout,

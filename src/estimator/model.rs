@@ -40,6 +40,14 @@ pub struct Kernels<T> {
     pub energy: Vec<f64>,
 }
 
+impl<T> Kernels<T> {
+    /// Whether kernel `h` is the unit impulse (width 0: the surface
+    /// reflection), whose convolutions are the identity and cost nothing.
+    pub fn is_impulse(&self, h: usize) -> bool {
+        self.sigmas[h] == 0.0
+    }
+}
+
 /// The pattern data of one fit, after compression and scaling.
 pub struct Problem<T: Real> {
     pub w: usize,
@@ -202,6 +210,10 @@ impl<T: Real> Problem<T> {
             || self.ws(),
             |s, (i, out)| {
                 let (h, l) = (i / r, i % r);
+                if k.is_impulse(h) {
+                    out.copy_from_slice(plane(&self.e, l, n));
+                    return;
+                }
                 self.conv.inverse_mul(
                     plane(&self.e_hat, l, spec),
                     &k.gx[h],
@@ -261,7 +273,7 @@ impl<T: Real> Problem<T> {
                     let el = plane(&self.e, l, n);
                     let Scratch { ws, a, x } = &mut **s;
                     a.fill(Complex::default());
-                    for hh in 0..ng {
+                    for hh in (0..ng).filter(|&hh| !k.is_impulse(hh)) {
                         let wh = plane(w, hh, n);
                         for ((xv, &p), &q) in x.iter_mut().zip(wh).zip(el) {
                             *xv = p * q;
@@ -272,6 +284,13 @@ impl<T: Real> Problem<T> {
                     self.conv.inverse(a, o, ws);
                     for v in o.iter_mut() {
                         *v *= half;
+                    }
+                    // The impulse's `G ∗ (W ⊙ Ê)` is `W ⊙ Ê`: no transform.
+                    for hh in (0..ng).filter(|&hh| k.is_impulse(hh)) {
+                        let wh = plane(w, hh, n);
+                        for ((v, &a), &b) in o.iter_mut().zip(wh).zip(el) {
+                            *v += half * a * b;
+                        }
                     }
                     for hh in 0..ng {
                         let wh = plane(w, hh, n);
@@ -299,14 +318,18 @@ impl<T: Real> Problem<T> {
                 g.fill(T::zero());
                 let Scratch { ws, x, .. } = &mut **s;
                 for l in 0..r {
-                    self.conv.inverse_mul(
-                        plane(d_hat, l, spec),
-                        &k.gx[hh],
-                        &k.gy[hh],
-                        &k.band[hh],
-                        x,
-                        ws,
-                    );
+                    if k.is_impulse(hh) {
+                        x.copy_from_slice(plane(d, l, n));
+                    } else {
+                        self.conv.inverse_mul(
+                            plane(d_hat, l, spec),
+                            &k.gx[hh],
+                            &k.gy[hh],
+                            &k.band[hh],
+                            x,
+                            ws,
+                        );
+                    }
                     let el = plane(&self.e, l, n);
                     let dl = plane(d, l, n);
                     let ch = plane(c, hh * r + l, n);
@@ -337,6 +360,9 @@ impl<T: Real> Problem<T> {
             .map_init(
                 || self.ws(),
                 |s, hh| {
+                    if k.is_impulse(hh) {
+                        return 0.0;
+                    }
                     let wh = plane(w, hh, n);
                     let mut total = 0.0;
                     let kd = [&k.gx[hh][..], &k.gy[hh][..], &k.dgx[hh][..], &k.dgy[hh][..]];

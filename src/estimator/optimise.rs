@@ -87,8 +87,7 @@ pub struct Progress {
 /// when a width moved by more than ~10%.
 fn near(a: &[f64], b: &[f64]) -> bool {
     a.len() == b.len()
-        && a
-            .iter()
+        && a.iter()
             .zip(b)
             .all(|(x, y)| x == y || (x / y).ln().abs() <= 0.1)
 }

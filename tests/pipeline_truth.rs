@@ -1,0 +1,70 @@
+//! The measurement chain end to end against the simulator's truth: the real
+//! `scatterscan demo` (a reference capture and a material scan on hw-sim at
+//! the paper's settings, 256x256 ROI and 8 Gaussians, both estimator paths
+//! on the same scan) and its relit errors, which it computes against
+//! hw-sim's own transport of its material (`hw_sim::Rig::truth_under`),
+//! never against the estimator's prediction.
+//!
+//! hw-sim's material scatters part of its light closer than the separation
+//! stripes' period, so the paper's separated path is biased
+//! (`tests/separation_truth.rs`); the joint fit of the total images must
+//! not be.
+
+use serde_json::Value;
+use std::process::Command;
+
+fn demo() -> Value {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = Command::new(env!("CARGO_BIN_EXE_scatterscan"))
+        .args(["demo", "--out"])
+        .arg(dir.path().join("sessions"))
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run scatterscan demo");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "demo failed: {stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let last = stdout.lines().last().expect("demo printed nothing");
+    println!("{stdout}");
+    serde_json::from_str(last).expect("the demo's last line is JSON")
+}
+
+fn get(v: &Value, key: &str) -> f64 {
+    v[key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("demo JSON lacks number {key}: {v}"))
+}
+
+#[test]
+fn joint_fit_of_total_images_relights_close_to_the_truth_and_beats_the_separated_path() {
+    let v = demo();
+    assert_eq!(v["input"], "total", "the joint fit is the default: {v}");
+    for light in ["", "line_", "disc_"] {
+        let joint = get(&v, &format!("relit_{light}rel_rmse"));
+        let separated = get(&v, &format!("separated_relit_{light}rel_rmse"));
+        assert!(
+            joint < 0.75 * separated,
+            "relit {light}: joint {joint:.4} is not clearly better than separated {separated:.4}"
+        );
+    }
+    // Bounds from the measured figures (docs/performance.md) with room for
+    // the platform's floating-point differences, not the targets.
+    let uniform = get(&v, "relit_rel_rmse");
+    let line = get(&v, "relit_line_rel_rmse");
+    let disc = get(&v, "relit_disc_rel_rmse");
+    assert!(uniform < 0.025, "relit uniform {uniform:.4}");
+    assert!(line < 0.05, "relit line {line:.4}");
+    assert!(disc < 0.025, "relit disc {disc:.4}");
+    // The separated path shows the separation's bias: it loses the
+    // short-range light, a few per cent of the flood.
+    let sep_uniform = get(&v, "separated_relit_rel_rmse");
+    assert!(sep_uniform > 0.02, "separated uniform {sep_uniform:.4}");
+    // The fit of the total images reaches the data's noise: the held-out
+    // products are predicted about as well as the fitted ones.
+    let fit = get(&v, "rel_residual");
+    let held = get(&v, "heldout_rel_rmse");
+    assert!(held < 1.2 * fit, "held-out {held:.4} vs fit {fit:.4}");
+}
