@@ -837,7 +837,7 @@ mod tests {
         let all = all_patterns();
         assert_eq!(all[0], PatternId::Black);
         assert_eq!(all[1], PatternId::White);
-        assert_eq!(all[2..34], reference[..]);
+        assert_eq!(all[2..34], reference[..32]);
         assert_eq!(all[38..], material[..]);
     }
 

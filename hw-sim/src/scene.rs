@@ -43,17 +43,22 @@
 //! separation stripes have a 4-pixel (0.2 mm) period on the default rig:
 //! each material has a *multiple-scattering* part a few tenths of a
 //! millimetre wide (diffusion `d` = 4–8 px, Gaussians of 12–16 px) and a
-//! *low-order* part within about one mean free path of the entry point
-//! (exponentials of 0.5 and 0.7 px, a Gaussian of 0.5 px: 25–35 µm, what
-//! dense media with scattering coefficients of some 30 per mm give), which
-//! is shorter than the stripe period and holds 18–32 % of the subsurface
-//! albedo; surface reflection 3.5–4.5 % (Fresnel at normal incidence for
-//! n ≈ 1.46–1.54). "milky" (wax, soap): diffusion d = 7 px, 0.40;
-//! exponential ℓ = 0.5 px, 0.15; surface 0.035. "amber" (jade-like, the
-//! most translucent): diffusion d = 8 px, 0.35; Gaussian σ = 16 px, 0.10;
-//! exponential ℓ = 0.7 px, 0.10; surface 0.04. "dense" (marble-like):
-//! diffusion d = 4 px, 0.30; Gaussian σ = 0.5 px, 0.18; Gaussian
-//! σ = 12 px, 0.08; surface 0.045.
+//! *low-order* part within about one scattering mean free path of the
+//! entry point (exponentials of 1.0 and 1.2 px, a Gaussian of 1.0 px:
+//! 50–60 µm; marble's reduced scattering coefficient of about 2.2 per mm
+//! with a forward-peaked phase function, g ≈ 0.9, gives a scattering mean
+//! free path of about 45 µm), which is shorter than the stripe period and
+//! holds 18–32 % of the subsurface albedo; surface reflection 3.5–4.5 %
+//! (Fresnel at normal incidence for n ≈ 1.46–1.54). "milky" (wax, soap):
+//! diffusion d = 7 px, 0.40; exponential ℓ = 1.0 px, 0.15; surface 0.035.
+//! "amber" (jade-like, the most translucent): diffusion d = 8 px, 0.35;
+//! Gaussian σ = 16 px, 0.10; exponential ℓ = 1.2 px, 0.10; surface 0.04.
+//! "dense" (marble-like): diffusion d = 4 px, 0.30; Gaussian σ = 1.0 px,
+//! 0.18; Gaussian σ = 12 px, 0.08; surface 0.045. (A first version put the
+//! low-order light at 0.5–0.7 px, 25–35 µm: half of it then left the
+//! material in the pixel it entered, where no camera at this pitch can
+//! tell it from surface reflection, and no lab's material scatters that
+//! tightly with a forward-peaked phase function.)
 //!
 //! Why: the material used to have diffusion lengths of 1.2–6 px
 //! (0.06–0.3 mm, short for multiple scattering) and little mass below one
@@ -273,7 +278,7 @@ impl Translucent {
                     },
                     Lobe::Exponential {
                         weight: 0.15,
-                        length_px: 0.5,
+                        length_px: 1.0,
                     },
                 ],
                 0.035,
@@ -292,7 +297,7 @@ impl Translucent {
                     },
                     Lobe::Exponential {
                         weight: 0.10,
-                        length_px: 0.7,
+                        length_px: 1.2,
                     },
                 ],
                 0.04,
@@ -307,7 +312,7 @@ impl Translucent {
                     },
                     Lobe::Gaussian {
                         weight: 0.18,
-                        sigma_px: 0.5,
+                        sigma_px: 1.0,
                     },
                     Lobe::Gaussian {
                         weight: 0.08,
