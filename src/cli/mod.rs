@@ -38,7 +38,7 @@ pub enum Command {
     Scan(scan::Args),
     /// Re-run HDR, separation and estimation offline from a recorded session.
     Replay(replay::Args),
-    /// Predict the subsurface image under a light from a stored estimate (EXR + PNG preview).
+    /// Predict the subsurface (or total) image under a light from a stored estimate (EXR + PNG).
     Render(render::Args),
     /// Write a session's stored estimate as a LinSSS `.sss` file.
     ExportSss(export_sss::Args),

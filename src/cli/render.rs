@@ -1,7 +1,13 @@
-//! `scatterscan render SESSION --light SPEC --out FILE.exr`: the subsurface
-//! image a stored estimate predicts under an incident light
-//! ([`crate::estimator::relight`], eq. 8 on the ROI, no light or material
-//! outside it).
+//! `scatterscan render SESSION --light SPEC --out FILE.exr [--appearance
+//! subsurface|total]`: the image a stored estimate predicts under an
+//! incident light ([`crate::estimator::relight_as`], eq. 8 on the ROI, no
+//! light or material outside it): the subsurface light (the default, what
+//! the estimate is for), or the total appearance, the subsurface light plus
+//! the surface reflection `ρ ⊙ E`. The total appearance needs the surface
+//! reflectance `ρ`, which only an estimate fitted with `input = "total"`
+//! holds (`results/weights.exr` channels `rho.<C>`); asked of any other
+//! estimate (separated input, or a session estimated before `ρ` was
+//! fitted), render fails naming the session and writes nothing.
 //!
 //! `SESSION` is a session directory holding an estimate (`results/` of a
 //! material session, of a replayed one, or of a re-estimate). Lights, in
@@ -30,8 +36,8 @@
 //!   full white scale the image by the plate's full-white irradiance (an
 //!   estimation pattern's irradiance where it peaks, S = 1).
 //!
-//! The relit image is in the units of the material's separated global
-//! light the estimate was fitted to (light × albedo).
+//! The relit image is in the units of the material's light the estimate
+//! was fitted to (light × albedo; `ρ` is an albedo too).
 //!
 //! Writes `FILE.exr` (one FLOAT channel per colour channel of the estimate,
 //! `Y` or `R`, `G`, `B`) and the preview `FILE.png` beside it: each value
@@ -41,10 +47,11 @@
 //! is written, and each is written atomically (temp, fsync, rename), so a
 //! failure leaves no partial file. The last output line is one JSON object:
 //! `out`, `preview`, `preview_white` (the value shown as white), `channels`,
-//! `width`, `height`, `light`, `session`.
+//! `width`, `height`, `light`, `appearance` (`subsurface` or `total`),
+//! `session`.
 
 use crate::engine::process::{self, StoredEstimate};
-use crate::estimator::relight;
+use crate::estimator::{relight_as, Appearance};
 use crate::image::Plane;
 use crate::session::atomic::write_atomic;
 use crate::session::exr_io::encode_planes;
@@ -64,13 +71,39 @@ pub struct Args {
     /// pixels are 1; an image's values are irradiance in the estimate's
     /// units: the reference plate's HDR radiance / plate albedo (DN/s at
     /// unit gain for a captured session), so 1 is unit irradiance, not the
-    /// projector's white. The output is in the units of the separated
-    /// global light (see docs/estimator.md).
+    /// projector's white. The output is in the units of the material
+    /// images the estimate was fitted to (see docs/estimator.md).
     #[arg(long, default_value = "uniform")]
     pub light: String,
     /// Output EXR; the PNG preview goes beside it with the extension `.png`.
     #[arg(long)]
     pub out: PathBuf,
+    /// What to predict: the subsurface light (eq. 8), or the total
+    /// appearance, subsurface plus the surface reflection ρ ⊙ E. total needs
+    /// an estimate fitted with input = "total" (it stores ρ as
+    /// results/weights.exr channels rho.<C>); on any other it is an error.
+    #[arg(long, value_enum, default_value_t = AppearanceArg::Subsurface)]
+    pub appearance: AppearanceArg,
+}
+
+/// `--appearance`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AppearanceArg {
+    /// Light that entered the material and left it elsewhere (eq. 8): what
+    /// the estimate is for.
+    Subsurface,
+    /// Subsurface light plus the surface reflection ρ ⊙ E: what a camera
+    /// sees (needs ρ, fitted with input = "total").
+    Total,
+}
+
+impl From<AppearanceArg> for Appearance {
+    fn from(a: AppearanceArg) -> Appearance {
+        match a {
+            AppearanceArg::Subsurface => Appearance::Subsurface,
+            AppearanceArg::Total => Appearance::Total,
+        }
+    }
 }
 
 /// An incident light, as `--light` gives it; defaults (`None`) are
@@ -354,6 +387,31 @@ pub fn stored_estimate(dir: &Path) -> anyhow::Result<StoredEstimate> {
         .with_context(|| format!("reading the estimate stored in {}", dir.display()))
 }
 
+/// `--appearance total` needs the surface reflectance `ρ` of every colour
+/// channel; an estimate without it (separated input, or stored before `ρ`
+/// was fitted) is refused rather than rendered as its subsurface image.
+fn check_surface(dir: &Path, estimate: &StoredEstimate) -> anyhow::Result<()> {
+    let missing: Vec<String> = estimate
+        .channels
+        .iter()
+        .zip(&estimate.models)
+        .filter(|(_, m)| m.surface.is_none())
+        .map(|(c, _)| format!("{}{c}", process::SURFACE_PREFIX))
+        .collect();
+    if !missing.is_empty() {
+        bail!(
+            "--appearance total: session {} has no surface reflectance ρ ({} lacks {}): \
+             no surface reflectance was fitted, as for an estimate of separated images or one \
+             stored before ρ existed. Estimate with input = \"total\" to render the total \
+             appearance, or render --appearance subsurface",
+            dir.display(),
+            process::WEIGHTS_FILE,
+            missing.join(", ")
+        );
+    }
+    Ok(())
+}
+
 /// What the preview shows as white: the 99.5th percentile of all values
 /// (the value of rank ⌈0.995 n⌉ in ascending order), or the maximum if that
 /// is not positive, or 1 for an all-black image.
@@ -417,6 +475,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let preview = args.out.with_extension("png");
     let estimate = stored_estimate(&args.session)?;
+    let appearance = Appearance::from(args.appearance);
+    if appearance == Appearance::Total {
+        check_surface(&args.session, &estimate)?;
+    }
     let (w, h) = (estimate.models[0].width(), estimate.models[0].height());
     let lights = light
         .planes(w, h)
@@ -433,8 +495,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .zip(&estimate.channels)
         .enumerate()
         .map(|(i, (model, c))| {
-            relight(model, &lights[i % lights.len()])
-                .with_context(|| format!("relighting channel {c}"))
+            let light = std::slice::from_ref(&lights[i % lights.len()]);
+            let mut image = relight_as(model, light, appearance)
+                .with_context(|| format!("relighting channel {c}"))?;
+            Ok(image.remove(0))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     let named: Vec<(&str, &Plane<f32>)> = estimate
@@ -459,6 +523,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "width": w,
             "height": h,
             "light": args.light,
+            "appearance": appearance,
             "session": args.session,
         })
     );
