@@ -28,6 +28,8 @@ struct Chan {
     name: &'static str,
     sigmas: Vec<f64>,
     weights: Vec<Plane<f32>>,
+    /// Surface reflectance `ρ`, as an estimate of total images has it.
+    rho: Option<Plane<f32>>,
 }
 
 /// Eq. 8 summed directly: `L(p) = Σ_h Σ_q ½ G_h(p - q) E(q) (W_h(q) + W_h(p))`.
@@ -61,7 +63,8 @@ fn expected(c: &Chan, light: &Plane<f32>) -> Vec<f64> {
 
 /// Writes a material session `root/id` by hand (`docs/session-format.md`):
 /// the manifest, `results/estimate.json` with each channel's widths and
-/// `results/weights.exr` with `w<h>.<C>`.
+/// `results/weights.exr` with `w<h>.<C>` (and `rho.<C>` where a channel has
+/// `ρ`).
 fn make_session(root: &Path, id: &str, chans: &[Chan]) -> PathBuf {
     let dir = root.join(id);
     std::fs::create_dir_all(dir.join("results")).unwrap();
@@ -106,15 +109,15 @@ fn make_session(root: &Path, id: &str, chans: &[Chan]) -> PathBuf {
         serde_json::to_vec_pretty(&summary).unwrap(),
     )
     .unwrap();
-    let names: Vec<String> = chans
+    let named: Vec<(String, &Plane<f32>)> = chans
         .iter()
-        .flat_map(|c| (0..c.weights.len()).map(move |h| format!("w{h}.{}", c.name)))
+        .flat_map(|c| {
+            let weights = c.weights.iter().enumerate();
+            let weights = weights.map(|(h, w)| (format!("w{h}.{}", c.name), w));
+            weights.chain(c.rho.iter().map(|r| (format!("rho.{}", c.name), r)))
+        })
         .collect();
-    let planes: Vec<(&str, &Plane<f32>)> = names
-        .iter()
-        .map(String::as_str)
-        .zip(chans.iter().flat_map(|c| c.weights.iter()))
-        .collect();
+    let planes: Vec<(&str, &Plane<f32>)> = named.iter().map(|(n, p)| (n.as_str(), *p)).collect();
     scatterscan::session::write_planes_file(&dir.join("results/weights.exr"), &planes).unwrap();
     dir
 }
@@ -129,6 +132,7 @@ fn mono() -> Vec<Chan> {
             .iter()
             .map(|&a| Plane::from_fn(W, H, |x, _| a * (1.0 + x as f32 / W as f32)))
             .collect(),
+        rho: None,
     }]
 }
 
@@ -138,12 +142,41 @@ fn rgb() -> Vec<Chan> {
         name,
         sigmas,
         weights: w.iter().map(|&v| Plane::filled(W, H, v)).collect(),
+        rho: None,
     };
     vec![
         chan("R", vec![4.0, 1.0], &[0.6, 0.2]),
         chan("G", vec![2.5, 0.8], &[0.3, 0.25]),
         chan("B", vec![1.5, 0.6], &[0.1, 0.4]),
     ]
+}
+
+/// A surface reflectance `ρ` that varies across the ROI (a transposed or
+/// shifted plane would show), positive everywhere.
+fn rho_plane(base: f32) -> Plane<f32> {
+    Plane::from_fn(W, H, |x, y| {
+        base * (1.0 + 0.5 * y as f32 / H as f32) + 0.002 * (x % 5) as f32
+    })
+}
+
+/// `chans` as an estimate of total images: each channel with its own `ρ`.
+fn with_rho(mut chans: Vec<Chan>) -> Vec<Chan> {
+    for (k, c) in chans.iter_mut().enumerate() {
+        c.rho = Some(rho_plane(0.04 + 0.03 * k as f32));
+    }
+    chans
+}
+
+/// The total appearance: the surface reflection `ρ(p) E(p)` plus eq. 8
+/// summed directly ([`expected`]).
+fn expected_total(c: &Chan, light: &Plane<f32>) -> Vec<f64> {
+    let rho = c.rho.as_ref().expect("a channel with ρ");
+    let mut out = expected(c, light);
+    for (i, o) in out.iter_mut().enumerate() {
+        let (x, y) = (i % W, i / W);
+        *o += f64::from(rho.get(x, y)) * f64::from(light.get(x, y));
+    }
+    out
 }
 
 fn run(args: &[&str]) -> (bool, String, String) {
@@ -153,15 +186,25 @@ fn run(args: &[&str]) -> (bool, String, String) {
 /// `render SESSION --light LIGHT --out OUT`, which must succeed; returns
 /// its JSON line.
 fn render(session: &Path, light: &str, out: &Path) -> Value {
-    let (ok, stdout, stderr) = run(&[
+    render_with(session, light, out, &[])
+}
+
+/// `render` with extra arguments (`--appearance ...`), which must succeed.
+fn render_with(session: &Path, light: &str, out: &Path, extra: &[&str]) -> Value {
+    let mut args = vec![
         "render",
         session.to_str().unwrap(),
         "--light",
         light,
         "--out",
         out.to_str().unwrap(),
-    ]);
-    assert!(ok, "render --light {light} failed:\n{stdout}\n{stderr}");
+    ];
+    args.extend_from_slice(extra);
+    let (ok, stdout, stderr) = run(&args);
+    assert!(
+        ok,
+        "render --light {light} {extra:?} failed:\n{stdout}\n{stderr}"
+    );
     serde_json::from_str(stdout.lines().last().expect("output")).expect("last line is JSON")
 }
 
@@ -227,6 +270,7 @@ fn lights_predict_eq8_over_the_whole_roi() {
     let out = dir.path().join("uniform.exr");
     let line = render(&session, "uniform", &out);
     assert_eq!(line["channels"], json!(["Y"]));
+    assert_eq!(line["appearance"], json!("subsurface"), "the default");
     assert_eq!(
         (line["width"].as_u64(), line["height"].as_u64()),
         (Some(64), Some(64))
@@ -533,7 +577,11 @@ fn mono_preview_is_tone_mapped_as_documented() {
 #[test]
 fn export_sss_writes_the_stored_weights_and_widths() {
     let dir = tempfile::tempdir().unwrap();
-    for (id, chans) in [("mat-hand-mono", mono()), ("mat-hand-rgb", rgb())] {
+    for (id, make) in [
+        ("mat-hand-mono", mono as fn() -> Vec<Chan>),
+        ("mat-hand-rgb", rgb),
+    ] {
+        let chans = make();
         let session = make_session(dir.path(), id, &chans);
         let file = dir.path().join(format!("{id}.sss"));
         let (ok, stdout, stderr) = run(&[
@@ -573,7 +621,195 @@ fn export_sss_writes_the_stored_weights_and_widths() {
             }
             assert_eq!(got.weights, want.weights, "{id} channel {k}: weights");
         }
+
+        // The `.sss` file is the subsurface model: an estimate with `ρ`
+        // exports the very same bytes (LinSSS has no surface term).
+        let rho_id = format!("{id}-rho");
+        let rho_session = make_session(dir.path(), &rho_id, &with_rho(make()));
+        let rho_file = dir.path().join(format!("{rho_id}.sss"));
+        let (ok, stdout, stderr) = run(&[
+            "export-sss",
+            rho_session.to_str().unwrap(),
+            "--out",
+            rho_file.to_str().unwrap(),
+        ]);
+        assert!(ok, "export-sss with ρ failed:\n{stdout}\n{stderr}");
+        assert!(
+            std::fs::read(&rho_file).unwrap() == bytes,
+            "{id}: the .sss of an estimate with ρ differs from the one without"
+        );
     }
+}
+
+#[test]
+fn read_estimate_keeps_the_surface_reflectance() {
+    use scatterscan::engine::process::read_estimate;
+    use scatterscan::session::Session;
+    let dir = tempfile::tempdir().unwrap();
+    for (id, chans) in [
+        ("mat-hand-mono-rho", with_rho(mono())),
+        ("mat-hand-rgb-rho", with_rho(rgb())),
+        ("mat-hand-rgb", rgb()),
+    ] {
+        let session = make_session(dir.path(), id, &chans);
+        let stored = read_estimate(&Session::open(&session).unwrap()).expect("read_estimate");
+        let names: Vec<&str> = chans.iter().map(|c| c.name).collect();
+        assert_eq!(stored.channels, names, "{id}");
+        for (m, c) in stored.models.iter().zip(&chans) {
+            assert_eq!(m.weights, c.weights, "{id} {}: weights", c.name);
+            assert_eq!(m.sigmas_px, c.sigmas, "{id} {}: widths", c.name);
+            assert_eq!(m.surface, c.rho, "{id} {}: rho.{}", c.name, c.name);
+        }
+    }
+}
+
+#[test]
+fn total_appearance_adds_the_surface_reflection() {
+    let dir = tempfile::tempdir().unwrap();
+    let chans = with_rho(mono());
+    let session = make_session(dir.path(), "mat-hand-total", &chans);
+    let c = &chans[0];
+    let total = ["--appearance", "total"];
+
+    // Uniform light: at the centre, Σ_h W_h + ρ.
+    let out = dir.path().join("total-uniform.exr");
+    let line = render_with(&session, "uniform", &out, &total);
+    assert_eq!(line["appearance"], json!("total"));
+    let y = channel(&read_exr(&out), "Y").to_vec();
+    let centre: f64 = [0.5, 0.3, 0.15].iter().map(|a| a * 1.5).sum::<f64>()
+        + f64::from(c.rho.as_ref().unwrap().get(32, 32));
+    let got = f64::from(y[32 * W + 32]);
+    assert!(
+        (got - centre).abs() < 1e-5 * centre,
+        "total uniform centre {got}, expected {centre}"
+    );
+    assert_close(
+        &y,
+        &expected_total(c, &light_plane(|_, _| 1.0)),
+        "total uniform",
+    );
+
+    let ramp = light_plane(|x, y| if y < 40 { (x % 7) as f32 * 0.25 } else { 0.0 });
+    let ramp_file = dir.path().join("ramp.exr");
+    scatterscan::session::write_planes_file(&ramp_file, &[("Y", &ramp)]).unwrap();
+    let ramp_spec = format!("image:{}", ramp_file.display());
+    let disc = |x: usize, y: usize| {
+        let (u, v) = (x as f64 - 12.0, y as f64 - 40.5);
+        (u * u + v * v <= 5.5 * 5.5) as u8 as f32
+    };
+    for (spec, light) in [
+        ("disc:r=5.5,cx=12,cy=40.5", light_plane(disc)),
+        (
+            "point:x=10,y=50",
+            light_plane(|x, y| ((x, y) == (10, 50)) as u8 as f32),
+        ),
+        (ramp_spec.as_str(), ramp.clone()),
+    ] {
+        let out = dir.path().join("total.exr");
+        let line = render_with(&session, spec, &out, &total);
+        assert_eq!(line["appearance"], json!("total"), "{spec}");
+        let exr = read_exr(&out);
+        assert_close(channel(&exr, "Y"), &expected_total(c, &light), spec);
+        check_preview(
+            &dir.path().join("total.png"),
+            &exr,
+            &["Y"],
+            line["preview_white"].as_f64().unwrap(),
+        );
+        // The default, and asked for: the subsurface image, ρ left out.
+        for extra in [&[][..], &["--appearance", "subsurface"]] {
+            let out = dir.path().join("sub.exr");
+            let line = render_with(&session, spec, &out, extra);
+            assert_eq!(line["appearance"], json!("subsurface"), "{spec} {extra:?}");
+            assert_close(
+                channel(&read_exr(&out), "Y"),
+                &expected(c, &light),
+                &format!("{spec} {extra:?}"),
+            );
+        }
+    }
+
+    // RGB: each channel's own ρ under its own light (an RGB PNG, v / 255).
+    let chans = with_rho(rgb());
+    let session = make_session(dir.path(), "mat-hand-total-rgb", &chans);
+    let rgb_light: Vec<[u8; 3]> = (0..W * H)
+        .map(|i| {
+            let (x, y) = (i % W, i / W);
+            [
+                if x < 20 { 255 } else { 0 },
+                if (x + y) % 9 == 0 { 128 } else { 0 },
+                if (x, y) == (40, 12) { 255 } else { 0 },
+            ]
+        })
+        .collect();
+    let png_light = dir.path().join("rgb-light.png");
+    write_png(
+        &png_light,
+        W,
+        H,
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        &rgb_light.concat(),
+    );
+    let out = dir.path().join("total-rgb.exr");
+    let line = render_with(
+        &session,
+        &format!("image:{}", png_light.display()),
+        &out,
+        &total,
+    );
+    assert_eq!(line["appearance"], json!("total"));
+    let exr = read_exr(&out);
+    for (k, c) in chans.iter().enumerate() {
+        let light = light_plane(|x, y| f32::from(rgb_light[y * W + x][k]) / 255.0);
+        assert_close(channel(&exr, c.name), &expected_total(c, &light), c.name);
+    }
+}
+
+#[test]
+fn total_appearance_without_rho_fails_naming_the_session() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("never.exr");
+    let o = out.to_str().unwrap();
+    // An estimate of separated images (or one stored before ρ): no `rho.Y`.
+    let session = make_session(dir.path(), "mat-hand-separated", &mono());
+    let s = session.to_str().unwrap();
+    fails(
+        &["render", s, "--appearance", "total", "--out", o],
+        &out,
+        &[
+            "mat-hand-separated",
+            "no surface reflectance was fitted",
+            "rho.Y",
+            "weights.exr",
+            "input = \"total\"",
+        ],
+    );
+    // ρ for some colour channels only: the missing ones are named.
+    let mut chans = rgb();
+    chans[0].rho = Some(rho_plane(0.05));
+    let partial = make_session(dir.path(), "mat-hand-partial", &chans);
+    fails(
+        &[
+            "render",
+            partial.to_str().unwrap(),
+            "--appearance",
+            "total",
+            "--out",
+            o,
+        ],
+        &out,
+        &["mat-hand-partial", "rho.G, rho.B"],
+    );
+    // Not an appearance.
+    fails(
+        &["render", s, "--appearance", "glossy", "--out", o],
+        &out,
+        &["glossy", "subsurface", "total"],
+    );
+    // The same session renders its subsurface image.
+    let line = render_with(&session, "uniform", &out, &["--appearance", "subsurface"]);
+    assert_eq!(line["appearance"], json!("subsurface"));
 }
 
 /// Runs `render` expecting failure: the message must contain every one of
