@@ -682,6 +682,10 @@ bits = 8
     );
     let session = Session::open(&dir).unwrap();
     assert_eq!(session.status(), &Status::Completed);
-    assert_eq!(session.journal().len(), 33 * 2);
+    assert_eq!(
+        session.journal().len(),
+        161 * 2,
+        "dark, 32 estimation patterns, 128 products"
+    );
     assert_eq!(session.manifest().runs.len(), 2);
 }

@@ -1108,7 +1108,7 @@ fn engine_scan_through_the_real_window() {
     };
     assert_eq!(reference.state, JobState::Completed, "{reference:?}");
     assert_eq!(scan.state, JobState::Completed, "{scan:?}");
-    assert_eq!(reference.progress.frames_done, 33);
+    assert_eq!(reference.progress.frames_done, 161);
     assert_eq!(scan.progress.frames_done, 129);
     let result = scan.result.as_ref().expect("an estimate");
     let sigmas = result["channels"][0]["sigmas_px"].as_array().unwrap();
@@ -1117,7 +1117,7 @@ fn engine_scan_through_the_real_window() {
 
     let reference = Session::open_in(state.path(), &reference.session).unwrap();
     let scan = Session::open_in(state.path(), &scan.session).unwrap();
-    for (session, frames) in [(&reference, 33), (&scan, 129)] {
+    for (session, frames) in [(&reference, 161), (&scan, 129)] {
         assert_eq!(*session.status(), Status::Completed);
         assert_eq!(session.planned_frames().len(), frames);
         assert_eq!(

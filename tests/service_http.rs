@@ -286,7 +286,7 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
     let text = String::from_utf8(text).unwrap();
     assert_eq!(s, 200);
     assert!(
-        text.contains("scatterscan_frames_captured_total 33\n"),
+        text.contains("scatterscan_frames_captured_total 161\n"),
         "{text}"
     );
     assert!(

@@ -13,9 +13,9 @@ use service_support::{final_status, Server};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-/// Frames of a reference capture (dark + 32 patterns) and of a material
-/// scan (dark + 128) with a 2-exposure bracket.
-const REFERENCE_FRAMES: u64 = 33 * 2;
+/// Frames of a reference capture (dark + 32 estimation patterns + 128
+/// products) and of a material scan (dark + 128) with a 2-exposure bracket.
+const REFERENCE_FRAMES: u64 = 161 * 2;
 const SCAN_FRAMES: u64 = 129 * 2;
 
 fn config(clock: &str, exposures: &str, extra: &str) -> String {

@@ -133,7 +133,7 @@ fn lit_truth(rig: &hw_sim::Rig, manifest: &Manifest, id: &str, subsurface_only: 
 async fn reference_and_scan_over_http_match_the_simulation_and_replay_identically() {
     let server = Server::start(CONFIG);
 
-    // Reference: 33 patterns x 3 exposures, followed to the end.
+    // Reference: 161 patterns x 3 exposures, followed to the end.
     let (status, job) = server.post("/v1/references", "{}").await;
     assert_eq!(status, 202, "{job}");
     let ref_id = job["id"].as_str().unwrap().to_string();
@@ -145,7 +145,7 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
         .filter(|(e, _)| e == "frame")
         .map(|(_, v)| v)
         .collect();
-    assert_eq!(frames.len(), 99, "one frame event per frame");
+    assert_eq!(frames.len(), 483, "one frame event per frame");
     assert!(frames
         .windows(2)
         .all(|w| w[1]["frames_done"].as_u64() > w[0]["frames_done"].as_u64()));
@@ -153,7 +153,7 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
         frames[0]["pattern"], "black",
         "the dark bracket comes first"
     );
-    assert_eq!(end["progress"]["frames_done"], 99);
+    assert_eq!(end["progress"]["frames_done"], 483);
 
     // Material scan against that reference, with estimation.
     let (status, job) = server.post("/v1/scans", "{}").await;

@@ -273,11 +273,11 @@ impl Translucent {
                 "milky",
                 vec![
                     Lobe::Diffusion {
-                        weight: 0.40,
+                        weight: 0.33,
                         d_px: 7.0,
                     },
                     Lobe::Exponential {
-                        weight: 0.15,
+                        weight: 0.25,
                         length_px: 1.0,
                     },
                 ],
@@ -288,7 +288,7 @@ impl Translucent {
                 "amber",
                 vec![
                     Lobe::Diffusion {
-                        weight: 0.35,
+                        weight: 0.30,
                         d_px: 8.0,
                     },
                     Lobe::Gaussian {
@@ -296,7 +296,7 @@ impl Translucent {
                         sigma_px: 16.0,
                     },
                     Lobe::Exponential {
-                        weight: 0.10,
+                        weight: 0.16,
                         length_px: 1.2,
                     },
                 ],
@@ -307,15 +307,15 @@ impl Translucent {
                 "dense",
                 vec![
                     Lobe::Diffusion {
-                        weight: 0.30,
+                        weight: 0.22,
                         d_px: 4.0,
                     },
                     Lobe::Gaussian {
-                        weight: 0.18,
+                        weight: 0.30,
                         sigma_px: 1.0,
                     },
                     Lobe::Gaussian {
-                        weight: 0.08,
+                        weight: 0.06,
                         sigma_px: 12.0,
                     },
                 ],
