@@ -262,7 +262,7 @@ async fn separation_bias_against_hw_sim_truth() {
     assert!((hdr_ratio - 1.0).abs() < 5e-3, "products: {hdr_ratio}");
     // Short-range subsurface light carries the stripes, so `2·min` misses
     // part of the global light and `max - min` counts it as direct
-    // (measured: 0.958 of the global, 1.55x the surface reflection; the
+    // (measured: 0.972 of the global, 1.36x the surface reflection; the
     // physically based acceptance data, whose low-order light is tighter:
     // about 0.90 and 2.1x).
     assert!(
@@ -286,7 +286,7 @@ async fn separation_bias_against_hw_sim_truth() {
         - freq_ratio.iter().cloned().fold(f64::MAX, f64::min);
     assert!(spread < 0.01, "per frequency: {freq_ratio:?}");
     // Relative RMSE: the bias plus the heterogeneous part of it (measured
-    // 0.061-0.066), far above the noise of one HDR image.
+    // 0.043-0.048), far above the noise of one HDR image.
     assert!(
         rel_rmse.iter().all(|e| (0.03..0.20).contains(e)),
         "relative RMSE of the global images: {rel_rmse:?}"
@@ -295,7 +295,7 @@ async fn separation_bias_against_hw_sim_truth() {
     // global amplitude that is short-range light, and the more of it is
     // lost; at any frequency above 0 that share is at least the one in the
     // mean (long-range light's response falls first), so every retention
-    // lies below the mean ratio (measured: 0.945, 0.934, 0.922, 0.912; the
+    // lies below the mean ratio (measured: 0.961, 0.951, 0.939, 0.932; the
     // acceptance data: 0.88, 0.82, 0.70, 0.53).
     assert!(
         retained.windows(2).all(|w| w[1] < w[0] - 0.005),

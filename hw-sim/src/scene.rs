@@ -68,12 +68,14 @@
 //! direct: milder and flatter in frequency than physically based
 //! acceptance data (10 % low; 12, 18, 30 and 47 % lost; 2.1x), so the
 //! simulation, scatterscan's only truth, understated the separation bias
-//! (measurement-physics.md §2). With the scales above it shows that kind
-//! of bias: 8.2 % low; 12, 16, 20 and 24 % of the amplitude lost; 2.0x
-//! (`tests/separation_truth.rs`, `docs/hdr-and-separation.md`). The
-//! material is not tuned to the acceptance figures: the remaining gap at
-//! 32 cycles is left as it is (part of it is the rig's optics: the
-//! defocus blur leaks direct light into the stripes' minimum). The widest
+//! (measurement-physics.md §2). With the scales above the bias has the
+//! acceptance data's shape at about a third of its size: 2.8 % low; 4, 5,
+//! 6 and 7 % of the amplitude lost; 1.36x (`tests/separation_truth.rs`,
+//! `docs/hdr-and-separation.md`; with the low-order light at 0.5–0.7 px,
+//! 8.2 %; 12–24 %; 2.0x). The material is not tuned to the acceptance
+//! figures: light tight enough to match them leaves the material in the
+//! pixel it entered (part of the gap is also the rig's optics: the defocus
+//! blur leaks direct light into the stripes' minimum). The widest
 //! lobes keep within the kernel support: d = 8 px loses 4 % of its mass
 //! beyond R = 64 px (9 % in the red of three bands, whose widths are 1.4x).
 //!
@@ -273,11 +275,11 @@ impl Translucent {
                 "milky",
                 vec![
                     Lobe::Diffusion {
-                        weight: 0.33,
+                        weight: 0.40,
                         d_px: 7.0,
                     },
                     Lobe::Exponential {
-                        weight: 0.25,
+                        weight: 0.15,
                         length_px: 1.0,
                     },
                 ],
@@ -288,7 +290,7 @@ impl Translucent {
                 "amber",
                 vec![
                     Lobe::Diffusion {
-                        weight: 0.30,
+                        weight: 0.35,
                         d_px: 8.0,
                     },
                     Lobe::Gaussian {
@@ -296,7 +298,7 @@ impl Translucent {
                         sigma_px: 16.0,
                     },
                     Lobe::Exponential {
-                        weight: 0.16,
+                        weight: 0.10,
                         length_px: 1.2,
                     },
                 ],
@@ -307,15 +309,15 @@ impl Translucent {
                 "dense",
                 vec![
                     Lobe::Diffusion {
-                        weight: 0.22,
+                        weight: 0.30,
                         d_px: 4.0,
                     },
                     Lobe::Gaussian {
-                        weight: 0.30,
+                        weight: 0.18,
                         sigma_px: 1.0,
                     },
                     Lobe::Gaussian {
-                        weight: 0.06,
+                        weight: 0.08,
                         sigma_px: 12.0,
                     },
                 ],
