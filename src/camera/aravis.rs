@@ -40,8 +40,8 @@ use aravis::glib::prelude::*;
 use aravis::prelude::*;
 
 use super::{
-    BayerPattern, Camera, CameraBackend, CameraError, CameraInfo, CameraListing, CameraSettings,
-    FrameMeta, FrameStatus, PixelFormat, RawFrame,
+    frame_id_is_newer, BayerPattern, Camera, CameraBackend, CameraError, CameraInfo, CameraListing,
+    CameraSettings, FrameMeta, FrameStatus, PixelFormat, RawFrame,
 };
 
 const BACKEND: &str = "aravis";
@@ -1162,12 +1162,6 @@ fn db_to_linear(db: f64) -> f64 {
 
 fn linear_to_db(gain: f64) -> f64 {
     20.0 * gain.log10()
-}
-
-/// GigE Vision 1.x block ids are 16 bits and wrap from 65535 to 1 (0 is
-/// never used); later ids are 64 bits and do not wrap in practice.
-fn frame_id_is_newer(id: u64, last: u64) -> bool {
-    id > last || ((0xFF00..=0xFFFF).contains(&last) && (1..0x100).contains(&id))
 }
 
 /// GenICam Pixel Format Naming Convention: the device formats the scan can

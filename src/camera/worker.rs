@@ -120,7 +120,9 @@ fn serve(
                 let failed = r.is_err();
                 let r = match r {
                     Ok(Ok(frame)) => {
-                        if last_frame_id.is_some_and(|prev| frame.meta.frame_id <= prev) {
+                        if last_frame_id.is_some_and(|prev| {
+                            !super::frame_id_is_newer(frame.meta.frame_id, prev)
+                        }) {
                             Err(CameraError::Device {
                                 camera: id.clone(),
                                 why: format!(
@@ -298,6 +300,8 @@ mod tests {
         Panic,
         Hang(Duration),
         RepeatId,
+        /// GigE Vision 1.x: 16-bit block ids, 65535 then 1.
+        Wrap16,
     }
 
     struct TestCamera {
@@ -328,6 +332,7 @@ mod tests {
                 Behaviour::Hang(d) => std::thread::sleep(d),
                 Behaviour::RepeatId => {}
                 Behaviour::Normal => self.next_id += 1,
+                Behaviour::Wrap16 => self.next_id = self.next_id % 0xFFFF + 1,
             }
             std::thread::sleep(Duration::from_secs_f64(exposure_s));
             Ok(RawFrame {
@@ -365,7 +370,11 @@ mod tests {
                 gain_range: (1.0, 1.0),
             },
             behaviour: b,
-            next_id: 0,
+            next_id: if matches!(b, Behaviour::Wrap16) {
+                0xFFFD
+            } else {
+                0
+            },
             dropped: dropped.clone(),
             captures: captures.clone(),
         };
@@ -478,6 +487,20 @@ mod tests {
         // A reconfiguration may restart ids.
         w.configure(settings()).await.unwrap();
         assert!(w.capture(0.0).await.is_ok());
+    }
+
+    /// A long capture on a GigE Vision 1.x camera passes its 16-bit ids'
+    /// wrap (a reference of 161 patterns on the fake camera did).
+    #[tokio::test]
+    async fn sixteen_bit_frame_ids_wrap_without_being_called_stale() {
+        let (cam, _, _) = camera(Behaviour::Wrap16);
+        let w = CameraWorker::spawn_with(cam, quick()).unwrap();
+        let ids = [
+            w.capture(0.0).await.unwrap().meta.frame_id,
+            w.capture(0.0).await.unwrap().meta.frame_id,
+            w.capture(0.0).await.unwrap().meta.frame_id,
+        ];
+        assert_eq!(ids, [0xFFFE, 0xFFFF, 1]);
     }
 
     #[tokio::test]
