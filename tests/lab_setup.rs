@@ -282,9 +282,11 @@ fn lab_setup_walkthrough_on_the_simulated_rig() {
     // example config's 5-exposure bracket.
     assert_eq!(planned, (1 + 128) * 5, "{session}");
     let reference_session = get_json(&rt, &format!("{}/v1/sessions/{reference_id}", service.base));
+    // A reference: the dark bracket, the 32 estimation patterns and the
+    // 128 products (the joint fit's irradiance).
     assert_eq!(
         reference_session["frames_planned"].as_u64(),
-        Some((1 + 32) * 5),
+        Some((1 + 32 + 128) * 5),
         "{reference_session}"
     );
     assert!(
@@ -307,7 +309,7 @@ fn lab_setup_walkthrough_on_the_simulated_rig() {
     let (status, metrics) = get(&rt, &format!("{}/metrics", service.base));
     assert_eq!(status, 200);
     let frames = metric(&metrics, "scatterscan_frames_captured_total");
-    assert_eq!(frames as u64, planned + (1 + 32) * 5, "{metrics}");
+    assert_eq!(frames as u64, planned + (1 + 32 + 128) * 5, "{metrics}");
     assert_eq!(metric(&metrics, "scatterscan_frames_failed_total"), 0.0);
 
     // `systemctl stop`: SIGTERM, and it exits promptly and cleanly.
