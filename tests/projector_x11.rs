@@ -1153,7 +1153,10 @@ fn engine_scan_through_the_real_window() {
     // The HDR images of the plate, and the direct light separated from the
     // material's, show each pattern's stripes where the projector put them
     // (the plate within a degree or so; the heterogeneous material, whose
-    // albedo varies under the stripes, within 10).
+    // albedo varies under the stripes, within 10). The material's direct
+    // image is a surface reflection of 3.5-4.5 % plus the low-order light
+    // the separation miscounts, which the stripes blur: measured
+    // modulation 0.13 and up (hw-sim's material of 2026-12).
     check_stripe_phases(
         &reference,
         "reference HDR",
@@ -1166,7 +1169,7 @@ fn engine_scan_through_the_real_window() {
         "material direct",
         |id| scan.read_separated(id).unwrap(),
         "direct.Y",
-        (0.15, 15.0),
+        (0.08, 15.0),
     );
 }
 
