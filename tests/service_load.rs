@@ -14,8 +14,8 @@ const POLLERS: usize = 100;
 const SUBSCRIBERS: usize = 10;
 /// Each poller's wait between two requests.
 const POLL_EVERY: Duration = Duration::from_millis(100);
-/// dark + 32 patterns, 2 exposures each.
-const FRAMES: u64 = 66;
+/// dark + 32 estimation patterns + 128 products, 2 exposures each.
+const FRAMES: u64 = 322;
 
 const CONFIG: &str = r#"
 [capture]
