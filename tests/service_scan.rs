@@ -307,8 +307,9 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
     let last: Value =
         serde_json::from_str(stdout.lines().last().unwrap()).expect("last line is JSON");
     assert_eq!(last["identical"], true, "{stdout}");
-    // 32 reference HDR + 128 material HDR + 32 separated + summary + weights.
-    assert_eq!(last["compared"], 32 + 128 + 32 + 2, "{stdout}");
+    // 160 reference HDR (32 estimation patterns, 128 products) + 128
+    // material HDR + 32 separated + summary + weights.
+    assert_eq!(last["compared"], 160 + 128 + 32 + 2, "{stdout}");
     // The replay stores the same LinSSS export.
     let replayed = std::fs::read(out.join(&mat_id).join("results/estimate.sss"))
         .expect("the replay has results/estimate.sss");
