@@ -103,14 +103,45 @@ pub struct CaptureConfig {
     /// rig's own value (the simulated plate's albedo; 0.99 on a real rig, a
     /// typical sintered-PTFE reflectance standard).
     pub plate_albedo: Option<f64>,
-    /// Camera region processed (the paper's 256x256 crop). `None`: the centred
-    /// `default_roi_size` square of the sensor.
+    /// Camera region reported (the paper's 256x256 crop): the results cover
+    /// it. `None`: the centred `default_roi_size` square of the sensor.
     pub roi: Option<Rect>,
     /// Side of the default centred ROI, pixels.
     pub default_roi_size: usize,
     /// Size of one camera pixel on the object, millimetres (widths are
     /// reported in pixels and in millimetres).
     pub pixel_pitch_mm: f64,
+    /// Margin captured and fitted around the ROI on every side, millimetres
+    /// on the object ([`CaptureConfig::margin_px`] in camera pixels): the
+    /// camera reads out the ROI grown by it (the captured region), the
+    /// pattern region lights all of that, the estimator fits weights there
+    /// too and reports only the ROI, so light scattering into the ROI from
+    /// around it is explained instead of inflating the border weights
+    /// (`docs/configuration.md`, "Margin").
+    pub margin_mm: f64,
+}
+
+/// The default [`CaptureConfig::margin_mm`]: 2 mm, 40 camera pixels at the
+/// default 0.05 mm pitch. On hw-sim's default materials (diffusion tails
+/// decaying over up to 1.2 mm, Gaussian lobes up to 0.8 mm) less than 1.5 %
+/// of the light a uniformly lit border pixel receives enters beyond 2 mm of
+/// it; at 1 mm it is up to 7.6 % (`docs/configuration.md`, "Margin").
+pub const DEFAULT_MARGIN_MM: f64 = 2.0;
+
+/// Largest [`CaptureConfig::margin_mm`] accepted, millimetres.
+pub const MAX_MARGIN_MM: f64 = 100.0;
+
+impl CaptureConfig {
+    /// The margin in camera pixels: `margin_mm / pixel_pitch_mm`, rounded
+    /// to the nearest pixel.
+    pub fn margin_px(&self) -> usize {
+        let px = (self.margin_mm / self.pixel_pitch_mm).round();
+        if px.is_finite() && px > 0.0 {
+            px as usize
+        } else {
+            0
+        }
+    }
 }
 
 /// The paper's bracket: 5 exposures spaced geometrically from 0.16 s to 3.0 s.
@@ -146,6 +177,7 @@ impl Default for CaptureConfig {
             roi: None,
             default_roi_size: 256,
             pixel_pitch_mm: 0.05,
+            margin_mm: DEFAULT_MARGIN_MM,
         }
     }
 }
@@ -482,6 +514,24 @@ impl Config {
                 "must be in (0, 1000] mm",
             ));
         }
+        if !(c.margin_mm.is_finite() && (0.0..=MAX_MARGIN_MM).contains(&c.margin_mm)) {
+            return Err(invalid(
+                "capture.margin_mm",
+                c.margin_mm,
+                format!("must be in [0, {MAX_MARGIN_MM}] mm"),
+            ));
+        }
+        if c.margin_px() > 10_000 {
+            return Err(invalid(
+                "capture.margin_mm",
+                c.margin_mm,
+                format!(
+                    "is {} camera pixels at capture.pixel_pitch_mm = {}: at most 10000",
+                    c.margin_px(),
+                    c.pixel_pitch_mm
+                ),
+            ));
+        }
         if !(p.black_leakage.is_finite() && (0.0..1.0).contains(&p.black_leakage)) {
             return Err(invalid(
                 "projector.black_leakage",
@@ -746,6 +796,36 @@ mod tests {
 
         let e = Config::from_toml("[estimator]\ngaussians = 0\n", Path::new("x")).unwrap_err();
         assert!(e.to_string().contains("estimator.gaussians"), "{e}");
+    }
+
+    #[test]
+    fn margin_is_in_pixels_of_the_pitch_and_range_checked() {
+        let c = Config::from_toml("", Path::new("x")).unwrap();
+        assert_eq!(c.capture.margin_mm, DEFAULT_MARGIN_MM);
+        assert_eq!(c.capture.margin_px(), 40);
+        let c = Config::from_toml(
+            "[capture]\nmargin_mm = 1.0\npixel_pitch_mm = 0.03\n",
+            Path::new("x"),
+        )
+        .unwrap();
+        assert_eq!(c.capture.margin_px(), 33);
+        let c = Config::from_toml("[capture]\nmargin_mm = 0\n", Path::new("x")).unwrap();
+        assert_eq!(c.capture.margin_px(), 0);
+        for bad in ["-0.5", "101.0", "nan"] {
+            let e = Config::from_toml(&format!("[capture]\nmargin_mm = {bad}\n"), Path::new("x"))
+                .unwrap_err();
+            assert!(e.to_string().contains("capture.margin_mm"), "{e}");
+        }
+        let e = Config::from_toml(
+            "[capture]\nmargin_mm = 50\npixel_pitch_mm = 0.001\n",
+            Path::new("x"),
+        )
+        .unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains("capture.margin_mm") && msg.contains("50000"),
+            "{msg}"
+        );
     }
 
     #[test]
