@@ -53,6 +53,7 @@ fn rig(w: usize, h: usize, bits: u8, bracket: Vec<f64>) -> Rig {
         },
         pattern_region: Rect::new(384, 144, 512, 512),
         roi: Rect::new(1000, 900, w, h),
+        reported_roi: None,
         exposure_bracket_s: bracket,
         gain: 1.000_000_000_000_000_2,
         plate_albedo: 0.99,

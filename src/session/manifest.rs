@@ -125,8 +125,16 @@ pub struct Rig {
     pub projector: ProjectorRecord,
     /// Where the patterns are drawn, in projector pixels.
     pub pattern_region: Rect,
-    /// Sensor region read out, in sensor pixels; every raw frame has its size.
+    /// Sensor region read out (the captured region), in sensor pixels;
+    /// every raw frame and every HDR and separated image has its size.
     pub roi: Rect,
+    /// The region the results cover (weights, surface reflectance, the
+    /// `.sss` export), in sensor pixels, inside `roi`; what lies between
+    /// the two is the margin, fitted and not reported. `None` (sessions
+    /// written before margins existed, hand-built ones): `roi` itself, no
+    /// margin.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reported_roi: Option<Rect>,
     /// Exposure times of one bracket, seconds; exposure index k is entry k.
     pub exposure_bracket_s: Vec<f64>,
     /// Linear analog gain (1.0 = unity).
@@ -155,6 +163,36 @@ fn one() -> f64 {
 }
 
 impl Rig {
+    /// The region the results cover, in sensor pixels: `reported_roi`, or
+    /// `roi` where the session has none.
+    pub fn reported(&self) -> Rect {
+        self.reported_roi.unwrap_or(self.roi)
+    }
+
+    /// [`Rig::reported`] in the coordinates of a captured frame (origin at
+    /// `roi`'s top-left pixel); `None` where it does not lie inside `roi`
+    /// (a manifest that passed [`Rig::validate`] always has it inside).
+    pub fn reported_in_frame(&self) -> Option<Rect> {
+        let r = self.reported();
+        let x = r.x.checked_sub(self.roi.x)?;
+        let y = r.y.checked_sub(self.roi.y)?;
+        let inner = Rect::new(x, y, r.width, r.height);
+        inner
+            .fits_in(self.roi.width, self.roi.height)
+            .then_some(inner)
+    }
+
+    /// The widest of the four margins between [`Rig::reported`] and `roi`,
+    /// pixels (0 without a margin or where the reported ROI lies outside).
+    pub fn margin_px(&self) -> usize {
+        let Some(i) = self.reported_in_frame() else {
+            return 0;
+        };
+        let right = self.roi.width - (i.x + i.width);
+        let bottom = self.roi.height - (i.y + i.height);
+        i.x.max(i.y).max(right).max(bottom)
+    }
+
     /// `sensor_model` as the HDR merge's type; the error names the field.
     pub fn sensor_model_as<T: serde::de::DeserializeOwned>(
         &self,
@@ -266,6 +304,19 @@ impl Rig {
                 )
             },
         )?;
+        if let Some(r) = self.reported_roi {
+            check(
+                path,
+                "rig.reported_roi",
+                self.reported_in_frame().is_some(),
+                || {
+                    format!(
+                        "{r:?} is empty or does not lie inside rig.roi {:?} (the captured region)",
+                        self.roi
+                    )
+                },
+            )?;
+        }
         if let Some(b) = cam.black_level {
             let Some(format) = cam.pixel_format else {
                 return Err(SessionError::field(
@@ -563,6 +614,40 @@ mod tests {
         });
         v["sensor_model"] = model;
         serde_json::from_value(v).unwrap()
+    }
+
+    #[test]
+    fn reported_roi_defaults_to_the_roi_and_must_lie_inside_it() {
+        let path = Path::new("s/manifest.json");
+        let mut rig = rig_with_sensor_model(serde_json::Value::Null);
+        rig.camera.sensor_width = 100;
+        rig.camera.sensor_height = 80;
+        rig.roi = Rect::new(10, 5, 60, 50);
+        assert_eq!(rig.reported(), rig.roi);
+        assert_eq!(rig.reported_in_frame(), Some(Rect::new(0, 0, 60, 50)));
+        assert_eq!(rig.margin_px(), 0);
+        rig.validate(path).unwrap();
+
+        // 12 px on the left, 8 above, 20 right, 2 below.
+        rig.reported_roi = Some(Rect::new(22, 13, 28, 40));
+        rig.validate(path).unwrap();
+        assert_eq!(rig.reported_in_frame(), Some(Rect::new(12, 8, 28, 40)));
+        assert_eq!(rig.margin_px(), 20);
+
+        for bad in [
+            Rect::new(9, 5, 10, 10),
+            Rect::new(10, 5, 61, 10),
+            Rect::new(10, 50, 10, 6),
+            Rect::new(20, 20, 0, 10),
+        ] {
+            rig.reported_roi = Some(bad);
+            assert_eq!(rig.reported_in_frame(), None, "{bad:?}");
+            assert_eq!(rig.margin_px(), 0);
+            match rig.validate(path).unwrap_err() {
+                SessionError::Field { field, .. } => assert_eq!(field, "rig.reported_roi"),
+                other => panic!("{other}"),
+            }
+        }
     }
 
     #[derive(Debug, Deserialize)]
