@@ -36,6 +36,12 @@ pub enum RigError {
     Sim(String),
     #[error("config: {0}")]
     Config(String),
+    #[error("config field `{field}` = {value}: {why}")]
+    Field {
+        field: &'static str,
+        value: String,
+        why: String,
+    },
     #[error("the {0} camera backend is not compiled in (build with --features {0})")]
     NotCompiled(&'static str),
 }
@@ -105,6 +111,45 @@ fn sim_bits(bits: u8) -> u8 {
 fn centred(size: usize, w: usize, h: usize) -> Rect {
     let s = size.min(w).min(h);
     Rect::new((w - s) / 2, (h - s) / 2, s, s)
+}
+
+/// The captured region for the reported `roi` on a `w x h` sensor: `roi`
+/// grown by `margin` pixels on every side, clipped to the sensor (an ROI
+/// near an edge keeps a narrower margin there, and the session records
+/// both regions). An error names the field when the ROI does not fit the
+/// sensor, or the ROI with its margin is wider or taller than the sensor.
+pub fn captured_region(roi: Rect, margin: usize, w: usize, h: usize) -> Result<Rect, RigError> {
+    if !roi.fits_in(w, h) {
+        return Err(RigError::Field {
+            field: "capture.roi",
+            value: format!("{roi:?}"),
+            why: format!("does not fit the {w}x{h} sensor"),
+        });
+    }
+    let (gw, gh) = (
+        roi.width.saturating_add(margin.saturating_mul(2)),
+        roi.height.saturating_add(margin.saturating_mul(2)),
+    );
+    if gw > w || gh > h {
+        return Err(RigError::Field {
+            field: "capture.margin_mm",
+            value: format!("{margin} px"),
+            why: format!(
+                "the {}x{} ROI with {margin} px on every side is {gw}x{gh}, larger than the {w}x{h} sensor: lower capture.margin_mm or the ROI",
+                roi.width, roi.height
+            ),
+        });
+    }
+    let captured = crate::estimator::fit_rect(roi, margin, w, h);
+    if captured.width != gw || captured.height != gh {
+        tracing::warn!(
+            roi = ?roi,
+            captured = ?captured,
+            margin_px = margin,
+            "the ROI lies near the sensor's edge: its margin is clipped there"
+        );
+    }
+    Ok(captured)
 }
 
 /// The projector `projector.backend` names, opened on the rig's clock.
@@ -204,11 +249,8 @@ impl Rig {
             .capture
             .roi
             .unwrap_or_else(|| centred(config.capture.default_roi_size, sw, sh));
-        if !roi.fits_in(sw, sh) {
-            return Err(RigError::Config(format!(
-                "capture.roi {roi:?} does not fit the simulated {sw}x{sh} sensor"
-            )));
-        }
+        // The camera reads out the ROI and its margin; results cover the ROI.
+        let captured = captured_region(roi, config.capture.margin_px(), sw, sh)?;
         // hw-sim's projector is the configured one: the memory or offscreen
         // raster, or the window on its monitor (at the monitor's size).
         let projector = OpenedProjector::open(config, clock.clone())?;
@@ -216,14 +258,15 @@ impl Rig {
         let (pw, ph) = (pinfo.width, pinfo.height);
         cfg.projector.width = pw;
         cfg.projector.height = ph;
-        // The projector region that lights the ROI: its sides are the ROI's
-        // rounded up to a multiple of 256 projector pixels, so the 64-cycle
-        // separation stripes have whole-pixel periods divisible by 4 (see
-        // `patterns::default_region`); a 256x256 ROI sees them at 4 camera
-        // pixels per period, the finest a camera resolves.
+        // The projector region that lights the captured region (ROI and
+        // margin): its sides are the captured region's rounded up to a
+        // multiple of 256 projector pixels, so the 64-cycle separation
+        // stripes have whole-pixel periods divisible by 4 (see
+        // `patterns::default_region`); a 256x256 captured region sees them
+        // at 4 camera pixels per period, the finest a camera resolves.
         let region = config.projector.pattern_rect.unwrap_or_else(|| {
             let side = |n: usize, max: usize| (n.div_ceil(256) * 256).max(256).min(max);
-            let (w, h) = (side(roi.width, pw), side(roi.height, ph));
+            let (w, h) = (side(captured.width, pw), side(captured.height, ph));
             Rect::new((pw - w) / 2, (ph - h) / 2, w, h)
         });
         if !region.fits_in(pw, ph) {
@@ -232,8 +275,9 @@ impl Rig {
                 pinfo.name
             )));
         }
+        // Mapped onto the captured region: the whole of it is lit.
         cfg.map_pattern_region(
-            hw_sim::Rect::new(roi.x, roi.y, roi.width, roi.height),
+            hw_sim::Rect::new(captured.x, captured.y, captured.width, captured.height),
             hw_sim::Rect::new(region.x, region.y, region.width, region.height),
             0.4,
         );
@@ -263,7 +307,7 @@ impl Rig {
                     ..SimCameraOptions::default()
                 });
         let settings = CameraSettings {
-            roi: Some(roi),
+            roi: Some(captured),
             binning: 1,
             pixel_format: PixelFormat::Mono { bits },
             gain: config.camera.gain,
@@ -287,7 +331,8 @@ impl Rig {
                 height: ph,
             },
             pattern_region: region,
-            roi,
+            roi: captured,
+            reported_roi: Some(roi),
             exposure_bracket_s: config.capture.exposures_s.clone(),
             gain: config.camera.gain,
             plate_albedo,
@@ -298,7 +343,7 @@ impl Rig {
             projector_calibration: config.calibration_record(),
         };
         let description = format!(
-            "simulated (hw-sim {}, {} clock, seed {}, ROI {}x{}) with projector {}",
+            "simulated (hw-sim {}, {} clock, seed {}, ROI {}x{}, captured {}x{}) with projector {}",
             sim.config().serial,
             match config.sim.clock {
                 ClockKind::Virtual => "virtual",
@@ -307,6 +352,8 @@ impl Rig {
             config.sim.seed,
             roi.width,
             roi.height,
+            captured.width,
+            captured.height,
             pinfo.name
         );
         Ok(Rig {
@@ -349,8 +396,14 @@ impl Rig {
                 info.sensor_height,
             )
         });
+        let captured = captured_region(
+            roi,
+            config.capture.margin_px(),
+            info.sensor_width,
+            info.sensor_height,
+        )?;
         let settings = CameraSettings {
-            roi: Some(roi),
+            roi: Some(captured),
             binning: 1,
             pixel_format: format,
             gain: config.camera.gain,
@@ -387,7 +440,8 @@ impl Rig {
                 height: pinfo.height,
             },
             pattern_region: region,
-            roi,
+            roi: captured,
+            reported_roi: Some(roi),
             exposure_bracket_s: config.capture.exposures_s.clone(),
             gain: config.camera.gain,
             plate_albedo: config.capture.plate_albedo.unwrap_or(0.99),
@@ -432,7 +486,8 @@ impl Rig {
             "simulated": self.sim.is_some(),
             "camera": self.template.camera,
             "projector": self.template.projector,
-            "roi": self.template.roi,
+            "roi": self.template.reported(),
+            "captured_region": self.template.roi,
             "pattern_region": self.template.pattern_region,
             "exposure_range_s": self.exposure_range(),
         })

@@ -1,7 +1,8 @@
 //! `scatterscan demo`: a reference capture and a material scan on the
 //! simulated rig (virtual clock), through the same service and engine as
-//! `serve`, at the paper's settings (256x256 ROI, 8 Gaussians); then the
-//! estimate relit and compared with the simulation's ground truth.
+//! `serve`, at the paper's settings (256x256 ROI, 8 Gaussians) with the
+//! default margin around the ROI; then the estimate relit and compared with
+//! the simulation's ground truth over the ROI.
 //!
 //! The last output line is one JSON object: `seconds`, `frames`,
 //! `relit_rel_rmse` (uniform light over the ROI), `session` (the material session's
@@ -36,6 +37,10 @@ pub struct Args {
     /// Seed of the simulated rig.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Margin captured and fitted around the ROI, mm (`capture.margin_mm`;
+    /// default: the config's).
+    #[arg(long)]
+    pub margin_mm: Option<f64>,
 }
 
 /// Relative RMSE of `pred` against `truth`: RMS of the difference over the
@@ -54,13 +59,37 @@ pub fn rel_rmse(pred: &[f32], truth: &[f32]) -> f64 {
     }
 }
 
-/// Relit error of `model` against the simulation under lights that lie
-/// inside the ROI, `render`'s defaults ([`Light`]): `uniform` (1 over the
-/// whole ROI), `line` (a vertical line through its centre), `disc` (radius
-/// ROI/8 at its centre); and
-/// `uniform_everywhere`: unit light also beyond the ROI, where the model
-/// knows neither weights nor light, so light scattering in from outside
-/// is missing from its prediction near the border.
+/// The first band of hw-sim's `truth` (which covers the camera's
+/// configured region: the captured region, ROI and margin) over `roi`
+/// (sensor pixels), the region an estimate reports.
+pub fn truth_over(truth: &hw_sim::Truth, roi: Rect) -> anyhow::Result<Vec<f32>> {
+    let t = truth.roi;
+    let band = truth.bands.first().context("hw-sim's truth has no band")?;
+    let inside = roi.x >= t.x
+        && roi.y >= t.y
+        && roi.x + roi.width <= t.x + t.width
+        && roi.y + roi.height <= t.y + t.height;
+    if !inside || band.len() != t.width * t.height {
+        bail!(
+            "the reported ROI {roi:?} does not lie inside hw-sim's truth region {:?}",
+            t
+        );
+    }
+    let mut out = Vec::with_capacity(roi.width * roi.height);
+    for y in roi.y..roi.y + roi.height {
+        let row = (y - t.y) * t.width + (roi.x - t.x);
+        out.extend_from_slice(&band[row..row + roi.width]);
+    }
+    Ok(out)
+}
+
+/// Relit error of `model` (reporting the sensor region `roi`) against the
+/// simulation over `roi`, under lights that lie inside the ROI, `render`'s
+/// defaults ([`Light`]): `uniform` (1 over the whole ROI), `line` (a
+/// vertical line through its centre), `disc` (radius ROI/8 at its centre);
+/// and `uniform_everywhere`: unit light also beyond the ROI, where the
+/// model knows neither weights nor light, so light scattering in from
+/// outside is missing from its prediction near the border.
 pub fn relit_errors(
     model: &ScatteringModel,
     sim: &hw_sim::Rig,
@@ -68,11 +97,11 @@ pub fn relit_errors(
 ) -> anyhow::Result<Value> {
     let (w, h) = (roi.width, roi.height);
     let mut out = serde_json::Map::new();
-    let everywhere = sim.truth_uniform();
+    let everywhere = truth_over(&sim.truth_uniform(), roi)?;
     let pred = relight(model, &Plane::filled(w, h, 1.0f32))?;
     out.insert(
         "uniform_everywhere".into(),
-        json!(rel_rmse(&pred.data, &everywhere.bands[0])),
+        json!(rel_rmse(&pred.data, &everywhere)),
     );
     for (name, light) in [
         ("uniform", Light::Uniform),
@@ -98,9 +127,9 @@ pub fn relit_errors(
                 0.0
             }
         };
-        let truth = sim.truth_under(&e);
+        let truth = truth_over(&sim.truth_under(&e), roi)?;
         let pred = relight(model, &light)?;
-        out.insert(name.into(), json!(rel_rmse(&pred.data, &truth.bands[0])));
+        out.insert(name.into(), json!(rel_rmse(&pred.data, &truth)));
     }
     Ok(Value::Object(out))
 }
@@ -129,6 +158,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     config.sim.clock = ClockKind::Virtual;
     config.sim.seed = args.seed;
     config.capture.default_roi_size = args.roi;
+    if let Some(m) = args.margin_mm {
+        config.capture.margin_mm = m;
+    }
     config.estimator.gaussians = args.gaussians;
     config.server.state_dir = args.out.clone();
     config.validate()?;
@@ -191,7 +223,9 @@ async fn demo(config: Config) -> anyhow::Result<()> {
     let reference = Session::open_in(service.state_dir(), &reference.session)?;
     let model = process::read_estimate(&material)?.models.remove(0);
     let sim = service.sim_rig().context("the demo rig is not simulated")?;
-    let roi = material.rig().roi;
+    // The estimate covers the reported ROI; hw-sim's truth the captured
+    // region around it.
+    let roi = material.rig().reported();
     let relit = relit_errors(&model, &sim, roi)?;
     print_relit(&format!("{} input", config_input(&service)), &relit);
 

@@ -22,9 +22,9 @@ use super::job::{JobEvent, JobHandle, JobKind, JobState, StopReason};
 use super::plan::{Plan, SeparationGroup, Step};
 use super::process::{self, ProcessError, Processor};
 use super::request::EstimatorParams;
-use crate::config::EstimatorInput;
 use super::Service;
 use crate::camera::{CameraError, RawFrame};
+use crate::config::EstimatorInput;
 use crate::patterns::{self, PatternId};
 use crate::rig::Rig;
 use crate::session::{
@@ -182,9 +182,10 @@ pub fn check_rig(r: &session::Rig, template: &session::Rig) -> Result<(), String
             r.camera.pixel_format, template.camera.pixel_format
         ));
     }
+    // The captured region (ROI and margin): what the frames cover.
     if r.roi != template.roi {
         return Err(format!(
-            "its ROI {:?} differs from this rig's {:?}",
+            "its captured region (rig.roi: ROI and margin) {:?} differs from this rig's {:?}",
             r.roi, template.roi
         ));
     }

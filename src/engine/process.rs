@@ -9,13 +9,13 @@
 
 use super::plan::Plan;
 use super::request::EstimatorParams;
-use crate::config::EstimatorInput;
-use crate::patterns;
 use crate::camera::RawFrame;
+use crate::config::EstimatorInput;
 use crate::estimator::sss::{default_ksize, write_sss, SssError};
 use crate::estimator::{self, ChannelData, EstimateError, HeldOut, ScatteringModel};
 use crate::hdr::{self, Channel, HdrChannel, HdrError, HdrImage, PixelState, SensorModel};
 use crate::image::{Plane, Rect};
+use crate::patterns;
 use crate::separation::{self, Separated, SeparationError};
 use crate::session::{self, ImageWriter, Planes, Session, SessionError, SessionKind};
 use serde::{Deserialize, Serialize};
@@ -370,9 +370,11 @@ pub fn check_pair(
     if reference.manifest().kind != SessionKind::Reference {
         return Err(format!("{} is not a reference session", reference.id()));
     }
+    // The plate's irradiance must cover what the scan captured; which part
+    // of it the scan reports does not matter to the reference.
     if r.roi != m.roi {
         return Err(format!(
-            "reference ROI {:?} differs from the scan's {:?}",
+            "reference captured region (rig.roi: ROI and margin) {:?} differs from the scan's {:?}",
             r.roi, m.roi
         ));
     }
@@ -451,7 +453,12 @@ pub fn estimator_config(params: &EstimatorParams, period_px: f64) -> estimator::
                 .collect(),
         ),
     };
-    let envf = |k: &str, d: f64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+    let envf = |k: &str, d: f64| {
+        std::env::var(k)
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(d)
+    };
     let lib = estimator::EstimatorConfig {
         priors: estimator::Priors {
             ridge: envf("SS_RIDGE", lib.priors.ridge),
@@ -602,8 +609,50 @@ fn hdr_height(p: &Planes) -> usize {
     p.get("Y").or_else(|| p.get("R")).map_or(0, |x| x.height)
 }
 
+/// Where the reported ROI (`rig.reported_roi`, else all of `rig.roi`) lies
+/// in a processed image of `w x h` pixels covering the captured region
+/// (`rig.roi`), and the widest margin around it there: the estimator fits
+/// the whole image with that margin and reports the ROI. A Bayer sensor's
+/// half-resolution images hold the cells the ROI touches.
+pub fn reported_in_image(rig: &session::Rig, w: usize, h: usize) -> Result<(Rect, usize), String> {
+    let inner = rig.reported_in_frame().ok_or_else(|| {
+        format!(
+            "rig.reported_roi {:?} does not lie inside rig.roi {:?} (the captured region)",
+            rig.reported(),
+            rig.roi
+        )
+    })?;
+    let (cw, ch) = (rig.roi.width, rig.roi.height);
+    let roi = if (w, h) == (cw, ch) {
+        inner
+    } else if (w, h) == (cw / 2, ch / 2) && w > 0 && h > 0 {
+        let x0 = inner.x / 2;
+        let y0 = inner.y / 2;
+        let x1 = (inner.x + inner.width).div_ceil(2).min(w);
+        let y1 = (inner.y + inner.height).div_ceil(2).min(h);
+        Rect::new(x0, y0, x1.saturating_sub(x0), y1.saturating_sub(y0))
+    } else {
+        return Err(format!(
+            "its images are {w}x{h}; rig.roi (the captured region) is {cw}x{ch}"
+        ));
+    };
+    if !roi.fits_in(w, h) {
+        return Err(format!(
+            "rig.reported_roi {:?} leaves nothing of its {w}x{h} images",
+            rig.reported()
+        ));
+    }
+    let margin = roi
+        .x
+        .max(roi.y)
+        .max(w - (roi.x + roi.width))
+        .max(h - (roi.y + roi.height));
+    Ok((roi, margin))
+}
+
 /// The separation stripes' period in camera pixels: the pattern region
-/// holds 64 periods and is imaged onto the ROI.
+/// holds 64 periods and is imaged onto the captured region (`rig.roi`: the
+/// reported ROI and its margin), whatever part of it is reported.
 pub fn separation_period_px(rig: &session::Rig) -> f64 {
     rig.roi.width.min(rig.roi.height) as f64 / f64::from(patterns::SEPARATION_CYCLES)
 }
@@ -632,9 +681,18 @@ pub fn estimate(
         why,
     })?;
     let input = load_input(reference, material, params.input)?;
+    let rig = material.rig();
     let (w, h) = (input.valid.width, input.valid.height);
-    let roi = Rect::new(0, 0, w, h);
-    let cfg = estimator_config(params, separation_period_px(material.rig()));
+    // Weights are fitted over the whole captured region (the reported ROI
+    // and its margin) and reported over the ROI only.
+    let (roi, margin_px) = reported_in_image(rig, w, h).map_err(|why| ProcessError::Input {
+        session: material.id().to_string(),
+        why,
+    })?;
+    let cfg = estimator::EstimatorConfig {
+        margin_px,
+        ..estimator_config(params, separation_period_px(rig))
+    };
     let data: Vec<ChannelData> = (0..input.channels.len())
         .map(|c| ChannelData {
             irradiance: &input.irradiance[c],
@@ -645,7 +703,7 @@ pub fn estimate(
     let started = std::time::Instant::now();
     let estimates = estimator::estimate_channels(&data, roi, &cfg)?;
     let seconds = started.elapsed().as_secs_f64();
-    let pitch = material.rig().pixel_pitch_mm;
+    let pitch = rig.pixel_pitch_mm;
     let channels: Vec<ChannelSummary> = estimates
         .iter()
         .zip(&input.channels)
@@ -685,7 +743,9 @@ pub fn estimate(
     let summary = json!({
         "reference": reference.id(),
         "material": material.id(),
-        "roi": material.rig().roi,
+        "roi": rig.reported(),
+        "captured_region": rig.roi,
+        "margin_px": cfg.margin_px,
         "pixel_pitch_mm": pitch,
         "gaussians": params.gaussians,
         "settings": params,
@@ -830,4 +890,60 @@ pub fn colour_names(img: &HdrImage) -> Vec<String> {
 /// The channel, if `name` is one of `Y`, `R`, `G`, `B`.
 pub fn parse_channel(name: &str) -> Option<Channel> {
     channel_by_name(name)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rig(roi: Rect, reported: Option<Rect>) -> session::Rig {
+        let mut v = json!({
+            "camera": { "sensor_width": 640, "sensor_height": 480 },
+            "projector": { "width": 1280, "height": 800 },
+            "pattern_region": { "x": 0, "y": 0, "width": 512, "height": 512 },
+            "roi": roi,
+            "exposure_bracket_s": [1.0], "plate_albedo": 1.0, "pixel_pitch_mm": 0.05,
+            "software_version": "test"
+        });
+        if let Some(r) = reported {
+            v["reported_roi"] = json!(r);
+        }
+        serde_json::from_value(v).unwrap()
+    }
+
+    #[test]
+    fn the_reported_roi_in_processed_images() {
+        // No reported ROI (sessions before margins): all of it, no margin.
+        let r = rig(Rect::new(10, 20, 64, 48), None);
+        assert_eq!(
+            reported_in_image(&r, 64, 48),
+            Ok((Rect::new(0, 0, 64, 48), 0))
+        );
+        assert_eq!(separation_period_px(&r), 0.75);
+        // 20 px a side around a 24x8 ROI.
+        let r = rig(Rect::new(10, 20, 64, 48), Some(Rect::new(30, 40, 24, 8)));
+        assert_eq!(
+            reported_in_image(&r, 64, 48),
+            Ok((Rect::new(20, 20, 24, 8), 20))
+        );
+        // Clipped on the left: margins 4, 20, 36 and 20; the widest counts.
+        let r = rig(Rect::new(10, 20, 64, 48), Some(Rect::new(14, 40, 24, 8)));
+        assert_eq!(
+            reported_in_image(&r, 64, 48),
+            Ok((Rect::new(4, 20, 24, 8), 36))
+        );
+        // A Bayer sensor's half-resolution images: the cells it touches.
+        let r = rig(Rect::new(10, 20, 64, 48), Some(Rect::new(31, 40, 24, 8)));
+        assert_eq!(
+            reported_in_image(&r, 32, 24),
+            Ok((Rect::new(10, 10, 13, 4), 10))
+        );
+        // Images of another size, and a reported ROI outside the captured
+        // region, are errors naming the fields.
+        let e = reported_in_image(&r, 60, 48).unwrap_err();
+        assert!(e.contains("60x48") && e.contains("rig.roi"), "{e}");
+        let r = rig(Rect::new(10, 20, 64, 48), Some(Rect::new(0, 40, 24, 8)));
+        let e = reported_in_image(&r, 64, 48).unwrap_err();
+        assert!(e.contains("rig.reported_roi"), "{e}");
+    }
 }
