@@ -137,6 +137,7 @@ fn main() {
         },
         pattern_region: Rect::new(0, 0, 1280, 800),
         roi: Rect::new(0, 0, w, h),
+        reported_roi: None,
         exposure_bracket_s: bracket.clone(),
         gain: 1.0,
         plate_albedo: 0.99,
