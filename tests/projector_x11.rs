@@ -180,6 +180,8 @@ fn simulated_camera_watches_the_offscreen_projector() {
         .enable_all()
         .build()
         .unwrap();
+    // The captured region: the 64 px ROI and its margin.
+    let captured = rig.template().roi;
     let frames: Vec<Vec<f32>> = runtime.block_on(async {
         // The white plate, as for a reference capture.
         rig.prepare(scatterscan::engine::job::JobKind::Reference)
@@ -189,7 +191,10 @@ fn simulated_camera_watches_the_offscreen_projector() {
         for id in ["black", "white", "est-x-c04-p000", "est-x-c04-p090"] {
             rig.show(id, 0.0).await.unwrap();
             let frame = rig.capture(0.1).await.unwrap();
-            assert_eq!((frame.width, frame.height), (64, 64));
+            assert_eq!(
+                (frame.width, frame.height),
+                (captured.width, captured.height)
+            );
             out.push(frame.pixels.iter().map(|&v| f32::from(v)).collect());
         }
         out
@@ -1080,7 +1085,10 @@ fn check_frames(session: &scatterscan::session::Session) -> usize {
             session.id()
         );
         let raw = session.read_raw_frame(record).unwrap();
-        assert_eq!((raw.width, raw.height), (64, 64));
+        // The captured region: the 64 px ROI and its margin.
+        let captured = session.rig().roi;
+        assert_eq!((raw.width, raw.height), (captured.width, captured.height));
+        assert_eq!(session.rig().reported().width, 64);
         assert!(
             record.pattern == "black" || session.has_hdr(&record.pattern),
             "{}: {} has no HDR image",

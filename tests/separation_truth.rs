@@ -24,8 +24,10 @@
 //! checked on its own (the white plate of the reference, and the products'
 //! HDR totals) before the separation is judged, so no scale is fitted.
 //!
-//! ROI 256: the default rig, where the 64 separation cycles are 4 camera
-//! pixels a period. (The simulated rig maps the pattern region onto the
+//! ROI 256 without a margin (`capture.margin_mm = 0`): the default rig's
+//! ROI captured alone, where the 64 separation cycles are 4 camera pixels a
+//! period (the default 2 mm margin captures 336 px and widens them to
+//! 5.25). (The simulated rig maps the pattern region onto the
 //! ROI, so a smaller ROI squeezes the stripes to 1-2 camera pixels a period
 //! and measures a different separation.)
 
@@ -99,6 +101,9 @@ async fn separation_bias_against_hw_sim_truth() {
     let mut config = Config::default();
     config.sim.clock = ClockKind::Virtual;
     config.capture.default_roi_size = ROI;
+    // No margin: the captured region is the 256 px ROI, so the stripes
+    // fall at 4 camera pixels a period (a margin widens them).
+    config.capture.margin_mm = 0.0;
     config.server.state_dir = dir.path().to_path_buf();
     config.validate().unwrap();
     let service = Service::start(config)
