@@ -20,6 +20,8 @@ use std::process::Command;
 const CONFIG: &str = r#"
 [capture]
 default_roi_size = 32
+# The ROI alone (no margin): the quickest rig, frames of 32x32.
+margin_mm = 0.0
 exposures_s = [0.16, 3.0]
 
 [estimator]

@@ -11,6 +11,8 @@ use service_support::{run_cli, Server};
 const CONFIG: &str = r#"
 [capture]
 default_roi_size = 32
+# The ROI alone (no margin): the quickest rig, frames of 32x32.
+margin_mm = 0.0
 exposures_s = [0.5]
 
 [sim]

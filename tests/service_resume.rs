@@ -23,6 +23,8 @@ fn config(clock: &str, exposures: &str, extra: &str) -> String {
         r#"
 [capture]
 default_roi_size = 32
+# The ROI alone (no margin): the quickest rig, frames of 32x32.
+margin_mm = 0.0
 exposures_s = {exposures}
 settle_s = 0.0
 

@@ -9,11 +9,14 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// The simulated rig at its quickest: a 32-pixel ROI, a 2-exposure bracket,
+/// The simulated rig at its quickest: a 32-pixel ROI without a margin, a
+/// 2-exposure bracket,
 /// the virtual clock.
 pub const QUICK_RIG: &str = r#"
 [capture]
 default_roi_size = 32
+# The ROI alone (no margin): the quickest rig, frames of 32x32.
+margin_mm = 0.0
 exposures_s = [0.16, 3.0]
 
 [sim]
