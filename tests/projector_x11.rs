@@ -207,8 +207,8 @@ fn simulated_camera_watches_the_offscreen_projector() {
         signal(&frames[1]),
         signal(&frames[0])
     );
-    let (p000, _) = phase_and_depth(&profile(&frames[2], 64, 'x'), 4);
-    let (p090, depth) = phase_and_depth(&profile(&frames[3], 64, 'x'), 4);
+    let (p000, _) = phase_and_depth(&profile(&frames[2], captured.width, 'x'), 4);
+    let (p090, depth) = phase_and_depth(&profile(&frames[3], captured.width, 'x'), 4);
     assert!(depth > 0.5, "stripes at {depth:.2} modulation");
     // On the projector raster this DFT measures p090 at +90 deg from p000
     // (the HDR checks below compare with the rendered raster itself).
