@@ -614,6 +614,8 @@ async fn camera_killed_mid_scan_fails_it_and_resume_completes_it() {
         r#"
 [capture]
 default_roi_size = 64
+# The ROI alone (no margin): frames of 64x64.
+margin_mm = 0.0
 exposures_s = [0.001, 0.002]
 settle_s = 0.0
 
