@@ -180,6 +180,8 @@ fn simulated_camera_watches_the_offscreen_projector() {
         .enable_all()
         .build()
         .unwrap();
+    // The captured region: the 64 px ROI and its margin.
+    let captured = rig.template().roi;
     let frames: Vec<Vec<f32>> = runtime.block_on(async {
         // The white plate, as for a reference capture.
         rig.prepare(scatterscan::engine::job::JobKind::Reference)
@@ -189,7 +191,10 @@ fn simulated_camera_watches_the_offscreen_projector() {
         for id in ["black", "white", "est-x-c04-p000", "est-x-c04-p090"] {
             rig.show(id, 0.0).await.unwrap();
             let frame = rig.capture(0.1).await.unwrap();
-            assert_eq!((frame.width, frame.height), (64, 64));
+            assert_eq!(
+                (frame.width, frame.height),
+                (captured.width, captured.height)
+            );
             out.push(frame.pixels.iter().map(|&v| f32::from(v)).collect());
         }
         out
@@ -202,8 +207,8 @@ fn simulated_camera_watches_the_offscreen_projector() {
         signal(&frames[1]),
         signal(&frames[0])
     );
-    let (p000, _) = phase_and_depth(&profile(&frames[2], 64, 'x'), 4);
-    let (p090, depth) = phase_and_depth(&profile(&frames[3], 64, 'x'), 4);
+    let (p000, _) = phase_and_depth(&profile(&frames[2], captured.width, 'x'), 4);
+    let (p090, depth) = phase_and_depth(&profile(&frames[3], captured.width, 'x'), 4);
     assert!(depth > 0.5, "stripes at {depth:.2} modulation");
     // On the projector raster this DFT measures p090 at +90 deg from p000
     // (the HDR checks below compare with the rendered raster itself).
@@ -1080,7 +1085,10 @@ fn check_frames(session: &scatterscan::session::Session) -> usize {
             session.id()
         );
         let raw = session.read_raw_frame(record).unwrap();
-        assert_eq!((raw.width, raw.height), (64, 64));
+        // The captured region: the 64 px ROI and its margin.
+        let captured = session.rig().roi;
+        assert_eq!((raw.width, raw.height), (captured.width, captured.height));
+        assert_eq!(session.rig().reported().width, 64);
         assert!(
             record.pattern == "black" || session.has_hdr(&record.pattern),
             "{}: {} has no HDR image",

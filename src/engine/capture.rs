@@ -182,9 +182,10 @@ pub fn check_rig(r: &session::Rig, template: &session::Rig) -> Result<(), String
             r.camera.pixel_format, template.camera.pixel_format
         ));
     }
+    // The captured region (ROI and margin): what the frames cover.
     if r.roi != template.roi {
         return Err(format!(
-            "its ROI {:?} differs from this rig's {:?}",
+            "its captured region (rig.roi: ROI and margin) {:?} differs from this rig's {:?}",
             r.roi, template.roi
         ));
     }
