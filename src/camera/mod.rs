@@ -168,7 +168,6 @@ pub trait CameraBackend: Send + Sync {
     fn open(&self, id_or_serial: &str) -> Result<Box<dyn Camera>, CameraError>;
 }
 
-#[cfg(feature = "aravis")]
 /// Whether frame id `id` comes after `last`. GigE Vision 1.x block ids
 /// are 16 bits and wrap from 65535 to 1 (0 is never used), within a few
 /// minutes of free-running frames; later ids are 64 bits and do not wrap in
@@ -177,6 +176,7 @@ pub fn frame_id_is_newer(id: u64, last: u64) -> bool {
     id > last || ((0xFF00..=0xFFFF).contains(&last) && (1..0x100).contains(&id))
 }
 
+#[cfg(feature = "aravis")]
 pub mod aravis;
 pub mod sim;
 #[cfg(feature = "v4l")]
