@@ -71,6 +71,9 @@ pub struct Settings {
     /// Trailing kernels whose width the width step leaves alone (the
     /// surface reflection's zero-width kernel).
     pub fixed_widths: usize,
+    /// Whether outer iterations take width steps; without, they refit the
+    /// weights at the starting widths.
+    pub fit_widths: bool,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -688,9 +691,10 @@ impl<'a, T: Real> Solver<'a, T> {
         let mut projected = self.warm;
         // Projected phases need not lower the misfit (setting weights to
         // zero can raise it): the best feasible state is kept, and the fit
-        // stalls after two phases in a row that do not improve on it.
+        // stalls at the first phase that does not improve on it by
+        // `min_progress` (a second such phase gained under 0.3 % of the
+        // misfit on the demo's data, for a fifth of the fit's time).
         let mut best = projected.then(|| self.snapshot());
-        let mut idle = 0;
         let mut stop = StopReason::MaxIterations;
         let mut it = 0;
         while it < self.set.max_outer {
@@ -701,7 +705,9 @@ impl<'a, T: Real> Solver<'a, T> {
             it += 1;
             let before = self.objective();
             self.weight_phase(self.set.weight_steps, projected);
-            self.sigma_step(projected);
+            if self.set.fit_widths {
+                self.sigma_step(projected);
+            }
             record(&self, it);
             let after = self.objective();
             if !projected {
@@ -717,15 +723,11 @@ impl<'a, T: Real> Solver<'a, T> {
                 continue;
             }
             let best_f = best.as_ref().map_or(f64::INFINITY, |b| b.f);
-            if after < (1.0 - self.set.min_progress) * best_f {
-                idle = 0;
-            } else {
-                idle += 1;
-            }
+            let improved = after < (1.0 - self.set.min_progress) * best_f;
             if after < best_f {
                 best = Some(self.snapshot());
             }
-            if idle >= 2 {
+            if !improved {
                 stop = StopReason::Stalled;
                 break;
             }

@@ -149,15 +149,18 @@ pub fn prepare<T: Real>(
         .into_par_iter()
         .map(|k| combine(&e, k, s_e))
         .collect();
-    let virt_i: Vec<Vec<f64>> = (0..nl)
+    let virt_i: Vec<Vec<f64>> = (0..rank)
         .into_par_iter()
         .map(|k| combine(&obs, k, s_i))
         .collect();
-    let dropped_energy: f64 = virt_i[rank..]
+    let target_energy = obs_energy / (s_i * s_i);
+    // `V` is orthogonal, so the dropped directions hold what the kept ones
+    // do not (no need to form them).
+    let kept_energy: f64 = virt_i
         .iter()
         .map(|v| v.iter().map(|x| x * x).sum::<f64>())
         .sum();
-    let target_energy = obs_energy / (s_i * s_i);
+    let dropped_energy = (target_energy - kept_energy).max(0.0);
     let to_t = |stack: &[Vec<f64>]| -> Vec<T> {
         stack
             .iter()
@@ -170,7 +173,7 @@ pub fn prepare<T: Real>(
         ng,
         radius,
         to_t(&virt_e),
-        to_t(&virt_i[..rank]),
+        to_t(&virt_i),
         mask.iter().map(|&m| T::of(m)).collect(),
     );
     Prepared {
