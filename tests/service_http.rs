@@ -300,6 +300,83 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
     assert!(doc["paths"]["/v1/scans/{id}/events"].is_object());
 }
 
+/// The keys of the example entry `docs/http-api.md` gives for `GET /v1/sessions`.
+fn documented_session_entry_keys() -> Vec<String> {
+    let doc = include_str!("../docs/http-api.md");
+    let section = &doc[doc.find("### `GET /v1/sessions`").expect("section")..];
+    let start = section.find("```json\n").expect("example") + "```json\n".len();
+    let example: Value =
+        serde_json::from_str(&section[start..][..section[start..].find("```").unwrap()])
+            .expect("the example entry is JSON");
+    let mut keys: Vec<String> = example.as_object().unwrap().keys().cloned().collect();
+    keys.sort();
+    keys
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn session_list_entries_carry_the_documented_fields() {
+    let server = Server::start(CONFIG);
+    let (s, job) = server
+        .post("/v1/references", r#"{"label": "plate A"}"#)
+        .await;
+    assert_eq!(s, 202, "{job}");
+    let ref_id = job["id"].as_str().unwrap().to_string();
+    let ev = server.follow(&ref_id, |_, _| true).await;
+    assert_eq!(service_support::final_status(&ev)["state"], "completed");
+
+    // A scan cancelled part-way shows how far it got.
+    let (s, job) = server.post("/v1/scans", r#"{"estimate": false}"#).await;
+    assert_eq!(s, 202, "{job}");
+    let mat_id = job["id"].as_str().unwrap().to_string();
+    let client = server.client.clone();
+    let cancel_url = server.url(&format!("/v1/scans/{mat_id}/cancel"));
+    let mut cancelled = false;
+    let ev = server
+        .follow(&mat_id, |e, _| {
+            if e == "frame" && !cancelled {
+                cancelled = true;
+                let (c, url) = (client.clone(), cancel_url.clone());
+                tokio::spawn(async move { c.post(url).send().await });
+            }
+            true
+        })
+        .await;
+    assert_eq!(service_support::final_status(&ev)["state"], "cancelled");
+
+    let (s, list) = server.get("/v1/sessions").await;
+    assert_eq!(s, 200, "{list}");
+    let entries = list["sessions"].as_array().unwrap();
+    assert_eq!(entries.len(), 2, "{list}");
+    let want_keys = documented_session_entry_keys();
+    for e in entries {
+        let mut keys: Vec<String> = e.as_object().unwrap().keys().cloned().collect();
+        keys.sort();
+        assert_eq!(keys, want_keys, "entry {e} against docs/http-api.md");
+        assert!(e["created"].is_string() && e["finished"].is_string(), "{e}");
+    }
+    let (mat, reference) = (&entries[0], &entries[1]);
+    assert_eq!(mat["id"], mat_id.as_str(), "newest first: {list}");
+    assert_eq!(mat["kind"], "material");
+    assert_eq!(mat["status"]["state"], "cancelled");
+    assert_eq!(mat["reference"], ref_id.as_str());
+    assert!(mat["label"].is_null());
+    // A dark bracket and 128 products at one exposure.
+    assert_eq!(mat["frames_planned"], 129);
+    let recorded = mat["frames_recorded"].as_u64().unwrap();
+    assert!((1..129).contains(&recorded), "{mat}");
+
+    assert_eq!(reference["id"], ref_id.as_str());
+    assert_eq!(reference["kind"], "reference");
+    assert_eq!(
+        reference["status"],
+        serde_json::json!({"state": "completed"})
+    );
+    assert!(reference["reference"].is_null());
+    assert_eq!(reference["label"], "plate A");
+    assert_eq!(reference["frames_planned"], 161);
+    assert_eq!(reference["frames_recorded"], 161);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_configured_token_is_required_and_wrong_ones_refused() {
     let token = "correct-horse-battery-staple";

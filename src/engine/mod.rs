@@ -802,6 +802,14 @@ impl Service {
             .rev()
             .map(|s| {
                 let m = &s.manifest;
+                // How far a capture got is in the journal, not the manifest.
+                let frames = match Session::open(&s.dir) {
+                    Ok(session) => Some(session.frame_counts()),
+                    Err(e) => {
+                        tracing::warn!(dir = %s.dir.display(), error = %e, "session frames unreadable");
+                        None
+                    }
+                };
                 json!({
                     "id": m.id,
                     "kind": m.kind,
@@ -809,8 +817,9 @@ impl Service {
                     "created": m.created,
                     "finished": m.finished,
                     "reference": m.reference,
-                    "patterns": m.plan.len(),
                     "label": m.extra.get("label"),
+                    "frames_recorded": frames.map(|(recorded, _)| recorded),
+                    "frames_planned": frames.map(|(_, planned)| planned),
                 })
             })
             .collect())
@@ -820,12 +829,11 @@ impl Service {
     pub fn session(&self, id: &str) -> Result<Value, ServiceError> {
         let s = self.open_session(id)?;
         let files = s.files()?;
-        let planned = s.planned_frames().len();
-        let missing = s.missing_frames().len();
+        let (recorded, planned) = s.frame_counts();
         Ok(json!({
             "id": s.id(),
             "manifest": s.manifest(),
-            "frames_recorded": planned - missing,
+            "frames_recorded": recorded,
             "frames_planned": planned,
             "files": files,
             "result": s.read_json::<Value>(process::SUMMARY_FILE).ok(),

@@ -226,7 +226,8 @@ pub fn document() -> Value {
             "/v1/sessions": {"get": {
                 "summary": "Every recorded session, newest first.",
                 "responses": {"200": {"description": "List.", "content": {"application/json": {"schema": {"type": "object",
-                    "properties": {"sessions": {"type": "array", "items": {"type": "object"}}}}}}},
+                    "properties": {"sessions": {"type": "array", "items": {"type": "object",
+                        "required": ["id", "kind", "status", "created", "finished", "reference", "label", "frames_recorded", "frames_planned"]}}}}}}},
                     "401": auth_responses["401"].clone()}
             }},
             "/v1/sessions/{id}": {"get": {

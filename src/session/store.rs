@@ -393,6 +393,17 @@ impl Session {
             .collect()
     }
 
+    /// (recorded, planned): how many planned frames the journal holds, of
+    /// how many.
+    pub fn frame_counts(&self) -> (usize, usize) {
+        let planned = self.planned_frames();
+        let recorded = planned
+            .iter()
+            .filter(|f| self.frame(&f.pattern, f.exposure_index).is_some())
+            .count();
+        (recorded, planned.len())
+    }
+
     pub fn recovery(&self) -> &Recovery {
         &self.recovery
     }
