@@ -521,3 +521,73 @@ fn a_failed_estimate_marks_the_replay_failed_and_a_rerun_works() {
     want.sort();
     assert_eq!(left, want);
 }
+
+/// A replay compares a recorded estimate only when it estimates with the
+/// settings that estimate was made with: another `--gaussians` is a new
+/// estimate, not a difference (exit 0, the results skipped); the same
+/// settings reproduce it bit for bit; a recording that does not match then
+/// fails the replay.
+#[test]
+fn a_replay_with_other_settings_is_not_compared_with_the_recorded_estimate() {
+    let work = tempfile::tempdir().unwrap();
+    let built = build(work.path(), &["Y"]);
+    let first = work.path().join("first");
+    let (ok, stdout, stderr) = cli(
+        &[
+            "replay",
+            built.material.to_str().unwrap(),
+            "--out",
+            first.to_str().unwrap(),
+            "--gaussians",
+            "2",
+        ],
+        work.path(),
+    );
+    assert!(ok, "{stdout}\n{stderr}");
+    // The replay holds results and its replayed reference beside it.
+    let recorded = first.join(built.material.file_name().unwrap());
+    let out = work.path().join("again");
+    let replay = |extra: &[&str]| {
+        let mut args = vec![
+            "replay",
+            recorded.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        cli(&args, work.path())
+    };
+
+    let (ok, stdout, stderr) = replay(&["--gaussians", "3"]);
+    assert!(ok, "another N is not a failure:\n{stdout}\n{stderr}");
+    let j = last_json(&stdout);
+    assert_eq!(
+        (&j["compared"], &j["skipped"], &j["identical"]),
+        (&Value::from(0), &Value::from(2), &Value::from(true)),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("skipped   ") && stdout.contains("results/estimate.json"),
+        "{stdout}"
+    );
+    assert!(!stdout.contains("DIFFERS"), "{stdout}");
+
+    let (ok, stdout, stderr) = replay(&[]);
+    assert!(ok, "{stdout}\n{stderr}");
+    let j = last_json(&stdout);
+    assert_eq!(
+        (&j["compared"], &j["skipped"], &j["identical"]),
+        (&Value::from(2), &Value::from(0), &Value::from(true)),
+        "the recorded settings reproduce the estimate: {stdout}"
+    );
+
+    let summary_path = recorded.join("results/estimate.json");
+    let mut summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary_path).unwrap()).unwrap();
+    summary["channels"][0]["iterations"] = Value::from(12345);
+    std::fs::write(&summary_path, summary.to_string()).unwrap();
+    let (ok, stdout, _) = replay(&[]);
+    assert!(!ok, "a recording the replay does not reproduce: {stdout}");
+    assert!(stdout.contains("DIFFERS"), "{stdout}");
+    assert_eq!(last_json(&stdout)["identical"], false);
+}

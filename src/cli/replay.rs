@@ -1,7 +1,8 @@
 //! `scatterscan replay SESSION [--out DIR]`: run HDR merge, separation and
 //! estimation again, offline, from what a session recorded, through the
 //! same code the service runs ([`crate::engine::process`]), and compare the
-//! result with what the session holds. User guide: `docs/replay.md`.
+//! result with what the session holds (its estimate only when the replay
+//! estimated with the same settings). User guide: `docs/replay.md`.
 //!
 //! What replay starts from is the session's `replay_from`: `raw` (captured
 //! frames), `hdr` (HDR images, e.g. a hand-built session) or `separated`.
@@ -39,8 +40,9 @@ pub const REPLAYED_FROM: &str = "replayed_from";
 #[command(
     after_help = "Writes DIR/<id> for the session (and for a material session DIR/<reference id> \
 too), replacing an earlier replay there. The last output line is JSON: session, out, compared, \
-identical, estimator. Exit status 0: replayed, and identical wherever compared; 1: refused, failed \
-(the replay is then marked failed with the reason) or differs. See docs/replay.md."
+identical, skipped, estimator. Recorded results are compared only when the replay estimated with \
+the settings they were made with. Exit status 0: replayed, and identical wherever compared; 1: \
+refused, failed (the replay is then marked failed with the reason) or differs. See docs/replay.md."
 )]
 pub struct Args {
     /// The session directory to replay.
@@ -125,6 +127,9 @@ pub struct ReplayReport {
     pub out: PathBuf,
     /// Files compared with the original, and whether they were identical.
     pub compared: Vec<(String, bool)>,
+    /// Recorded results not compared: the replay estimated with other
+    /// settings than they were made with.
+    pub skipped: Vec<String>,
     pub summary: Option<Value>,
     /// The settings a material session was estimated with.
     pub estimator: Option<EstimatorParams>,
@@ -481,18 +486,32 @@ pub fn replay(
         Ok(out)
     })?;
     compare_images(&src, &material, &mut report)?;
-    if let Ok(orig) = src.read_json::<Value>(process::SUMMARY_FILE) {
-        report.compared.push((
-            format!("{}/{}", src.id(), process::SUMMARY_FILE),
-            orig == out.summary,
-        ));
+    let recorded = src.read_json::<Value>(process::SUMMARY_FILE).ok();
+    // An estimate made with other settings than the recorded one is meant
+    // to differ: comparing the two would only report the change asked for.
+    let same_settings = recorded
+        .as_ref()
+        .and_then(|s| serde_json::from_value::<EstimatorParams>(s.get("settings")?.clone()).ok())
+        .is_some_and(|p| p == params);
+    let mut compare = |file: &str, same: &dyn Fn() -> anyhow::Result<bool>| -> anyhow::Result<()> {
+        let name = format!("{}/{file}", src.id());
+        if same_settings {
+            report.compared.push((name, same()?));
+        } else {
+            report.skipped.push(name);
+        }
+        Ok(())
+    };
+    if let Some(orig) = &recorded {
+        compare(process::SUMMARY_FILE, &|| Ok(*orig == out.summary))?;
     }
     if let Ok(orig) = src.read_planes(process::WEIGHTS_FILE) {
-        let again = material.read_planes(process::WEIGHTS_FILE)?;
-        report.compared.push((
-            format!("{}/{}", src.id(), process::WEIGHTS_FILE),
-            planes_identical(&orig, &again),
-        ));
+        compare(process::WEIGHTS_FILE, &|| {
+            Ok(planes_identical(
+                &orig,
+                &material.read_planes(process::WEIGHTS_FILE)?,
+            ))
+        })?;
     }
     report.summary = Some(out.summary);
     report.estimator = Some(params);
@@ -526,6 +545,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for (file, same) in &report.compared {
         println!("{} {file}", if *same { "identical" } else { "DIFFERS  " });
     }
+    for file in &report.skipped {
+        println!("skipped   {file} (recorded with other estimator settings)");
+    }
     if let Some(s) = &report.summary {
         for c in s["channels"].as_array().into_iter().flatten() {
             println!(
@@ -548,6 +570,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "out": report.out,
             "compared": compared,
             "identical": identical,
+            "skipped": report.skipped.len(),
             "estimator": report.estimator,
         })
     );
