@@ -1,6 +1,5 @@
 //! The whole estimation of one channel: validation, held-out fit and check,
-//! final fit of the weights on all patterns (warm-started, at the held-out
-//! fit's widths), evaluation on the ROI.
+//! final fit on all patterns (warm-started), evaluation on the ROI.
 
 use super::gaussian::support_radius;
 use super::optimise::{Settings, Solution, Solver};
@@ -198,11 +197,6 @@ fn run_fit(
         target_energy: prep.target_energy,
         dropped_energy: prep.dropped_energy,
         fixed_widths: usize::from(cfg.surface_reflection),
-        // A warm start continues the held-out fit: its widths, from all
-        // but the held-out patterns, stand, and the weights are refitted
-        // on every pattern (width steps there were rejected or moved the
-        // widths by under 0.5 %, at half the stage's time).
-        fit_widths: from.w.is_none(),
     };
     let scale = prep.weight_scale as f32;
     let w0 = from.w.map(|w| w.into_iter().map(|v| v / scale).collect());

@@ -71,9 +71,6 @@ pub struct Settings {
     /// Trailing kernels whose width the width step leaves alone (the
     /// surface reflection's zero-width kernel).
     pub fixed_widths: usize,
-    /// Whether outer iterations take width steps; without, they refit the
-    /// weights at the starting widths.
-    pub fit_widths: bool,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -705,9 +702,7 @@ impl<'a, T: Real> Solver<'a, T> {
             it += 1;
             let before = self.objective();
             self.weight_phase(self.set.weight_steps, projected);
-            if self.set.fit_widths {
-                self.sigma_step(projected);
-            }
+            self.sigma_step(projected);
             record(&self, it);
             let after = self.objective();
             if !projected {
