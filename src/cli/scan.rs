@@ -1,7 +1,9 @@
 //! `scatterscan scan --server URL ...`: start a capture on a running service
-//! and follow its event stream with a progress bar.
+//! and follow its event stream with a progress bar, reconnecting when the
+//! stream drops.
 
 use anyhow::{bail, Context};
+use eventsource_stream::Eventsource;
 use futures::StreamExt;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
@@ -40,46 +42,6 @@ pub struct Args {
     /// Follow an existing job instead of starting one.
     #[arg(long)]
     pub follow: Option<String>,
-}
-
-/// One parsed Server-Sent Event.
-#[derive(Debug, PartialEq)]
-pub struct SseEvent {
-    pub event: String,
-    pub data: String,
-}
-
-/// Incremental SSE parser (the subset axum emits: `event:`, `data:`,
-/// comments; events end at a blank line).
-#[derive(Default)]
-pub struct SseParser {
-    buf: String,
-}
-
-impl SseParser {
-    pub fn push(&mut self, chunk: &str) -> Vec<SseEvent> {
-        self.buf.push_str(&chunk.replace("\r\n", "\n"));
-        let mut out = Vec::new();
-        while let Some(end) = self.buf.find("\n\n") {
-            let block: String = self.buf.drain(..end + 2).collect();
-            let mut event = String::from("message");
-            let mut data: Vec<&str> = Vec::new();
-            for line in block.lines() {
-                if let Some(v) = line.strip_prefix("event:") {
-                    event = v.trim_start().to_string();
-                } else if let Some(v) = line.strip_prefix("data:") {
-                    data.push(v.strip_prefix(' ').unwrap_or(v));
-                }
-            }
-            if !data.is_empty() {
-                out.push(SseEvent {
-                    event,
-                    data: data.join("\n"),
-                });
-            }
-        }
-        out
-    }
 }
 
 fn body(args: &Args) -> Value {
@@ -125,6 +87,106 @@ async fn error_text(resp: reqwest::Response) -> String {
         ),
         Err(_) => format!("{status}: {text}"),
     }
+}
+
+/// How long `follow` waits before reopening a dropped event stream, and
+/// how many times in a row it tries (about 30 s: a service restarting).
+const RECONNECT_WAIT: Duration = Duration::from_millis(500);
+const RECONNECT_TRIES: u32 = 60;
+
+/// Follow job `id`'s events to its `end` event and return that final
+/// status. A stream that drops or closes before `end` is reopened; the
+/// service's stream has no event ids, so the reopened one starts from a
+/// fresh `status` (the progress so far) and events sent in between are not
+/// seen (docs/http-api.md).
+async fn follow(
+    client: &reqwest::Client,
+    base: &str,
+    id: &str,
+    token: &Option<String>,
+    bar: &ProgressBar,
+) -> anyhow::Result<Value> {
+    let url = format!("{base}/v1/scans/{id}/events");
+    let mut failures = 0;
+    let mut connected = false;
+    loop {
+        let why = match authed(client.get(&url), token).send().await {
+            Err(e) if !connected => {
+                return Err(e).with_context(|| format!("cannot follow job {id} at {base}"));
+            }
+            Err(e) => format!("{e}"),
+            Ok(resp) if resp.status() == reqwest::StatusCode::NOT_FOUND && connected => {
+                bail!(
+                    "job {id} is gone from the service (it restarted?): {}",
+                    error_text(resp).await
+                );
+            }
+            Ok(resp) if !resp.status().is_success() => {
+                bail!("cannot follow job {id}: {}", error_text(resp).await);
+            }
+            Ok(resp) => {
+                connected = true;
+                let mut events = resp.bytes_stream().eventsource();
+                loop {
+                    match events.next().await {
+                        Some(Ok(ev)) => {
+                            failures = 0;
+                            if let Some(end) = show_event(bar, &ev) {
+                                return Ok(end);
+                            }
+                        }
+                        Some(Err(e)) => break format!("{e}"),
+                        None => break "the service closed it".to_string(),
+                    }
+                }
+            }
+        };
+        failures += 1;
+        if failures > RECONNECT_TRIES {
+            bail!("the event stream of job {id} broke off and could not be reopened: {why}");
+        }
+        bar.suspend(|| eprintln!("event stream of job {id} lost ({why}); reconnecting"));
+        tokio::time::sleep(RECONNECT_WAIT).await;
+    }
+}
+
+/// Show one event on the progress bar; the final status if it is `end`.
+fn show_event(bar: &ProgressBar, ev: &eventsource_stream::Event) -> Option<Value> {
+    let data: Value = serde_json::from_str(&ev.data).unwrap_or(Value::Null);
+    match ev.event.as_str() {
+        "status" => {
+            let p = &data["progress"];
+            bar.set_length(p["frames_total"].as_u64().unwrap_or(0));
+            bar.set_position(p["frames_done"].as_u64().unwrap_or(0));
+            bar.set_message(data["state"].as_str().unwrap_or("").to_string());
+        }
+        "frame" => {
+            bar.set_length(data["frames_total"].as_u64().unwrap_or(0));
+            bar.set_position(data["frames_done"].as_u64().unwrap_or(0));
+            let eta = data["eta_s"]
+                .as_f64()
+                .map(|e| format!(", ETA {e:.0} s"))
+                .unwrap_or_default();
+            bar.set_message(format!(
+                "pattern {}/{} {} @ {} s{eta}",
+                data["pattern_index"],
+                data["patterns_total"],
+                data["pattern"].as_str().unwrap_or(""),
+                data["exposure_s"]
+            ));
+        }
+        "retry" => bar.println(format!(
+            "retrying {} @ {} s (attempt {}): {}",
+            data["pattern"].as_str().unwrap_or(""),
+            data["exposure_s"],
+            data["attempt"],
+            data["why"].as_str().unwrap_or("")
+        )),
+        "state" => bar.set_message(data["state"].as_str().unwrap_or("").to_string()),
+        "end" => return Some(data),
+        _ => {}
+    }
+    None
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -177,16 +239,6 @@ async fn run_async(mut args: Args) -> anyhow::Result<()> {
             id
         }
     };
-    let resp = authed(
-        client.get(format!("{base}/v1/scans/{id}/events")),
-        &args.token,
-    )
-    .send()
-    .await
-    .with_context(|| format!("cannot follow job {id}"))?;
-    if !resp.status().is_success() {
-        bail!("cannot follow job {id}: {}", error_text(resp).await);
-    }
     let bar = ProgressBar::new(0);
     bar.set_style(
         ProgressStyle::with_template(
@@ -194,53 +246,9 @@ async fn run_async(mut args: Args) -> anyhow::Result<()> {
         )
         .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let mut parser = SseParser::default();
-    let mut stream = resp.bytes_stream();
-    let mut last: Option<Value> = None;
-    'outer: while let Some(chunk) = stream.next().await {
-        let chunk = chunk.context("the event stream broke off")?;
-        for ev in parser.push(&String::from_utf8_lossy(&chunk)) {
-            let data: Value = serde_json::from_str(&ev.data).unwrap_or(Value::Null);
-            match ev.event.as_str() {
-                "status" => {
-                    let p = &data["progress"];
-                    bar.set_length(p["frames_total"].as_u64().unwrap_or(0));
-                    bar.set_position(p["frames_done"].as_u64().unwrap_or(0));
-                    bar.set_message(data["state"].as_str().unwrap_or("").to_string());
-                }
-                "frame" => {
-                    bar.set_length(data["frames_total"].as_u64().unwrap_or(0));
-                    bar.set_position(data["frames_done"].as_u64().unwrap_or(0));
-                    let eta = data["eta_s"]
-                        .as_f64()
-                        .map(|e| format!(", ETA {e:.0} s"))
-                        .unwrap_or_default();
-                    bar.set_message(format!(
-                        "pattern {}/{} {} @ {} s{eta}",
-                        data["pattern_index"],
-                        data["patterns_total"],
-                        data["pattern"].as_str().unwrap_or(""),
-                        data["exposure_s"]
-                    ));
-                }
-                "retry" => bar.println(format!(
-                    "retrying {} @ {} s (attempt {}): {}",
-                    data["pattern"].as_str().unwrap_or(""),
-                    data["exposure_s"],
-                    data["attempt"],
-                    data["why"].as_str().unwrap_or("")
-                )),
-                "state" => bar.set_message(data["state"].as_str().unwrap_or("").to_string()),
-                "end" => {
-                    last = Some(data);
-                    break 'outer;
-                }
-                _ => {}
-            }
-        }
-    }
+    let last = follow(&client, &base, &id, &args.token, &bar).await;
     bar.finish_and_clear();
-    let status = last.context("the event stream ended without a final status")?;
+    let status = last?;
     println!("{}", serde_json::to_string_pretty(&status)?);
     match status["state"].as_str() {
         Some("completed") => Ok(()),
@@ -249,30 +257,5 @@ async fn run_async(mut args: Args) -> anyhow::Result<()> {
             status["error"].as_str().unwrap_or("no reason given")
         ),
         None => bail!("job {id} ended without a state"),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn parser_reassembles_events_split_across_chunks() {
-        let mut p = SseParser::default();
-        assert!(p.push("event: frame\ndata: {\"a\"").is_empty());
-        let evs = p.push(":1}\n\n: keep-alive\n\nevent: end\r\ndata: {}\r\n\r\n");
-        assert_eq!(
-            evs,
-            vec![
-                SseEvent {
-                    event: "frame".into(),
-                    data: "{\"a\":1}".into()
-                },
-                SseEvent {
-                    event: "end".into(),
-                    data: "{}".into()
-                },
-            ]
-        );
     }
 }

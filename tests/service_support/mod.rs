@@ -2,7 +2,7 @@
 //! serve` binary on an ephemeral port and talk to it over HTTP.
 #![allow(dead_code)] // each test file uses its own subset
 
-use scatterscan::cli::scan::SseParser;
+use eventsource_stream::Eventsource;
 use serde_json::Value;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -168,24 +168,21 @@ impl Server {
             .await
             .expect("GET events");
         assert_eq!(r.status().as_u16(), 200, "events of {id}");
-        let mut stream = r.bytes_stream();
-        let mut parser = SseParser::default();
+        let mut stream = r.bytes_stream().eventsource();
         let mut out = Vec::new();
         let deadline = Instant::now() + Duration::from_secs(600);
-        while let Some(chunk) = stream.next().await {
+        while let Some(ev) = stream.next().await {
             assert!(
                 Instant::now() < deadline,
                 "job {id} did not end within 10 minutes"
             );
-            let chunk = chunk.expect("event stream");
-            for ev in parser.push(&String::from_utf8_lossy(&chunk)) {
-                let v: Value = serde_json::from_str(&ev.data).expect("event data is JSON");
-                let go_on = on(&ev.event, &v);
-                let end = ev.event == "end";
-                out.push((ev.event, v));
-                if end || !go_on {
-                    return out;
-                }
+            let ev = ev.expect("event stream");
+            let v: Value = serde_json::from_str(&ev.data).expect("event data is JSON");
+            let go_on = on(&ev.event, &v);
+            let end = ev.event == "end";
+            out.push((ev.event, v));
+            if end || !go_on {
+                return out;
             }
         }
         panic!("event stream of {id} closed without an end event");
