@@ -487,8 +487,12 @@ fn a_failed_estimate_marks_the_replay_failed_and_a_rerun_works() {
         "--gaussians",
         "2",
     ];
-    let (ok, stdout, stderr) = cli(&args, work.path());
-    assert!(!ok, "a plate image without light must fail: {stdout}");
+    let (code, stdout, stderr) = service_support::run_cli_code(&args, work.path());
+    assert_eq!(
+        code,
+        Some(5),
+        "a plate image without light must fail: {stdout}"
+    );
     assert!(stderr.contains("zero everywhere"), "{stderr}");
     let ref_id = built.reference.file_name().unwrap();
     let mat_id = built.material.file_name().unwrap();
@@ -586,8 +590,40 @@ fn a_replay_with_other_settings_is_not_compared_with_the_recorded_estimate() {
         serde_json::from_str(&std::fs::read_to_string(&summary_path).unwrap()).unwrap();
     summary["channels"][0]["iterations"] = Value::from(12345);
     std::fs::write(&summary_path, summary.to_string()).unwrap();
-    let (ok, stdout, _) = replay(&[]);
-    assert!(!ok, "a recording the replay does not reproduce: {stdout}");
+    let mut args = vec!["replay", recorded.to_str().unwrap(), "--out"];
+    args.push(out.to_str().unwrap());
+    let (code, stdout, _) = service_support::run_cli_code(&args, work.path());
+    assert_eq!(
+        code,
+        Some(6),
+        "a recording the replay does not reproduce: {stdout}"
+    );
     assert!(stdout.contains("DIFFERS"), "{stdout}");
     assert_eq!(last_json(&stdout)["identical"], false);
+}
+
+/// Input that is not there is bad input (exit 2), as a bad command line is.
+#[test]
+fn a_missing_session_or_settings_file_exits_2() {
+    let work = tempfile::tempdir().unwrap();
+    let built = build(work.path(), &["Y"]);
+    let missing = work.path().join("no-such-session");
+    for args in [
+        vec!["replay", missing.to_str().unwrap()],
+        vec![
+            "replay",
+            built.material.to_str().unwrap(),
+            "--estimator",
+            "no-such.toml",
+        ],
+        vec![
+            "replay",
+            built.material.to_str().unwrap(),
+            "--gaussians",
+            "many",
+        ],
+    ] {
+        let (code, stdout, stderr) = service_support::run_cli_code(&args, work.path());
+        assert_eq!(code, Some(2), "{args:?}: {stdout}\n{stderr}");
+    }
 }

@@ -10,7 +10,7 @@ use axum::extract::{Path, State};
 use axum::response::Response;
 use futures::StreamExt;
 use serde_json::json;
-use service_support::run_cli;
+use service_support::{run_cli, run_cli_code};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -107,4 +107,21 @@ async fn a_dropped_event_stream_is_reopened_to_its_end() {
     assert_eq!(end["label"], LABEL, "{stdout}");
     assert!(stderr.contains("reconnecting"), "{stderr}");
     assert_eq!(opened.lock().unwrap()["drop"], 2, "one reconnection");
+}
+
+/// A service that is not there: exit status 3, whether starting a scan or
+/// following one.
+#[test]
+fn an_unreachable_service_exits_3() {
+    let closed = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let base = format!("http://{}", closed.local_addr().unwrap());
+    drop(closed);
+    let dir = tempfile::tempdir().unwrap();
+    for extra in [&[][..], &["--follow", "job-1"][..]] {
+        let mut args = vec!["scan", "--server", &base];
+        args.extend_from_slice(extra);
+        let (code, stdout, stderr) = run_cli_code(&args, dir.path());
+        assert_eq!(code, Some(3), "{args:?}: {stdout}\n{stderr}");
+        assert!(stderr.contains("cannot reach the service"), "{stderr}");
+    }
 }

@@ -5,7 +5,7 @@
 mod service_support;
 
 use scatterscan::session::{Session, Status};
-use service_support::{final_status, Server, QUICK_RIG};
+use service_support::{final_status, run_cli_code, Server, QUICK_RIG};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn second_capture_is_409_and_cancel_leaves_a_consistent_cancelled_session() {
@@ -79,4 +79,35 @@ async fn second_capture_is_409_and_cancel_leaves_a_consistent_cancelled_session(
         .follow(job["id"].as_str().unwrap(), |_, _| true)
         .await;
     assert_eq!(final_status(&events)["state"], "completed");
+}
+
+/// `scatterscan scan` against the real daemon: exit status 4 while a
+/// capture runs, 5 for a job that ended without completing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn scan_exits_4_while_busy_and_5_for_a_job_that_did_not_complete() {
+    let server = Server::start(QUICK_RIG);
+    let (s, job) = server.post("/v1/references", "{}").await;
+    assert_eq!(s, 202, "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    let scan = |extra: Vec<String>| {
+        let base = server.base.clone();
+        tokio::task::spawn_blocking(move || {
+            let dir = tempfile::tempdir().unwrap();
+            let mut args = vec!["scan".to_string(), "--server".into(), base];
+            args.extend(extra);
+            let args: Vec<&str> = args.iter().map(String::as_str).collect();
+            run_cli_code(&args, dir.path())
+        })
+    };
+    let (code, stdout, stderr) = scan(vec!["--reference-capture".into()]).await.unwrap();
+    assert_eq!(code, Some(4), "{stdout}\n{stderr}");
+    assert!(stderr.contains(&id), "names the running job: {stderr}");
+
+    let (s, _) = server.post(&format!("/v1/scans/{id}/cancel"), "").await;
+    assert_eq!(s, 202);
+    let events = server.follow(&id, |_, _| true).await;
+    assert_eq!(final_status(&events)["state"], "cancelled");
+    let (code, stdout, stderr) = scan(vec!["--follow".into(), id.clone()]).await.unwrap();
+    assert_eq!(code, Some(5), "{stdout}\n{stderr}");
+    assert!(stderr.contains("ended cancelled"), "{stderr}");
 }

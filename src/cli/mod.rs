@@ -7,6 +7,7 @@ pub mod bench;
 pub mod calibrate;
 pub mod cameras;
 pub mod demo;
+pub mod exit;
 pub mod export_sss;
 pub mod patterns;
 pub mod render;

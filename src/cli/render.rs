@@ -50,6 +50,7 @@
 //! `width`, `height`, `light`, `appearance` (`subsurface` or `total`),
 //! `session`.
 
+use crate::cli::exit::{Exit, ExitContext};
 use crate::engine::process::{self, StoredEstimate};
 use crate::estimator::{relight_as, Appearance};
 use crate::image::Plane;
@@ -381,10 +382,12 @@ fn read_light_image(path: &Path, width: usize, height: usize) -> anyhow::Result<
 
 /// The estimate stored in the session at `dir`, with context naming it.
 pub fn stored_estimate(dir: &Path) -> anyhow::Result<StoredEstimate> {
-    let session =
-        Session::open(dir).with_context(|| format!("opening session {}", dir.display()))?;
+    let session = Session::open(dir)
+        .with_context(|| format!("opening session {}", dir.display()))
+        .exit_with(Exit::Usage)?;
     process::read_estimate(&session)
         .with_context(|| format!("reading the estimate stored in {}", dir.display()))
+        .exit_with(Exit::Usage)
 }
 
 /// `--appearance total` needs the surface reflectance `ρ` of every colour

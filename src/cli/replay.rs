@@ -16,6 +16,7 @@
 //! `settings` of its stored results, `--estimator FILE`, `--gaussians`
 //! ([`crate::engine::settings`]).
 
+use crate::cli::exit::{mark, Exit, ExitContext};
 use crate::config::Config;
 use crate::config::EstimatorInput;
 use crate::engine::capture::EXTRA_ESTIMATE;
@@ -41,8 +42,9 @@ pub const REPLAYED_FROM: &str = "replayed_from";
     after_help = "Writes DIR/<id> for the session (and for a material session DIR/<reference id> \
 too), replacing an earlier replay there. The last output line is JSON: session, out, compared, \
 identical, skipped, estimator. Recorded results are compared only when the replay estimated with \
-the settings they were made with. Exit status 0: replayed, and identical wherever compared; 1: \
-refused, failed (the replay is then marked failed with the reason) or differs. See docs/replay.md."
+the settings they were made with. Exit status 0: replayed, and identical wherever compared; 2: \
+input or settings refused; 5: failed (the replay is then marked failed with the reason); 6: \
+differs; 1: another error. See docs/replay.md and docs/cli.md."
 )]
 pub struct Args {
     /// The session directory to replay.
@@ -418,7 +420,8 @@ pub fn replay(
     overrides: &[SettingsLayer],
 ) -> anyhow::Result<ReplayReport> {
     let src = Session::open(session_dir)
-        .with_context(|| format!("opening session {}", session_dir.display()))?;
+        .with_context(|| format!("opening session {}", session_dir.display()))
+        .exit_with(Exit::Usage)?;
     let mut report = ReplayReport {
         out: out_root.join(src.id()),
         ..ReplayReport::default()
@@ -433,19 +436,22 @@ pub fn replay(
                     .manifest()
                     .reference
                     .clone()
-                    .context("the material session names no reference")?;
+                    .context("the material session names no reference")
+                    .exit_with(Exit::Usage)?;
                 session_dir.parent().unwrap_or(Path::new(".")).join(id)
             }
         };
-        let reference = Session::open(&ref_dir).with_context(|| {
-            format!(
-                "opening the reference session {} (give --reference DIR)",
-                ref_dir.display()
-            )
-        })?;
-        let mut layers = recorded_layers(&src)?;
+        let reference = Session::open(&ref_dir)
+            .with_context(|| {
+                format!(
+                    "opening the reference session {} (give --reference DIR)",
+                    ref_dir.display()
+                )
+            })
+            .exit_with(Exit::Usage)?;
+        let mut layers = recorded_layers(&src).exit_with(Exit::Usage)?;
         layers.extend(overrides.iter().cloned());
-        let mut params = resolve_layers(&layers, config)?;
+        let mut params = resolve_layers(&layers, config).exit_with(Exit::Usage)?;
         if src.manifest().replay_from == ReplayFrom::Separated
             && params.input == EstimatorInput::Total
         {
@@ -467,24 +473,27 @@ pub fn replay(
     let earlier = inputs
         .iter()
         .map(|s| check_destination(out_root, s.id(), &dirs))
-        .collect::<anyhow::Result<Vec<bool>>>()?;
+        .collect::<anyhow::Result<Vec<bool>>>()
+        .exit_with(Exit::Usage)?;
     for (s, earlier) in inputs.iter().zip(earlier) {
         if earlier {
             remove_earlier_replay(out_root, s.id())?;
         }
     }
     let Some((reference, params)) = reference else {
-        let (out, ()) = replay_session(&src, out_root, None, |_| Ok(()))?;
+        let (out, ()) = replay_session(&src, out_root, None, |_| Ok(())).exit_with(Exit::Failed)?;
         compare_images(&src, &out, &mut report)?;
         return Ok(report);
     };
-    let (replayed_ref, ()) = replay_session(&reference, out_root, None, |_| Ok(()))?;
+    let (replayed_ref, ()) =
+        replay_session(&reference, out_root, None, |_| Ok(())).exit_with(Exit::Failed)?;
     compare_images(&reference, &replayed_ref, &mut report)?;
     let (material, out) = replay_session(&src, out_root, Some(&params), |writer| {
         let out = process::estimate(&replayed_ref, writer.session(), &params)?;
         process::store_estimate(&writer.images(), &out)?;
         Ok(out)
-    })?;
+    })
+    .exit_with(Exit::Failed)?;
     compare_images(&src, &material, &mut report)?;
     let recorded = src.read_json::<Value>(process::SUMMARY_FILE).ok();
     // An estimate made with other settings than the recorded one is meant
@@ -520,13 +529,10 @@ pub fn replay(
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     crate::cli::serve::init_logging(false);
-    let config = match &args.config {
-        Some(path) => Config::load(path)?,
-        None => Config::default(),
-    };
+    let config = crate::cli::serve::load_config(args.config.as_ref())?;
     let mut overrides = Vec::new();
     if let Some(path) = &args.estimator {
-        overrides.push(SettingsLayer::from_file(path)?);
+        overrides.push(SettingsLayer::from_file(path).exit_with(Exit::Usage)?);
     }
     if let Some(g) = args.gaussians {
         let settings = EstimatorSettings {
@@ -575,7 +581,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         })
     );
     if !identical {
-        bail!("the replay differs from the recorded results (see the lines marked DIFFERS)");
+        return Err(mark(
+            anyhow::anyhow!(
+                "the replay differs from the recorded results (see the lines marked DIFFERS)"
+            ),
+            Exit::Differs,
+        ));
     }
     Ok(())
 }

@@ -2,7 +2,8 @@
 //! and follow its event stream with a progress bar, reconnecting when the
 //! stream drops.
 
-use anyhow::{bail, Context};
+use crate::cli::exit::{mark, Exit};
+use anyhow::{anyhow, bail, Context};
 use eventsource_stream::Eventsource;
 use futures::StreamExt;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -76,17 +77,40 @@ fn authed(req: reqwest::RequestBuilder, token: &Option<String>) -> reqwest::Requ
     }
 }
 
-async fn error_text(resp: reqwest::Response) -> String {
+/// The service's refusal of `what`, marked by what a script can do about
+/// it: wait (busy), fix the request (any other 4xx) or report a fault.
+async fn refusal(resp: reqwest::Response, what: &str) -> anyhow::Error {
     let status = resp.status();
     let text = resp.text().await.unwrap_or_default();
-    match serde_json::from_str::<Value>(&text) {
-        Ok(v) => format!(
-            "{status}: {} ({})",
-            v["error"]["message"].as_str().unwrap_or(&text),
-            v["error"]["code"].as_str().unwrap_or("?")
+    let (code, message) = match serde_json::from_str::<Value>(&text) {
+        Ok(v) => (
+            v["error"]["code"].as_str().unwrap_or("?").to_string(),
+            v["error"]["message"].as_str().unwrap_or(&text).to_string(),
         ),
-        Err(_) => format!("{status}: {text}"),
-    }
+        Err(_) => ("?".to_string(), text),
+    };
+    let exit = if status == reqwest::StatusCode::CONFLICT && code == "busy" {
+        Exit::Busy
+    } else if status.is_client_error() {
+        Exit::Usage
+    } else {
+        Exit::Error
+    };
+    mark(anyhow!("{what}: {status}: {message} ({code})"), exit)
+}
+
+/// A request that got no answer: the service is unreachable (or the URL
+/// is not one).
+fn no_answer(e: reqwest::Error, base: &str) -> anyhow::Error {
+    let exit = if e.is_builder() {
+        Exit::Usage
+    } else {
+        Exit::Unreachable
+    };
+    mark(
+        anyhow::Error::new(e).context(format!("cannot reach the service at {base}")),
+        exit,
+    )
 }
 
 /// How long `follow` waits before reopening a dropped event stream, and
@@ -111,18 +135,15 @@ async fn follow(
     let mut connected = false;
     loop {
         let why = match authed(client.get(&url), token).send().await {
-            Err(e) if !connected => {
-                return Err(e).with_context(|| format!("cannot follow job {id} at {base}"));
-            }
+            Err(e) if !connected => return Err(no_answer(e, base)),
             Err(e) => format!("{e}"),
             Ok(resp) if resp.status() == reqwest::StatusCode::NOT_FOUND && connected => {
-                bail!(
-                    "job {id} is gone from the service (it restarted?): {}",
-                    error_text(resp).await
-                );
+                let gone =
+                    refusal(resp, &format!("job {id} is gone (the service restarted?)")).await;
+                return Err(mark(gone, Exit::Failed));
             }
             Ok(resp) if !resp.status().is_success() => {
-                bail!("cannot follow job {id}: {}", error_text(resp).await);
+                return Err(refusal(resp, &format!("cannot follow job {id}")).await);
             }
             Ok(resp) => {
                 connected = true;
@@ -143,7 +164,10 @@ async fn follow(
         };
         failures += 1;
         if failures > RECONNECT_TRIES {
-            bail!("the event stream of job {id} broke off and could not be reopened: {why}");
+            return Err(mark(
+                anyhow!("the event stream of job {id} broke off and could not be reopened: {why}"),
+                Exit::Unreachable,
+            ));
         }
         bar.suspend(|| eprintln!("event stream of job {id} lost ({why}); reconnecting"));
         tokio::time::sleep(RECONNECT_WAIT).await;
@@ -222,9 +246,9 @@ async fn run_async(mut args: Args) -> anyhow::Result<()> {
             )
             .send()
             .await
-            .with_context(|| format!("cannot reach the service at {base}"))?;
+            .map_err(|e| no_answer(e, &base))?;
             if !resp.status().is_success() {
-                bail!("the service refused the scan: {}", error_text(resp).await);
+                return Err(refusal(resp, "the service refused the scan").await);
             }
             let status: Value = resp.json().await.context("reading the service's answer")?;
             let id = status["id"]
@@ -252,10 +276,13 @@ async fn run_async(mut args: Args) -> anyhow::Result<()> {
     println!("{}", serde_json::to_string_pretty(&status)?);
     match status["state"].as_str() {
         Some("completed") => Ok(()),
-        Some(state) => bail!(
-            "job {id} ended {state}: {}",
-            status["error"].as_str().unwrap_or("no reason given")
-        ),
+        Some(state) => Err(mark(
+            anyhow!(
+                "job {id} ended {state}: {}",
+                status["error"].as_str().unwrap_or("no reason given")
+            ),
+            Exit::Failed,
+        )),
         None => bail!("job {id} ended without a state"),
     }
 }

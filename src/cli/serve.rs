@@ -1,6 +1,7 @@
 //! `scatterscan serve [--config FILE] [--listen ADDR:PORT]`: the capture
 //! service. Without a config file it runs on the simulated rig and says so.
 
+use crate::cli::exit::{Exit, ExitContext};
 use crate::config::Config;
 use crate::engine::Service;
 use crate::http::{self, AppState};
@@ -58,7 +59,7 @@ pub fn init_logging(json: bool) {
 
 pub fn load_config(path: Option<&PathBuf>) -> anyhow::Result<Config> {
     match path {
-        Some(p) => Ok(Config::load(p)?),
+        Some(p) => Config::load(p).exit_with(Exit::Usage),
         None => Ok(Config::default()),
     }
 }

@@ -202,8 +202,14 @@ pub fn final_status(events: &[(String, Value)]) -> &Value {
     &events.last().expect("events").1
 }
 
-/// Run the real binary with `args`, returning (exit ok, stdout).
+/// Run the real binary with `args`, returning (exit ok, stdout, stderr).
 pub fn run_cli(args: &[&str], cwd: &Path) -> (bool, String, String) {
+    let (code, stdout, stderr) = run_cli_code(args, cwd);
+    (code == Some(0), stdout, stderr)
+}
+
+/// Run the real binary with `args`, returning (exit code, stdout, stderr).
+pub fn run_cli_code(args: &[&str], cwd: &Path) -> (Option<i32>, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_scatterscan"))
         .args(args)
         .current_dir(cwd)
@@ -211,7 +217,7 @@ pub fn run_cli(args: &[&str], cwd: &Path) -> (bool, String, String) {
         .output()
         .expect("run scatterscan");
     (
-        out.status.success(),
+        out.status.code(),
         String::from_utf8_lossy(&out.stdout).into_owned(),
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
