@@ -275,9 +275,9 @@ async fn margin_is_captured_fitted_and_not_reported_and_removes_the_border_bias(
 
     // Without the margin the light scattering in from the lit margin
     // inflates the border weights: a border pixel receives close to half
-    // its light from beyond the ROI (measured: +78 % over the band, +120 %
+    // its light from beyond the ROI (measured: +83 % over the band, +129 %
     // on the outermost two pixels). With the margin fitted the band is
-    // within a few percent of the truth (measured -4.8 %), like the
+    // within a few percent of the truth (measured -2.6 %), like the
     // interior.
     assert!(
         e_without.band_bias > 0.3,
@@ -295,8 +295,16 @@ async fn margin_is_captured_fitted_and_not_reported_and_removes_the_border_bias(
         r_with.band_rel_rmse < 0.4 * r_without.band_rel_rmse,
         "relit near the border: {r_with:?} vs {r_without:?}"
     );
+    // Issue 12's target: with the margin fitted the border band is within
+    // twice the interior's error (measured 0.031 against 0.022 relit, 0.042
+    // against 0.033 in Σ W_h).
+    assert!(
+        r_with.band_rel_rmse < 2.0 * r_with.interior_rel_rmse
+            && e_with.band_rel_rmse < 2.0 * e_with.interior_rel_rmse,
+        "border band against the interior: relit {r_with:?}, Σ W_h {e_with:?}"
+    );
     // On a 64 px ROI the inflation reaches the middle too (measured
-    // +21 % without the margin, -2.6 % with it).
+    // +20 % without the margin, -2.5 % with it).
     assert!(
         e_with.interior_bias.abs() < 0.05
             && e_with.interior_rel_rmse < 0.5 * e_without.interior_rel_rmse,

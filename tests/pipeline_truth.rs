@@ -1,9 +1,15 @@
 //! The measurement chain end to end against the simulator's truth: the real
-//! `scatterscan demo` (a reference capture and a material scan on hw-sim at
-//! the paper's settings, 256x256 ROI and 8 Gaussians, both estimator paths
-//! on the same scan) and its relit errors, which it computes against
-//! hw-sim's own transport of its material (`hw_sim::Rig::truth_under`),
-//! never against the estimator's prediction.
+//! `scatterscan demo` (a reference capture and a material scan on hw-sim,
+//! 8 Gaussians, the default 2 mm margin, both estimator paths on the same
+//! scan) and its relit errors, which it computes against hw-sim's own
+//! transport of its material (`hw_sim::Rig::truth_under`), never against
+//! the estimator's prediction.
+//!
+//! It runs at a 128 px ROI (208 px captured), a quarter of the paper's
+//! 256 px (336 px captured, ten minutes in a test build): the separation
+//! stripes fall at 3.25 camera pixels a period instead of 5.25, so the
+//! separated path is less biased here than at the paper's settings, whose
+//! figures are the benchmark in docs/performance.md.
 //!
 //! hw-sim's material scatters part of its light closer than the separation
 //! stripes' period, so the paper's separated path is biased
@@ -16,7 +22,7 @@ use std::process::Command;
 fn demo() -> Value {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = Command::new(env!("CARGO_BIN_EXE_scatterscan"))
-        .args(["demo", "--out"])
+        .args(["demo", "--roi", "128", "--out"])
         .arg(dir.path().join("sessions"))
         .env("RUST_LOG", "warn")
         .output()
@@ -50,13 +56,14 @@ fn joint_fit_of_total_images_relights_close_to_the_truth_and_beats_the_separated
             "relit {light}: joint {joint:.4} is not clearly better than separated {separated:.4}"
         );
     }
-    // Bounds from the measured figures (docs/performance.md) with room for
-    // the platform's floating-point differences, not the targets.
+    // Bounds from the measured figures at this ROI (1.91 %, 5.76 %, 1.96 %;
+    // separated 2.89 %, 12.5 %, 4.26 %) with room for the platform's
+    // floating-point differences, not the targets.
     let uniform = get(&v, "relit_rel_rmse");
     let line = get(&v, "relit_line_rel_rmse");
     let disc = get(&v, "relit_disc_rel_rmse");
     assert!(uniform < 0.025, "relit uniform {uniform:.4}");
-    assert!(line < 0.05, "relit line {line:.4}");
+    assert!(line < 0.075, "relit line {line:.4}");
     assert!(disc < 0.025, "relit disc {disc:.4}");
     // The separated path shows the separation's bias: it loses the
     // short-range light, a few per cent of the flood.
