@@ -208,30 +208,37 @@ fn render_with(session: &Path, light: &str, out: &Path, extra: &[&str]) -> Value
     serde_json::from_str(stdout.lines().last().expect("output")).expect("last line is JSON")
 }
 
+/// An RGB light image, each channel lit in its own places (a band, a
+/// lattice at half intensity, one pixel), written as an 8-bit PNG
+/// (`v / 255`) in `dir`.
+fn rgb_light_png(dir: &Path) -> (PathBuf, Vec<[u8; 3]>) {
+    let rgb_light: Vec<[u8; 3]> = (0..W * H)
+        .map(|i| {
+            let (x, y) = (i % W, i / W);
+            [
+                if x < 20 { 255 } else { 0 },
+                if (x + y) % 9 == 0 { 128 } else { 0 },
+                if (x, y) == (40, 12) { 255 } else { 0 },
+            ]
+        })
+        .collect();
+    let png_light = dir.join("rgb-light.png");
+    write_png(
+        &png_light,
+        W,
+        H,
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        &rgb_light.concat(),
+    );
+    (png_light, rgb_light)
+}
+
 /// The EXR's channels, read with the `exr` crate (not scatterscan's reader).
 fn read_exr(path: &Path) -> Vec<(String, Vec<f32>)> {
-    use exr::prelude::*;
-    let image = read()
-        .no_deep_data()
-        .largest_resolution_level()
-        .all_channels()
-        .first_valid_layer()
-        .all_attributes()
-        .from_file(path)
-        .expect("readable EXR");
-    let layer = image.layer_data;
-    assert_eq!((layer.size.0, layer.size.1), (W, H), "EXR size");
-    layer
-        .channel_data
-        .list
-        .iter()
-        .map(|c| {
-            let FlatSamples::F32(v) = &c.sample_data else {
-                panic!("channel {} is not FLOAT", c.name);
-            };
-            (c.name.to_string(), v.clone())
-        })
-        .collect()
+    let (size, channels) = service_support::read_exr(path);
+    assert_eq!(size, (W, H), "EXR size");
+    channels
 }
 
 fn channel<'a>(exr: &'a [(String, Vec<f32>)], name: &str) -> &'a [f32] {
@@ -525,25 +532,7 @@ fn rgb_estimate_renders_three_channels_and_an_rgb_preview() {
     );
 
     // An RGB light image (8-bit PNG, v / 255): each channel lit by its own.
-    let rgb_light: Vec<[u8; 3]> = (0..W * H)
-        .map(|i| {
-            let (x, y) = (i % W, i / W);
-            [
-                if x < 20 { 255 } else { 0 },
-                if (x + y) % 9 == 0 { 128 } else { 0 },
-                if (x, y) == (40, 12) { 255 } else { 0 },
-            ]
-        })
-        .collect();
-    let png_light = dir.path().join("rgb-light.png");
-    write_png(
-        &png_light,
-        W,
-        H,
-        png::ColorType::Rgb,
-        png::BitDepth::Eight,
-        &rgb_light.concat(),
-    );
+    let (png_light, rgb_light) = rgb_light_png(dir.path());
     let out = dir.path().join("rgb-lit.exr");
     let line = render(&session, &format!("image:{}", png_light.display()), &out);
     let exr = read_exr(&out);
@@ -732,25 +721,7 @@ fn total_appearance_adds_the_surface_reflection() {
     // RGB: each channel's own ρ under its own light (an RGB PNG, v / 255).
     let chans = with_rho(rgb());
     let session = make_session(dir.path(), "mat-hand-total-rgb", &chans);
-    let rgb_light: Vec<[u8; 3]> = (0..W * H)
-        .map(|i| {
-            let (x, y) = (i % W, i / W);
-            [
-                if x < 20 { 255 } else { 0 },
-                if (x + y) % 9 == 0 { 128 } else { 0 },
-                if (x, y) == (40, 12) { 255 } else { 0 },
-            ]
-        })
-        .collect();
-    let png_light = dir.path().join("rgb-light.png");
-    write_png(
-        &png_light,
-        W,
-        H,
-        png::ColorType::Rgb,
-        png::BitDepth::Eight,
-        &rgb_light.concat(),
-    );
+    let (png_light, rgb_light) = rgb_light_png(dir.path());
     let out = dir.path().join("total-rgb.exr");
     let line = render_with(
         &session,

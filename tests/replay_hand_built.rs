@@ -217,27 +217,7 @@ fn manifest(dir: &Path) -> Value {
 
 /// The channels of an EXR, read with the `exr` crate.
 fn read_exr(path: &Path) -> Vec<(String, Vec<f32>)> {
-    use exr::prelude::*;
-    let image = read()
-        .no_deep_data()
-        .largest_resolution_level()
-        .all_channels()
-        .first_valid_layer()
-        .all_attributes()
-        .from_file(path)
-        .expect("readable EXR");
-    image
-        .layer_data
-        .channel_data
-        .list
-        .iter()
-        .map(|c| {
-            let FlatSamples::F32(v) = &c.sample_data else {
-                panic!("channel {} is not FLOAT", c.name);
-            };
-            (c.name.to_string(), v.clone())
-        })
-        .collect()
+    service_support::read_exr(path).1
 }
 
 /// The replay of a documented session succeeds, records what the document

@@ -222,3 +222,31 @@ pub fn run_cli_code(args: &[&str], cwd: &Path) -> (Option<i32>, String, String) 
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
 }
+
+/// An EXR's size and channels, read with the `exr` crate (not scatterscan's
+/// reader, so a test of a file scatterscan wrote does not read it back with
+/// the same code).
+pub fn read_exr(path: &Path) -> ((usize, usize), Vec<(String, Vec<f32>)>) {
+    use exr::prelude::*;
+    let image = read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .all_channels()
+        .first_valid_layer()
+        .all_attributes()
+        .from_file(path)
+        .unwrap_or_else(|e| panic!("{} is not a readable EXR: {e}", path.display()));
+    let layer = image.layer_data;
+    let channels = layer
+        .channel_data
+        .list
+        .iter()
+        .map(|c| {
+            let FlatSamples::F32(v) = &c.sample_data else {
+                panic!("channel {} is not FLOAT", c.name);
+            };
+            (c.name.to_string(), v.clone())
+        })
+        .collect();
+    ((layer.size.0, layer.size.1), channels)
+}
