@@ -17,16 +17,15 @@
 //! pitch); the separation stripes then fall at 104/64 = 1.6 camera pixels
 //! a period, which the default fit of the total images does not depend on.
 
-use scatterscan::config::{ClockKind, Config};
-use scatterscan::engine::job::JobState;
+mod engine_support;
+
+use scatterscan::config::Config;
 use scatterscan::engine::process::{self, WEIGHTS_FILE};
-use scatterscan::engine::request::{EstimatorSettings, ReferenceRequest, ScanRequest};
-use scatterscan::engine::Service;
+use scatterscan::engine::request::{EstimatorSettings, ScanRequest};
 use scatterscan::estimator::{self, relight, ChannelData, ScatteringModel};
 use scatterscan::image::{Plane, Rect};
 use scatterscan::patterns;
 use scatterscan::rig::Rig;
-use scatterscan::session::Session;
 use std::time::Instant;
 
 const ROI: usize = 64;
@@ -106,39 +105,20 @@ async fn margin_is_captured_fitted_and_not_reported_and_removes_the_border_bias(
     let t0 = Instant::now();
     let dir = tempfile::tempdir().unwrap();
     let mut config = Config::default();
-    config.sim.clock = ClockKind::Virtual;
     config.capture.default_roi_size = ROI;
     config.capture.margin_mm = MARGIN_MM;
     config.capture.exposures_s = vec![0.16, 0.69, 3.0];
     config.estimator.gaussians = 4;
     config.estimator.heldout = 0;
     config.estimator.max_outer_iterations = 30;
-    config.server.state_dir = dir.path().to_path_buf();
-    config.validate().unwrap();
     assert_eq!(config.capture.margin_px(), MARGIN);
-    let service = Service::start(config)
-        .await
-        .expect("start the simulated rig");
-
-    let reference = service
-        .start_reference(ReferenceRequest::default())
-        .unwrap();
-    let reference = service.job(&reference.id).unwrap().wait().await;
-    assert_eq!(
-        reference.state,
-        JobState::Completed,
-        "{:?}",
-        reference.error
-    );
-    let scan = service.start_scan(ScanRequest::default()).unwrap();
-    let scan = service.job(&scan.id).unwrap().wait().await;
-    assert_eq!(scan.state, JobState::Completed, "{:?}", scan.error);
+    let service = engine_support::start(config, dir.path()).await;
+    let (plate, material) =
+        engine_support::reference_and_scan(&service, ScanRequest::default()).await;
     let scan_s = t0.elapsed().as_secs_f64();
 
     // What the session records and holds: frames of the captured region,
     // results of the reported ROI.
-    let material = Session::open_in(service.state_dir(), &scan.session).unwrap();
-    let plate = Session::open_in(service.state_dir(), &reference.session).unwrap();
     let rig = material.rig().clone();
     let side = ROI + 2 * MARGIN;
     let sim = service.sim_rig().expect("a simulated rig");

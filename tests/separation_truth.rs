@@ -31,10 +31,10 @@
 //! ROI, so a smaller ROI squeezes the stripes to 1-2 camera pixels a period
 //! and measures a different separation.)
 
-use scatterscan::config::{ClockKind, Config};
-use scatterscan::engine::job::JobState;
-use scatterscan::engine::request::{ReferenceRequest, ScanRequest};
-use scatterscan::engine::Service;
+mod engine_support;
+
+use scatterscan::config::Config;
+use scatterscan::engine::request::ScanRequest;
 use scatterscan::hdr::SensorModel;
 use scatterscan::patterns::{estimation_patterns, separation_group, Axis, PatternId};
 use scatterscan::session::Session;
@@ -99,39 +99,21 @@ async fn separation_bias_against_hw_sim_truth() {
     let t0 = Instant::now();
     let dir = tempfile::tempdir().unwrap();
     let mut config = Config::default();
-    config.sim.clock = ClockKind::Virtual;
     config.capture.default_roi_size = ROI;
     // No margin: the captured region is the 256 px ROI, so the stripes
     // fall at 4 camera pixels a period (a margin widens them).
     config.capture.margin_mm = 0.0;
-    config.server.state_dir = dir.path().to_path_buf();
-    config.validate().unwrap();
-    let service = Service::start(config)
-        .await
-        .expect("start the simulated rig");
-
-    let reference = service
-        .start_reference(ReferenceRequest::default())
-        .unwrap();
-    let reference = service.job(&reference.id).unwrap().wait().await;
-    assert_eq!(
-        reference.state,
-        JobState::Completed,
-        "{:?}",
-        reference.error
-    );
-    let scan = service
-        .start_scan(ScanRequest {
+    let service = engine_support::start(config, dir.path()).await;
+    let (plate, material) = engine_support::reference_and_scan(
+        &service,
+        ScanRequest {
             estimate: Some(false),
             ..ScanRequest::default()
-        })
-        .unwrap();
-    let scan = service.job(&scan.id).unwrap().wait().await;
-    assert_eq!(scan.state, JobState::Completed, "{:?}", scan.error);
+        },
+    )
+    .await;
     let capture_s = t0.elapsed().as_secs_f64();
 
-    let material = Session::open_in(service.state_dir(), &scan.session).unwrap();
-    let plate = Session::open_in(service.state_dir(), &reference.session).unwrap();
     let rig = material.rig().clone();
     assert_eq!((rig.roi.width, rig.roi.height), (ROI, ROI));
     assert_eq!(
