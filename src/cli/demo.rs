@@ -16,6 +16,7 @@ use crate::engine::request::{EstimatorSettings, ReferenceRequest, ScanRequest};
 use crate::engine::Service;
 use crate::estimator::{relight, ScatteringModel};
 use crate::image::{Plane, Rect};
+use crate::patterns;
 use crate::session::Session;
 use anyhow::{bail, Context};
 use serde_json::{json, Value};
@@ -228,6 +229,11 @@ async fn demo(config: Config) -> anyhow::Result<()> {
     let roi = material.rig().reported();
     let relit = relit_errors(&model, &sim, roi)?;
     print_relit(&format!("{} input", config_input(&service)), &relit);
+    let noise = {
+        let material = material.clone();
+        tokio::task::spawn_blocking(move || noise_rel_rmse(&material)).await??
+    };
+    println!("the material images' own noise (HDR model variance) over the ROI: {noise:.3e} of the signal");
 
     // The paper's path on the same scan, for comparison (not stored: the
     // session keeps the default path's estimate).
@@ -263,6 +269,7 @@ async fn demo(config: Config) -> anyhow::Result<()> {
             "relit_everywhere_rel_rmse": relit["uniform_everywhere"],
             "rel_residual": chan["rel_residual"],
             "heldout_rel_rmse": chan["heldout_rel_rmse"],
+            "noise_rel_rmse": noise,
             "separated_relit_rel_rmse": sep_relit["uniform"],
             "separated_relit_line_rel_rmse": sep_relit["line"],
             "separated_relit_disc_rel_rmse": sep_relit["disc"],
@@ -278,6 +285,35 @@ async fn demo(config: Config) -> anyhow::Result<()> {
         })
     );
     Ok(())
+}
+
+/// The HDR merge's own noise estimate (its model variance) relative to the
+/// signal, over the reported ROI of the material's images of the 128
+/// products: the relative residual of a fit of the total images that
+/// reaches the data's noise (the reference's noise enters the model
+/// smoothed by the scattering kernels).
+fn noise_rel_rmse(material: &Session) -> anyhow::Result<f64> {
+    let (mut variance, mut signal) = (0.0f64, 0.0f64);
+    for id in patterns::material_sequence() {
+        let id = id.to_string();
+        let hdr = material.read_hdr(&id)?;
+        let (y, var) = hdr
+            .get("Y")
+            .zip(hdr.get("variance.Y"))
+            .with_context(|| format!("hdr/{id}.exr lacks Y or variance.Y"))?;
+        let (roi, _) = process::reported_in_image(material.rig(), y.width, y.height)
+            .map_err(anyhow::Error::msg)?;
+        for py in roi.y..roi.y + roi.height {
+            for px in roi.x..roi.x + roi.width {
+                let v = f64::from(var.get(px, py));
+                if v.is_finite() {
+                    variance += v;
+                    signal += f64::from(y.get(px, py)).powi(2);
+                }
+            }
+        }
+    }
+    Ok((variance / signal.max(f64::MIN_POSITIVE)).sqrt())
 }
 
 fn config_input(service: &Service) -> String {

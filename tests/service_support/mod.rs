@@ -223,10 +223,13 @@ pub fn run_cli_code(args: &[&str], cwd: &Path) -> (Option<i32>, String, String) 
     )
 }
 
+/// A channel's name and samples.
+pub type ExrChannel = (String, Vec<f32>);
+
 /// An EXR's size and channels, read with the `exr` crate (not scatterscan's
 /// reader, so a test of a file scatterscan wrote does not read it back with
 /// the same code).
-pub fn read_exr(path: &Path) -> ((usize, usize), Vec<(String, Vec<f32>)>) {
+pub fn read_exr(path: &Path) -> ((usize, usize), Vec<ExrChannel>) {
     use exr::prelude::*;
     let image = read()
         .no_deep_data()
