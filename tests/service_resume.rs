@@ -457,3 +457,56 @@ fn walk(dir: &Path) -> Vec<String> {
     }
     out
 }
+
+/// A run that fails before its first frame still ends its run in the
+/// manifest, failed and with the reason, rather than staying `running`
+/// until the next service start calls it interrupted. Here processing
+/// cannot start: the session records a sensor model this version cannot
+/// read (as a newer version might write it), found only once the resumed
+/// run has begun.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_failing_before_its_first_frame_ends_failed_with_its_reason() {
+    let faults = "[sim.faults]\nseed = 1\ndisconnect_after = 4\ndisconnect_detect_s = 1.0\nslow_delay_s = 0.5\n";
+    let server = Server::start(&config("virtual", VIRTUAL, faults));
+    let (s, job) = server.post("/v1/references", "{}").await;
+    assert_eq!(s, 202, "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    let events = server.follow(&id, |_, _| true).await;
+    assert_eq!(final_status(&events)["state"], "failed", "{events:?}");
+
+    let manifest = server
+        .state_dir()
+        .join(&id)
+        .join(scatterscan::session::MANIFEST_FILE);
+    let mut m: Value = serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
+    m["rig"]["sensor_model"] = serde_json::json!({ "model": "from a later version" });
+    std::fs::write(&manifest, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
+
+    let events = resume(&server, &id).await;
+    let end = final_status(&events);
+    assert_eq!(end["state"], "failed", "{end}");
+    assert!(
+        !events.iter().any(|(e, _)| e == "frame"),
+        "it fails before its first frame: {events:?}"
+    );
+    let error = end["error"].as_str().unwrap();
+    assert!(
+        error.contains("rig.sensor_model"),
+        "names the cause: {error}"
+    );
+
+    let session = Session::open(&server.state_dir().join(&id)).unwrap();
+    assert!(
+        matches!(session.status(), Status::Failed { reason } if reason == error),
+        "{:?}",
+        session.status()
+    );
+    let runs = &session.manifest().runs;
+    assert_eq!(runs.len(), 2, "{runs:?}");
+    assert!(
+        matches!(&runs[1].exit, Some(Status::Failed { reason }) if reason == error),
+        "{runs:?}"
+    );
+    assert!(runs[1].ended.is_some(), "{runs:?}");
+    assert_eq!(session.manifest().finished, runs[1].ended);
+}

@@ -80,6 +80,8 @@ pub enum EngineError {
     Process(#[from] ProcessError),
     #[error("plan: {0}")]
     Plan(#[from] super::plan::PlanError),
+    #[error("preparing the rig: {0}")]
+    Rig(#[from] crate::rig::RigError),
     #[error("{0}")]
     Internal(String),
 }
@@ -285,32 +287,36 @@ async fn run_inner(
     } else {
         blocking(move || SessionWriter::create(&root, start)).await??
     };
-    let prepared = async {
-        if spec.resume {
-            rig.reconnect_camera().await?;
-        }
-        rig.prepare(spec.kind).await
+    let dir = writer.session().dir().to_path_buf();
+    let outcome = capture_and_estimate(service, rig, job, spec, &plan, writer).await;
+    if let Err(e) = &outcome {
+        fail_unfinished_run(dir, e.to_string()).await;
     }
-    .await;
-    if let Err(e) = prepared {
-        let why = format!("preparing the rig: {e}");
-        let mut writer = writer;
-        let reason = why.clone();
-        blocking(move || writer.finish(Status::Failed { reason }, Utc::now())).await??;
-        return Err(EngineError::Internal(why));
+    outcome
+}
+
+/// The run `writer` has started: prepare the rig, capture, record how the
+/// capture ended, then estimate. An error before the capture ended leaves
+/// the run open for the caller to close.
+async fn capture_and_estimate(
+    service: &Arc<Service>,
+    rig: &mut Rig,
+    job: &Arc<JobHandle>,
+    spec: CaptureSpec,
+    plan: &Plan,
+    writer: SessionWriter,
+) -> Result<JobState, EngineError> {
+    if spec.resume {
+        rig.reconnect_camera().await?;
     }
+    rig.prepare(spec.kind).await?;
 
     let steps = if spec.resume {
-        missing_steps(&plan, writer.session())
+        missing_steps(plan, writer.session())
     } else {
         plan.steps()
     };
-    let outcome = execute(service, rig, job, &plan, steps, writer).await;
-    let (writer, result) = match outcome {
-        Ok((w, r)) => (w, r),
-        Err(e) => return Err(e),
-    };
-    let mut writer = writer;
+    let (mut writer, result) = execute(service, rig, job, plan, steps, writer).await?;
     let (final_status, state) = match &result {
         Ok(None) => (Status::Completed, JobState::Completed),
         Ok(Some(StopReason::Cancel)) => (Status::Cancelled, JobState::Cancelled),
@@ -357,6 +363,28 @@ async fn run_inner(
         job.update(|s| s.result = Some(summary), None);
     }
     Ok(state)
+}
+
+/// Ends the run of the session in `dir` as failed with `reason`, unless it
+/// recorded its end already. Whatever stopped the engine before it could
+/// (the rig not ready, processing unable to start, a stage's thread dying
+/// with the writer), the manifest must not say `running` until the next
+/// service start calls the run interrupted.
+async fn fail_unfinished_run(dir: std::path::PathBuf, reason: String) {
+    let ended = blocking(move || {
+        let mut writer = SessionWriter::reopen(&dir)?;
+        if writer.session().status().is_running() {
+            writer.finish(Status::Failed { reason }, Utc::now())?;
+        }
+        Ok::<_, SessionError>(())
+    })
+    .await;
+    let error = match ended {
+        Ok(Ok(())) => return,
+        Ok(Err(e)) => e.to_string(),
+        Err(e) => e.to_string(),
+    };
+    tracing::error!(error = %error, "could not record that the run failed; the next service start marks it interrupted");
 }
 
 /// The steps of `plan` whose frames `session` has not recorded, in plan order.
