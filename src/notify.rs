@@ -10,8 +10,12 @@
 //! The watchdog is only worth having if a wedged capture stops the pings, so
 //! nothing here pings on a timer of its own: the capture engine calls
 //! [`Watchdog::alive`] once per frame, and the engine's idle loop calls it on
-//! every [`Watchdog::idle_tick`] while no capture runs. If either loop hangs,
-//! the pings stop and systemd restarts the service after `WatchdogSec=`.
+//! every [`Watchdog::idle_tick`] while no capture runs. An exposure may be
+//! longer than `WatchdogSec=`, so before each step (settle, exposure) the
+//! engine says how long it should take ([`Watchdog::alive_for`]) and the idle
+//! loop keeps pinging ([`Watchdog::pulse`]) only until that has passed. If
+//! either loop hangs, or a step overruns its own length, the pings stop and
+//! systemd restarts the service after `WatchdogSec=`.
 //!
 //! Logs: under systemd, stderr is a stream to the journal, which keeps each
 //! line as one opaque MESSAGE. [`journald_layer`] instead sends every event
@@ -170,6 +174,9 @@ struct Dog {
     origin: Instant,
     /// Microseconds since `origin` of the last ping sent; `u64::MAX` = none.
     last_ping_us: AtomicU64,
+    /// Microseconds since `origin` until which [`Watchdog::pulse`] pings:
+    /// the end of the step announced last by [`Watchdog::alive_for`].
+    busy_until_us: AtomicU64,
     warned: AtomicBool,
 }
 
@@ -222,6 +229,7 @@ impl Watchdog {
                 min_gap: timeout / 4,
                 origin: Instant::now(),
                 last_ping_us: AtomicU64::new(u64::MAX),
+                busy_until_us: AtomicU64::new(0),
                 warned: AtomicBool::new(false),
             })),
         }
@@ -270,6 +278,33 @@ impl Watchdog {
             if !dog.warned.swap(true, Ordering::Relaxed) {
                 tracing::warn!(error = %err, "watchdog ping failed; systemd may restart the service");
             }
+        }
+    }
+
+    /// The work loop is alive and starts a step that should take up to
+    /// `expected` (an exposure, a settle time) without a chance to call
+    /// [`Watchdog::alive`]: pings as `alive` does, and lets
+    /// [`Watchdog::pulse`] go on pinging until `expected` has passed. A step
+    /// that overruns falls silent like a wedged loop, and the service
+    /// manager steps in one timeout later.
+    pub fn alive_for(&self, expected: Duration) {
+        let Some(dog) = &self.inner else {
+            return;
+        };
+        let until = micros(dog.origin.elapsed()).saturating_add(micros(expected));
+        dog.busy_until_us.store(until, Ordering::Relaxed);
+        self.alive();
+    }
+
+    /// From a loop that runs beside the work (the idle loop during a
+    /// capture): pings only while the step announced by
+    /// [`Watchdog::alive_for`] is within its expected length.
+    pub fn pulse(&self) {
+        let Some(dog) = &self.inner else {
+            return;
+        };
+        if micros(dog.origin.elapsed()) < dog.busy_until_us.load(Ordering::Relaxed) {
+            self.alive();
         }
     }
 }
@@ -455,6 +490,31 @@ mod tests {
         dog.clone().alive();
         sock.set_nonblocking(false).unwrap();
         assert_eq!(recv(&sock), "WATCHDOG=1\n");
+    }
+
+    #[test]
+    fn pulse_covers_an_announced_step_and_no_longer() {
+        let (_dir, sock, notifier) = listener();
+        let dog = Watchdog::with_timeout(&notifier, Duration::from_millis(200));
+        let quiet = |sock: &UnixDatagram| {
+            sock.set_nonblocking(true).unwrap();
+            let mut buf = [0u8; 64];
+            let none = sock.recv(&mut buf).is_err();
+            sock.set_nonblocking(false).unwrap();
+            none
+        };
+        // No step announced: the loop beside the work has nothing to cover.
+        dog.pulse();
+        assert!(quiet(&sock));
+        dog.alive_for(Duration::from_millis(300));
+        assert_eq!(recv(&sock), "WATCHDOG=1\n");
+        std::thread::sleep(Duration::from_millis(80));
+        dog.clone().pulse();
+        assert_eq!(recv(&sock), "WATCHDOG=1\n", "within the step");
+        // The step overran (a wedged camera): the pulses stop.
+        std::thread::sleep(Duration::from_millis(300));
+        dog.pulse();
+        assert!(quiet(&sock), "past the step");
     }
 
     #[test]

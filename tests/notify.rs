@@ -26,10 +26,17 @@ impl Drop for Server {
     }
 }
 
-fn start_server(dir: &Path, socket: &Path) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_scatterscan"))
-        .args(["serve", "--listen", "127.0.0.1:0", "--state-dir"])
-        .arg(dir.join("sessions"))
+/// `serve` with its sessions in `dir`, and `config` (TOML) if given.
+fn start_server(dir: &Path, socket: &Path, config: Option<&str>) -> Server {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_scatterscan"));
+    cmd.args(["serve", "--listen", "127.0.0.1:0", "--state-dir"])
+        .arg(dir.join("sessions"));
+    if let Some(text) = config {
+        let path = dir.join("scatterscan.toml");
+        std::fs::write(&path, text).expect("write the config");
+        cmd.arg("--config").arg(path);
+    }
+    let mut child = cmd
         .env("NOTIFY_SOCKET", socket)
         .env("WATCHDOG_USEC", WATCHDOG.as_micros().to_string())
         .env_remove("WATCHDOG_PID")
@@ -129,7 +136,7 @@ fn serve_reports_ready_watchdog_and_scan_progress() {
     let dir = tempfile::tempdir().unwrap();
     let socket_path = dir.path().join("notify.sock");
     let sock = UnixDatagram::bind(&socket_path).expect("bind the notify socket");
-    let server = start_server(dir.path(), &socket_path);
+    let server = start_server(dir.path(), &socket_path, None);
 
     // READY=1 comes once the listener is bound, which it is: we read the
     // address it printed after binding.
@@ -300,5 +307,67 @@ fn a_bad_watchdog_value_is_reported_not_fatal() {
     assert!(
         stderr.contains("WATCHDOG_USEC") && stderr.contains("soon"),
         "the warning names the variable and value: {stderr}"
+    );
+}
+
+#[test]
+fn exposures_longer_than_the_watchdog_keep_it_fed() {
+    // The config allows exposures up to a minute, the shipped WatchdogSec;
+    // here each frame's exposure is half as long again as the watchdog, in
+    // real time, and the pings must go on through it.
+    const EXPOSURE_S: f64 = 3.0;
+    let dir = tempfile::tempdir().unwrap();
+    let socket_path = dir.path().join("notify.sock");
+    let sock = UnixDatagram::bind(&socket_path).expect("bind the notify socket");
+    let config = format!(
+        "[capture]\ndefault_roi_size = 32\nmargin_mm = 0.0\nexposures_s = [{EXPOSURE_S}]\nsettle_s = 0.0\n\n[sim]\nclock = \"realtime\"\n"
+    );
+    let server = start_server(dir.path(), &socket_path, Some(&config));
+    collect(&sock, Instant::now() + Duration::from_secs(60), |got| {
+        got.iter().any(|m| m.lines().any(|l| l == "READY=1"))
+    });
+
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let client = reqwest::Client::new();
+    let job = rt.block_on(async {
+        json(
+            client
+                .post(format!("{}/v1/references", server.base))
+                .json(&serde_json::json!({}))
+                .send()
+                .await
+                .unwrap(),
+        )
+        .await
+    });
+    let id = job["id"].as_str().expect("job id").to_string();
+    let started = Instant::now();
+    let during = collect(
+        &sock,
+        started + Duration::from_secs_f64(EXPOSURE_S * 3.0),
+        |_| false,
+    );
+    let status = rt.block_on(async {
+        json(
+            client
+                .get(format!("{}/v1/scans/{id}", server.base))
+                .send()
+                .await
+                .unwrap(),
+        )
+        .await
+    });
+    assert_eq!(status["state"], "capturing", "{status}");
+    assert!(
+        status["progress"]["frames_done"].as_u64() >= Some(2),
+        "frames of {EXPOSURE_S} s were taken meanwhile: {status}"
+    );
+    let silence = longest_silence(started, &during);
+    assert!(
+        silence < WATCHDOG,
+        "{silence:?} without a ping during {EXPOSURE_S} s exposures, watchdog is {WATCHDOG:?}: {during:?}"
     );
 }

@@ -25,6 +25,7 @@ use super::request::EstimatorParams;
 use super::Service;
 use crate::camera::{CameraError, RawFrame};
 use crate::config::EstimatorInput;
+use crate::notify::Watchdog;
 use crate::patterns::{self, PatternId};
 use crate::rig::Rig;
 use crate::session::{
@@ -34,6 +35,7 @@ use chrono::Utc;
 use std::collections::HashMap;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
+use std::time::Duration;
 use tokio::sync::mpsc;
 use tracing::Instrument;
 
@@ -589,6 +591,9 @@ async fn capture_steps(
         }
         let span = tracing::info_span!("pattern", pattern = %pattern, index = pattern_index + 1, of = patterns_total);
         let stop = async {
+            service
+                .watchdog()
+                .alive_for(Duration::from_secs_f64(plan.settle_s));
             rig.show(&pattern, plan.settle_s)
                 .await
                 .map_err(|why| EngineError::Projector {
@@ -603,7 +608,7 @@ async fn capture_steps(
                         return Ok(Some(stop));
                     }
                 }
-                let frame = take_frame(rig, job, step, retries, &metrics)
+                let frame = take_frame(rig, job, step, retries, &metrics, service.watchdog())
                     .instrument(tracing::info_span!(
                         "frame",
                         exposure = step.exposure_index,
@@ -679,10 +684,12 @@ async fn take_frame(
     step: &Step,
     retries: u32,
     metrics: &crate::metrics::Metrics,
+    watchdog: &Watchdog,
 ) -> Result<RawFrame, EngineError> {
     let mut attempt = 0u32;
     loop {
         attempt += 1;
+        watchdog.alive_for(Duration::from_secs_f64(step.exposure_s));
         match rig.capture(step.exposure_s).await {
             Ok(frame) => return Ok(frame),
             Err(e) if retryable(&e) && attempt <= retries => {

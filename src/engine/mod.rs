@@ -169,8 +169,10 @@ impl Service {
     }
 
     /// While no capture runs, the watchdog is fed from this loop; during a
-    /// capture the engine feeds it once per frame, so a wedged capture
-    /// starves it.
+    /// capture the engine feeds it once per frame, and this loop only covers
+    /// the step (settle, exposure) the engine announced, for as long as that
+    /// step should take: a wedged capture starves it, a long exposure does
+    /// not.
     fn spawn_idle_watchdog(self: &Arc<Self>) {
         let weak = Arc::downgrade(self);
         let tick = self.watchdog.idle_tick();
@@ -189,7 +191,9 @@ impl Service {
                 let taking_frames = job.is_some_and(|j| {
                     matches!(j.snapshot().state, JobState::Queued | JobState::Capturing)
                 });
-                if !taking_frames {
+                if taking_frames {
+                    s.watchdog.pulse();
+                } else {
                     s.watchdog.alive();
                 }
             }
