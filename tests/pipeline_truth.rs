@@ -69,9 +69,13 @@ fn joint_fit_of_total_images_relights_close_to_the_truth_and_beats_the_separated
     // short-range light, a few per cent of the flood.
     let sep_uniform = get(&v, "separated_relit_rel_rmse");
     assert!(sep_uniform > 0.02, "separated uniform {sep_uniform:.4}");
-    // The fit of the total images reaches the data's noise: the held-out
-    // products are predicted about as well as the fitted ones.
+    // The fit of the total images reaches the data's noise, which the HDR
+    // merge estimates from the sensor model independently of the fit
+    // (measured 0.99e-2 against 1.01e-2), and the held-out products are
+    // predicted about as well as the fitted ones.
     let fit = get(&v, "rel_residual");
+    let noise = get(&v, "noise_rel_rmse");
+    assert!(fit < 1.1 * noise, "fit {fit:.4} vs the data's noise {noise:.4}");
     let held = get(&v, "heldout_rel_rmse");
     assert!(held < 1.2 * fit, "held-out {held:.4} vs fit {fit:.4}");
 }
