@@ -67,130 +67,181 @@ fn namespaces_available() -> bool {
     ok
 }
 
+/// `serve` with `config` in a mount namespace whose /run holds our fake
+/// journal socket, its stderr the journal stream as systemd sets it up.
+struct Journaled {
+    child: std::process::Child,
+    base: String,
+    /// Entries as the reader thread receives them: an unread socket would
+    /// fill up and block the service's logging.
+    entries: std::sync::Arc<std::sync::Mutex<Vec<Entry>>>,
+    stderr_path: std::path::PathBuf,
+    rt: tokio::runtime::Runtime,
+    client: reqwest::Client,
+    _tmp: tempfile::TempDir,
+}
+
+impl Drop for Journaled {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Journaled {
+    fn start(config: &str, rust_log: &str) -> Journaled {
+        let tmp = tempfile::tempdir().unwrap();
+        let run = tmp.path().join("run");
+        std::fs::create_dir_all(run.join("systemd/journal")).unwrap();
+        let journal =
+            UnixDatagram::bind(run.join("systemd/journal/socket")).expect("bind the fake journal");
+        let stderr_path = tmp.path().join("stderr.log");
+        let stderr = std::fs::File::create(&stderr_path).unwrap();
+        let meta = stderr.metadata().unwrap();
+        let config_path = tmp.path().join("scatterscan.toml");
+        std::fs::write(&config_path, config).unwrap();
+
+        let mut child = Command::new("unshare")
+            .args([
+                "-m",
+                "sh",
+                "-c",
+                r#"mount --bind "$1" /run && shift && exec "$@""#,
+                "sh",
+            ])
+            .arg(&run)
+            .arg(env!("CARGO_BIN_EXE_scatterscan"))
+            .args(["serve", "--listen", "127.0.0.1:0", "--config"])
+            .arg(&config_path)
+            .arg("--state-dir")
+            .arg(tmp.path().join("sessions"))
+            .env("JOURNAL_STREAM", format!("{}:{}", meta.dev(), meta.ino()))
+            .env("RUST_LOG", rust_log)
+            .env_remove("NOTIFY_SOCKET")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(stderr)
+            .spawn()
+            .expect("start serve in a mount namespace");
+        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+        let base = loop {
+            match lines.next() {
+                Some(Ok(line)) => {
+                    if let Some(url) = line.strip_prefix("listening on ") {
+                        break url.trim().to_string();
+                    }
+                }
+                _ => {
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    panic!(
+                        "serve exited before it listened: {}",
+                        std::fs::read_to_string(&stderr_path).unwrap_or_default()
+                    );
+                }
+            }
+        };
+        std::thread::spawn(move || for _ in lines {});
+        let entries = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let sink = entries.clone();
+        std::thread::spawn(move || {
+            let mut buf = vec![0u8; 1 << 20];
+            while let Ok(n) = journal.recv(&mut buf) {
+                if n > 0 {
+                    sink.lock().unwrap().push(parse_entry(&buf[..n]));
+                }
+            }
+        });
+        Journaled {
+            child,
+            base,
+            entries,
+            stderr_path,
+            rt: tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .unwrap(),
+            client: reqwest::Client::new(),
+            _tmp: tmp,
+        }
+    }
+
+    /// POST `path` (a capture), wait for the job to end; its id and state.
+    fn run_job(&self, path: &str) -> (String, String) {
+        let (base, client) = (&self.base, &self.client);
+        let id = self.rt.block_on(async {
+            let resp = client
+                .post(format!("{base}{path}"))
+                .json(&serde_json::json!({}))
+                .send()
+                .await
+                .unwrap();
+            let body: serde_json::Value = resp.json().await.unwrap();
+            body["id"]
+                .as_str()
+                .unwrap_or_else(|| panic!("job id: {body}"))
+                .to_string()
+        });
+        let deadline = Instant::now() + Duration::from_secs(300);
+        loop {
+            let status: serde_json::Value = self.rt.block_on(async {
+                client
+                    .get(format!("{base}/v1/scans/{id}"))
+                    .send()
+                    .await
+                    .unwrap()
+                    .json()
+                    .await
+                    .unwrap()
+            });
+            let state = status["state"].as_str().unwrap_or("").to_string();
+            if ["completed", "failed", "cancelled", "interrupted"].contains(&state.as_str()) {
+                return (id, state);
+            }
+            assert!(
+                Instant::now() < deadline,
+                "job {id} did not finish: {status}"
+            );
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+
+    /// Stop the service; every journal entry it sent.
+    fn stop(&mut self) -> Vec<Entry> {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        // What the service sent before it died is in the socket's queue.
+        std::thread::sleep(Duration::from_millis(500));
+        std::mem::take(&mut *self.entries.lock().unwrap())
+    }
+}
+
+fn show(entries: &[Entry]) -> String {
+    entries
+        .iter()
+        .map(|e| format!("{e:?}"))
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
 #[test]
 fn serve_logs_scan_pattern_and_frame_as_journal_fields() {
     if !namespaces_available() {
         return;
     }
-    let tmp = tempfile::tempdir().unwrap();
-    let run = tmp.path().join("run");
-    std::fs::create_dir_all(run.join("systemd/journal")).unwrap();
-    let journal =
-        UnixDatagram::bind(run.join("systemd/journal/socket")).expect("bind the fake journal");
-    let stderr_path = tmp.path().join("stderr.log");
-    let stderr = std::fs::File::create(&stderr_path).unwrap();
-    let meta = stderr.metadata().unwrap();
-    let config = tmp.path().join("scatterscan.toml");
     // Trigger 7 (a frame of the dark bracket or first pattern) arrives
     // incomplete once; the camera takes it again and says so.
-    std::fs::write(
-        &config,
+    let mut service = Journaled::start(
         "[sim]\nfaults = { seed = 1, disconnect_detect_s = 1.0, slow_delay_s = 0.0, corrupt = { triggers = [7] } }\n",
-    )
-    .unwrap();
-
-    let mut child = Command::new("unshare")
-        .args([
-            "-m",
-            "sh",
-            "-c",
-            r#"mount --bind "$1" /run && shift && exec "$@""#,
-            "sh",
-        ])
-        .arg(&run)
-        .arg(env!("CARGO_BIN_EXE_scatterscan"))
-        .args(["serve", "--listen", "127.0.0.1:0", "--config"])
-        .arg(&config)
-        .arg("--state-dir")
-        .arg(tmp.path().join("sessions"))
-        .env("JOURNAL_STREAM", format!("{}:{}", meta.dev(), meta.ino()))
-        .env("RUST_LOG", "info")
-        .env_remove("NOTIFY_SOCKET")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(stderr)
-        .spawn()
-        .expect("start serve in a mount namespace");
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-    let base = loop {
-        match lines.next() {
-            Some(Ok(line)) => {
-                if let Some(url) = line.strip_prefix("listening on ") {
-                    break url.trim().to_string();
-                }
-            }
-            _ => {
-                let _ = child.kill();
-                let _ = child.wait();
-                panic!(
-                    "serve exited before it listened: {}",
-                    std::fs::read_to_string(&stderr_path).unwrap_or_default()
-                );
-            }
-        }
-    };
-    std::thread::spawn(move || for _ in lines {});
-
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    let client = reqwest::Client::new();
-    let id = rt.block_on(async {
-        let resp = client
-            .post(format!("{base}/v1/references"))
-            .json(&serde_json::json!({}))
-            .send()
-            .await
-            .unwrap();
-        let body: serde_json::Value = resp.json().await.unwrap();
-        body["id"].as_str().expect("job id").to_string()
-    });
-    let deadline = Instant::now() + Duration::from_secs(300);
-    let state = loop {
-        let status: serde_json::Value = rt.block_on(async {
-            client
-                .get(format!("{base}/v1/scans/{id}"))
-                .send()
-                .await
-                .unwrap()
-                .json()
-                .await
-                .unwrap()
-        });
-        let state = status["state"].as_str().unwrap_or("").to_string();
-        if ["completed", "failed", "cancelled", "interrupted"].contains(&state.as_str()) {
-            break state;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "reference capture did not finish: {status}"
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    };
-    let _ = child.kill();
-    let _ = child.wait();
+        "info",
+    );
+    let (id, state) = service.run_job("/v1/references");
+    let entries = service.stop();
     assert_eq!(
         state, "completed",
         "one corrupt buffer is retried, not fatal"
     );
-
-    journal.set_nonblocking(true).unwrap();
-    let mut entries = Vec::new();
-    let mut buf = vec![0u8; 1 << 20];
-    while let Ok(n) = journal.recv(&mut buf) {
-        if n > 0 {
-            entries.push(parse_entry(&buf[..n]));
-        }
-    }
-    let text = std::fs::read_to_string(&stderr_path).unwrap();
-    let show = || {
-        entries
-            .iter()
-            .map(|e| format!("{e:?}"))
-            .collect::<Vec<_>>()
-            .join("\n")
-    };
+    let text = std::fs::read_to_string(&service.stderr_path).unwrap();
 
     for e in &entries {
         assert_eq!(field(e, "SYSLOG_IDENTIFIER"), Some("scatterscan"), "{e:?}");
@@ -207,7 +258,12 @@ fn serve_logs_scan_pattern_and_frame_as_journal_fields() {
                 && e.get("SPAN_NAME")
                     .is_some_and(|s| s.iter().any(|n| n == "frame"))
         })
-        .unwrap_or_else(|| panic!("no warning inside a frame span; entries:\n{}", show()));
+        .unwrap_or_else(|| {
+            panic!(
+                "no warning inside a frame span; entries:\n{}",
+                show(&entries)
+            )
+        });
     assert_eq!(field(retried, "SCAN"), Some(id.as_str()), "{retried:?}");
     assert!(
         field(retried, "PATTERN").is_some_and(|p| !p.is_empty()),
@@ -230,8 +286,38 @@ fn serve_logs_scan_pattern_and_frame_as_journal_fields() {
                 .get("SPAN_NAME")
                 .is_some_and(|s| s.iter().any(|n| n == "frame"))),
         "no scan-level entry for {id}:\n{}",
-        show()
+        show(&entries)
     );
     // And none of it went to stderr as text.
     assert!(!text.contains(&id), "log lines leaked to stderr:\n{text}");
+}
+
+#[test]
+fn estimator_logs_carry_the_scan_they_estimate() {
+    if !namespaces_available() {
+        return;
+    }
+    // The estimator runs on another thread than the capture; its events
+    // must still sit in the scan's span.
+    let mut service = Journaled::start(
+        "[capture]\ndefault_roi_size = 32\nmargin_mm = 0.0\nexposures_s = [0.16, 3.0]\n\n[estimator]\ngaussians = 2\nheldout = 4\nmax_outer_iterations = 2\n",
+        "info,scatterscan::estimator=debug",
+    );
+    let (_, state) = service.run_job("/v1/references");
+    assert_eq!(state, "completed");
+    let (id, state) = service.run_job("/v1/scans");
+    let entries = service.stop();
+    assert_eq!(state, "completed");
+    let estimator: Vec<&Entry> = entries
+        .iter()
+        .filter(|e| field(e, "TARGET").is_some_and(|t| t.starts_with("scatterscan::estimator")))
+        .collect();
+    assert!(
+        !estimator.is_empty(),
+        "no estimator entries:\n{}",
+        show(&entries)
+    );
+    for e in estimator {
+        assert_eq!(field(e, "SCAN"), Some(id.as_str()), "{e:?}");
+    }
 }

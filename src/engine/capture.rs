@@ -360,7 +360,6 @@ async fn capture_and_estimate(
             metrics.estimator_finished(started.elapsed().as_secs_f64());
             out.map_err(EngineError::from)
         })
-        .instrument(tracing::info_span!("estimate"))
         .await??;
         job.update(|s| s.result = Some(summary), None);
     }
@@ -420,9 +419,20 @@ async fn on_worker(
 async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> T + Send + 'static,
 ) -> Result<T, EngineError> {
-    tokio::task::spawn_blocking(f)
+    spawn_blocking_in_span(f)
         .await
         .map_err(|e| EngineError::Internal(format!("a worker thread stopped abnormally: {e}")))
+}
+
+/// `spawn_blocking` inside the caller's span. A span is entered per thread,
+/// so without this what the recorder, the processing stage and the
+/// estimator log on their threads would lose the scan's fields (`SCAN=` in
+/// the journal).
+pub(crate) fn spawn_blocking_in_span<T: Send + 'static>(
+    f: impl FnOnce() -> T + Send + 'static,
+) -> tokio::task::JoinHandle<T> {
+    let span = tracing::Span::current();
+    tokio::task::spawn_blocking(move || span.in_scope(f))
 }
 
 type StageResult = Result<Option<StopReason>, EngineError>;
@@ -487,9 +497,7 @@ pub async fn execute(
     // Stage 2: recording.
     let (frame_tx, mut frame_rx) = mpsc::channel::<Taken>(depth * exposures.max(1));
     let rec_metrics = metrics.clone();
-    let rec_span = tracing::Span::current();
-    let record_task = tokio::task::spawn_blocking(move || {
-        let _g = rec_span.enter();
+    let record_task = spawn_blocking_in_span(move || {
         let mut writer = writer;
         let mut pending: HashMap<String, Vec<(usize, RawFrame)>> = HashMap::new();
         let mut result: Result<(), EngineError> = Ok(());

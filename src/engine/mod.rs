@@ -670,13 +670,19 @@ impl Service {
         tokio::spawn(async move {
             job.set_state(JobState::Estimating);
             let metrics = service.metrics.clone();
-            let outcome = tokio::task::spawn_blocking(move || {
-                let started = std::time::Instant::now();
-                let out = process::estimate_into(&reference, &material, &params);
-                metrics.estimator_finished(started.elapsed().as_secs_f64());
-                out
-            })
-            .await;
+            // The capture's span, so a re-estimate logs under the same
+            // `SCAN=` as the scan's own estimate.
+            let span = tracing::info_span!("scan", scan = %session_id, kind = ?JobKind::Estimate);
+            let outcome = span
+                .in_scope(|| {
+                    capture::spawn_blocking_in_span(move || {
+                        let started = std::time::Instant::now();
+                        let out = process::estimate_into(&reference, &material, &params);
+                        metrics.estimator_finished(started.elapsed().as_secs_f64());
+                        out
+                    })
+                })
+                .await;
             {
                 let mut t = lock(&service.table);
                 t.estimating.retain(|s| s != &session_id);
