@@ -315,3 +315,46 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
         .expect("the replay has results/estimate.sss");
     assert!(replayed == sss_bytes, "the replayed .sss differs");
 }
+
+/// SSE announces a frame only once it is recorded: whatever the queues
+/// between capture and recorder hold, a client told of a frame finds it in
+/// the session's journal.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_frame_is_announced_only_once_the_journal_holds_it() {
+    let server = Server::start(service_support::QUICK_RIG);
+    let (s, job) = server.post("/v1/references", "{}").await;
+    assert_eq!(s, 202, "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    let journal = server
+        .state_dir()
+        .join(&id)
+        .join(scatterscan::session::JOURNAL_FILE);
+    let mut announced = 0;
+    let mut unrecorded = Vec::new();
+    let events = server
+        .follow(&id, |event, v| {
+            if event == "frame" {
+                announced += 1;
+                let pattern = v["pattern"].as_str().unwrap();
+                // 1-based in events, 0-based in the journal.
+                let k = v["exposure_index"].as_u64().unwrap() - 1;
+                let text = std::fs::read_to_string(&journal).unwrap_or_default();
+                let recorded = text
+                    .lines()
+                    .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+                    .any(|r| r["pattern"] == pattern && r["exposure_index"] == k);
+                if !recorded {
+                    unrecorded.push(format!("{pattern} exposure {k}"));
+                }
+            }
+            true
+        })
+        .await;
+    assert_eq!(final_status(&events)["state"], "completed", "{events:?}");
+    assert!(announced > 100, "only {announced} frame events");
+    assert!(
+        unrecorded.is_empty(),
+        "{} of {announced} frames announced before the journal held them: {unrecorded:?}",
+        unrecorded.len()
+    );
+}

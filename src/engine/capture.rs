@@ -227,6 +227,9 @@ struct Taken {
     frame: RawFrame,
     /// Last exposure of its pattern in this run: the bracket can go on.
     closes_pattern: bool,
+    /// Frames of the plan the session holds once this one is recorded.
+    frames_done: usize,
+    eta_s: Option<f64>,
 }
 
 /// Capture `spec` on `rig`, keeping `job` up to date. Returns the state the
@@ -497,6 +500,7 @@ pub async fn execute(
     // Stage 2: recording.
     let (frame_tx, mut frame_rx) = mpsc::channel::<Taken>(depth * exposures.max(1));
     let rec_metrics = metrics.clone();
+    let rec_job = job.clone();
     let record_task = spawn_blocking_in_span(move || {
         let mut writer = writer;
         let mut pending: HashMap<String, Vec<(usize, RawFrame)>> = HashMap::new();
@@ -509,6 +513,30 @@ pub async fn execute(
                 result = Err(e.into());
                 continue;
             }
+            // Announced only now: a client told of a frame finds it in the
+            // session's journal.
+            rec_job.update(
+                |s| {
+                    let p = &mut s.progress;
+                    p.frames_done = t.frames_done;
+                    p.current_exposure_s = Some(t.step.exposure_s);
+                    p.eta_s = t.eta_s;
+                    if t.closes_pattern {
+                        p.patterns_done += 1;
+                    }
+                },
+                Some(JobEvent::Frame {
+                    pattern: t.step.pattern.clone(),
+                    pattern_index: t.step.pattern_index + 1,
+                    patterns_total,
+                    exposure_index: t.step.exposure_index + 1,
+                    exposures,
+                    exposure_s: t.step.exposure_s,
+                    frames_done: t.frames_done,
+                    frames_total,
+                    eta_s: t.eta_s,
+                }),
+            );
             let list = pending.entry(t.step.pattern.clone()).or_default();
             list.push((t.step.exposure_index, t.frame));
             if t.closes_pattern {
@@ -578,7 +606,6 @@ async fn capture_steps(
 ) -> StageResult {
     let metrics = service.metrics_arc();
     let clock = rig.clock();
-    let exposures = plan.exposures_s.len();
     let patterns_total = plan.pattern_count();
     let frames_total = plan.frame_count();
     let nominal_total = plan.nominal_seconds(steps);
@@ -633,40 +660,19 @@ async fn capture_steps(
                 } else {
                     None
                 };
-                let closes_pattern = k + 1 == group.len();
                 if frame_tx
                     .send(Taken {
                         step: step.clone(),
                         frame,
-                        closes_pattern,
+                        closes_pattern: k + 1 == group.len(),
+                        frames_done: done,
+                        eta_s: eta,
                     })
                     .await
                     .is_err()
                 {
                     return Err(EngineError::Internal("the recorder stopped".into()));
                 }
-                job.update(
-                    |s| {
-                        let p = &mut s.progress;
-                        p.frames_done = done;
-                        p.current_exposure_s = Some(step.exposure_s);
-                        p.eta_s = eta;
-                        if closes_pattern {
-                            p.patterns_done += 1;
-                        }
-                    },
-                    Some(JobEvent::Frame {
-                        pattern: pattern.clone(),
-                        pattern_index: pattern_index + 1,
-                        patterns_total,
-                        exposure_index: step.exposure_index + 1,
-                        exposures,
-                        exposure_s: step.exposure_s,
-                        frames_done: done,
-                        frames_total,
-                        eta_s: eta,
-                    }),
-                );
             }
             service.notify_status(&format!(
                 "{}: pattern {}/{}",
