@@ -12,6 +12,7 @@
 //! two, schemathesis 4.32 sometimes fails inside its own value cache.
 
 mod service_support;
+mod skip_support;
 
 use service_support::Server;
 use std::path::PathBuf;
@@ -93,11 +94,10 @@ async fn fuzz(st: &std::path::Path, schema: &str, phase_args: &[&str]) -> String
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn fuzzing_the_api_from_its_openapi_document_finds_no_5xx_and_no_schema_violation() {
     let Some(st) = schemathesis() else {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "schemathesis is missing: run scripts/install-deps.sh"
+        skip_support::skip(
+            "the API fuzz",
+            "schemathesis is not installed (scripts/install-deps.sh installs it)",
         );
-        eprintln!("SKIPPED: schemathesis not installed (scripts/install-deps.sh installs it)");
         return;
     };
     let server = Server::start(CONFIG);

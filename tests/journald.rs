@@ -6,6 +6,8 @@
 //! service's stderr as systemd does. A simulated fault makes one frame
 //! fail once, so a warning is logged inside a frame span.
 
+mod skip_support;
+
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::os::unix::fs::MetadataExt;
@@ -62,7 +64,10 @@ fn namespaces_available() -> bool {
         .map(|s| s.success())
         .unwrap_or(false);
     if !ok {
-        eprintln!("SKIPPED: `unshare -m` with mount is not permitted here (needs root); journald output not checked");
+        skip_support::skip(
+            "journald output not checked",
+            "`unshare -m` with mount is not permitted here (needs root)",
+        );
     }
     ok
 }

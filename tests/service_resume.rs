@@ -5,6 +5,7 @@
 //! interrupted.
 
 mod service_support;
+mod skip_support;
 
 use scatterscan::engine::process;
 use scatterscan::session::{Session, Status};
@@ -387,7 +388,10 @@ async fn disk_full_mid_scan_fails_clearly_keeps_the_session_and_resumes() {
     let tmpfs = match Tmpfs::mount(&root.path().join("sessions"), "16m") {
         Ok(t) => t,
         Err(e) if unsafe { libc::geteuid() } != 0 => {
-            eprintln!("SKIPPED: mounting a tmpfs needs root: {e}");
+            skip_support::skip(
+                "the full-disk scan",
+                &format!("mounting a tmpfs needs root: {e}"),
+            );
             return;
         }
         Err(e) => panic!("mount tmpfs: {e}"),

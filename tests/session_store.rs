@@ -6,6 +6,8 @@
 //! by an environment variable, so the child writes through exactly the code
 //! under test.
 
+mod skip_support;
+
 use chrono::{DateTime, Utc};
 use scatterscan::camera::{FrameMeta, FrameStatus, PixelFormat, RawFrame};
 use scatterscan::image::{Plane, Rect};
@@ -1221,10 +1223,13 @@ fn mount_small_tmpfs(at: &Path, size: &str) -> Option<Mount> {
 fn full_disk_gives_a_clear_error_and_a_consistent_session() {
     let tmp = tempfile::tempdir().unwrap();
     let Some(mount) = mount_small_tmpfs(tmp.path(), "2m") else {
-        eprintln!(
-            "SKIPPED full_disk test: cannot mount a tmpfs here ({}); needs root or CAP_SYS_ADMIN. \
-             The ENOSPC path is also covered by session::atomic's unit test.",
-            std::io::Error::last_os_error()
+        skip_support::skip(
+            "full_disk test",
+            &format!(
+                "cannot mount a tmpfs here ({}); needs root or CAP_SYS_ADMIN. \
+                 The ENOSPC path is also covered by session::atomic's unit test.",
+                std::io::Error::last_os_error()
+            ),
         );
         return;
     };

@@ -5,7 +5,10 @@
 //!
 //! The tools run offline: no running systemd is needed. Where they are not
 //! installed (a developer machine without systemd), the tests say so and
-//! pass; CI installs them through scripts/install-deps.sh.
+//! pass, except under CI (`CI` set), where they fail;
+//! scripts/install-deps.sh installs them.
+
+mod skip_support;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -27,7 +30,10 @@ fn tool(name: &str) -> Option<PathBuf> {
 fn require(name: &str) -> Option<PathBuf> {
     let found = tool(name);
     if found.is_none() {
-        eprintln!("SKIPPED: `{name}` is not installed (apt-get install systemd); the unit files were not checked");
+        skip_support::skip(
+            "the unit files were not checked",
+            &format!("`{name}` is not installed (apt-get install systemd)"),
+        );
     }
     found
 }

@@ -13,11 +13,15 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, ChildStdout, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-/// Set by CI: a missing X server or Xorg's dummy driver fails the test
-/// instead of skipping it.
+#[path = "../skip_support/mod.rs"]
+mod skip_support;
+
+/// Set by `.ci/run`, or by hand on a lab machine: a missing X server or
+/// Xorg's dummy driver fails the test instead of skipping it (as it does
+/// anyway wherever `CI` is set).
 pub const REQUIRE_ENV: &str = "SCATTERSCAN_REQUIRE_X11_TESTS";
 
-/// Skip (return `None` after saying why) or, under [`REQUIRE_ENV`], fail.
+/// Skip (return `None` after saying why) or, under [`REQUIRE_ENV`] or CI, fail.
 pub fn prerequisite<T>(what: &str, found: Result<T, String>) -> Option<T> {
     match found {
         Ok(v) => Some(v),
@@ -25,7 +29,10 @@ pub fn prerequisite<T>(what: &str, found: Result<T, String>) -> Option<T> {
             if std::env::var_os(REQUIRE_ENV).is_some() {
                 panic!("{what} is required ({REQUIRE_ENV} is set) but unavailable: {why}");
             }
-            eprintln!("SKIPPED: {what} unavailable here: {why} (set {REQUIRE_ENV}=1 to make this a failure)");
+            skip_support::skip(
+                &format!("{what} unavailable"),
+                &format!("{why} (set {REQUIRE_ENV}=1 to make this a failure)"),
+            );
             None
         }
     }
