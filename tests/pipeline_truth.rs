@@ -75,7 +75,10 @@ fn joint_fit_of_total_images_relights_close_to_the_truth_and_beats_the_separated
     // predicted about as well as the fitted ones.
     let fit = get(&v, "rel_residual");
     let noise = get(&v, "noise_rel_rmse");
-    assert!(fit < 1.1 * noise, "fit {fit:.4} vs the data's noise {noise:.4}");
+    assert!(
+        fit < 1.1 * noise,
+        "fit {fit:.4} vs the data's noise {noise:.4}"
+    );
     let held = get(&v, "heldout_rel_rmse");
     assert!(held < 1.2 * fit, "held-out {held:.4} vs fit {fit:.4}");
 }
