@@ -6,10 +6,8 @@ pub mod cli;
 pub mod clock;
 pub mod config;
 pub mod engine;
-pub mod estimator;
 pub mod hdr;
 pub mod http;
-pub mod image;
 pub mod metrics;
 pub mod notify;
 pub mod patterns;
@@ -17,3 +15,8 @@ pub mod projector;
 pub mod rig;
 pub mod separation;
 pub mod session;
+
+// The pure parts live in crates of their own (the layering is a Cargo
+// fact); these re-exports keep one path for them across the daemon.
+pub use scatterscan_estimator as estimator;
+pub use scatterscan_types::image;

@@ -10,7 +10,7 @@ use super::{
     default_sigma_init, fit_rect, validate, ChannelData, Estimate, EstimateError, EstimatorConfig,
     HeldOutCheck, Stage, TracePoint,
 };
-use crate::image::{Plane, Rect};
+use scatterscan_types::image::{Plane, Rect};
 use std::time::Instant;
 
 /// Weight steps per outer iteration (between two width steps).

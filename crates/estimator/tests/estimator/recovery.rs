@@ -11,8 +11,9 @@
 //! - Light from outside the ROI: fitting a margin removes the border bias.
 
 use hw_sim::synthetic::{self, DatasetConfig, Field, Light, Region, Renderer};
-use scatterscan::estimator::{self, ChannelData, Estimate, EstimatorConfig, HeldOut};
-use scatterscan::image::{Plane, Rect};
+use scatterscan_estimator as estimator;
+use scatterscan_estimator::{ChannelData, Estimate, EstimatorConfig, HeldOut};
+use scatterscan_types::image::{Plane, Rect};
 
 fn plane(f: &Field) -> Plane<f32> {
     Plane {

@@ -3,9 +3,9 @@
 //! the format describes, and read back).
 
 use hw_sim::synthetic::{self, DatasetConfig, Light, Renderer};
-use scatterscan::estimator::sss::{default_ksize, read_sss, write_sss, SssError};
-use scatterscan::estimator::{relight, relight_planes, ScatteringModel};
-use scatterscan::image::Plane;
+use scatterscan_estimator::sss::{default_ksize, read_sss, write_sss, SssError};
+use scatterscan_estimator::{relight, relight_planes, ScatteringModel};
+use scatterscan_types::image::Plane;
 
 fn model(seed: u32, w: usize, h: usize, sigmas: &[f64]) -> ScatteringModel {
     ScatteringModel {

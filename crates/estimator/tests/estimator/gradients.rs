@@ -3,7 +3,7 @@
 //! heterogeneous truth, a validity mask and widths that are not the truth.
 
 use hw_sim::synthetic::{self, DatasetConfig, Renderer};
-use scatterscan::estimator::objective::Objective;
+use scatterscan_estimator::objective::Objective;
 
 fn setup() -> (Objective<f64>, Vec<f64>, Vec<f64>) {
     let (w, h) = (14usize, 11usize);

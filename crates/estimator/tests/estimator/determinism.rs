@@ -2,8 +2,9 @@
 //! parallel reduction sums fixed chunks in a fixed order.
 
 use hw_sim::synthetic::{self, DatasetConfig, Field, Renderer};
-use scatterscan::estimator::{self, ChannelData, Estimate, EstimatorConfig, HeldOut};
-use scatterscan::image::{Plane, Rect};
+use scatterscan_estimator as estimator;
+use scatterscan_estimator::{ChannelData, Estimate, EstimatorConfig, HeldOut};
+use scatterscan_types::image::{Plane, Rect};
 
 fn planes(v: &[Field]) -> Vec<Plane<f32>> {
     v.iter()

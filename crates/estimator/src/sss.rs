@@ -16,7 +16,7 @@
 //! renderer; [`default_ksize`] follows LinSSS's own blur radius.
 
 use super::relight::ScatteringModel;
-use crate::image::Plane;
+use scatterscan_types::image::Plane;
 use std::io::{self, Read, Write};
 
 #[derive(Debug, thiserror::Error)]

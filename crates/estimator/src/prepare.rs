@@ -25,8 +25,8 @@ use super::linalg::symmetric_eigen;
 use super::model::Problem;
 use super::real::Real;
 use super::ChannelData;
-use crate::image::Rect;
 use rayon::prelude::*;
+use scatterscan_types::image::Rect;
 
 pub struct Prepared<T: Real> {
     pub problem: Problem<T>,
@@ -52,7 +52,7 @@ fn noise_floor(lambda: &[f64]) -> f64 {
 }
 
 /// Crops the fit region of plane `p` into f64.
-fn crop64(p: &crate::image::Plane<f32>, rect: Rect) -> Vec<f64> {
+fn crop64(p: &scatterscan_types::image::Plane<f32>, rect: Rect) -> Vec<f64> {
     let mut out = Vec::with_capacity(rect.width * rect.height);
     for y in rect.y..rect.y + rect.height {
         let row = &p.data[y * p.width + rect.x..y * p.width + rect.x + rect.width];

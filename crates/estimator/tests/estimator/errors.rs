@@ -3,10 +3,11 @@
 //! too few patterns, no Gaussians, an ROI outside the frame. Degenerate but
 //! valid input (a black material, masked NaNs) gives finite weights.
 
-use scatterscan::estimator::{
-    self, relight, ChannelData, EstimateError, EstimatorConfig, HeldOut, ScatteringModel,
+use scatterscan_estimator as estimator;
+use scatterscan_estimator::{
+    relight, ChannelData, EstimateError, EstimatorConfig, HeldOut, ScatteringModel,
 };
-use scatterscan::image::{Plane, Rect};
+use scatterscan_types::image::{Plane, Rect};
 
 const W: usize = 20;
 const H: usize = 16;

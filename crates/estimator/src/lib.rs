@@ -33,7 +33,7 @@ pub use fit::{estimate, estimate_channels};
 pub use optimise::StopReason;
 pub use relight::{relight, relight_as, relight_planes, Appearance, ScatteringModel};
 
-use crate::image::{Plane, Rect};
+use scatterscan_types::image::{Plane, Rect};
 use serde::{Deserialize, Serialize};
 
 /// One colour channel's measurement. All planes are full camera frames of

@@ -5,7 +5,7 @@
 use super::gaussian::support_radius;
 use super::model::Problem;
 use super::real::Real;
-use crate::image::Plane;
+use scatterscan_types::image::Plane;
 use serde::{Deserialize, Serialize};
 
 /// Weights and widths: everything needed to predict images.
