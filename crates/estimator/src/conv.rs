@@ -21,18 +21,19 @@ use rustfft::num_complex::Complex;
 use rustfft::{Fft, FftPlanner};
 use std::sync::Arc;
 
-/// The smallest even size `≥ need` of the form `2^a` or `3·2^a` (fast in
-/// rustfft, and never more than 1.34x the minimum).
+/// The smallest even size `≥ need` of the form `2^a`, `3·2^a` or `9·2^a`
+/// (fast in rustfft, and never more than 1.34x the minimum). `9·2^a` fills
+/// the widest gap, between `3·2^a` and `2^(a+2)`: a 336 px region with a
+/// 240 px kernel radius transforms on 576², not 768² (1.8x fewer bins).
 pub fn fast_size(need: usize) -> usize {
     let need = need.max(2);
     let mut best = usize::MAX;
     let mut p = 2usize;
     while p / 2 < need {
-        if p >= need {
-            best = best.min(p);
-        }
-        if 3 * p >= need && (3 * p).is_multiple_of(2) {
-            best = best.min(3 * p);
+        for size in [p, 3 * p, 9 * p] {
+            if size >= need {
+                best = best.min(size);
+            }
         }
         p *= 2;
     }
@@ -480,8 +481,10 @@ mod tests {
     #[test]
     fn fast_sizes() {
         assert_eq!(fast_size(511), 512);
-        assert_eq!(fast_size(513), 768);
+        assert_eq!(fast_size(513), 576);
+        assert_eq!(fast_size(577), 768);
         assert_eq!(fast_size(300), 384);
+        assert_eq!(fast_size(260), 288);
         assert_eq!(fast_size(1440), 1536);
         assert_eq!(fast_size(5), 6);
         assert_eq!(fast_size(1), 2);

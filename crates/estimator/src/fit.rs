@@ -1,7 +1,7 @@
 //! The whole estimation of one channel: validation, held-out fit and check,
 //! final fit on all patterns (warm-started), evaluation on the ROI.
 
-use super::gaussian::support_radius;
+use super::gaussian::WidthBound;
 use super::optimise::{Settings, Solution, Solver};
 use super::precond::Precond;
 use super::prepare::{mask_of, prepare};
@@ -33,7 +33,6 @@ pub fn estimate(
     let fit = fit_rect(roi, cfg.margin_px, fw, fh);
     let _span = tracing::info_span!("estimate", roi = ?roi, fit = ?fit, gaussians = cfg.gaussians)
         .entered();
-    let radius = support_radius(cfg.sigma_max_px, fit.width, fit.height);
     let nl = data.irradiance.len();
     let held = cfg.heldout.indices(nl);
     let mut sigma0 = cfg
@@ -44,6 +43,8 @@ pub fn estimate(
         // The surface reflection is the last kernel, of width zero.
         sigma0.push(0.0);
     }
+    let full = WidthBound::full(cfg.sigma_max_px, fit.width, fit.height);
+    let mut bound = WidthBound::first(sigma0[0], full, fit.width, fit.height);
     let mask = mask_of(data, fit);
     let roi_in_fit = Rect::new(roi.x - fit.x, roi.y - fit.y, roi.width, roi.height);
     let mut trace = Vec::new();
@@ -52,11 +53,11 @@ pub fn estimate(
     if !held.is_empty() {
         let used: Vec<usize> = (0..nl).filter(|i| !held.contains(i)).collect();
         let _s = tracing::info_span!("heldout_fit", patterns = used.len()).entered();
-        let (w, sol, _) = run_fit(
+        let (w, sol, _) = run_fit_bounded(
             data,
             &used,
             fit,
-            radius,
+            (&mut bound, full),
             cfg,
             Start {
                 sigmas: sigma0.clone(),
@@ -93,11 +94,11 @@ pub fn estimate(
         precond: None,
     });
     let _s = tracing::info_span!("final_fit", patterns = nl).entered();
-    let (w, sol, rank) = run_fit(
+    let (w, sol, rank) = run_fit_bounded(
         data,
         &all,
         fit,
-        radius,
+        (&mut bound, full),
         cfg,
         start,
         Stage::Final,
@@ -157,6 +158,46 @@ struct Start {
     precond: Option<Precond<f32>>,
 }
 
+/// [`run_fit`] under `bound`. If the widest width ends pressed against it
+/// (below the full bound), the fit is run again from the same start under
+/// the full bound, which then holds for later fits too: continuing from the
+/// pressed state instead stalls at once (its weights have adapted to the
+/// bound and the width step's curvature memory is gone), so the rare fit
+/// that needs the larger grid pays for both.
+#[allow(clippy::too_many_arguments)]
+fn run_fit_bounded(
+    data: &ChannelData,
+    used: &[usize],
+    fit: Rect,
+    (bound, full): (&mut WidthBound, WidthBound),
+    cfg: &EstimatorConfig,
+    from: Start,
+    stage: Stage,
+    trace: &mut Vec<TracePoint>,
+) -> (Vec<f32>, Solution<f32>, usize) {
+    if *bound == full {
+        return run_fit(data, used, fit, full, cfg, from, stage, trace);
+    }
+    let again = Start {
+        sigmas: from.sigmas.clone(),
+        w: from.w.clone(),
+        precond: None,
+    };
+    let (w, sol, rank) = run_fit(data, used, fit, *bound, cfg, from, stage, trace);
+    if !bound.presses(sol.sigmas[0]) {
+        return (w, sol, rank);
+    }
+    tracing::info!(
+        bound_px = bound.sigma_max,
+        "the widest width reached the first grid's bound: fitting again under the full bound"
+    );
+    *bound = full;
+    let (w, mut full_fit, rank) = run_fit(data, used, fit, full, cfg, again, stage, trace);
+    full_fit.iterations += sol.iterations;
+    full_fit.weight_steps += sol.weight_steps;
+    (w, full_fit, rank)
+}
+
 /// One fit on the patterns `used`; returns weights in camera units (fit
 /// region, `NG` planes), the solver's solution and the pattern rank.
 #[allow(clippy::too_many_arguments)]
@@ -164,7 +205,7 @@ fn run_fit(
     data: &ChannelData,
     used: &[usize],
     fit: Rect,
-    radius: usize,
+    bound: WidthBound,
     cfg: &EstimatorConfig,
     from: Start,
     stage: Stage,
@@ -176,13 +217,13 @@ fn run_fit(
         used,
         fit,
         super::kernel_count(cfg),
-        radius,
+        bound.radius,
         cfg.rank_tolerance,
         cfg.noise_floor_factor,
     );
     let settings = Settings {
         sigma_min: cfg.sigma_min_px,
-        sigma_max: cfg.sigma_max_px,
+        sigma_max: bound.sigma_max,
         min_ratio: cfg.min_sigma_ratio,
         target_rel_residual: cfg.target_rel_residual,
         min_progress: cfg.min_progress,

@@ -15,10 +15,58 @@
 //! offsets below `n` can connect two pixels of the region, so taps are
 //! kept to `min(R, n-1)` and nothing is lost.
 
+/// Kernel support in widths: taps beyond it are below `f32`'s ε/100 of the
+/// centre, so the band-limited spectra stay exact (see `conv::Band`).
+const SUPPORT_WIDTHS: f64 = 6.5;
+
 /// Radius beyond which the kernel of the widest admissible σ is dropped.
 pub fn support_radius(sigma_max: f64, width: usize, height: usize) -> usize {
-    let r = (6.5 * sigma_max).ceil().max(1.0) as usize;
+    let r = (SUPPORT_WIDTHS * sigma_max).ceil().max(1.0) as usize;
     r.min(width.max(height).saturating_sub(1)).max(1)
+}
+
+/// An upper bound on the widths and the support radius that holds them.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WidthBound {
+    pub sigma_max: f64,
+    pub radius: usize,
+}
+
+impl WidthBound {
+    /// The admissible bound: `sigma_max`, its radius clipped to the region.
+    pub fn full(sigma_max: f64, width: usize, height: usize) -> WidthBound {
+        WidthBound {
+            sigma_max,
+            radius: support_radius(sigma_max, width, height),
+        }
+    }
+
+    /// The bound a fit whose widths start at most at `start` works under
+    /// first: the widest σ that the smallest fast FFT grid holding `start`
+    /// holds too (never above `full`). A transform costs what its grid
+    /// costs, whatever σ: on a 336 px region the full bound of 64 px (radius
+    /// clipped to 335) needs a 768² grid, while widths up to 36.9 px fit on
+    /// 576². A fit whose widest width ends pressed against this bound goes
+    /// on under the full one (`fit`).
+    pub fn first(start: f64, full: WidthBound, width: usize, height: usize) -> WidthBound {
+        let r0 = support_radius(start, width, height);
+        let room =
+            |side: usize| super::conv::fast_size(side + r0.min(side.saturating_sub(1))) - side;
+        let radius = room(width).min(room(height)).max(r0);
+        if radius >= full.radius {
+            return full;
+        }
+        WidthBound {
+            sigma_max: (radius as f64 / SUPPORT_WIDTHS).min(full.sigma_max),
+            radius,
+        }
+    }
+
+    /// Whether a fit ending with widest width `sigma` was held back by this
+    /// bound (within the last 2 % below it).
+    pub fn presses(&self, sigma: f64) -> bool {
+        sigma * 1.02 >= self.sigma_max
+    }
 }
 
 /// The one-sided taps `g_σ(k)`, `k = 0..=radius`, and `∂g_σ(k)/∂σ`.
@@ -151,6 +199,23 @@ mod tests {
             assert!((re - sm).abs() < 1e-12);
         }
         assert!((s[0] - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn first_bound_is_what_the_smallest_grid_holds() {
+        let full = WidthBound::full(64.0, 336, 336);
+        assert_eq!(full.radius, 335);
+        // 336 + 6.5·32 = 544 needs a 576 grid, which holds a radius of 240.
+        let first = WidthBound::first(32.0, full, 336, 336);
+        assert_eq!(first.radius, 240);
+        assert!((first.sigma_max - 240.0 / 6.5).abs() < 1e-12);
+        assert!(support_radius(first.sigma_max, 336, 336) <= 241);
+        // Where the smallest grid already holds the whole region, nothing
+        // is gained by a lower bound.
+        let f256 = WidthBound::full(64.0, 256, 256);
+        assert_eq!(WidthBound::first(32.0, f256, 256, 256), f256);
+        assert!(first.presses(first.sigma_max * 0.99));
+        assert!(!first.presses(first.sigma_max * 0.9));
     }
 
     #[test]

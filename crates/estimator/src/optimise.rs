@@ -210,6 +210,10 @@ pub struct Solver<'a, T: Real> {
     grad: Vec<T>,
     pub f: f64,
     cg: Option<Cg<T>>,
+    /// The model of a search direction and its spectra, reused by every
+    /// conjugate-gradient step: ~100 MB at 336² with 59 pattern directions,
+    /// whose allocation (page faults, zeroing) cost a tenth of the step.
+    step_model: (Vec<T>, Vec<Complex<T>>),
     /// Weights the current weight phase may move (see `update_free`).
     free: Vec<bool>,
     /// Started from an earlier fit's (non-negative, converged) weights.
@@ -245,7 +249,7 @@ impl<'a, T: Real> Solver<'a, T> {
             across: rel.across * md,
         };
         let precond = match precond {
-            Some(pc) if near(pc.sigmas(), sigmas) => pc,
+            Some(pc) if near(pc.sigmas(), sigmas) && pc.fits(p) => pc,
             _ => Precond::new(p, sigmas, set.precond_ridge, prior),
         };
         let mut s = Solver {
@@ -261,6 +265,10 @@ impl<'a, T: Real> Solver<'a, T> {
             grad: vec![T::zero(); p.ng * p.n],
             f: 0.0,
             cg: None,
+            step_model: (
+                vec![T::zero(); p.r * p.n],
+                vec![Complex::default(); p.r * p.spec_len()],
+            ),
             free: vec![true; p.ng * p.n],
             warm: w0.is_some(),
             prior,
@@ -484,8 +492,7 @@ impl<'a, T: Real> Solver<'a, T> {
     /// One preconditioned conjugate-gradient step on the free face; false
     /// when no descent direction is left.
     fn cg_step(&mut self) -> bool {
-        let (r, n, ng) = (self.p.r, self.p.n, self.p.ng);
-        let spec = self.p.spec_len();
+        let (n, ng) = (self.p.n, self.p.ng);
         let zero = T::zero();
         let free = &self.free;
         let res: Vec<T> = self
@@ -518,19 +525,23 @@ impl<'a, T: Real> Solver<'a, T> {
             }
             None => z,
         };
-        let mut q = vec![zero; r * n];
-        let mut q_hat = vec![Complex::default(); r * spec];
+        // `apply` overwrites both.
+        let (mut q, mut q_hat) = std::mem::take(&mut self.step_model);
         self.p.apply(&self.kern, &self.c, &p, &mut q, &mut q_hat);
         let gp = -dot(&res, &p);
         let curv = dot(&q, &q) + self.prior.quad(&p, ng, self.p.w, self.p.h);
-        if gp.is_nan() || curv.is_nan() || gp >= 0.0 || curv <= 0.0 {
+        let descends = !(gp.is_nan() || curv.is_nan() || gp >= 0.0 || curv <= 0.0);
+        if descends {
+            let ta = T::of(-gp / curv);
+            axpy(&mut self.w, ta, &p);
+            axpy(&mut self.d, ta, &q);
+            axpy_c(&mut self.d_hat, ta, &q_hat);
+        }
+        self.step_model = (q, q_hat);
+        if !descends {
             self.cg = None;
             return false;
         }
-        let ta = T::of(-gp / curv);
-        axpy(&mut self.w, ta, &p);
-        axpy(&mut self.d, ta, &q);
-        axpy_c(&mut self.d_hat, ta, &q_hat);
         self.f = 0.5 * dot(&self.d, &self.d);
         self.p
             .adjoint(&self.kern, &self.c, &self.d, &self.d_hat, &mut self.grad);

@@ -336,6 +336,15 @@ impl<T: Real> Precond<T> {
         &self.sigmas
     }
 
+    /// Whether it was built on `problem`'s FFT grid and region (a fit
+    /// that changes its width bound changes its grid).
+    pub fn fits(&self, problem: &Problem<T>) -> bool {
+        let ng = problem.ng;
+        self.ng == ng
+            && self.scale.len() == ng * problem.n
+            && self.inv.len() == problem.spec_len() * ng * (ng + 1) / 2
+    }
+
     /// `z = P⁻¹ g` (both `NG` planes of the region).
     pub fn apply(&self, problem: &Problem<T>, g: &[T], z: &mut [T]) {
         let conv = &problem.conv;

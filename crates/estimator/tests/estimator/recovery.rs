@@ -57,8 +57,8 @@ fn fit_whole(ds: &synthetic::Dataset, cfg: &EstimatorConfig) -> Outcome {
     };
     let (w, h) = (ds.config.width, ds.config.height);
     let est = estimator::estimate(&data, Rect::new(0, 0, w, h), cfg).expect("valid input");
-    let truth =
-        synthetic::relight_truth(&ds.truth, Light::Uniform, Renderer::Direct).expect("truth relit");
+    let truth = synthetic::relight_truth(&ds.truth, Light::Uniform, ds.config.renderer)
+        .expect("truth relit");
     let pred = estimator::relight(&est.model(), &Plane::filled(w, h, 1.0f32)).expect("relit");
     let uniform = rel_rmse(&pred.data, &truth.data, w, Rect::new(0, 0, w, h));
     let heldout = est.heldout.as_ref().expect("held-out check").rel_rmse;
@@ -329,4 +329,36 @@ fn surface_reflection_is_told_apart_from_the_narrowest_gaussian() {
         plain_uniform > 4.0 * joint_uniform && plain_uniform > 0.03,
         "without ρ: uniform {plain_uniform:.2e} (joint {joint_uniform:.2e})"
     );
+}
+
+#[test]
+fn a_width_beyond_the_first_grids_bound_is_reached() {
+    // Widths starting at 6 px on an 80 px region transform on a 128 grid,
+    // which holds widths up to 48/6.5 ≈ 7.4 px; the truth's widest is 20 px.
+    // The fit must notice it is held back and go on under the full bound.
+    let truth = vec![20.0, 2.0];
+    let ds = synthetic::generate(&DatasetConfig::square(80, truth, Renderer::Fft))
+        .expect("synthetic data");
+    let start = vec![6.0, 1.0];
+    let first = estimator::gaussian::WidthBound::first(
+        start[0],
+        estimator::gaussian::WidthBound::full(EstimatorConfig::default().sigma_max_px, 80, 80),
+        80,
+        80,
+    );
+    assert!(first.sigma_max < 8.0, "the first bound {first:?}");
+    // Widths move at most 0.09 in ln σ per outer iteration: let it walk.
+    let cfg = EstimatorConfig {
+        sigma_init_px: Some(start),
+        min_progress: 1e-4,
+        ..config(2)
+    };
+    let out = fit_whole(&ds, &cfg);
+    assert!(
+        out.est.sigmas_px[0] > 1.2 * first.sigma_max,
+        "the widest width {:?} stayed at the first bound {}",
+        out.est.sigmas_px,
+        first.sigma_max
+    );
+    assert!(out.uniform <= 5e-3, "uniform {}", out.uniform);
 }

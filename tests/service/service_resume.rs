@@ -1,0 +1,520 @@
+//! Interrupted captures and `POST /v1/scans/{id}/resume`: a scan stopped by
+//! a lost camera, SIGKILL (again and again), SIGTERM or a full disk keeps
+//! every frame it took, says why it stopped, and resumed on the same
+//! simulated rig ends with exactly the result of a scan that was never
+//! interrupted.
+
+use crate::skip_support;
+
+use crate::service_support::{final_status, Server};
+use scatterscan::engine::process;
+use scatterscan::session::{Session, Status};
+use serde_json::Value;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// Frames of a reference capture (dark + 32 estimation patterns + 128
+/// products) and of a material scan (dark + 128) with a 2-exposure bracket.
+const REFERENCE_FRAMES: u64 = 161 * 2;
+const SCAN_FRAMES: u64 = 129 * 2;
+
+fn config(clock: &str, exposures: &str, extra: &str) -> String {
+    format!(
+        r#"
+[capture]
+default_roi_size = 32
+# The ROI alone (no margin): the quickest rig, frames of 32x32.
+margin_mm = 0.0
+exposures_s = {exposures}
+settle_s = 0.0
+
+[estimator]
+gaussians = 2
+max_outer_iterations = 3
+
+[sim]
+clock = "{clock}"
+seed = 7
+{extra}
+"#
+    )
+}
+
+const VIRTUAL: &str = "[0.16, 3.0]";
+
+async fn completed(server: &Server, path: &str, body: &str) -> String {
+    let (s, job) = server.post(path, body).await;
+    assert_eq!(s, 202, "{path}: {job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    let events = server.follow(&id, |_, _| true).await;
+    assert_eq!(
+        final_status(&events)["state"],
+        "completed",
+        "{id}: {events:?}"
+    );
+    id
+}
+
+async fn resume(server: &Server, id: &str) -> Vec<(String, Value)> {
+    let (s, job) = server.post(&format!("/v1/scans/{id}/resume"), "{}").await;
+    assert_eq!(s, 202, "resume {id}: {job}");
+    assert_eq!(job["id"], id);
+    server.follow(id, |_, _| true).await
+}
+
+/// Every frame the journal lists reads back whole, every HDR, separated and
+/// result image decodes, and no temporary file is left beside them.
+fn assert_consistent(dir: &Path) -> Session {
+    let s = Session::open(dir).unwrap_or_else(|e| panic!("{} opens: {e}", dir.display()));
+    for r in s.journal() {
+        let f = s
+            .read_raw_frame(r)
+            .unwrap_or_else(|e| panic!("frame {} of {}: {e}", r.seq, dir.display()));
+        assert_eq!(f.pixels.len(), 32 * 32);
+    }
+    for name in s.files().expect("file list") {
+        if name.ends_with(".exr") && !name.starts_with("raw/") {
+            s.read_planes(&name)
+                .unwrap_or_else(|e| panic!("{name} of {}: {e}", dir.display()));
+        }
+    }
+    s
+}
+
+/// A reference and a material scan, never interrupted, on a fresh simulated
+/// rig: what a resumed scan must reproduce. hw-sim draws each frame's noise
+/// from the seed, what the camera sees and how often this rig delivered
+/// that before, so a fresh rig with the same seed and history repeats it.
+async fn uninterrupted(cfg: &str) -> (Server, Session) {
+    let server = Server::start(cfg);
+    completed(&server, "/v1/references", "{}").await;
+    let a = completed(&server, "/v1/scans", "{}").await;
+    let s = Session::open(&server.state_dir().join(&a)).unwrap();
+    (server, s)
+}
+
+fn bits(s: &Session, name: &str) -> Vec<(String, Vec<u32>)> {
+    s.read_planes(name)
+        .unwrap_or_else(|e| panic!("{name}: {e}"))
+        .channels
+        .iter()
+        .map(|(n, p)| (n.clone(), p.data.iter().map(|v| v.to_bits()).collect()))
+        .collect()
+}
+
+/// `b` (resumed) holds exactly what `a` (never interrupted) holds: the same
+/// HDR and separated images and the same estimate, bit for bit.
+fn assert_same_results(a: &Session, b: &Session) {
+    let images = |s: &Session| -> Vec<String> {
+        let mut v: Vec<String> = s
+            .files()
+            .unwrap()
+            .into_iter()
+            .filter(|n| n.starts_with("hdr/") || n.starts_with("separated/"))
+            .collect();
+        v.sort();
+        v
+    };
+    let names = images(a);
+    assert_eq!(
+        names.len(),
+        128 + 32,
+        "HDR and separated images of {}",
+        a.id()
+    );
+    assert_eq!(names, images(b));
+    for n in &names {
+        assert!(bits(a, n) == bits(b, n), "{n} differs after the resume");
+    }
+    if a.file_path(process::WEIGHTS_FILE).is_ok_and(|p| p.exists()) {
+        assert!(
+            bits(a, process::WEIGHTS_FILE) == bits(b, process::WEIGHTS_FILE),
+            "the weights differ after the resume"
+        );
+        let sa: Value = a.read_json(process::SUMMARY_FILE).unwrap();
+        let sb: Value = b.read_json(process::SUMMARY_FILE).unwrap();
+        assert_eq!(sa["channels"], sb["channels"]);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn camera_lost_mid_scan_fails_clearly_and_resume_completes_it_identically() {
+    let _running = crate::beside_others();
+    const TAKEN: u64 = 101;
+    let faults = format!(
+        "[sim.faults]\nseed = 1\ndisconnect_after = {}\ndisconnect_detect_s = 1.0\nslow_delay_s = 0.5\n",
+        REFERENCE_FRAMES + TAKEN
+    );
+    let (_a_server, uninterrupted) = uninterrupted(&config("virtual", VIRTUAL, "")).await;
+    let server = Server::start(&config("virtual", VIRTUAL, &faults));
+    completed(&server, "/v1/references", "{}").await;
+
+    let (s, job) = server.post("/v1/scans", "{}").await;
+    assert_eq!(s, 202, "{job}");
+    let b = job["id"].as_str().unwrap().to_string();
+    let mut last_frame = Instant::now();
+    let events = server
+        .follow(&b, |e, _| {
+            if e == "frame" {
+                last_frame = Instant::now();
+            }
+            true
+        })
+        .await;
+    let detected = last_frame.elapsed();
+    let end = final_status(&events);
+    assert_eq!(end["state"], "failed", "{end}");
+    assert!(
+        detected < Duration::from_secs(10),
+        "failed {detected:?} after the last frame"
+    );
+    let error = end["error"].as_str().unwrap();
+    assert!(
+        error.contains("exposure") && error.contains("disconnected"),
+        "the reason names the frame and the cause: {error}"
+    );
+    assert_eq!(end["progress"]["frames_done"], TAKEN);
+
+    let session = assert_consistent(&server.state_dir().join(&b));
+    assert!(matches!(session.status(), Status::Failed { reason } if reason == error));
+    assert_eq!(session.journal().len() as u64, TAKEN);
+
+    let events = resume(&server, &b).await;
+    let end = final_status(&events);
+    assert_eq!(end["state"], "completed", "{end}");
+    let first = events
+        .iter()
+        .find(|(e, _)| e == "frame")
+        .map(|(_, v)| v["frames_done"].as_u64().unwrap());
+    assert_eq!(
+        first,
+        Some(TAKEN + 1),
+        "the resume takes only what is missing"
+    );
+
+    let resumed = assert_consistent(&server.state_dir().join(&b));
+    assert_eq!(resumed.status(), &Status::Completed);
+    assert_eq!(resumed.journal().len() as u64, SCAN_FRAMES);
+    let runs = &resumed.manifest().runs;
+    assert_eq!(runs.len(), 2, "{runs:?}");
+    assert!(matches!(&runs[0].exit, Some(Status::Failed { .. })));
+    assert_eq!(runs[1].exit, Some(Status::Completed));
+    assert_same_results(&uninterrupted, &resumed);
+
+    // Nothing left to resume; an unknown id is 404.
+    let (s, body) = server.post(&format!("/v1/scans/{b}/resume"), "{}").await;
+    assert_eq!(
+        (s, body["error"]["code"].as_str()),
+        (409, Some("not_resumable"))
+    );
+    let (s, _) = server.post("/v1/scans/mat-none/resume", "{}").await;
+    assert_eq!(s, 404);
+}
+
+/// A tiny deterministic generator for the kill delays.
+fn next(state: &mut u64) -> u64 {
+    *state = state
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    *state >> 33
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killed_again_and_again_the_scan_resumes_to_the_uninterrupted_result() {
+    let _running = crate::beside_others();
+    let root = tempfile::tempdir().unwrap();
+    let cfg = config("virtual", VIRTUAL, "");
+    let (_a_server, uninterrupted) = uninterrupted(&cfg).await;
+    let mut server = Server::start_at(root.path(), "", &cfg);
+    completed(&server, "/v1/references", "{}").await;
+    let (s, job) = server.post("/v1/scans", "{}").await;
+    assert_eq!(s, 202, "{job}");
+    let b = job["id"].as_str().unwrap().to_string();
+    let dir = server.state_dir().join(&b);
+
+    let mut rng = 0x5eed_u64;
+    let mut kills = 0;
+    let mut frames_seen = Vec::new();
+    loop {
+        // Kill at a random moment: while capturing, merging, separating or
+        // estimating, wherever the scan happens to be.
+        let delay = 30 + next(&mut rng) % 400;
+        tokio::time::sleep(Duration::from_millis(delay)).await;
+        server.signal(libc::SIGKILL);
+        assert!(server.wait_exit(Duration::from_secs(5)).is_some());
+        kills += 1;
+
+        let s = assert_consistent(&dir);
+        frames_seen.push(s.journal().len());
+        server = Server::start_at(root.path(), "", &cfg);
+        let s = Session::open(&dir).unwrap();
+        match s.status() {
+            Status::Interrupted { .. } => {
+                let (code, job) = server.post(&format!("/v1/scans/{b}/resume"), "{}").await;
+                assert_eq!(code, 202, "resume after kill {kills}: {job}");
+            }
+            Status::Completed => {
+                // Killed while estimating: the capture is complete and
+                // resuming has nothing to take; estimate it again.
+                let (code, body) = server.post(&format!("/v1/scans/{b}/resume"), "{}").await;
+                assert_eq!(
+                    (code, body["error"]["code"].as_str()),
+                    (409, Some("not_resumable"))
+                );
+                if s.read_json::<Value>(process::SUMMARY_FILE).is_err() {
+                    let (code, job) = server
+                        .post(&format!("/v1/sessions/{b}/estimate"), "{}")
+                        .await;
+                    assert_eq!(code, 202, "{job}");
+                    let id = job["id"].as_str().unwrap().to_string();
+                    let events = server.follow(&id, |_, _| true).await;
+                    assert_eq!(final_status(&events)["state"], "completed");
+                }
+                break;
+            }
+            other => panic!("after kill {kills} the session is {other:?}"),
+        }
+        if kills == 8 {
+            let events = server.follow(&b, |_, _| true).await;
+            assert_eq!(final_status(&events)["state"], "completed", "{events:?}");
+            break;
+        }
+    }
+    eprintln!("{kills} kills; frames on disk after each: {frames_seen:?}");
+    assert!(
+        frames_seen.windows(2).all(|w| w[0] <= w[1]),
+        "frames are never lost between kills: {frames_seen:?}"
+    );
+    let resumed = assert_consistent(&dir);
+    assert_eq!(resumed.status(), &Status::Completed);
+    assert_eq!(resumed.journal().len() as u64, SCAN_FRAMES);
+    assert!(resumed.manifest().runs.len() > 1, "the scan was resumed");
+    assert_same_results(&uninterrupted, &resumed);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_mid_capture_finishes_the_frame_marks_interrupted_and_exits_within_5_s() {
+    let _running = crate::beside_others();
+    let root = tempfile::tempdir().unwrap();
+    let cfg = config("realtime", "[0.02, 0.4]", "");
+    let mut server = Server::start_at(root.path(), "", &cfg);
+    let (s, job) = server.post("/v1/references", "{}").await;
+    assert_eq!(s, 202, "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    // Stop right after a short exposure: the long one is then in progress.
+    let mut done_at_signal = 0;
+    server
+        .follow(&id, |e, v| {
+            let go_on =
+                !(e == "frame" && v["frames_done"].as_u64() >= Some(9) && v["exposure_index"] == 1);
+            if !go_on {
+                done_at_signal = v["frames_done"].as_u64().unwrap();
+            }
+            go_on
+        })
+        .await;
+    let signalled = Instant::now();
+    server.signal(libc::SIGTERM);
+    let status = server
+        .wait_exit(Duration::from_secs(5))
+        .expect("serve exits within 5 s of SIGTERM");
+    eprintln!("exited {:?} after SIGTERM", signalled.elapsed());
+    assert!(status.success(), "clean exit: {status:?}");
+
+    let s = assert_consistent(&server.state_dir().join(&id));
+    match s.status() {
+        Status::Interrupted { reason } => assert!(reason.contains("shut down"), "{reason}"),
+        other => panic!("after SIGTERM the session is {other:?}"),
+    }
+    let taken = s.journal().len() as u64;
+    assert!(
+        (done_at_signal..=done_at_signal + 1).contains(&taken),
+        "{taken} frames recorded, {done_at_signal} done when signalled"
+    );
+
+    let server = Server::start_at(root.path(), "", &cfg);
+    let events = resume(&server, &id).await;
+    assert_eq!(final_status(&events)["state"], "completed");
+    let s = assert_consistent(&server.state_dir().join(&id));
+    assert_eq!(s.journal().len() as u64, REFERENCE_FRAMES);
+}
+
+/// A small tmpfs mounted for the test, unmounted on drop.
+struct Tmpfs(std::path::PathBuf);
+
+impl Tmpfs {
+    fn mount(at: &Path, size: &str) -> Result<Tmpfs, String> {
+        std::fs::create_dir_all(at).unwrap();
+        let out = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(at)
+            .output()
+            .map_err(|e| e.to_string())?;
+        if !out.status.success() {
+            return Err(String::from_utf8_lossy(&out.stderr).into_owned());
+        }
+        Ok(Tmpfs(at.to_path_buf()))
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg("-l")
+            .arg(&self.0)
+            .status();
+    }
+}
+
+/// Fill the filesystem holding `dir` with one file, until it is full.
+fn fill(dir: &Path) -> std::path::PathBuf {
+    use std::io::Write;
+    let path = dir.join("filler");
+    let mut f = std::fs::File::create(&path).unwrap();
+    let block = vec![0xa5u8; 64 * 1024];
+    loop {
+        if f.write_all(&block).is_err() {
+            break;
+        }
+    }
+    let small = [0u8; 512];
+    while f.write_all(&small).is_ok() {}
+    let _ = f.sync_all();
+    path
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn disk_full_mid_scan_fails_clearly_keeps_the_session_and_resumes() {
+    let _running = crate::beside_others();
+    let root = tempfile::tempdir().unwrap();
+    // Root's privilege (CI runs as root): a real small filesystem.
+    let tmpfs = match Tmpfs::mount(&root.path().join("sessions"), "16m") {
+        Ok(t) => t,
+        Err(e) if unsafe { libc::geteuid() } != 0 => {
+            skip_support::skip(
+                "the full-disk scan",
+                &format!("mounting a tmpfs needs root: {e}"),
+            );
+            return;
+        }
+        Err(e) => panic!("mount tmpfs: {e}"),
+    };
+    let cfg = config("virtual", VIRTUAL, "");
+    let server = Server::start_at(root.path(), "", &cfg);
+    completed(&server, "/v1/references", "{}").await;
+    let (s, job) = server.post("/v1/scans", r#"{"estimate": false}"#).await;
+    assert_eq!(s, 202, "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    let mut filler = None;
+    let state = server.state_dir();
+    let events = server
+        .follow(&id, |e, v| {
+            if e == "frame" && v["frames_done"] == 40 && filler.is_none() {
+                filler = Some(fill(&state));
+            }
+            true
+        })
+        .await;
+    let end = final_status(&events);
+    assert_eq!(end["state"], "failed", "{end}");
+    let error = end["error"].as_str().unwrap();
+    assert!(error.contains("disk full"), "{error}");
+    let s = assert_consistent(&state.join(&id));
+    assert!(
+        matches!(s.status(), Status::Failed { .. }),
+        "{:?}",
+        s.status()
+    );
+    let stray: Vec<String> = walk(&state.join(&id))
+        .into_iter()
+        .filter(|n| n.contains(".tmp") || n.contains(".partial"))
+        .collect();
+    assert!(stray.is_empty(), "half-written files left: {stray:?}");
+
+    std::fs::remove_file(filler.expect("the disk was filled")).unwrap();
+    let events = resume(&server, &id).await;
+    assert_eq!(final_status(&events)["state"], "completed");
+    let s = assert_consistent(&state.join(&id));
+    assert_eq!(s.journal().len() as u64, SCAN_FRAMES);
+    assert_eq!(
+        s.files()
+            .unwrap()
+            .iter()
+            .filter(|n| n.starts_with("separated/"))
+            .count(),
+        32
+    );
+    drop(server);
+    drop(tmpfs);
+}
+
+/// Every file under `dir`, relative to it.
+fn walk(dir: &Path) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().map_while(Result::ok) {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p.strip_prefix(dir).unwrap().display().to_string());
+            }
+        }
+    }
+    out
+}
+
+/// A run that fails before its first frame still ends its run in the
+/// manifest, failed and with the reason, rather than staying `running`
+/// until the next service start calls it interrupted. Here processing
+/// cannot start: the session records a sensor model this version cannot
+/// read (as a newer version might write it), found only once the resumed
+/// run has begun.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_failing_before_its_first_frame_ends_failed_with_its_reason() {
+    let _running = crate::beside_others();
+    let faults = "[sim.faults]\nseed = 1\ndisconnect_after = 4\ndisconnect_detect_s = 1.0\nslow_delay_s = 0.5\n";
+    let server = Server::start(&config("virtual", VIRTUAL, faults));
+    let (s, job) = server.post("/v1/references", "{}").await;
+    assert_eq!(s, 202, "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    let events = server.follow(&id, |_, _| true).await;
+    assert_eq!(final_status(&events)["state"], "failed", "{events:?}");
+
+    let manifest = server
+        .state_dir()
+        .join(&id)
+        .join(scatterscan::session::MANIFEST_FILE);
+    let mut m: Value = serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
+    m["rig"]["sensor_model"] = serde_json::json!({ "model": "from a later version" });
+    std::fs::write(&manifest, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
+
+    let events = resume(&server, &id).await;
+    let end = final_status(&events);
+    assert_eq!(end["state"], "failed", "{end}");
+    assert!(
+        !events.iter().any(|(e, _)| e == "frame"),
+        "it fails before its first frame: {events:?}"
+    );
+    let error = end["error"].as_str().unwrap();
+    assert!(
+        error.contains("rig.sensor_model"),
+        "names the cause: {error}"
+    );
+
+    let session = Session::open(&server.state_dir().join(&id)).unwrap();
+    assert!(
+        matches!(session.status(), Status::Failed { reason } if reason == error),
+        "{:?}",
+        session.status()
+    );
+    let runs = &session.manifest().runs;
+    assert_eq!(runs.len(), 2, "{runs:?}");
+    assert!(
+        matches!(&runs[1].exit, Some(Status::Failed { reason }) if reason == error),
+        "{runs:?}"
+    );
+    assert!(runs[1].ended.is_some(), "{runs:?}");
+    assert_eq!(session.manifest().finished, runs[1].ended);
+}
