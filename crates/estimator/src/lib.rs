@@ -16,6 +16,7 @@
 //!   `f32`/`f64`, for checking and for callers that want their own solver.
 
 mod conv;
+mod direct;
 mod fit;
 pub mod gaussian;
 mod linalg;

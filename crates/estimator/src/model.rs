@@ -17,6 +17,7 @@
 //! results are bit-identical whatever the number of threads.
 
 use super::conv::{Band, Conv2, Workspace};
+use super::direct;
 use super::gaussian;
 use super::real::Real;
 use rayon::prelude::*;
@@ -38,6 +39,9 @@ pub struct Kernels<T> {
     /// Per Gaussian: the centre tap `G(0, 0)` and `Σ G²` of the 2-D kernel.
     pub centre: Vec<f64>,
     pub energy: Vec<f64>,
+    /// Per Gaussian: its one-sided taps where it is narrow enough to
+    /// convolve in space (`direct`); `None`: by FFT.
+    pub direct: Vec<Option<Vec<T>>>,
 }
 
 impl<T> Kernels<T> {
@@ -154,6 +158,7 @@ impl<T: Real> Problem<T> {
             band: vec![],
             centre: vec![],
             energy: vec![],
+            direct: vec![],
         };
         let floor = T::epsilon().f64() * 1e-2;
         for &s in sigmas {
@@ -183,6 +188,8 @@ impl<T: Real> Problem<T> {
             k.dgx.push(cv(&dsx, inv));
             k.gy.push(cv(&sy, 1.0));
             k.dgy.push(cv(&dsy, 1.0));
+            k.direct
+                .push(direct_taps(s, &tx.g, &ty.g, floor).map(|g| cv(g, 1.0)));
         }
         k
     }
@@ -197,6 +204,8 @@ impl<T: Real> Problem<T> {
                 ws: self.conv.workspace(),
                 a: self.conv.zero_spectrum(),
                 x: vec![T::zero(); self.n],
+                y: vec![T::zero(); self.n],
+                t: vec![T::zero(); self.n],
             })),
         }
     }
@@ -212,6 +221,10 @@ impl<T: Real> Problem<T> {
                 let (h, l) = (i / r, i % r);
                 if k.is_impulse(h) {
                     out.copy_from_slice(plane(&self.e, l, n));
+                    return;
+                }
+                if let Some(g) = &k.direct[h] {
+                    direct::convolve(plane(&self.e, l, n), out, self.w, self.h, g, &mut s.t);
                     return;
                 }
                 self.conv.inverse_mul(
@@ -271,9 +284,10 @@ impl<T: Real> Problem<T> {
                 || self.ws(),
                 |s, (l, (o, oh))| {
                     let el = plane(&self.e, l, n);
-                    let Scratch { ws, a, x } = &mut **s;
+                    let Scratch { ws, a, x, y, t } = &mut **s;
                     a.fill(Complex::default());
-                    for hh in (0..ng).filter(|&hh| !k.is_impulse(hh)) {
+                    let spectral = |hh: usize| !k.is_impulse(hh) && k.direct[hh].is_none();
+                    for hh in (0..ng).filter(|&hh| spectral(hh)) {
                         let wh = plane(w, hh, n);
                         for ((xv, &p), &q) in x.iter_mut().zip(wh).zip(el) {
                             *xv = p * q;
@@ -281,7 +295,22 @@ impl<T: Real> Problem<T> {
                         self.conv
                             .forward_mul_add(x, a, &k.gx[hh], &k.gy[hh], &k.band[hh], ws);
                     }
-                    self.conv.inverse(a, o, ws);
+                    if (0..ng).any(spectral) {
+                        self.conv.inverse(a, o, ws);
+                    } else {
+                        o.fill(T::zero());
+                    }
+                    for hh in 0..ng {
+                        let Some(g) = &k.direct[hh] else { continue };
+                        let wh = plane(w, hh, n);
+                        for ((xv, &p), &q) in x.iter_mut().zip(wh).zip(el) {
+                            *xv = p * q;
+                        }
+                        direct::convolve(x, y, self.w, self.h, g, t);
+                        for (v, &c) in o.iter_mut().zip(y.iter()) {
+                            *v += c;
+                        }
+                    }
                     for v in o.iter_mut() {
                         *v *= half;
                     }
@@ -316,10 +345,12 @@ impl<T: Real> Problem<T> {
             || self.ws(),
             |s, (hh, g)| {
                 g.fill(T::zero());
-                let Scratch { ws, x, .. } = &mut **s;
+                let Scratch { ws, x, t, .. } = &mut **s;
                 for l in 0..r {
                     if k.is_impulse(hh) {
                         x.copy_from_slice(plane(d, l, n));
+                    } else if let Some(g) = &k.direct[hh] {
+                        direct::convolve(plane(d, l, n), x, self.w, self.h, g, t);
                     } else {
                         self.conv.inverse_mul(
                             plane(d_hat, l, spec),
@@ -436,6 +467,27 @@ pub(crate) struct Scratch<T: Real> {
     pub ws: Workspace<T>,
     pub a: Vec<Complex<T>>,
     pub x: Vec<T>,
+    pub y: Vec<T>,
+    pub t: Vec<T>,
+}
+
+/// Widest one-sided support convolved in space: beyond it (σ above about
+/// 2.5 px) the band-limited transforms cost less.
+const DIRECT_MAX_RADIUS: usize = 16;
+
+/// The taps of a kernel to convolve in space, cut where they fall below
+/// `floor` of the centre (the same precision as the spectra's band), if
+/// that leaves at most [`DIRECT_MAX_RADIUS`] on both axes. `tx`, `ty`: its
+/// one-sided taps to the problem's radius along x and y.
+fn direct_taps<'a>(sigma: f64, tx: &'a [f64], ty: &[f64], floor: f64) -> Option<&'a [f64]> {
+    if sigma == 0.0 {
+        return None;
+    }
+    let cut = tx.iter().rposition(|&v| v >= floor * tx[0]).unwrap_or(0);
+    if cut > DIRECT_MAX_RADIUS || cut >= ty.len() {
+        return None;
+    }
+    Some(&tx[..=cut])
 }
 
 /// A scratch set lent by a problem's pool; returned on drop.
