@@ -1,5 +1,7 @@
-//! Shared by the `service_*` integration tests: run the real `scatterscan
-//! serve` binary on an ephemeral port and talk to it over HTTP.
+//! Shared by the integration tests that run the real `scatterscan` binary:
+//! `serve` on an ephemeral port, talked to over HTTP, and the commands,
+//! with the files they read and write (EXR through the `exr` crate, not
+//! scatterscan's own code).
 #![allow(dead_code)] // each test file uses its own subset
 
 use eventsource_stream::Eventsource;
@@ -7,6 +9,7 @@ use serde_json::Value;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::RecvTimeoutError;
 use std::time::{Duration, Instant};
 
 /// The simulated rig at its quickest: a 32-pixel ROI without a margin, a
@@ -66,18 +69,7 @@ impl Server {
             .stderr(Stdio::inherit())
             .spawn()
             .expect("spawn scatterscan serve");
-        let stdout = child.stdout.take().expect("stdout");
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                if let Some(url) = line.strip_prefix("listening on ") {
-                    let _ = tx.send(url.to_string());
-                }
-            }
-        });
-        let base = rx
-            .recv_timeout(Duration::from_secs(60))
-            .expect("serve did not print its address within 60 s");
+        let base = listening_url(&mut child).unwrap_or_else(|why| panic!("serve: {why}"));
         Server {
             child,
             base,
@@ -197,6 +189,28 @@ impl Drop for Server {
     }
 }
 
+/// The address a just started `serve` prints once it listens (`listening
+/// on URL`), read from `child`'s piped stdout; the rest of that stdout is
+/// drained on a thread, so the server never blocks on a full pipe. The
+/// error says why there is none: the server exited first, or said nothing
+/// for 60 s.
+pub fn listening_url(child: &mut Child) -> Result<String, String> {
+    let stdout = child.stdout.take().expect("serve's stdout is piped");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if let Some(url) = line.strip_prefix("listening on ") {
+                let _ = tx.send(url.trim().to_string());
+            }
+        }
+    });
+    rx.recv_timeout(Duration::from_secs(60))
+        .map_err(|e| match e {
+            RecvTimeoutError::Timeout => "it printed no address within 60 s".to_string(),
+            RecvTimeoutError::Disconnected => "it exited before it listened".to_string(),
+        })
+}
+
 /// The last `end` event's status.
 pub fn final_status(events: &[(String, Value)]) -> &Value {
     &events.last().expect("events").1
@@ -221,6 +235,11 @@ pub fn run_cli_code(args: &[&str], cwd: &Path) -> (Option<i32>, String, String) 
         String::from_utf8_lossy(&out.stdout).into_owned(),
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
+}
+
+/// A command's last line of output, the JSON summary the commands print.
+pub fn last_json(stdout: &str) -> Value {
+    serde_json::from_str(stdout.lines().last().expect("output")).expect("last line is JSON")
 }
 
 /// A channel's name and samples.
@@ -252,4 +271,19 @@ pub fn read_exr(path: &Path) -> ((usize, usize), Vec<ExrChannel>) {
         })
         .collect();
     ((layer.size.0, layer.size.1), channels)
+}
+
+/// Write an EXR of FLOAT `channels` with the `exr` crate, as a tool other
+/// than scatterscan would, creating its directory.
+pub fn write_exr(path: &Path, (w, h): (usize, usize), channels: Vec<ExrChannel>) {
+    use exr::prelude::*;
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    let list = channels
+        .into_iter()
+        .map(|(name, data)| AnyChannel::new(name.as_str(), FlatSamples::F32(data)))
+        .collect();
+    Image::from_channels((w, h), AnyChannels::sort(list))
+        .write()
+        .to_file(path)
+        .unwrap();
 }

@@ -13,8 +13,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, ChildStdout, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-#[path = "../skip_support/mod.rs"]
-mod skip_support;
+use crate::skip_support;
 
 /// Set by `.ci/run`, or by hand on a lab machine: a missing X server or
 /// Xorg's dummy driver fails the test instead of skipping it (as it does
@@ -295,6 +294,10 @@ pub const CHILD_ENV: &str = "SCATTERSCAN_X11_CHILD";
 /// A child process running one `#[ignore]`d entry test of the current test
 /// binary on `display`; killed by PID on drop. It talks over stdin/stdout
 /// lines (see [`ChildIo`]).
+///
+/// `entry` is the test's full name in the binary, module path included
+/// (`projector_x11::child_show_sequence`): the child runs it with `--exact`,
+/// and a name that matches no test would run nothing.
 pub struct ChildSession {
     child: Child,
     stdin: Option<ChildStdin>,

@@ -1,0 +1,17 @@
+//! The measurement chain against hw-sim's ground truth, one binary: the
+//! real `demo` end to end, direct/global separation, and the fit margin,
+//! each a full reference and material scan on the simulated rig (virtual
+//! clock) followed by the estimator.
+//!
+//! These are the suite's heaviest tests (a minute or more each in a test
+//! build). They share this process and run in parallel threads, each on its
+//! own rig in its own temporary directory; their bounds are on errors
+//! against the truth, never on time, so running side by side only makes
+//! each take longer.
+
+#[path = "../engine_support/mod.rs"]
+mod engine_support;
+
+mod margin_capture;
+mod pipeline_truth;
+mod separation_truth;
