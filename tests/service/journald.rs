@@ -297,7 +297,7 @@ fn estimator_logs_carry_the_scan_they_estimate() {
     // must still sit in the scan's span.
     let mut service = Journaled::start(
         "[capture]\ndefault_roi_size = 32\nmargin_mm = 0.0\nexposures_s = [0.16, 3.0]\n\n[estimator]\ngaussians = 2\nheldout = 4\nmax_outer_iterations = 2\n",
-        "info,scatterscan::estimator=debug",
+        "info,scatterscan_estimator=debug",
     );
     let (_, state) = service.run_job("/v1/references");
     assert_eq!(state, "completed");
@@ -306,7 +306,7 @@ fn estimator_logs_carry_the_scan_they_estimate() {
     assert_eq!(state, "completed");
     let estimator: Vec<&Entry> = entries
         .iter()
-        .filter(|e| field(e, "TARGET").is_some_and(|t| t.starts_with("scatterscan::estimator")))
+        .filter(|e| field(e, "TARGET").is_some_and(|t| t.starts_with("scatterscan_estimator")))
         .collect();
     assert!(
         !estimator.is_empty(),
