@@ -17,7 +17,7 @@ apt-get install -y -q --no-install-recommends \
   systemd
 
 # schemathesis (PyPI) fuzzes the HTTP API from its /openapi.json
-# (tests/http_fuzz.rs); a venv, since Debian's Python is externally managed.
+# (tests/service/http_fuzz.rs); a venv, since Debian's Python is externally managed.
 apt-get install -y -q --no-install-recommends python3 python3-venv
 if ! /opt/schemathesis/bin/schemathesis --version 2>/dev/null | grep -q "4.32.5"; then
   python3 -m venv /opt/schemathesis

@@ -70,7 +70,7 @@
 //! simulation, scatterscan's only truth, understated the separation bias
 //! (measurement-physics.md §2). With the scales above the bias has the
 //! acceptance data's shape at about a third of its size: 2.8 % low; 4, 5,
-//! 6 and 7 % of the amplitude lost; 1.36x (`tests/separation_truth.rs`,
+//! 6 and 7 % of the amplitude lost; 1.36x (`tests/truth/separation_truth.rs`,
 //! `docs/hdr-and-separation.md`; with the low-order light at 0.5–0.7 px,
 //! 8.2 %; 12–24 %; 2.0x). The material is not tuned to the acceptance
 //! figures: light tight enough to match them leaves the material in the
