@@ -44,7 +44,9 @@ use std::time::Instant;
 pub enum StopReason {
     /// The relative residual reached `target_rel_residual`.
     Target,
-    /// An outer iteration improved the objective by less than `min_progress`.
+    /// An outer iteration improved the objective by less than
+    /// `min_progress`, or the projected phase came back to within
+    /// `min_progress` of the unconstrained phase's level.
     Stalled,
     /// `max_outer_iterations` ran out.
     MaxIterations,
@@ -165,6 +167,13 @@ struct Cg<T> {
 /// range over which the preconditioner is kept (see [`near`]).
 const MAX_SIGMA_STEP: f64 = 0.09;
 
+/// The first width step's trust radius, in `ln σ`; it doubles with each
+/// accepted step up to [`MAX_SIGMA_STEP`]. A first step of the full
+/// radius, taken along the bare gradient before the weights have settled,
+/// was rejected in both fits of the demo's data, and every rejection costs
+/// a trial evaluation and a re-fit.
+const FIRST_SIGMA_STEP: f64 = 0.005;
+
 /// Weight steps that re-fit the weights at trial widths.
 const REFIT_STEPS: usize = 2;
 
@@ -274,7 +283,7 @@ impl<'a, T: Real> Solver<'a, T> {
             prior,
             weight_steps: 0,
             hinv: None,
-            sigma_radius: MAX_SIGMA_STEP,
+            sigma_radius: FIRST_SIGMA_STEP,
             last_t: None,
         };
         s.w = match w0 {
@@ -335,31 +344,55 @@ impl<'a, T: Real> Solver<'a, T> {
             .map(|chunk| {
                 let x0 = chunk * PIXEL_CHUNK;
                 let x1 = (x0 + PIXEL_CHUNK).min(n);
-                let mut out = vec![0.0; (x1 - x0) * ng];
+                let len = x1 - x0;
+                // The normal equations of every pixel of the chunk, each
+                // entry summed over the patterns as a loop over contiguous
+                // pixels (one pattern plane after the other, as stored).
+                let pairs = ng * (ng + 1) / 2;
+                let mut normal = vec![0.0f64; pairs * len];
+                let mut rhs = vec![0.0f64; ng * len];
+                let at = |h: usize, l: usize| &c[(h * r + l) * n + x0..(h * r + l) * n + x1];
+                let mut pair = 0;
+                for i in 0..ng {
+                    for j in i..ng {
+                        let acc = &mut normal[pair * len..(pair + 1) * len];
+                        for l in 0..r {
+                            for ((s, &u), &v) in acc.iter_mut().zip(at(i, l)).zip(at(j, l)) {
+                                *s += u.f64() * v.f64();
+                            }
+                        }
+                        pair += 1;
+                    }
+                    let acc = &mut rhs[i * len..(i + 1) * len];
+                    for l in 0..r {
+                        for ((s, &u), &v) in
+                            acc.iter_mut().zip(at(i, l)).zip(&t[l * n + x0..l * n + x1])
+                        {
+                            *s += u.f64() * v.f64();
+                        }
+                    }
+                }
+                let mut out = vec![0.0; len * ng];
                 let mut a = vec![0.0; ng * ng];
                 let mut b = vec![0.0; ng];
-                for x in x0..x1 {
-                    if mask[x].f64() == 0.0 {
+                for (k, m) in mask[x0..x1].iter().enumerate() {
+                    if m.f64() == 0.0 {
                         continue;
                     }
+                    let mut pair = 0;
                     for i in 0..ng {
                         for j in i..ng {
-                            let mut s = 0.0;
-                            for l in 0..r {
-                                s += c[(i * r + l) * n + x].f64() * c[(j * r + l) * n + x].f64();
-                            }
-                            a[i * ng + j] = s;
-                            a[j * ng + i] = s;
+                            a[i * ng + j] = normal[pair * len + k];
+                            a[j * ng + i] = normal[pair * len + k];
+                            pair += 1;
                         }
-                        b[i] = (0..r)
-                            .map(|l| c[(i * r + l) * n + x].f64() * t[l * n + x].f64())
-                            .sum();
+                        b[i] = rhs[i * len + k];
                     }
                     let tr = (0..ng).map(|i| a[i * ng + i]).sum::<f64>() / ng as f64;
                     for i in 0..ng {
                         a[i * ng + i] += INIT_RIDGE * tr + f64::MIN_POSITIVE;
                     }
-                    let v = &mut out[(x - x0) * ng..(x - x0 + 1) * ng];
+                    let v = &mut out[k * ng..(k + 1) * ng];
                     if nnls(&a, &b, ng, v).is_none() {
                         v.fill(0.0);
                     }
@@ -703,6 +736,12 @@ impl<'a, T: Real> Solver<'a, T> {
         // `min_progress` (a second such phase gained under 0.3 % of the
         // misfit on the demo's data, for a fifth of the fit's time).
         let mut best = projected.then(|| self.snapshot());
+        // The unconstrained phase's last objective. The projected phase
+        // starts above it (the clamp) and its optimum cannot lie far below
+        // it (the constraints only add), so once a projected phase is back
+        // within `min_progress` of it, little is left to gain: on the demo's
+        // data the phase after that one gained nothing, for 4 s.
+        let mut unconstrained = None;
         let mut stop = StopReason::MaxIterations;
         let mut it = 0;
         while it < self.set.max_outer {
@@ -723,6 +762,7 @@ impl<'a, T: Real> Solver<'a, T> {
                     || 2 * it >= self.set.max_outer
                 {
                     projected = true;
+                    unconstrained = Some(after);
                     self.clamp();
                     best = Some(self.snapshot());
                 }
@@ -733,7 +773,9 @@ impl<'a, T: Real> Solver<'a, T> {
             if after < best_f {
                 best = Some(self.snapshot());
             }
-            if !improved {
+            let recovered =
+                unconstrained.is_some_and(|u| after < (1.0 + self.set.min_progress) * u);
+            if !improved || recovered {
                 stop = StopReason::Stalled;
                 break;
             }

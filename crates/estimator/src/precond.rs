@@ -341,7 +341,7 @@ impl<T: Real> Precond<T> {
     pub fn fits(&self, problem: &Problem<T>) -> bool {
         let ng = problem.ng;
         self.ng == ng
-            && self.scale.len() == ng * problem.n
+            && self.scale.len() == problem.n
             && self.inv.len() == problem.spec_len() * ng * (ng + 1) / 2
     }
 
@@ -404,5 +404,31 @@ impl<T: Real> Precond<T> {
                     }
                 },
             );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A later fit of the same region reuses the preconditioner (the
+    /// final fit after the held-out one); one on another grid must not.
+    #[test]
+    fn a_preconditioner_fits_its_own_grid_and_no_other() {
+        let (w, h, ng) = (24, 20, 2);
+        let e: Vec<f32> = (0..2 * w * h).map(|i| 1.0 + (i % 7) as f32 * 0.1).collect();
+        let mask = vec![1.0f32; w * h];
+        let problem = |radius| Problem::new(w, h, ng, radius, e.clone(), e.clone(), mask.clone());
+        let narrow = problem(6);
+        let none = Prior {
+            ridge: 0.0,
+            spatial: 0.0,
+            across: 0.0,
+        };
+        let pc = Precond::new(&narrow, &[3.0, 1.0], 1e-6, none);
+        assert!(pc.fits(&narrow));
+        let wide = problem(20);
+        assert_ne!(wide.spec_len(), narrow.spec_len());
+        assert!(!pc.fits(&wide));
     }
 }

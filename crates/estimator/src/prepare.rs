@@ -73,6 +73,116 @@ pub fn mask_of(data: &ChannelData, rect: Rect) -> Vec<f64> {
     out
 }
 
+/// Pixels per block of [`gram`] and [`combine`]: every pattern's slice of
+/// one block (124 patterns x 512 f64: 0.5 MB) stays in cache while all
+/// pairs or all directions use it, instead of every plane being streamed
+/// from memory once per pair or per direction.
+const BLOCK: usize = 512;
+
+/// `Σ_x a_i(x) a_j(x)` for every pair of `planes` (`n` pixels each),
+/// row-major. Partial sums per block are added in block order, so the
+/// result does not depend on the thread count.
+fn gram(planes: &[Vec<f64>], n: usize) -> Vec<f64> {
+    let nl = planes.len();
+    let partials: Vec<Vec<f64>> = (0..n.div_ceil(BLOCK))
+        .into_par_iter()
+        .map(|b| {
+            let r = b * BLOCK..((b + 1) * BLOCK).min(n);
+            let mut g = vec![0.0; nl * nl];
+            for i in 0..nl {
+                for j in 0..=i {
+                    g[i * nl + j] = dot(&planes[i][r.clone()], &planes[j][r.clone()]);
+                }
+            }
+            g
+        })
+        .collect();
+    let mut gram = vec![0.0; nl * nl];
+    for p in &partials {
+        for (a, b) in gram.iter_mut().zip(p) {
+            *a += b;
+        }
+    }
+    for i in 0..nl {
+        for j in 0..i {
+            gram[j * nl + i] = gram[i * nl + j];
+        }
+    }
+    gram
+}
+
+/// `Σ a·b` with eight independent sums (vectorisable, not latency-bound).
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
+/// Virtual patterns, block by block: block `b` holds, for each direction
+/// `k`, its pixels `b·BLOCK..`, directions one after the other.
+struct Blocked {
+    blocks: Vec<Vec<f64>>,
+}
+
+impl Blocked {
+    fn energy(&self) -> f64 {
+        self.blocks
+            .iter()
+            .map(|b| b.iter().map(|x| x * x).sum::<f64>())
+            .sum()
+    }
+
+    /// The `rank` planes of `n` pixels, one after the other.
+    fn planes<T: Real>(&self, rank: usize, n: usize) -> Vec<T> {
+        let mut out = vec![T::zero(); rank * n];
+        out.par_chunks_mut(n).enumerate().for_each(|(k, plane)| {
+            for (dst, blk) in plane.chunks_mut(BLOCK).zip(&self.blocks) {
+                let len = dst.len();
+                for (d, &v) in dst.iter_mut().zip(&blk[k * len..(k + 1) * len]) {
+                    *d = T::of(v);
+                }
+            }
+        });
+        out
+    }
+}
+
+/// The first `rank` virtual patterns `Σ_l V[l, k] · stack_l / scale`
+/// (`vecs`: the eigenvectors as columns).
+fn combine(stack: &[Vec<f64>], vecs: &[f64], rank: usize, scale: f64, n: usize) -> Blocked {
+    let nl = stack.len();
+    let blocks = (0..n.div_ceil(BLOCK))
+        .into_par_iter()
+        .map(|b| {
+            let r = b * BLOCK..((b + 1) * BLOCK).min(n);
+            let len = r.len();
+            let mut out = vec![0.0; rank * len];
+            for (l, plane) in stack.iter().enumerate() {
+                let src = &plane[r.clone()];
+                for (k, dst) in out.chunks_mut(len).enumerate() {
+                    let c = vecs[l * nl + k] / scale;
+                    for (o, &v) in dst.iter_mut().zip(src) {
+                        *o += c * v;
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    Blocked { blocks }
+}
+
 /// Builds the problem for the patterns `use_patterns` of `data` on `rect`.
 pub fn prepare<T: Real>(
     data: &ChannelData,
@@ -105,16 +215,7 @@ pub fn prepare<T: Real>(
         .collect();
     // Gram matrix of the irradiance over the whole fit region (it enters
     // the model everywhere, masked or not).
-    let pairs: Vec<(usize, usize)> = (0..nl).flat_map(|i| (i..nl).map(move |j| (i, j))).collect();
-    let vals: Vec<f64> = pairs
-        .par_iter()
-        .map(|&(i, j)| e[i].iter().zip(&e[j]).map(|(a, b)| a * b).sum())
-        .collect();
-    let mut gram = vec![0.0; nl * nl];
-    for (&(i, j), &v) in pairs.iter().zip(&vals) {
-        gram[i * nl + j] = v;
-        gram[j * nl + i] = v;
-    }
+    let gram = gram(&e, n);
     let (lambda, vecs) = symmetric_eigen(&gram, nl);
     let top = lambda
         .first()
@@ -135,45 +236,20 @@ pub fn prepare<T: Real>(
     let s_i = (obs_energy / (valid * nl) as f64)
         .sqrt()
         .max(f64::MIN_POSITIVE);
-    let combine = |stack: &[Vec<f64>], k: usize, scale: f64| -> Vec<f64> {
-        let mut out = vec![0.0; n];
-        for (l, plane) in stack.iter().enumerate() {
-            let c = vecs[l * nl + k] / scale;
-            for (o, &v) in out.iter_mut().zip(plane) {
-                *o += c * v;
-            }
-        }
-        out
-    };
-    let virt_e: Vec<Vec<f64>> = (0..rank)
-        .into_par_iter()
-        .map(|k| combine(&e, k, s_e))
-        .collect();
-    let virt_i: Vec<Vec<f64>> = (0..rank)
-        .into_par_iter()
-        .map(|k| combine(&obs, k, s_i))
-        .collect();
+    let virt_e = combine(&e, &vecs, rank, s_e, n);
+    let virt_i = combine(&obs, &vecs, rank, s_i, n);
     let target_energy = obs_energy / (s_i * s_i);
     // `V` is orthogonal, so the dropped directions hold what the kept ones
     // do not (no need to form them).
-    let kept_energy: f64 = virt_i
-        .iter()
-        .map(|v| v.iter().map(|x| x * x).sum::<f64>())
-        .sum();
+    let kept_energy = virt_i.energy();
     let dropped_energy = (target_energy - kept_energy).max(0.0);
-    let to_t = |stack: &[Vec<f64>]| -> Vec<T> {
-        stack
-            .iter()
-            .flat_map(|v| v.iter().map(|&x| T::of(x)))
-            .collect()
-    };
     let problem = Problem::new(
         rect.width,
         rect.height,
         ng,
         radius,
-        to_t(&virt_e),
-        to_t(&virt_i),
+        virt_e.planes(rank, n),
+        virt_i.planes(rank, n),
         mask.iter().map(|&m| T::of(m)).collect(),
     );
     Prepared {
