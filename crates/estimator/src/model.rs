@@ -212,9 +212,17 @@ impl<T: Real> Problem<T> {
 
     /// `C_hl = G_h ∗ Ê_l` for every Gaussian and pattern (`ng·r` planes).
     pub fn gathered(&self, k: &Kernels<T>) -> Vec<T> {
+        let mut c = Vec::new();
+        self.gathered_into(k, &mut c);
+        c
+    }
+
+    /// [`Self::gathered`] into `c`, whose storage is reused: every plane is
+    /// written whole, so what it held does not matter.
+    pub fn gathered_into(&self, k: &Kernels<T>, c: &mut Vec<T>) {
         let (n, r) = (self.n, self.r);
         let spec = self.spec_len();
-        let mut c = vec![T::zero(); self.ng * r * n];
+        c.resize(self.ng * r * n, T::zero());
         c.par_chunks_mut(n).enumerate().for_each_init(
             || self.ws(),
             |s, (i, out)| {
@@ -237,7 +245,6 @@ impl<T: Real> Problem<T> {
                 );
             },
         );
-        c
     }
 
     /// The mean over weights of the diagonal of the data term's Hessian

@@ -197,6 +197,14 @@ struct Snapshot<T> {
     sigmas: Vec<f64>,
 }
 
+/// Buffers of a replaced state, empty when none; contents meaningless.
+#[derive(Default)]
+struct Spare<T: Real> {
+    c: Vec<T>,
+    d: Vec<T>,
+    d_hat: Vec<Complex<T>>,
+}
+
 /// The model evaluated at trial widths (kept to install on acceptance).
 struct Trial<T: Real> {
     kern: Kernels<T>,
@@ -223,6 +231,10 @@ pub struct Solver<'a, T: Real> {
     /// conjugate-gradient step: ~100 MB at 336² with 59 pattern directions,
     /// whose allocation (page faults, zeroing) cost a tenth of the step.
     step_model: (Vec<T>, Vec<Complex<T>>),
+    /// Storage of replaced model states (gathered irradiance, residual and
+    /// its spectra: ~350 MB at 336²), for the next evaluation to fill
+    /// instead of allocating: fresh pages cost a tenth of the fit.
+    spare: Spare<T>,
     /// Weights the current weight phase may move (see `update_free`).
     free: Vec<bool>,
     /// Started from an earlier fit's (non-negative, converged) weights.
@@ -278,6 +290,7 @@ impl<'a, T: Real> Solver<'a, T> {
                 vec![T::zero(); p.r * p.n],
                 vec![Complex::default(); p.r * p.spec_len()],
             ),
+            spare: Spare::default(),
             free: vec![true; p.ng * p.n],
             warm: w0.is_some(),
             prior,
@@ -291,7 +304,7 @@ impl<'a, T: Real> Solver<'a, T> {
             None => s.local_init(),
         };
         let c = std::mem::take(&mut s.c);
-        let trial = s.evaluate(s.kern.clone(), c, &s.w);
+        let trial = s.evaluate(s.kern.clone(), c);
         s.install(trial);
         s
     }
@@ -309,7 +322,7 @@ impl<'a, T: Real> Solver<'a, T> {
         self.w = b.w;
         let t = if b.sigmas == self.kern.sigmas {
             let c = std::mem::take(&mut self.c);
-            self.evaluate(self.kern.clone(), c, &self.w)
+            self.evaluate(self.kern.clone(), c)
         } else {
             self.trial(&b.sigmas)
         };
@@ -426,15 +439,22 @@ impl<'a, T: Real> Solver<'a, T> {
     }
 
     /// The model at kernels `kern` (gathered `c`) and weights `w`.
-    fn evaluate(&self, kern: Kernels<T>, c: Vec<T>, w: &[T]) -> Trial<T> {
-        let (r, n) = (self.p.r, self.p.n);
-        let mut aw = vec![T::zero(); r * n];
-        let mut aw_hat = vec![Complex::default(); r * self.p.spec_len()];
-        self.p.apply(&kern, &c, w, &mut aw, &mut aw_hat);
-        let mut d = vec![T::zero(); r * n];
-        let mut d_hat = vec![Complex::default(); r * self.p.spec_len()];
+    /// The model at the current weights with kernels `kern` and their
+    /// gathered irradiance `c`. Its buffers are written whole, so they come
+    /// from the step model's and the spare's storage.
+    fn evaluate(&mut self, kern: Kernels<T>, c: Vec<T>) -> Trial<T> {
+        let (r, n, spec) = (self.p.r, self.p.n, self.p.spec_len());
+        let (mut aw, mut aw_hat) = std::mem::take(&mut self.step_model);
+        aw.resize(r * n, T::zero());
+        aw_hat.resize(r * spec, Complex::default());
+        self.p.apply(&kern, &c, &self.w, &mut aw, &mut aw_hat);
+        let mut d = std::mem::take(&mut self.spare.d);
+        let mut d_hat = std::mem::take(&mut self.spare.d_hat);
+        d.resize(r * n, T::zero());
+        d_hat.resize(r * spec, Complex::default());
         self.p
             .residual_from(&aw, &aw_hat, &mut d, &mut d_hat, &self.target_hat);
+        self.step_model = (aw, aw_hat);
         let f = 0.5 * dot(&d, &d);
         Trial {
             kern,
@@ -448,9 +468,11 @@ impl<'a, T: Real> Solver<'a, T> {
     /// Makes `t` the current state and recomputes the gradient.
     fn install(&mut self, t: Trial<T>) {
         self.kern = t.kern;
-        self.c = t.c;
-        self.d = t.d;
-        self.d_hat = t.d_hat;
+        self.spare = Spare {
+            c: std::mem::replace(&mut self.c, t.c),
+            d: std::mem::replace(&mut self.d, t.d),
+            d_hat: std::mem::replace(&mut self.d_hat, t.d_hat),
+        };
         self.f = t.f;
         self.p
             .adjoint(&self.kern, &self.c, &self.d, &self.d_hat, &mut self.grad);
@@ -518,7 +540,7 @@ impl<'a, T: Real> Solver<'a, T> {
         }
         self.w.par_iter_mut().for_each(|w| *w = w.max(zero));
         let c = std::mem::take(&mut self.c);
-        let t = self.evaluate(self.kern.clone(), c, &self.w);
+        let t = self.evaluate(self.kern.clone(), c);
         self.install(t);
     }
 
@@ -591,10 +613,11 @@ impl<'a, T: Real> Solver<'a, T> {
     }
 
     /// The model at widths `sigmas` with the current weights.
-    fn trial(&self, sigmas: &[f64]) -> Trial<T> {
+    fn trial(&mut self, sigmas: &[f64]) -> Trial<T> {
         let kern = self.p.kernels(sigmas);
-        let c = self.p.gathered(&kern);
-        self.evaluate(kern, c, &self.w)
+        let mut c = std::mem::take(&mut self.spare.c);
+        self.p.gathered_into(&kern, &mut c);
+        self.evaluate(kern, c)
     }
 
     /// One width step: a projected quasi-Newton (BFGS) step on `t = ln σ`
@@ -694,15 +717,22 @@ impl<'a, T: Real> Solver<'a, T> {
         if self.total() < before {
             self.last_t = Some((t, g));
             self.sigma_radius = (2.0 * self.sigma_radius).min(MAX_SIGMA_STEP);
+            self.spare = Spare {
+                c: saved.c,
+                d: saved.d,
+                d_hat: saved.d_hat,
+            };
             return true;
         }
         self.sigma_radius *= 0.25;
         self.w = saved.w;
         self.grad = saved.grad;
         self.kern = saved.kern;
-        self.c = saved.c;
-        self.d = saved.d;
-        self.d_hat = saved.d_hat;
+        self.spare = Spare {
+            c: std::mem::replace(&mut self.c, saved.c),
+            d: std::mem::replace(&mut self.d, saved.d),
+            d_hat: std::mem::replace(&mut self.d_hat, saved.d_hat),
+        };
         self.f = saved.f;
         self.cg = None;
         self.hinv = None;
