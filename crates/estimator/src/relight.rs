@@ -132,15 +132,17 @@ pub(crate) fn predict<T: Real>(
     let smax = sigmas.iter().cloned().fold(0.0, f64::max);
     let radius = support_radius(smax, width, height);
     let mut out = Vec::with_capacity(lights.len());
+    // Reused from batch to batch: every plane is written whole.
+    let (mut c, mut l, mut l_hat) = (Vec::new(), Vec::new(), Vec::new());
     for batch in lights.chunks(BATCH) {
         let e: Vec<T> = batch.iter().flat_map(|v| v.iter().copied()).collect();
         let zeros = vec![T::zero(); e.len()];
         let ones = vec![T::one(); n];
         let p = Problem::new(width, height, ng, radius, e, zeros, ones);
         let k = p.kernels(sigmas);
-        let c = p.gathered(&k);
-        let mut l = vec![T::zero(); p.r * n];
-        let mut l_hat = vec![Default::default(); p.r * p.spec_len()];
+        p.gathered_into(&k, &mut c);
+        l.resize(p.r * n, T::zero());
+        l_hat.resize(p.r * p.spec_len(), Default::default());
         p.apply(&k, &c, w, &mut l, &mut l_hat);
         out.extend(l.chunks(n).map(|c| c.to_vec()));
     }
