@@ -294,11 +294,14 @@ impl<T: Real> Problem<T> {
                     let Scratch { ws, a, x, y, t } = &mut **s;
                     a.fill(Complex::default());
                     let spectral = |hh: usize| !k.is_impulse(hh) && k.direct[hh].is_none();
-                    for hh in (0..ng).filter(|&hh| spectral(hh)) {
-                        let wh = plane(w, hh, n);
-                        for ((xv, &p), &q) in x.iter_mut().zip(wh).zip(el) {
+                    // x = W_h ⊙ Ê_l
+                    let weighted = |x: &mut [T], hh: usize| {
+                        for ((xv, &p), &q) in x.iter_mut().zip(plane(w, hh, n)).zip(el) {
                             *xv = p * q;
                         }
+                    };
+                    for hh in (0..ng).filter(|&hh| spectral(hh)) {
+                        weighted(x, hh);
                         self.conv
                             .forward_mul_add(x, a, &k.gx[hh], &k.gy[hh], &k.band[hh], ws);
                     }
@@ -309,10 +312,7 @@ impl<T: Real> Problem<T> {
                     }
                     for hh in 0..ng {
                         let Some(g) = &k.direct[hh] else { continue };
-                        let wh = plane(w, hh, n);
-                        for ((xv, &p), &q) in x.iter_mut().zip(wh).zip(el) {
-                            *xv = p * q;
-                        }
+                        weighted(x, hh);
                         direct::convolve(x, y, self.w, self.h, g, t);
                         for (v, &c) in o.iter_mut().zip(y.iter()) {
                             *v += c;

@@ -228,8 +228,9 @@ pub struct Solver<'a, T: Real> {
     pub f: f64,
     cg: Option<Cg<T>>,
     /// The model of a search direction and its spectra, reused by every
-    /// conjugate-gradient step: ~100 MB at 336² with 59 pattern directions,
-    /// whose allocation (page faults, zeroing) cost a tenth of the step.
+    /// conjugate-gradient step and evaluation: ~100 MB at 336² with 59
+    /// pattern directions, whose allocation (page faults, zeroing) cost a
+    /// tenth of the step.
     step_model: (Vec<T>, Vec<Complex<T>>),
     /// Storage of replaced model states (gathered irradiance, residual and
     /// its spectra: ~350 MB at 336²), for the next evaluation to fill
@@ -438,7 +439,6 @@ impl<'a, T: Real> Solver<'a, T> {
         w
     }
 
-    /// The model at kernels `kern` (gathered `c`) and weights `w`.
     /// The model at the current weights with kernels `kern` and their
     /// gathered irradiance `c`. Its buffers are written whole, so they come
     /// from the step model's and the spare's storage.
