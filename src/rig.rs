@@ -12,7 +12,6 @@ use crate::camera::worker::CameraWorker;
 use crate::camera::{Camera, CameraBackend, CameraError, CameraSettings, PixelFormat, RawFrame};
 use crate::clock::{Clock, SystemClock};
 use crate::config::{CameraBackendKind, ClockKind, Config, ProjectorBackendKind, SimScene};
-use crate::engine::job::JobKind;
 use crate::hdr::SensorModel;
 use crate::image::Rect;
 use crate::patterns::PatternId;
@@ -21,7 +20,7 @@ use crate::projector::monitor::MonitorChoice;
 use crate::projector::offscreen::OffscreenProjector;
 use crate::projector::window::{WindowConfig, WindowProjector};
 use crate::projector::{Projector, ProjectorImage, Screen};
-use crate::session::{self, CameraRecord, ProjectorRecord};
+use crate::session::{self, CameraRecord, ProjectorRecord, SessionKind};
 use serde_json::{json, Value};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -504,13 +503,13 @@ impl Rig {
 
     /// Get the rig ready for a capture of `kind`: on the simulated rig the
     /// operator puts the plate or the material in place.
-    pub async fn prepare(&mut self, kind: JobKind) -> Result<(), RigError> {
+    pub async fn prepare(&mut self, kind: SessionKind) -> Result<(), RigError> {
         if let Some((sim, scene)) = &self.sim {
             let target = match (scene, kind) {
                 (SimScene::Plate, _) => hw_sim::Target::Plate,
                 (SimScene::Material, _) => hw_sim::Target::Material,
-                (SimScene::Auto, JobKind::Reference) => hw_sim::Target::Plate,
-                (SimScene::Auto, _) => hw_sim::Target::Material,
+                (SimScene::Auto, SessionKind::Reference) => hw_sim::Target::Plate,
+                (SimScene::Auto, SessionKind::Material) => hw_sim::Target::Material,
             };
             sim.set_target(target);
         }

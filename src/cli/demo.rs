@@ -140,7 +140,7 @@ async fn wait_ok(
     status: JobStatus,
     what: &str,
 ) -> anyhow::Result<JobStatus> {
-    let job = service.job(&status.id)?;
+    let job = service.job(&status.id).await?;
     let done = job.wait().await;
     if done.state != JobState::Completed {
         bail!(
@@ -198,7 +198,7 @@ async fn demo(config: Config) -> anyhow::Result<()> {
 
     let t = Instant::now();
     let rig_before = service.rig_seconds();
-    let scan = service.start_scan(ScanRequest::default())?;
+    let scan = service.start_scan(ScanRequest::default()).await?;
     let scan = wait_ok(&service, scan, "material scan").await?;
     let scan_s = t.elapsed().as_secs_f64();
     let rig_scan = service.rig_seconds() - rig_before;

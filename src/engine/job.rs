@@ -2,6 +2,7 @@
 //! the events it emits. Pure data and bookkeeping: the engine drives it, the
 //! HTTP layer serialises it.
 
+use crate::session::{Manifest, SessionKind, Status};
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -28,6 +29,25 @@ impl JobKind {
     pub fn captures(self) -> bool {
         matches!(self, JobKind::Reference | JobKind::Material)
     }
+
+    /// The name clients and metrics see (as serialised).
+    pub fn name(self) -> &'static str {
+        match self {
+            JobKind::Reference => "reference",
+            JobKind::Material => "material",
+            JobKind::Estimate => "estimate",
+        }
+    }
+}
+
+/// A capture job captures the kind of session it writes.
+impl From<SessionKind> for JobKind {
+    fn from(kind: SessionKind) -> JobKind {
+        match kind {
+            SessionKind::Reference => JobKind::Reference,
+            SessionKind::Material => JobKind::Material,
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -52,6 +72,49 @@ impl JobState {
             self,
             JobState::Completed | JobState::Failed | JobState::Cancelled | JobState::Interrupted
         )
+    }
+
+    /// The name clients and metrics see (as serialised).
+    pub fn name(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Capturing => "capturing",
+            JobState::Processing => "processing",
+            JobState::Estimating => "estimating",
+            JobState::Completed => "completed",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+            JobState::Interrupted => "interrupted",
+        }
+    }
+
+    /// How a session's recorded status reads as a job state.
+    pub fn of_session(status: &Status) -> JobState {
+        match status {
+            Status::Running => JobState::Capturing,
+            Status::Completed => JobState::Completed,
+            Status::Cancelled => JobState::Cancelled,
+            Status::Failed { .. } => JobState::Failed,
+            Status::Interrupted { .. } => JobState::Interrupted,
+        }
+    }
+
+    /// The terminal state and error a job ends with, from what its work
+    /// returned: the state it reached, or why it failed.
+    pub fn ending(outcome: Result<JobState, String>) -> (JobState, Option<String>) {
+        match outcome {
+            Ok(JobState::Cancelled) => (JobState::Cancelled, Some("cancelled on request".into())),
+            Ok(JobState::Interrupted) => (
+                JobState::Interrupted,
+                Some("the service shut down during the capture".into()),
+            ),
+            Ok(state) if state.is_terminal() => (state, None),
+            Ok(state) => (
+                JobState::Failed,
+                Some(format!("the job stopped while {}", state.name())),
+            ),
+            Err(why) => (JobState::Failed, Some(why)),
+        }
     }
 }
 
@@ -85,6 +148,60 @@ pub struct JobStatus {
     pub error: Option<String>,
     /// Estimation summary once there is one (figures as the estimator reports them).
     pub result: Option<serde_json::Value>,
+}
+
+impl JobStatus {
+    /// A job just registered: nothing done yet.
+    pub fn queued(
+        id: String,
+        kind: JobKind,
+        session: String,
+        reference: Option<String>,
+    ) -> JobStatus {
+        JobStatus {
+            id,
+            kind,
+            state: JobState::Queued,
+            session,
+            reference,
+            created_at: Utc::now(),
+            finished_at: None,
+            progress: Progress::default(),
+            error: None,
+            result: None,
+        }
+    }
+
+    /// The capture job that wrote the session `m` (a job of an earlier
+    /// process, rebuilt from its record): `frames_done` of `frames_total`
+    /// recorded, `result` its stored estimation summary.
+    pub fn of_session(
+        m: &Manifest,
+        frames_done: usize,
+        frames_total: usize,
+        result: Option<serde_json::Value>,
+    ) -> JobStatus {
+        JobStatus {
+            id: m.id.clone(),
+            kind: m.kind.into(),
+            state: JobState::of_session(&m.status),
+            session: m.id.clone(),
+            reference: m.reference.clone(),
+            created_at: m.created,
+            finished_at: m.finished,
+            progress: Progress {
+                frames_done,
+                frames_total,
+                patterns_total: m.plan.len(),
+                ..Progress::default()
+            },
+            error: match &m.status {
+                Status::Failed { reason } | Status::Interrupted { reason } => Some(reason.clone()),
+                _ => None,
+            },
+            result,
+        }
+    }
 }
 
 /// One thing that happened in a job, as sent over Server-Sent Events (the
@@ -269,18 +386,82 @@ mod tests {
     use super::*;
 
     fn status() -> JobStatus {
-        JobStatus {
-            id: "s1".into(),
-            kind: JobKind::Reference,
-            state: JobState::Queued,
-            session: "s1".into(),
-            reference: None,
-            created_at: Utc::now(),
-            finished_at: None,
-            progress: Progress::default(),
-            error: None,
-            result: None,
+        JobStatus::queued("s1".into(), JobKind::Reference, "s1".into(), None)
+    }
+
+    #[test]
+    fn a_job_ends_in_a_terminal_state_with_the_reason_a_client_reads() {
+        assert_eq!(
+            JobState::ending(Ok(JobState::Completed)),
+            (JobState::Completed, None)
+        );
+        assert_eq!(
+            JobState::ending(Ok(JobState::Cancelled)),
+            (JobState::Cancelled, Some("cancelled on request".into()))
+        );
+        let (state, why) = JobState::ending(Ok(JobState::Interrupted));
+        assert_eq!(state, JobState::Interrupted);
+        assert!(why.unwrap().contains("shut down"));
+        assert_eq!(
+            JobState::ending(Err("frame x failed".into())),
+            (JobState::Failed, Some("frame x failed".into()))
+        );
+        // Work that returns before reaching an end is a failure, named.
+        let (state, why) = JobState::ending(Ok(JobState::Capturing));
+        assert_eq!(state, JobState::Failed);
+        assert!(why.unwrap().contains("capturing"));
+    }
+
+    #[test]
+    fn names_are_the_serialised_names() {
+        for k in [JobKind::Reference, JobKind::Material, JobKind::Estimate] {
+            assert_eq!(serde_json::to_value(k).unwrap(), k.name());
         }
+        for s in [
+            JobState::Queued,
+            JobState::Capturing,
+            JobState::Processing,
+            JobState::Estimating,
+            JobState::Completed,
+            JobState::Failed,
+            JobState::Cancelled,
+            JobState::Interrupted,
+        ] {
+            assert_eq!(serde_json::to_value(s).unwrap(), s.name());
+        }
+    }
+
+    #[test]
+    fn a_recorded_session_reads_as_the_job_that_wrote_it() {
+        let m: Manifest = serde_json::from_value(serde_json::json!({
+            "format_version": crate::session::FORMAT_VERSION, "id": "mat-1", "kind": "material",
+            "reference": "ref-1", "created": "2026-12-21T09:00:00Z",
+            "finished": "2026-12-21T09:30:00Z",
+            "status": { "state": "interrupted", "reason": "power cut" },
+            "rig": {
+                "camera": { "sensor_width": 64, "sensor_height": 64 },
+                "projector": { "width": 64, "height": 64 },
+                "pattern_region": { "x": 0, "y": 0, "width": 64, "height": 64 },
+                "roi": { "x": 0, "y": 0, "width": 64, "height": 64 },
+                "exposure_bracket_s": [0.1], "plate_albedo": 1.0, "pixel_pitch_mm": 0.1,
+                "software_version": "test"
+            },
+            "plan": ["black", "white"],
+        }))
+        .unwrap();
+        let s = JobStatus::of_session(&m, 1, 2, None);
+        assert_eq!(s.kind, JobKind::Material);
+        assert_eq!(s.state, JobState::Interrupted);
+        assert_eq!(s.error.as_deref(), Some("power cut"));
+        assert_eq!(s.reference.as_deref(), Some("ref-1"));
+        assert_eq!(
+            (
+                s.progress.frames_done,
+                s.progress.frames_total,
+                s.progress.patterns_total
+            ),
+            (1, 2, 2)
+        );
     }
 
     #[test]

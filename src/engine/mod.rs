@@ -1,7 +1,11 @@
 //! The capture engine and the service around it.
 //!
 //! - `plan`: the (pattern, exposure) steps of a scan, computed up front (pure).
-//! - `job`: job status, events and stop requests (pure bookkeeping).
+//! - `reference`: which reference may serve a material (pure; one rule set
+//!   for scans, resumes and re-estimates).
+//! - `resume`: whether a session's capture can be resumed, and how (pure).
+//! - `job`: job status, events, state transitions and stop requests (pure
+//!   bookkeeping).
 //! - `request`: what clients may ask for, resolved against the config.
 //! - `settings`: estimator settings from session records, files and flags,
 //!   layered over the config (`replay`).
@@ -9,13 +13,17 @@
 //! - `process`: HDR merge, separation and estimation of recorded data; the
 //!   live pipeline and `replay` both call it, so they agree bit for bit.
 //! - [`Service`]: the jobs, the one-capture-at-a-time rule, references,
-//!   sessions; what the HTTP layer and the `demo` command drive.
+//!   sessions; what the HTTP layer and the `demo` command drive. Its
+//!   methods that read sessions are async and do that reading on the
+//!   blocking pool, never on the async workers.
 
 pub mod capture;
 pub mod job;
 pub mod plan;
 pub mod process;
+pub mod reference;
 pub mod request;
+pub mod resume;
 pub mod settings;
 
 use crate::config::{Config, ConfigError, EstimatorInput};
@@ -24,7 +32,7 @@ use crate::notify::{Notifier, Watchdog};
 use crate::rig::{Rig, RigError};
 use crate::session::{self, Session, SessionError, SessionKind, Status};
 use chrono::Utc;
-use job::{JobHandle, JobKind, JobState, JobStatus, Progress, StopReason};
+use job::{JobHandle, JobKind, JobState, JobStatus, StopReason};
 use request::{EstimateRequest, ReferenceRequest, ResumeRequest, ScanRequest};
 use serde_json::{json, Value};
 use std::collections::HashMap;
@@ -56,6 +64,16 @@ pub enum ServiceError {
 impl From<SessionError> for ServiceError {
     fn from(e: SessionError) -> Self {
         ServiceError::Internal(e.to_string())
+    }
+}
+
+impl ServiceError {
+    /// A missing session named for the role it was asked for in.
+    fn naming(self, what: &'static str) -> ServiceError {
+        match self {
+            ServiceError::NotFound { id, .. } => ServiceError::NotFound { what, id },
+            other => other,
+        }
     }
 }
 
@@ -91,17 +109,6 @@ pub struct Service {
 
 fn lock(t: &Mutex<Table>) -> std::sync::MutexGuard<'_, Table> {
     t.lock().unwrap_or_else(|p| p.into_inner())
-}
-
-/// How a session's recorded status reads as a job state.
-pub fn state_of(status: &Status) -> JobState {
-    match status {
-        Status::Running => JobState::Capturing,
-        Status::Completed => JobState::Completed,
-        Status::Cancelled => JobState::Cancelled,
-        Status::Failed { .. } => JobState::Failed,
-        Status::Interrupted { .. } => JobState::Interrupted,
-    }
 }
 
 impl Service {
@@ -298,6 +305,31 @@ impl Service {
         }
     }
 
+    /// What a capture may use of the service.
+    fn capture_context(&self) -> capture::CaptureContext {
+        capture::CaptureContext {
+            state_dir: self.state_dir.clone(),
+            metrics: self.metrics.clone(),
+            watchdog: self.watchdog.clone(),
+            notifier: self.notifier.clone(),
+            queue_depth: self.config.capture.queue_depth,
+            frame_retries: self.config.capture.frame_retries,
+        }
+    }
+
+    /// Run `work`, which reads or writes sessions, on the blocking pool.
+    async fn on_storage<T: Send + 'static>(
+        self: &Arc<Self>,
+        work: impl FnOnce(&Arc<Service>) -> Result<T, ServiceError> + Send + 'static,
+    ) -> Result<T, ServiceError> {
+        let service = self.clone();
+        tokio::task::spawn_blocking(move || work(&service))
+            .await
+            .map_err(|e| {
+                ServiceError::Internal(format!("a storage thread stopped abnormally: {e}"))
+            })?
+    }
+
     /// Start a reference capture. Returns once the job is registered; the
     /// capture runs in the background.
     pub fn start_reference(
@@ -308,34 +340,29 @@ impl Service {
         let (bracket, settle) =
             request::resolve_timing(&req.exposures_s, req.settle_s, &self.config)?;
         request::check_bracket_fits(&bracket, self.exposure_range)?;
-        let albedo = match req.plate_albedo {
-            Some(a) => {
-                crate::config::validate_albedo("plate_albedo", a)?;
-                Some(a)
-            }
-            None => None,
-        };
+        if let Some(a) = req.plate_albedo {
+            crate::config::validate_albedo("plate_albedo", a)?;
+        }
         let id = session::new_session_id(SessionKind::Reference, Utc::now());
         self.claim_rig(&id)?;
-        let spec = capture::CaptureSpec {
-            kind: JobKind::Reference,
-            session_id: id.clone(),
+        Ok(self.launch_capture(capture::CaptureSpec {
+            kind: SessionKind::Reference,
+            session_id: id,
             reference: None,
             exposures_s: bracket,
             settle_s: settle,
-            plate_albedo: albedo,
+            plate_albedo: req.plate_albedo,
             label: req.label,
             estimate: None,
             resume: false,
-        };
-        Ok(self.launch_capture(spec))
+        }))
     }
 
     /// Start a material scan against a compatible reference.
-    pub fn start_scan(self: &Arc<Self>, req: ScanRequest) -> Result<JobStatus, ServiceError> {
+    pub async fn start_scan(self: &Arc<Self>, req: ScanRequest) -> Result<JobStatus, ServiceError> {
         request::check_label(&req.label)?;
         if let Some(r) = &req.reference {
-            crate::engine::validate_id("reference", r)?;
+            validate_id("reference", r)?;
         }
         if let Some(e) = &req.exposures_s {
             crate::config::validate_bracket("exposures_s", e)?;
@@ -346,80 +373,57 @@ impl Service {
         // may be taking is not complete yet.
         self.check_idle()?;
         let estimate = req.estimate.unwrap_or(true).then_some(params);
-        let reference = self.pick_reference(
-            req.reference.as_deref(),
-            req.exposures_s.as_deref(),
-            estimate.as_ref().map(|p| p.input),
-        )?;
-        let bracket = reference.rig().exposure_bracket_s.clone();
-        request::check_bracket_fits(&bracket, self.exposure_range)?;
-        let id = session::new_session_id(SessionKind::Material, Utc::now());
-        self.claim_rig(&id)?;
-        let spec = capture::CaptureSpec {
-            kind: JobKind::Material,
-            session_id: id,
-            reference: Some(reference.id().to_string()),
-            exposures_s: bracket,
-            settle_s: settle,
-            plate_albedo: Some(reference.rig().plate_albedo),
-            label: req.label,
-            estimate,
-            resume: false,
-        };
-        Ok(self.launch_capture(spec))
+        self.on_storage(move |s| {
+            let reference = s.pick_reference(
+                req.reference.as_deref(),
+                req.exposures_s.as_deref(),
+                estimate.as_ref().map(|p| p.input),
+            )?;
+            let bracket = reference.rig.exposure_bracket_s.clone();
+            request::check_bracket_fits(&bracket, s.exposure_range)?;
+            let id = session::new_session_id(SessionKind::Material, Utc::now());
+            s.claim_rig(&id)?;
+            Ok(s.launch_capture(capture::CaptureSpec {
+                kind: SessionKind::Material,
+                session_id: id,
+                reference: Some(reference.id),
+                exposures_s: bracket,
+                settle_s: settle,
+                plate_albedo: Some(reference.rig.plate_albedo),
+                label: req.label,
+                estimate,
+                resume: false,
+            }))
+        })
+        .await
     }
 
     fn launch_capture(self: &Arc<Self>, spec: capture::CaptureSpec) -> JobStatus {
-        let status = JobStatus {
-            id: spec.session_id.clone(),
-            kind: spec.kind,
-            state: JobState::Queued,
-            session: spec.session_id.clone(),
-            reference: spec.reference.clone(),
-            created_at: Utc::now(),
-            finished_at: None,
-            progress: Progress::default(),
-            error: None,
-            result: None,
-        };
-        let job = self.register(status);
+        let job = self.register(JobStatus::queued(
+            spec.session_id.clone(),
+            spec.kind.into(),
+            spec.session_id.clone(),
+            spec.reference.clone(),
+        ));
         let snapshot = job.snapshot();
         let service = self.clone();
         tokio::spawn(async move {
-            let id = job.id();
-            let kind = spec.kind;
+            let kind = JobKind::from(spec.kind);
             let started = std::time::Instant::now();
             let outcome = {
+                let ctx = service.capture_context();
                 let mut rig = service.rig.lock().await;
-                capture::run(&service, &mut rig, &job, spec).await
+                capture::run(&ctx, &mut rig, &job, spec).await
             };
             let capture_s = started.elapsed().as_secs_f64();
-            let (state, error) = match outcome {
-                Ok(state) => (state, None),
-                Err(e) => {
-                    tracing::error!(job = %id, error = %e, "capture failed");
-                    (JobState::Failed, Some(e.to_string()))
-                }
-            };
-            let error = error.or_else(|| match state {
-                JobState::Cancelled => Some("cancelled on request".to_string()),
-                JobState::Interrupted => {
-                    Some("the service shut down during the capture".to_string())
-                }
-                _ => None,
-            });
-            service.release_rig(&id);
-            let kind_name = serde_json::to_value(kind)
-                .ok()
-                .and_then(|v| v.as_str().map(str::to_string))
-                .unwrap_or_default();
-            let state_name = serde_json::to_value(state)
-                .ok()
-                .and_then(|v| v.as_str().map(str::to_string))
-                .unwrap_or_default();
+            if let Err(e) = &outcome {
+                tracing::error!(job = %job.id(), error = %e, "capture failed");
+            }
+            let (state, error) = JobState::ending(outcome.map_err(|e| e.to_string()));
+            service.release_rig(&job.id());
             service
                 .metrics
-                .job_finished(&kind_name, &state_name, Some(capture_s));
+                .job_finished(kind.name(), state.name(), Some(capture_s));
             job.finish(state, error);
             service.notify_status("idle");
         });
@@ -430,170 +434,109 @@ impl Service {
     /// takes only the frames it lacks (after processing what it already
     /// holds), on this rig, with the bracket, settle time and estimator
     /// settings it was started with; it then ends like an uninterrupted one.
-    pub fn resume(
+    pub async fn resume(
         self: &Arc<Self>,
         id: &str,
         req: ResumeRequest,
     ) -> Result<JobStatus, ServiceError> {
-        let session = self.open_session(id)?;
-        let refuse = |why: String| ServiceError::NotResumable {
-            id: id.to_string(),
-            why,
-        };
-        let m = session.manifest();
-        match &m.status {
-            Status::Completed => {
-                return Err(refuse(format!(
-                    "its capture is already completed (to estimate it again: POST /v1/sessions/{id}/estimate)"
-                )))
-            }
-            Status::Running if self.running_capture().as_deref() == Some(id) => {
-                return Err(ServiceError::Busy {
-                    running: id.to_string(),
-                    kind: self
-                        .job(id)
-                        .map_or(JobKind::Material, |j| j.snapshot().kind),
-                })
-            }
-            Status::Running if session.writer_alive() => {
-                return Err(refuse("another process is capturing it".into()))
-            }
-            _ => {}
-        }
-        if m.replay_from != session::ReplayFrom::Raw {
-            return Err(refuse(
-                "it was built from HDR or separated images, not captured".into(),
-            ));
-        }
-        capture::check_rig(&m.rig, &self.template)
-            .map_err(|why| refuse(format!("this rig differs from the one that took it: {why}")))?;
-        let kind = match m.kind {
-            SessionKind::Reference => JobKind::Reference,
-            SessionKind::Material => JobKind::Material,
-        };
-        let settle_s = m
-            .extra
-            .get(capture::EXTRA_SETTLE)
-            .and_then(Value::as_f64)
-            .ok_or_else(|| refuse(format!("its manifest records no {}", capture::EXTRA_SETTLE)))?;
-        let bracket = m.rig.exposure_bracket_s.clone();
-        let plan = capture::plan_for(kind, bracket.clone(), settle_s)
-            .map_err(|e| refuse(format!("its plan cannot be rebuilt: {e}")))?;
-        if !plan.all_patterns().eq(m.plan.iter()) {
-            return Err(refuse(
-                "its plan differs from the plan this version captures".into(),
-            ));
-        }
-        // What a material scan was started with: settings, or `null` for no
-        // estimate; sessions from before this was recorded get the defaults.
-        let estimate = if kind == JobKind::Material && req.estimate != Some(false) {
-            let defaults = || request::EstimatorSettings::default().resolve(&self.config);
-            let recorded: Option<request::EstimatorParams> =
-                match m.extra.get(capture::EXTRA_ESTIMATE) {
-                    Some(v) => serde_json::from_value(v.clone()).map_err(|e| {
-                        refuse(format!(
-                            "its manifest's extra.{} is not estimator settings: {e}",
-                            capture::EXTRA_ESTIMATE
-                        ))
-                    })?,
-                    None => Some(defaults()?),
-                };
-            match recorded {
-                None if req.estimate == Some(true) => Some(defaults()?),
-                recorded => recorded,
-            }
-        } else {
-            None
-        };
-        let reference = match (&m.reference, kind) {
-            (Some(r), JobKind::Material) => {
-                let rs = self
-                    .open_session(r)
-                    .map_err(|_| refuse(format!("its reference session {r:?} is gone")))?;
-                capture::check_reference(
-                    &rs,
-                    &self.template,
-                    Some(&bracket),
-                    estimate.as_ref().map(|p| p.input),
-                )
-                .map_err(|why| ServiceError::Incompatible {
-                    reference: r.clone(),
-                    why,
+        let id = id.to_string();
+        self.on_storage(move |s| {
+            let session = s.open_session(&id)?;
+            let m = session.manifest();
+            let reference = match &m.reference {
+                Some(r) => s.open_session(r).ok(),
+                None => None,
+            };
+            let has_hdr = |p: &str| reference.as_ref().is_some_and(|r| r.has_hdr(p));
+            let facts = resume::Facts {
+                manifest: m,
+                capturing_here: s.running_capture().as_deref() == Some(id.as_str()),
+                writer_alive: session.writer_alive(),
+                reference: reference.as_ref().map(|r| reference::Candidate {
+                    manifest: r.manifest(),
+                    has_hdr: &has_hdr,
+                }),
+            };
+            let spec =
+                resume::resume_spec(&facts, &s.template, &req, &s.config).map_err(|r| match r {
+                    resume::Refusal::Busy => ServiceError::Busy {
+                        running: id.clone(),
+                        kind: m.kind.into(),
+                    },
+                    resume::Refusal::NotResumable(why) => ServiceError::NotResumable {
+                        id: id.clone(),
+                        why,
+                    },
+                    resume::Refusal::Incompatible { reference, why } => {
+                        ServiceError::Incompatible { reference, why }
+                    }
+                    resume::Refusal::Invalid(e) => ServiceError::Invalid(e),
                 })?;
-                Some(r.clone())
-            }
-            (None, JobKind::Material) => return Err(refuse("it names no reference".into())),
-            _ => None,
-        };
-        let label = m
-            .extra
-            .get("label")
-            .and_then(Value::as_str)
-            .map(str::to_string);
-        self.claim_rig(id)?;
-        let spec = capture::CaptureSpec {
-            kind,
-            session_id: id.to_string(),
-            reference,
-            exposures_s: bracket,
-            settle_s,
-            plate_albedo: Some(m.rig.plate_albedo),
-            label,
-            estimate,
-            resume: true,
-        };
-        Ok(self.launch_capture(spec))
+            s.claim_rig(&id)?;
+            Ok(s.launch_capture(spec))
+        })
+        .await
     }
 
     /// The reference a scan uses: the one named (checked), else the newest
-    /// completed compatible one.
+    /// completed compatible one. Its manifest.
     fn pick_reference(
         &self,
         named: Option<&str>,
         bracket: Option<&[f64]>,
         input: Option<EstimatorInput>,
-    ) -> Result<Session, ServiceError> {
-        let template = &self.template;
+    ) -> Result<session::Manifest, ServiceError> {
+        let use_ = reference::Use {
+            rig: &self.template,
+            bracket,
+            input,
+        };
+        let fits = |s: &Session| {
+            let has_hdr = |p: &str| s.has_hdr(p);
+            reference::check(
+                &reference::Candidate {
+                    manifest: s.manifest(),
+                    has_hdr: &has_hdr,
+                },
+                &use_,
+            )
+        };
         if let Some(id) = named {
-            let s = match Session::open_in(&self.state_dir, id) {
-                Ok(s) => s,
-                Err(SessionError::Missing { .. }) => {
-                    return Err(ServiceError::NotFound {
-                        what: "reference session",
-                        id: id.to_string(),
-                    })
-                }
-                Err(e) => return Err(e.into()),
-            };
-            capture::check_reference(&s, template, bracket, input).map_err(|why| {
-                ServiceError::Incompatible {
-                    reference: id.to_string(),
-                    why,
-                }
+            let s = self
+                .open_session(id)
+                .map_err(|e| e.naming("reference session"))?;
+            fits(&s).map_err(|why| ServiceError::Incompatible {
+                reference: id.to_string(),
+                why,
             })?;
-            return Ok(s);
+            return Ok(s.manifest().clone());
         }
         let list = session::list_sessions(&self.state_dir)?;
-        let mut last_reason = None;
-        for summary in list.sessions.iter().rev() {
-            let m = &summary.manifest;
-            if m.kind != SessionKind::Reference || m.status != Status::Completed {
-                continue;
+        let has_hdr: Vec<_> = list
+            .sessions
+            .iter()
+            .map(|s| move |p: &str| s.has_hdr(p))
+            .collect();
+        let candidates: Vec<reference::Candidate> = list
+            .sessions
+            .iter()
+            .zip(&has_hdr)
+            .map(|(s, has_hdr)| reference::Candidate {
+                manifest: &s.manifest,
+                has_hdr,
+            })
+            .collect();
+        match reference::choose(&candidates, &use_) {
+            Ok(i) => Ok(list.sessions[i].manifest.clone()),
+            Err(reference::Refusal::None) => Err(ServiceError::NoReference),
+            Err(reference::Refusal::Incompatible { reference, why }) => {
+                Err(ServiceError::Incompatible { reference, why })
             }
-            let s = Session::open(&summary.dir)?;
-            match capture::check_reference(&s, template, bracket, input) {
-                Ok(()) => return Ok(s),
-                Err(why) => last_reason = Some((m.id.clone(), why)),
-            }
-        }
-        match last_reason {
-            Some((reference, why)) => Err(ServiceError::Incompatible { reference, why }),
-            None => Err(ServiceError::NoReference),
         }
     }
 
     /// Re-estimate a completed material session.
-    pub fn start_estimate(
+    pub async fn start_estimate(
         self: &Arc<Self>,
         session_id: &str,
         req: EstimateRequest,
@@ -603,113 +546,112 @@ impl Service {
         if let Some(r) = &req.reference {
             validate_id("reference", r)?;
         }
-        let material = self.open_session(session_id)?;
-        if material.manifest().kind != SessionKind::Material {
-            return Err(ServiceError::NotFinished {
-                id: session_id.into(),
-                why: "it is a reference session; estimation runs on material sessions".into(),
-            });
-        }
-        if material.status() != &Status::Completed {
-            return Err(ServiceError::NotFinished {
-                id: session_id.into(),
-                why: format!(
-                    "its status is {:?}; only completed scans can be estimated",
-                    material.status()
-                ),
-            });
-        }
-        let reference_id = req
-            .reference
-            .clone()
-            .or_else(|| material.manifest().reference.clone())
-            .ok_or_else(|| ServiceError::NotFinished {
-                id: session_id.into(),
-                why: "it names no reference session".into(),
-            })?;
-        let reference = self.open_session(&reference_id).map_err(|e| match e {
-            ServiceError::NotFound { id, .. } => ServiceError::NotFound {
-                what: "reference session",
-                id,
-            },
-            other => other,
-        })?;
-        process::check_pair(&reference, &material, params.input).map_err(|why| {
-            ServiceError::Incompatible {
-                reference: reference_id.clone(),
-                why,
-            }
-        })?;
+        let session_id = session_id.to_string();
+        let input = params.input;
+        let (reference, material) = self
+            .on_storage(move |s| s.estimate_pair(&session_id, req.reference, input))
+            .await?;
+        let material_id = material.id().to_string();
         {
             let mut t = lock(&self.table);
-            if t.estimating.iter().any(|s| s == session_id) {
+            if t.estimating.iter().any(|s| s == &material_id) {
                 return Err(ServiceError::NotFinished {
-                    id: session_id.into(),
+                    id: material_id,
                     why: "an estimate of it is already running".into(),
                 });
             }
-            t.estimating.push(session_id.to_string());
+            t.estimating.push(material_id.clone());
         }
         let n = self.estimate_seq.fetch_add(1, Ordering::SeqCst) + 1;
-        let id = format!("{session_id}.estimate-{n}");
-        let job = self.register(JobStatus {
-            id: id.clone(),
-            kind: JobKind::Estimate,
-            state: JobState::Queued,
-            session: session_id.to_string(),
-            reference: Some(reference_id),
-            created_at: Utc::now(),
-            finished_at: None,
-            progress: Progress::default(),
-            error: None,
-            result: None,
-        });
+        let job = self.register(JobStatus::queued(
+            format!("{material_id}.estimate-{n}"),
+            JobKind::Estimate,
+            material_id,
+            Some(reference.id().to_string()),
+        ));
         let snapshot = job.snapshot();
-        let service = self.clone();
-        let session_id = session_id.to_string();
-        tokio::spawn(async move {
-            job.set_state(JobState::Estimating);
-            let metrics = service.metrics.clone();
-            // The capture's span, so a re-estimate logs under the same
-            // `SCAN=` as the scan's own estimate.
-            let span = tracing::info_span!("scan", scan = %session_id, kind = ?JobKind::Estimate);
-            let outcome = span
-                .in_scope(|| {
-                    capture::spawn_blocking_in_span(move || {
-                        let started = std::time::Instant::now();
-                        let out = process::estimate_into(&reference, &material, &params);
-                        metrics.estimator_finished(started.elapsed().as_secs_f64());
-                        out
-                    })
-                })
-                .await;
-            {
-                let mut t = lock(&service.table);
-                t.estimating.retain(|s| s != &session_id);
-            }
-            let (state, error) = match outcome {
-                Ok(Ok(summary)) => {
-                    job.update(|s| s.result = Some(summary), None);
-                    (JobState::Completed, None)
-                }
-                Ok(Err(e)) => (JobState::Failed, Some(e.to_string())),
-                Err(e) => (
-                    JobState::Failed,
-                    Some(format!("the estimator stopped abnormally: {e}")),
-                ),
-            };
-            service.metrics.job_finished(
-                "estimate",
-                if state == JobState::Completed {
-                    "completed"
-                } else {
-                    "failed"
-                },
-                None,
-            );
-            job.finish(state, error);
-        });
+        tokio::spawn(self.clone().run_estimate(job, reference, material, params));
         Ok(snapshot)
+    }
+
+    /// The reference and material sessions a re-estimate of `session_id`
+    /// pairs, checked: a completed material, and the reference named or
+    /// else its own, by the rules a scan applies.
+    fn estimate_pair(
+        &self,
+        session_id: &str,
+        named_reference: Option<String>,
+        input: EstimatorInput,
+    ) -> Result<(Session, Session), ServiceError> {
+        let not_ready = |why: String| ServiceError::NotFinished {
+            id: session_id.into(),
+            why,
+        };
+        let material = self.open_session(session_id)?;
+        if material.manifest().kind != SessionKind::Material {
+            return Err(not_ready(
+                "it is a reference session; estimation runs on material sessions".into(),
+            ));
+        }
+        if material.status() != &Status::Completed {
+            return Err(not_ready(format!(
+                "its status is {:?}; only completed scans can be estimated",
+                material.status()
+            )));
+        }
+        let reference_id = named_reference
+            .or_else(|| material.manifest().reference.clone())
+            .ok_or_else(|| not_ready("it names no reference session".into()))?;
+        let reference = self
+            .open_session(&reference_id)
+            .map_err(|e| e.naming("reference session"))?;
+        process::check_pair(&reference, &material, input).map_err(|why| {
+            ServiceError::Incompatible {
+                reference: reference_id,
+                why,
+            }
+        })?;
+        Ok((reference, material))
+    }
+
+    /// The estimate job's work: estimate, store, report.
+    async fn run_estimate(
+        self: Arc<Self>,
+        job: Arc<JobHandle>,
+        reference: Session,
+        material: Session,
+        params: request::EstimatorParams,
+    ) {
+        job.set_state(JobState::Estimating);
+        let metrics = self.metrics.clone();
+        let material_id = material.id().to_string();
+        // The capture's span, so a re-estimate logs under the same `SCAN=`
+        // as the scan's own estimate.
+        let span = tracing::info_span!("scan", scan = %material_id, kind = ?JobKind::Estimate);
+        let outcome = span
+            .in_scope(|| {
+                capture::spawn_blocking_in_span(move || {
+                    let writer = session::SessionWriter::reopen(material.dir())?;
+                    let started = std::time::Instant::now();
+                    let out = process::estimate_into(&reference, &writer, &params);
+                    metrics.estimator_finished(started.elapsed().as_secs_f64());
+                    out
+                })
+            })
+            .await;
+        lock(&self.table).estimating.retain(|s| s != &material_id);
+        let outcome = match outcome {
+            Ok(Ok(summary)) => {
+                job.update(|s| s.result = Some(summary), None);
+                Ok(JobState::Completed)
+            }
+            Ok(Err(e)) => Err(e.to_string()),
+            Err(e) => Err(format!("the estimator stopped abnormally: {e}")),
+        };
+        let (state, error) = JobState::ending(outcome);
+        self.metrics
+            .job_finished(JobKind::Estimate.name(), state.name(), None);
+        job.finish(state, error);
     }
 
     fn open_session(&self, id: &str) -> Result<Session, ServiceError> {
@@ -728,53 +670,34 @@ impl Service {
 
     /// A job by id. Capture jobs of earlier processes are rebuilt from their
     /// session's manifest.
-    pub fn job(&self, id: &str) -> Result<Arc<JobHandle>, ServiceError> {
+    pub async fn job(self: &Arc<Self>, id: &str) -> Result<Arc<JobHandle>, ServiceError> {
         if let Some(j) = lock(&self.table).jobs.get(id) {
             return Ok(j.clone());
         }
-        let not_found = || ServiceError::NotFound {
-            what: "job",
-            id: id.to_string(),
-        };
-        if validate_id("job", id).is_err() {
-            return Err(not_found());
-        }
-        let s = match Session::open_in(&self.state_dir, id) {
-            Ok(s) => s,
-            Err(_) => return Err(not_found()),
-        };
-        let m = s.manifest();
-        let planned = s.planned_frames().len();
-        let done = planned - s.missing_frames().len();
-        let status = JobStatus {
-            id: id.to_string(),
-            kind: match m.kind {
-                SessionKind::Reference => JobKind::Reference,
-                SessionKind::Material => JobKind::Material,
-            },
-            state: state_of(&m.status),
-            session: id.to_string(),
-            reference: m.reference.clone(),
-            created_at: m.created,
-            finished_at: m.finished,
-            progress: Progress {
-                frames_done: done,
-                frames_total: planned,
-                patterns_total: m.plan.len(),
-                ..Progress::default()
-            },
-            error: match &m.status {
-                Status::Failed { reason } | Status::Interrupted { reason } => Some(reason.clone()),
-                _ => None,
-            },
-            result: s.read_json::<Value>(process::SUMMARY_FILE).ok(),
-        };
-        Ok(Arc::new(JobHandle::new(status)))
+        let id = id.to_string();
+        self.on_storage(move |s| {
+            let not_found = || ServiceError::NotFound {
+                what: "job",
+                id: id.clone(),
+            };
+            validate_id("job", &id).map_err(|_| not_found())?;
+            let session = Session::open_in(&s.state_dir, &id).map_err(|_| not_found())?;
+            let planned = session.planned_frames().len();
+            let done = planned - session.missing_frames().len();
+            let result = session.read_json::<Value>(process::SUMMARY_FILE).ok();
+            Ok(Arc::new(JobHandle::new(JobStatus::of_session(
+                session.manifest(),
+                done,
+                planned,
+                result,
+            ))))
+        })
+        .await
     }
 
     /// Ask a job to stop after its current frame.
-    pub fn cancel(&self, id: &str) -> Result<JobStatus, ServiceError> {
-        let job = self.job(id)?;
+    pub async fn cancel(self: &Arc<Self>, id: &str) -> Result<JobStatus, ServiceError> {
+        let job = self.job(id).await?;
         job.request_stop(StopReason::Cancel);
         Ok(job.snapshot())
     }
@@ -801,7 +724,11 @@ impl Service {
     }
 
     /// Every session under the state directory, newest first.
-    pub fn list_sessions(&self) -> Result<Vec<Value>, ServiceError> {
+    pub async fn list_sessions(self: &Arc<Self>) -> Result<Vec<Value>, ServiceError> {
+        self.on_storage(|s| s.session_entries()).await
+    }
+
+    fn session_entries(&self) -> Result<Vec<Value>, ServiceError> {
         let list = session::list_sessions(&self.state_dir)?;
         for (dir, e) in &list.unreadable {
             tracing::warn!(dir = %dir.display(), error = %e, "unreadable session skipped");
@@ -836,35 +763,47 @@ impl Service {
     }
 
     /// A session's manifest, frame count and file list.
-    pub fn session(&self, id: &str) -> Result<Value, ServiceError> {
-        let s = self.open_session(id)?;
-        let files = s.files()?;
-        let (recorded, planned) = s.frame_counts();
-        Ok(json!({
-            "id": s.id(),
-            "manifest": s.manifest(),
-            "frames_recorded": recorded,
-            "frames_planned": planned,
-            "files": files,
-            "result": s.read_json::<Value>(process::SUMMARY_FILE).ok(),
-        }))
+    pub async fn session(self: &Arc<Self>, id: &str) -> Result<Value, ServiceError> {
+        let id = id.to_string();
+        self.on_storage(move |svc| {
+            let s = svc.open_session(&id)?;
+            let files = s.files()?;
+            let (recorded, planned) = s.frame_counts();
+            Ok(json!({
+                "id": s.id(),
+                "manifest": s.manifest(),
+                "frames_recorded": recorded,
+                "frames_planned": planned,
+                "files": files,
+                "result": s.read_json::<Value>(process::SUMMARY_FILE).ok(),
+            }))
+        })
+        .await
     }
 
     /// The path of a file inside a session, checked to stay inside it.
-    pub fn session_file(&self, id: &str, name: &str) -> Result<PathBuf, ServiceError> {
-        let s = self.open_session(id)?;
-        let not_found = || ServiceError::NotFound {
-            what: "session file",
-            id: format!("{id}/{name}"),
-        };
-        let path = s.file_path(name).map_err(|_| not_found())?;
-        // Belt and braces: resolve links and insist on the state directory.
-        let real = path.canonicalize().map_err(|_| not_found())?;
-        let root = self.state_dir.canonicalize().map_err(|_| not_found())?;
-        if !real.starts_with(&root) || !real.is_file() {
-            return Err(not_found());
-        }
-        Ok(real)
+    pub async fn session_file(
+        self: &Arc<Self>,
+        id: &str,
+        name: &str,
+    ) -> Result<PathBuf, ServiceError> {
+        let (id, name) = (id.to_string(), name.to_string());
+        self.on_storage(move |svc| {
+            let s = svc.open_session(&id)?;
+            let not_found = || ServiceError::NotFound {
+                what: "session file",
+                id: format!("{id}/{name}"),
+            };
+            let path = s.file_path(&name).map_err(|_| not_found())?;
+            // Belt and braces: resolve links and insist on the state directory.
+            let real = path.canonicalize().map_err(|_| not_found())?;
+            let root = svc.state_dir.canonicalize().map_err(|_| not_found())?;
+            if !real.starts_with(&root) || !real.is_file() {
+                return Err(not_found());
+            }
+            Ok(real)
+        })
+        .await
     }
 
     /// The running capture's id, if any.

@@ -2,6 +2,8 @@
 //! front. Pure: the engine executes a plan, and resuming a scan is running
 //! the plan minus the frames its session already holds.
 
+use crate::patterns::{self, PatternId};
+use crate::session::SessionKind;
 use serde::{Deserialize, Serialize};
 
 /// Four products of one estimation pattern with the shifted separation
@@ -81,6 +83,35 @@ impl Plan {
             patterns,
             separation,
         })
+    }
+
+    /// What a capture of `kind` takes: a reference the plate under the 32
+    /// estimation patterns and the 128 products, a material the 128
+    /// products grouped for separation; each after the dark bracket.
+    pub fn for_capture(
+        kind: SessionKind,
+        exposures_s: Vec<f64>,
+        settle_s: f64,
+    ) -> Result<Plan, PlanError> {
+        let dark = PatternId::Black.to_string();
+        let names = |ids: &[PatternId]| ids.iter().map(|p| p.to_string()).collect();
+        match kind {
+            SessionKind::Material => {
+                let groups = patterns::estimation_patterns()
+                    .into_iter()
+                    .map(|e| SeparationGroup {
+                        estimation: PatternId::Estimation(e).to_string(),
+                        shifts: patterns::separation_group(e).map(|p| p.to_string()),
+                    })
+                    .collect();
+                let lit = names(&patterns::material_sequence());
+                Plan::new(exposures_s, settle_s, dark, lit, groups)
+            }
+            SessionKind::Reference => {
+                let lit = names(&patterns::reference_sequence());
+                Plan::new(exposures_s, settle_s, dark, lit, Vec::new())
+            }
+        }
     }
 
     /// Dark first, then the lit patterns.
@@ -208,6 +239,26 @@ mod tests {
         let e = Plan::new(vec![1.0], 0.0, "black".into(), pats, sep).unwrap_err();
         assert!(matches!(e, PlanError::UnknownShift { .. }));
         assert_eq!(group_count(&plan()), 2);
+    }
+
+    #[test]
+    fn a_capture_plans_the_dark_bracket_then_its_kind_of_patterns() {
+        let r = Plan::for_capture(SessionKind::Reference, vec![0.01, 0.1], 0.2).unwrap();
+        assert_eq!(r.dark, "black");
+        assert_eq!((r.pattern_count(), r.frame_count()), (161, 322));
+        assert!(r.separation.is_empty());
+        let m = Plan::for_capture(SessionKind::Material, vec![0.01], 0.2).unwrap();
+        assert_eq!(m.pattern_count(), 129);
+        assert_eq!(group_count(&m), 32);
+        // Every group is four consecutive products of its estimation pattern.
+        for g in &m.separation {
+            let at = m.patterns.iter().position(|p| p == &g.shifts[0]).unwrap();
+            assert_eq!(m.patterns[at..at + 4], g.shifts);
+            assert!(g
+                .shifts
+                .iter()
+                .all(|s| s.starts_with(&format!("{}+", g.estimation))));
+        }
     }
 
     fn group_count(p: &Plan) -> usize {

@@ -8,6 +8,7 @@
 //! f32 planes round-trip through OpenEXR exactly.
 
 use super::plan::Plan;
+use super::reference;
 use super::request::EstimatorParams;
 use crate::camera::RawFrame;
 use crate::config::EstimatorInput;
@@ -17,11 +18,10 @@ use crate::hdr::{self, Channel, HdrChannel, HdrError, HdrImage, PixelState, Sens
 use crate::image::{Plane, Rect};
 use crate::patterns;
 use crate::separation::{self, Separated, SeparationError};
-use crate::session::{self, ImageWriter, Planes, Session, SessionError, SessionKind};
+use crate::session::{self, ImageWriter, Planes, Session, SessionError, SessionWriter};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use std::collections::HashMap;
-use std::path::PathBuf;
 
 /// Deterministic estimation figures (replay compares these).
 pub const SUMMARY_FILE: &str = "results/estimate.json";
@@ -174,7 +174,10 @@ pub fn sensor_model(session: &Session) -> Result<SensorModel, ProcessError> {
 pub struct Processor {
     plan: Plan,
     images: ImageWriter,
-    dir: PathBuf,
+    /// The session as processing found it, opened once: what earlier runs
+    /// left (the dark bracket, HDR images of partly captured groups). What
+    /// this processor adds it keeps itself (`dark`, `pending`).
+    session: Session,
     /// What raw brackets are merged with; `None` where only HDR images come
     /// in (a session built from HDR or separated images needs none).
     sensor: Option<SensorModel>,
@@ -183,8 +186,8 @@ pub struct Processor {
 }
 
 impl Processor {
-    /// `session` is the session being written (read for what earlier runs
-    /// left: the dark bracket, HDR images of partly captured groups).
+    /// `session` is the session being written, as it stands before this
+    /// run's first frame.
     pub fn new(
         plan: Plan,
         images: ImageWriter,
@@ -207,21 +210,18 @@ impl Processor {
             sensor,
             plan,
             images,
-            dir: session.dir().to_path_buf(),
+            session: session.clone(),
             dark: None,
             pending: HashMap::new(),
         }
     }
 
-    fn reopen(&self) -> Result<Session, ProcessError> {
-        Ok(Session::open(&self.dir)?)
-    }
-
+    /// The dark bracket: taken in this run (given to [`Processor::add`]
+    /// first, as the plan starts with it), else recorded by an earlier one.
     fn dark(&mut self) -> Result<&[RawFrame], ProcessError> {
         if self.dark.is_none() {
-            let s = self.reopen()?;
             let frames = (0..self.plan.exposures_s.len())
-                .map(|k| s.read_raw(&self.plan.dark, k))
+                .map(|k| self.session.read_raw(&self.plan.dark, k))
                 .collect::<Result<Vec<_>, _>>()?;
             self.dark = Some(frames);
         }
@@ -242,7 +242,7 @@ impl Processor {
         }
         let Some(sensor) = self.sensor.clone() else {
             return Err(ProcessError::Input {
-                session: self.dir.display().to_string(),
+                session: self.session.dir().display().to_string(),
                 why: format!(
                     "raw bracket of {pattern:?}: no sensor model to merge it with (rig.sensor_model)"
                 ),
@@ -280,16 +280,12 @@ impl Processor {
             .iter()
             .filter(|s| self.pending.contains_key(*s))
             .count();
-        let on_disk = |s: &str| {
-            Session::open(&self.dir)
-                .map(|sess| sess.has_hdr(s))
-                .unwrap_or(false)
-        };
+        // A shift not merged in this run was merged by an earlier one.
         let complete = have == 4
             || group
                 .shifts
                 .iter()
-                .all(|s| self.pending.contains_key(s) || on_disk(s));
+                .all(|s| self.pending.contains_key(s) || self.session.has_hdr(s));
         if !complete {
             return Ok(done);
         }
@@ -297,13 +293,10 @@ impl Processor {
         for s in &group.shifts {
             match self.pending.remove(s) {
                 Some(img) => four.push(img),
-                None => {
-                    let sess = self.reopen()?;
-                    four.push(hdr_from_planes(
-                        &sess.read_hdr(s)?,
-                        self.plan.exposures_s.len(),
-                    ));
-                }
+                None => four.push(hdr_from_planes(
+                    &self.session.read_hdr(s)?,
+                    self.plan.exposures_s.len(),
+                )),
             }
         }
         // Every HDR image is dark-subtracted (projector black), which already
@@ -327,7 +320,7 @@ impl Processor {
     /// stored, like [`Processor::add`].
     pub fn catch_up(&mut self) -> Result<Vec<(String, &'static str)>, ProcessError> {
         let exposures = self.plan.exposures_s.len();
-        let session = self.reopen()?;
+        let session = self.session.clone();
         let recorded = |p: &str| (0..exposures).all(|k| session.frame(p, k).is_some());
         if !recorded(&self.plan.dark) {
             return Ok(Vec::new());
@@ -342,8 +335,8 @@ impl Processor {
                 .collect::<Result<Vec<_>, _>>()?;
             done.extend(self.add(&p, frames)?);
         }
-        // `has_hdr` and `has_separated` look at the files, so the session
-        // opened above sees what the loop before just stored.
+        // `has_hdr` and `has_separated` look at the files, so they see what
+        // the loop before just stored.
         for group in self.plan.separation.clone() {
             let Some(last) = group.shifts.last() else {
                 continue;
@@ -360,53 +353,26 @@ impl Processor {
     }
 }
 
-/// Why a reference and a material session cannot be estimated together.
+/// Why a reference and a material session cannot be estimated together:
+/// the rules a scan applies ([`reference::check`]) against the material's
+/// rig.
 pub fn check_pair(
     reference: &Session,
     material: &Session,
     input: EstimatorInput,
 ) -> Result<(), String> {
-    let (r, m) = (reference.rig(), material.rig());
-    if reference.manifest().kind != SessionKind::Reference {
-        return Err(format!("{} is not a reference session", reference.id()));
-    }
-    // The plate's irradiance must cover what the scan captured; which part
-    // of it the scan reports does not matter to the reference.
-    if r.roi != m.roi {
-        return Err(format!(
-            "reference captured region (rig.roi: ROI and margin) {:?} differs from the scan's {:?}",
-            r.roi, m.roi
-        ));
-    }
-    if r.pattern_region != m.pattern_region {
-        return Err(format!(
-            "reference pattern region {:?} differs from the scan's {:?}",
-            r.pattern_region, m.pattern_region
-        ));
-    }
-    if r.camera.pixel_format != m.camera.pixel_format {
-        return Err(format!(
-            "reference pixel format {:?} differs from the scan's {:?}",
-            r.camera.pixel_format, m.camera.pixel_format
-        ));
-    }
-    if let Some(p) = reference_patterns(input)
-        .into_iter()
-        .find(|p| !reference.has_hdr(p))
-    {
-        return Err(format!(
-            "reference {} lacks hdr/{p}.exr, which an estimate with input = \"{}\" needs{}",
-            reference.id(),
-            input,
-            if input == EstimatorInput::Total {
-                " (references captured before the joint fit of total images hold only the 32 \
-                 estimation patterns: capture a new reference, or estimate with input = \"separated\")"
-            } else {
-                ""
-            }
-        ));
-    }
-    Ok(())
+    let has_hdr = |p: &str| reference.has_hdr(p);
+    reference::check(
+        &reference::Candidate {
+            manifest: reference.manifest(),
+            has_hdr: &has_hdr,
+        },
+        &reference::Use {
+            rig: material.rig(),
+            bracket: None,
+            input: Some(input),
+        },
+    )
 }
 
 /// Estimation figures as stored in [`SUMMARY_FILE`] (deterministic).
@@ -426,6 +392,47 @@ pub struct ChannelSummary {
     /// Objective after each outer iteration (stage, iteration, objective,
     /// relative residual); times are in [`TIMING_FILE`].
     pub trace: Vec<Value>,
+}
+
+impl ChannelSummary {
+    /// The figures of `e`, the estimate of colour channel `channel`, whose
+    /// fit used `patterns` (for the held-out patterns' names).
+    fn of(
+        e: &estimator::Estimate,
+        channel: &str,
+        pitch_mm: f64,
+        patterns: &[String],
+    ) -> ChannelSummary {
+        let heldout_patterns = e.heldout.as_ref().map(|h| {
+            h.indices
+                .iter()
+                .filter_map(|&i| patterns.get(i).cloned())
+                .collect()
+        });
+        ChannelSummary {
+            channel: channel.to_string(),
+            sigmas_px: e.sigmas_px.clone(),
+            sigmas_mm: e.sigmas_px.iter().map(|s| s * pitch_mm).collect(),
+            rel_residual: e.rel_residual,
+            per_pattern_rel_residual: e.per_pattern_rel_residual.clone(),
+            heldout_rel_rmse: e.heldout.as_ref().map(|h| h.rel_rmse),
+            heldout_patterns: heldout_patterns.unwrap_or_default(),
+            iterations: e.iterations,
+            weight_steps: e.weight_steps,
+            stop: format!("{:?}", e.stop),
+            pattern_rank: e.pattern_rank,
+            trace: e
+                .trace
+                .iter()
+                .map(|t| {
+                    json!({
+                        "stage": t.stage, "iteration": t.iteration, "objective": t.objective,
+                        "rel_residual": t.rel_residual, "sigmas_px": t.sigmas_px,
+                    })
+                })
+                .collect(),
+        }
+    }
 }
 
 /// The narrowest Gaussian a fit of total images may use, in separation
@@ -470,15 +477,6 @@ pub fn estimator_config(params: &EstimatorParams, period_px: f64) -> estimator::
     }
 }
 
-/// The reference plate's images an estimate fitting `input` needs.
-pub fn reference_patterns(input: EstimatorInput) -> Vec<String> {
-    let ids = match input {
-        EstimatorInput::Total => patterns::reference_sequence(),
-        EstimatorInput::Separated => patterns::estimation_sequence(),
-    };
-    ids.iter().map(|p| p.to_string()).collect()
-}
-
 /// The estimator's input from a reference and a material session:
 /// `Ê_l` = reference HDR / plate albedo and, per fitted pattern, `I_l` =
 /// the material's HDR image of the product (total input, 128 patterns) or
@@ -507,24 +505,13 @@ pub fn load_input(
     .map(|p| p.to_string())
     .collect();
     let albedo = reference.rig().plate_albedo as f32;
-    let input_err = |s: &Session, why: String| ProcessError::Input {
-        session: s.id().to_string(),
-        why,
-    };
     let mut channels: Option<Vec<String>> = None;
     let mut irradiance: Vec<Vec<Plane<f32>>> = Vec::new();
     let mut observed: Vec<Vec<Plane<f32>>> = Vec::new();
     let mut valid: Option<Plane<bool>> = None;
     for p in &patterns {
         let hdr = reference.read_hdr(p)?;
-        let (sep, observed_name) = match input {
-            EstimatorInput::Total => (material.read_hdr(p)?, String::new()),
-            EstimatorInput::Separated => (material.read_separated(p)?, "global.".to_string()),
-        };
-        let observed_file = match input {
-            EstimatorInput::Total => format!("hdr/{p}.exr"),
-            EstimatorInput::Separated => format!("separated/{p}.exr"),
-        };
+        let seen = Observed::read(material, p, input)?;
         let names: Vec<String> = if hdr.get("R").is_some() {
             vec!["R".into(), "G".into(), "B".into()]
         } else {
@@ -536,7 +523,7 @@ pub fn load_input(
             names.clone()
         });
         if *chans != names {
-            return Err(input_err(
+            return Err(input_error(
                 reference,
                 format!("hdr/{p}.exr has channels {names:?}, earlier images {chans:?}"),
             ));
@@ -544,36 +531,14 @@ pub fn load_input(
         for (ci, c) in names.iter().enumerate() {
             let e = hdr
                 .get(c)
-                .ok_or_else(|| input_err(reference, format!("hdr/{p}.exr lacks channel {c}")))?;
-            let g = sep.get(&format!("{observed_name}{c}")).ok_or_else(|| {
-                input_err(
-                    material,
-                    format!("{observed_file} lacks channel {observed_name}{c}"),
-                )
-            })?;
-            if (e.width, e.height) != (g.width, g.height) {
-                return Err(input_err(
-                    material,
-                    format!(
-                        "{observed_file} is {}x{}, the reference's hdr/{p}.exr {}x{}",
-                        g.width, g.height, e.width, e.height
-                    ),
-                ));
-            }
+                .ok_or_else(|| input_error(reference, format!("hdr/{p}.exr lacks channel {c}")))?;
+            let g = seen.channel(material, c, (e.width, e.height), p)?;
             irradiance[ci].push(e.map(|v| v / albedo));
             observed[ci].push(g.clone());
         }
-        let (w, h) = (hdr_width(&hdr), hdr_height(&hdr));
-        let v = valid.get_or_insert_with(|| Plane::filled(w, h, true));
-        for planes in [&hdr, &sep] {
-            if let Some(m) = planes.get(session::channels::VALID) {
-                if (m.width, m.height) != (v.width, v.height) {
-                    continue;
-                }
-                for (o, &f) in v.data.iter_mut().zip(&m.data) {
-                    *o &= f == 1.0;
-                }
-            }
+        let v = valid.get_or_insert_with(|| Plane::filled(hdr_width(&hdr), hdr_height(&hdr), true));
+        for planes in [&hdr, &seen.planes] {
+            and_valid(v, planes);
         }
     }
     Ok(EstimationInput {
@@ -583,6 +548,76 @@ pub fn load_input(
         observed,
         valid: valid.unwrap_or_else(|| Plane::filled(0, 0, false)),
     })
+}
+
+fn input_error(s: &Session, why: String) -> ProcessError {
+    ProcessError::Input {
+        session: s.id().to_string(),
+        why,
+    }
+}
+
+/// The material's image of one fitted pattern: its HDR image (total
+/// input) or its separated global light.
+struct Observed {
+    planes: Planes,
+    /// Channel-name prefix of the fitted light (`global.` when separated).
+    prefix: &'static str,
+    file: String,
+}
+
+impl Observed {
+    fn read(material: &Session, p: &str, input: EstimatorInput) -> Result<Observed, ProcessError> {
+        Ok(match input {
+            EstimatorInput::Total => Observed {
+                planes: material.read_hdr(p)?,
+                prefix: "",
+                file: format!("hdr/{p}.exr"),
+            },
+            EstimatorInput::Separated => Observed {
+                planes: material.read_separated(p)?,
+                prefix: "global.",
+                file: format!("separated/{p}.exr"),
+            },
+        })
+    }
+
+    /// Colour channel `c`, which must be `size` like the reference's
+    /// `hdr/<p>.exr`.
+    fn channel(
+        &self,
+        material: &Session,
+        c: &str,
+        size: (usize, usize),
+        p: &str,
+    ) -> Result<&Plane<f32>, ProcessError> {
+        let (prefix, file) = (self.prefix, &self.file);
+        let g = self
+            .planes
+            .get(&format!("{prefix}{c}"))
+            .ok_or_else(|| input_error(material, format!("{file} lacks channel {prefix}{c}")))?;
+        if (g.width, g.height) != size {
+            return Err(input_error(
+                material,
+                format!(
+                    "{file} is {}x{}, the reference's hdr/{p}.exr {}x{}",
+                    g.width, g.height, size.0, size.1
+                ),
+            ));
+        }
+        Ok(g)
+    }
+}
+
+/// Clears in `valid` the pixels `planes` marks invalid.
+fn and_valid(valid: &mut Plane<bool>, planes: &Planes) {
+    if let Some(m) = planes.get(session::channels::VALID) {
+        if (m.width, m.height) == (valid.width, valid.height) {
+            for (o, &f) in valid.data.iter_mut().zip(&m.data) {
+                *o &= f == 1.0;
+            }
+        }
+    }
 }
 
 fn hdr_width(p: &Planes) -> usize {
@@ -691,38 +726,7 @@ pub fn estimate(
     let channels: Vec<ChannelSummary> = estimates
         .iter()
         .zip(&input.channels)
-        .map(|(e, c)| ChannelSummary {
-            channel: c.clone(),
-            sigmas_px: e.sigmas_px.clone(),
-            sigmas_mm: e.sigmas_px.iter().map(|s| s * pitch).collect(),
-            rel_residual: e.rel_residual,
-            per_pattern_rel_residual: e.per_pattern_rel_residual.clone(),
-            heldout_rel_rmse: e.heldout.as_ref().map(|h| h.rel_rmse),
-            heldout_patterns: e
-                .heldout
-                .as_ref()
-                .map(|h| {
-                    h.indices
-                        .iter()
-                        .filter_map(|&i| input.patterns.get(i).cloned())
-                        .collect()
-                })
-                .unwrap_or_default(),
-            iterations: e.iterations,
-            weight_steps: e.weight_steps,
-            stop: format!("{:?}", e.stop),
-            pattern_rank: e.pattern_rank,
-            trace: e
-                .trace
-                .iter()
-                .map(|t| {
-                    json!({
-                        "stage": t.stage, "iteration": t.iteration, "objective": t.objective,
-                        "rel_residual": t.rel_residual, "sigmas_px": t.sigmas_px,
-                    })
-                })
-                .collect(),
-        })
+        .map(|(e, c)| ChannelSummary::of(e, c, pitch, &input.patterns))
         .collect();
     let summary = json!({
         "reference": reference.id(),
@@ -852,12 +856,11 @@ pub fn read_estimate(session: &Session) -> Result<StoredEstimate, ProcessError> 
 /// summary with the wall time added (what a job reports).
 pub fn estimate_into(
     reference: &Session,
-    material: &Session,
+    material: &SessionWriter,
     params: &EstimatorParams,
 ) -> Result<Value, ProcessError> {
-    let out = estimate(reference, material, params)?;
-    let writer = crate::session::SessionWriter::reopen(material.dir())?;
-    store_estimate(&writer.images(), &out)?;
+    let out = estimate(reference, material.session(), params)?;
+    store_estimate(&material.images(), &out)?;
     let mut summary = out.summary.clone();
     summary["estimator_seconds"] = json!(out.seconds);
     Ok(summary)

@@ -130,7 +130,7 @@ async fn post_scan(
     State(st): State<AppState>,
     JsonBody(req): JsonBody<ScanRequest>,
 ) -> Result<(StatusCode, Json<crate::engine::job::JobStatus>), ApiError> {
-    let status = st.service.start_scan(req)?;
+    let status = st.service.start_scan(req).await?;
     Ok((StatusCode::ACCEPTED, Json(status)))
 }
 
@@ -138,11 +138,11 @@ async fn get_scan(
     State(st): State<AppState>,
     PathId(id): PathId,
 ) -> Result<Json<crate::engine::job::JobStatus>, ApiError> {
-    Ok(Json(st.service.job(&id)?.snapshot()))
+    Ok(Json(st.service.job(&id).await?.snapshot()))
 }
 
 async fn get_events(State(st): State<AppState>, PathId(id): PathId) -> Result<Response, ApiError> {
-    let job = st.service.job(&id)?;
+    let job = st.service.job(&id).await?;
     Ok(sse::events(job).into_response())
 }
 
@@ -150,7 +150,7 @@ async fn post_cancel(
     State(st): State<AppState>,
     PathId(id): PathId,
 ) -> Result<(StatusCode, Json<crate::engine::job::JobStatus>), ApiError> {
-    let status = st.service.cancel(&id)?;
+    let status = st.service.cancel(&id).await?;
     Ok((StatusCode::ACCEPTED, Json(status)))
 }
 
@@ -159,19 +159,12 @@ async fn post_resume(
     PathId(id): PathId,
     JsonBody(req): JsonBody<ResumeRequest>,
 ) -> Result<(StatusCode, Json<crate::engine::job::JobStatus>), ApiError> {
-    let service = st.service.clone();
-    // Opening the session reads its journal: off the async threads.
-    let status = tokio::task::spawn_blocking(move || service.resume(&id, req))
-        .await
-        .map_err(|e| ApiError::internal(format!("resuming: {e}")))??;
+    let status = st.service.resume(&id, req).await?;
     Ok((StatusCode::ACCEPTED, Json(status)))
 }
 
 async fn get_sessions(State(st): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
-    let service = st.service.clone();
-    let list = tokio::task::spawn_blocking(move || service.list_sessions())
-        .await
-        .map_err(|e| ApiError::internal(format!("listing sessions: {e}")))??;
+    let list = st.service.list_sessions().await?;
     Ok(Json(serde_json::json!({ "sessions": list })))
 }
 
@@ -179,10 +172,7 @@ async fn get_session(
     State(st): State<AppState>,
     PathId(id): PathId,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let service = st.service.clone();
-    let v = tokio::task::spawn_blocking(move || service.session(&id))
-        .await
-        .map_err(|e| ApiError::internal(format!("reading session: {e}")))??;
+    let v = st.service.session(&id).await?;
     Ok(Json(v))
 }
 
@@ -191,7 +181,7 @@ async fn get_session_file(
     Path((id, name)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
     check_id("session", &id)?;
-    let path = st.service.session_file(&id, &name)?;
+    let path = st.service.session_file(&id, &name).await?;
     let file = tokio::fs::File::open(&path).await.map_err(|e| {
         ApiError::not_found(format!("session {id:?} has no readable file {name:?}: {e}"))
     })?;
@@ -238,6 +228,6 @@ async fn post_estimate(
     PathId(id): PathId,
     JsonBody(req): JsonBody<EstimateRequest>,
 ) -> Result<(StatusCode, Json<crate::engine::job::JobStatus>), ApiError> {
-    let status = st.service.start_estimate(&id, req)?;
+    let status = st.service.start_estimate(&id, req).await?;
     Ok((StatusCode::ACCEPTED, Json(status)))
 }

@@ -528,8 +528,7 @@ impl Session {
     }
 
     pub fn has_hdr(&self, pattern: &str) -> bool {
-        validate_component(pattern, "pattern id").is_ok()
-            && self.dir.join(hdr_name(pattern)).is_file()
+        hdr_exists(&self.dir, pattern)
     }
 
     /// Reads and checks `hdr/<pattern>.exr` (see `channels`).
@@ -1058,11 +1057,23 @@ impl SessionWriter {
     }
 }
 
+/// Whether the session in `dir` holds `hdr/<pattern>.exr`.
+fn hdr_exists(dir: &Path, pattern: &str) -> bool {
+    validate_component(pattern, "pattern id").is_ok() && dir.join(hdr_name(pattern)).is_file()
+}
+
 /// A session found by [`list_sessions`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct SessionSummary {
     pub dir: PathBuf,
     pub manifest: Manifest,
+}
+
+impl SessionSummary {
+    /// [`Session::has_hdr`], without opening the session.
+    pub fn has_hdr(&self, pattern: &str) -> bool {
+        hdr_exists(&self.dir, pattern)
+    }
 }
 
 /// Everything under a sessions directory.

@@ -28,15 +28,15 @@ pub async fn reference_and_scan(service: &Arc<Service>, scan: ScanRequest) -> (S
     let reference = service
         .start_reference(ReferenceRequest::default())
         .expect("start the reference");
-    let reference = service.job(&reference.id).unwrap().wait().await;
+    let reference = service.job(&reference.id).await.unwrap().wait().await;
     assert_eq!(
         reference.state,
         JobState::Completed,
         "reference: {:?}",
         reference.error
     );
-    let material = service.start_scan(scan).expect("start the scan");
-    let material = service.job(&material.id).unwrap().wait().await;
+    let material = service.start_scan(scan).await.expect("start the scan");
+    let material = service.job(&material.id).await.unwrap().wait().await;
     assert_eq!(
         material.state,
         JobState::Completed,

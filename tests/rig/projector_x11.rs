@@ -913,10 +913,10 @@ fn child_engine_scan() {
             .unwrap_or_else(|e| panic!("start the service on the window rig: {e}"));
         io.say("RIG", &service.health()["rig"]);
         let reference = service.start_reference(Default::default()).unwrap();
-        let reference = service.job(&reference.id).unwrap().wait().await;
+        let reference = service.job(&reference.id).await.unwrap().wait().await;
         io.say("REFERENCE", serde_json::to_string(&reference).unwrap());
-        let scan = service.start_scan(Default::default()).unwrap();
-        let job = service.job(&scan.id).unwrap();
+        let scan = service.start_scan(Default::default()).await.unwrap();
+        let job = service.job(&scan.id).await.unwrap();
         if mode == "lose" {
             let (mut events, _) = job.follow();
             loop {
