@@ -8,6 +8,7 @@ pub mod config;
 pub mod engine;
 pub mod hdr;
 pub mod http;
+pub mod light;
 pub mod metrics;
 pub mod notify;
 pub mod patterns;
@@ -15,6 +16,7 @@ pub mod projector;
 pub mod rig;
 pub mod separation;
 pub mod session;
+pub mod truth;
 
 // The pure parts live in crates of their own (the layering is a Cargo
 // fact); these re-exports keep one path for them across the daemon.

@@ -8,16 +8,14 @@
 //! `relit_rel_rmse` (uniform light over the ROI), `session` (the material session's
 //! directory), and the other figures printed above it.
 
-use crate::cli::render::Light;
 use crate::config::{ClockKind, Config, EstimatorInput};
 use crate::engine::job::{JobState, JobStatus};
 use crate::engine::process;
 use crate::engine::request::{EstimatorSettings, ReferenceRequest, ScanRequest};
 use crate::engine::Service;
-use crate::estimator::{relight, ScatteringModel};
-use crate::image::{Plane, Rect};
-use crate::patterns;
+use crate::estimator::ScatteringModel;
 use crate::session::Session;
+use crate::truth::{self, RelitErrors};
 use anyhow::{bail, Context};
 use serde_json::{json, Value};
 use std::path::PathBuf;
@@ -44,102 +42,7 @@ pub struct Args {
     pub margin_mm: Option<f64>,
 }
 
-/// Relative RMSE of `pred` against `truth`: RMS of the difference over the
-/// RMS of the truth.
-pub fn rel_rmse(pred: &[f32], truth: &[f32]) -> f64 {
-    let (mut d2, mut t2) = (0.0f64, 0.0f64);
-    for (&p, &t) in pred.iter().zip(truth) {
-        let (p, t) = (f64::from(p), f64::from(t));
-        d2 += (p - t) * (p - t);
-        t2 += t * t;
-    }
-    if t2 > 0.0 {
-        (d2 / t2).sqrt()
-    } else {
-        f64::INFINITY
-    }
-}
-
-/// The first band of hw-sim's `truth` (which covers the camera's
-/// configured region: the captured region, ROI and margin) over `roi`
-/// (sensor pixels), the region an estimate reports.
-pub fn truth_over(truth: &hw_sim::Truth, roi: Rect) -> anyhow::Result<Vec<f32>> {
-    let t = truth.roi;
-    let band = truth.bands.first().context("hw-sim's truth has no band")?;
-    let inside = roi.x >= t.x
-        && roi.y >= t.y
-        && roi.x + roi.width <= t.x + t.width
-        && roi.y + roi.height <= t.y + t.height;
-    if !inside || band.len() != t.width * t.height {
-        bail!(
-            "the reported ROI {roi:?} does not lie inside hw-sim's truth region {:?}",
-            t
-        );
-    }
-    let mut out = Vec::with_capacity(roi.width * roi.height);
-    for y in roi.y..roi.y + roi.height {
-        let row = (y - t.y) * t.width + (roi.x - t.x);
-        out.extend_from_slice(&band[row..row + roi.width]);
-    }
-    Ok(out)
-}
-
-/// Relit error of `model` (reporting the sensor region `roi`) against the
-/// simulation over `roi`, under lights that lie inside the ROI, `render`'s
-/// defaults ([`Light`]): `uniform` (1 over the whole ROI), `line` (a
-/// vertical line through its centre), `disc` (radius ROI/8 at its centre);
-/// and `uniform_everywhere`: unit light also beyond the ROI, where the
-/// model knows neither weights nor light, so light scattering in from
-/// outside is missing from its prediction near the border.
-pub fn relit_errors(
-    model: &ScatteringModel,
-    sim: &hw_sim::Rig,
-    roi: Rect,
-) -> anyhow::Result<Value> {
-    let (w, h) = (roi.width, roi.height);
-    let mut out = serde_json::Map::new();
-    let everywhere = truth_over(&sim.truth_uniform(), roi)?;
-    let pred = relight(model, &Plane::filled(w, h, 1.0f32))?;
-    out.insert(
-        "uniform_everywhere".into(),
-        json!(rel_rmse(&pred.data, &everywhere)),
-    );
-    for (name, light) in [
-        ("uniform", Light::Uniform),
-        ("line", Light::Line { x: None, y: None }),
-        (
-            "disc",
-            Light::Disc {
-                r: None,
-                cx: None,
-                cy: None,
-            },
-        ),
-    ] {
-        let light = light.planes(w, h)?.remove(0);
-        let e = |x: f64, y: f64| {
-            let (i, j) = (
-                x.floor() as i64 - roi.x as i64,
-                y.floor() as i64 - roi.y as i64,
-            );
-            if i >= 0 && j >= 0 && (i as usize) < w && (j as usize) < h {
-                f64::from(light.get(i as usize, j as usize))
-            } else {
-                0.0
-            }
-        };
-        let truth = truth_over(&sim.truth_under(&e), roi)?;
-        let pred = relight(model, &light)?;
-        out.insert(name.into(), json!(rel_rmse(&pred.data, &truth)));
-    }
-    Ok(Value::Object(out))
-}
-
-async fn wait_ok(
-    service: &std::sync::Arc<Service>,
-    status: JobStatus,
-    what: &str,
-) -> anyhow::Result<JobStatus> {
+async fn wait_ok(service: &Shared, status: JobStatus, what: &str) -> anyhow::Result<JobStatus> {
     let job = service.job(&status.id)?;
     let done = job.wait().await;
     if done.state != JobState::Completed {
@@ -172,6 +75,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     rt.block_on(demo(config))
 }
 
+type Shared = std::sync::Arc<Service>;
+
+/// A finished capture job and the wall time it took, seconds.
+struct Timed {
+    job: JobStatus,
+    seconds: f64,
+}
+
 async fn demo(config: Config) -> anyhow::Result<()> {
     let t0 = Instant::now();
     let service = Service::start(config)
@@ -183,31 +94,72 @@ async fn demo(config: Config) -> anyhow::Result<()> {
             .as_str()
             .unwrap_or("?")
     );
+    let reference = capture_reference(&service).await?;
+    let scan = scan_material(&service).await?;
+    let material = Session::open_in(service.state_dir(), &scan.job.session)?;
+    let reference_session = Session::open_in(service.state_dir(), &reference.job.session)?;
+    let sim = service.sim_rig().context("the demo rig is not simulated")?;
+    // The estimate covers the reported ROI; hw-sim's truth the captured
+    // region around it.
+    let roi = material.rig().reported();
+    let model = process::read_estimate(&material)?.models.remove(0);
+    let relit = truth::relit_errors(&model, &sim, roi)?;
+    print_relit(&format!("{} input", config_input(&service)), &relit);
+    let noise = {
+        let material = material.clone();
+        tokio::task::spawn_blocking(move || truth::noise_rel_rmse(&material)).await??
+    };
+    println!("the material images' own noise (HDR model variance) over the ROI: {noise:.3e} of the signal");
+    let (sep_out, sep_model) = separated_estimate(&service, &reference_session, &material).await?;
+    let sep_relit = truth::relit_errors(&sep_model, &sim, roi)?;
+    print_relit("separated input (the paper's)", &sep_relit);
+    let figures = Figures {
+        seconds: t0.elapsed().as_secs_f64(),
+        frames: service.metrics().frames_captured.load(Ordering::Relaxed),
+        input: config_input(&service),
+        relit,
+        noise,
+        sep_relit,
+        sep_out: &sep_out,
+        reference: &reference,
+        scan: &scan,
+        material: &material,
+        reference_session: &reference_session,
+    };
+    println!("{}", figures.json());
+    Ok(())
+}
 
+/// The reference capture, waited for and reported.
+async fn capture_reference(service: &Shared) -> anyhow::Result<Timed> {
     let t = Instant::now();
     let reference = service.start_reference(ReferenceRequest::default())?;
-    let reference = wait_ok(&service, reference, "reference capture").await?;
-    let reference_s = t.elapsed().as_secs_f64();
+    let job = wait_ok(service, reference, "reference capture").await?;
+    let seconds = t.elapsed().as_secs_f64();
     println!(
         "reference {}: {} frames in {:.1} s (the rig's clock: {:.0} s)",
-        reference.session,
-        reference.progress.frames_done,
-        reference_s,
+        job.session,
+        job.progress.frames_done,
+        seconds,
         service.rig_seconds()
     );
+    Ok(Timed { job, seconds })
+}
 
+/// The material scan and its estimate, waited for and reported.
+async fn scan_material(service: &Shared) -> anyhow::Result<Timed> {
     let t = Instant::now();
     let rig_before = service.rig_seconds();
     let scan = service.start_scan(ScanRequest::default())?;
-    let scan = wait_ok(&service, scan, "material scan").await?;
-    let scan_s = t.elapsed().as_secs_f64();
+    let job = wait_ok(service, scan, "material scan").await?;
+    let seconds = t.elapsed().as_secs_f64();
     let rig_scan = service.rig_seconds() - rig_before;
-    let result = scan.result.clone().unwrap_or(Value::Null);
+    let timed = Timed { job, seconds };
+    let result = timed.result();
     let chan = &result["channels"][0];
-    let estimator_s = result["estimator_seconds"].as_f64().unwrap_or(f64::NAN);
     println!(
         "material {}: {} frames, capture and estimation in {:.1} s (the rig's clock: {:.0} s; estimator {:.1} s)",
-        scan.session, scan.progress.frames_done, scan_s, rig_scan, estimator_s
+        timed.job.session, timed.job.progress.frames_done, seconds, rig_scan, timed.estimator_seconds()
     );
     println!(
         "fit: rel. residual {:.3e}, held-out rel. RMSE {}, {} iterations ({}), sigmas (px) {}",
@@ -219,113 +171,99 @@ async fn demo(config: Config) -> anyhow::Result<()> {
         chan["stop"].as_str().unwrap_or("?"),
         chan["sigmas_px"]
     );
+    Ok(timed)
+}
 
-    let material = Session::open_in(service.state_dir(), &scan.session)?;
-    let reference = Session::open_in(service.state_dir(), &reference.session)?;
-    let model = process::read_estimate(&material)?.models.remove(0);
-    let sim = service.sim_rig().context("the demo rig is not simulated")?;
-    // The estimate covers the reported ROI; hw-sim's truth the captured
-    // region around it.
-    let roi = material.rig().reported();
-    let relit = relit_errors(&model, &sim, roi)?;
-    print_relit(&format!("{} input", config_input(&service)), &relit);
-    let noise = {
-        let material = material.clone();
-        tokio::task::spawn_blocking(move || noise_rel_rmse(&material)).await??
-    };
-    println!("the material images' own noise (HDR model variance) over the ROI: {noise:.3e} of the signal");
+impl Timed {
+    /// The job's result (the estimate's summary of a scan), or null.
+    fn result(&self) -> Value {
+        self.job.result.clone().unwrap_or(Value::Null)
+    }
 
-    // The paper's path on the same scan, for comparison (not stored: the
-    // session keeps the default path's estimate).
+    fn estimator_seconds(&self) -> f64 {
+        self.result()["estimator_seconds"]
+            .as_f64()
+            .unwrap_or(f64::NAN)
+    }
+}
+
+/// The paper's path on the same scan, for comparison (not stored: the
+/// session keeps the default path's estimate).
+async fn separated_estimate(
+    service: &Shared,
+    reference: &Session,
+    material: &Session,
+) -> anyhow::Result<(process::EstimationOutput, ScatteringModel)> {
     let separated = EstimatorSettings {
         input: Some(EstimatorInput::Separated),
         ..EstimatorSettings::default()
     }
     .resolve(service.config())?;
-    let (sep_out, sep_model) = {
-        let (reference, material) = (reference.clone(), material.clone());
-        tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
-            let mut out = process::estimate(&reference, &material, &separated)?;
-            let model = out.estimates.remove(0).model();
-            Ok((out, model))
-        })
-        .await??
-    };
-    let sep_relit = relit_errors(&sep_model, &sim, roi)?;
-    print_relit("separated input (the paper's)", &sep_relit);
-    let sep_chan = &sep_out.summary["channels"][0];
-
-    let frames = service.metrics().frames_captured.load(Ordering::Relaxed);
-    let seconds = t0.elapsed().as_secs_f64();
-    println!(
-        "{}",
-        json!({
-            "seconds": seconds,
-            "frames": frames,
-            "input": config_input(&service),
-            "relit_rel_rmse": relit["uniform"],
-            "relit_line_rel_rmse": relit["line"],
-            "relit_disc_rel_rmse": relit["disc"],
-            "relit_everywhere_rel_rmse": relit["uniform_everywhere"],
-            "rel_residual": chan["rel_residual"],
-            "heldout_rel_rmse": chan["heldout_rel_rmse"],
-            "noise_rel_rmse": noise,
-            "separated_relit_rel_rmse": sep_relit["uniform"],
-            "separated_relit_line_rel_rmse": sep_relit["line"],
-            "separated_relit_disc_rel_rmse": sep_relit["disc"],
-            "separated_relit_everywhere_rel_rmse": sep_relit["uniform_everywhere"],
-            "separated_rel_residual": sep_chan["rel_residual"],
-            "separated_heldout_rel_rmse": sep_chan["heldout_rel_rmse"],
-            "separated_estimator_seconds": sep_out.seconds,
-            "reference_seconds": reference_s,
-            "scan_seconds": scan_s,
-            "estimator_seconds": estimator_s,
-            "session": material.dir(),
-            "reference": reference.dir(),
-        })
-    );
-    Ok(())
+    let (reference, material) = (reference.clone(), material.clone());
+    tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
+        let mut out = process::estimate(&reference, &material, &separated)?;
+        let model = out.estimates.remove(0).model();
+        Ok((out, model))
+    })
+    .await?
 }
 
-/// The HDR merge's own noise estimate (its model variance) relative to the
-/// signal, over the reported ROI of the material's images of the 128
-/// products: the relative residual of a fit of the total images that
-/// reaches the data's noise (the reference's noise enters the model
-/// smoothed by the scattering kernels).
-fn noise_rel_rmse(material: &Session) -> anyhow::Result<f64> {
-    let (mut variance, mut signal) = (0.0f64, 0.0f64);
-    for id in patterns::material_sequence() {
-        let id = id.to_string();
-        let hdr = material.read_hdr(&id)?;
-        let (y, var) = hdr
-            .get("Y")
-            .zip(hdr.get("variance.Y"))
-            .with_context(|| format!("hdr/{id}.exr lacks Y or variance.Y"))?;
-        let (roi, _) = process::reported_in_image(material.rig(), y.width, y.height)
-            .map_err(anyhow::Error::msg)?;
-        for py in roi.y..roi.y + roi.height {
-            for px in roi.x..roi.x + roi.width {
-                let v = f64::from(var.get(px, py));
-                if v.is_finite() {
-                    variance += v;
-                    signal += f64::from(y.get(px, py)).powi(2);
-                }
-            }
-        }
+/// What the demo's last line reports.
+struct Figures<'a> {
+    seconds: f64,
+    frames: u64,
+    input: String,
+    relit: RelitErrors,
+    noise: f64,
+    sep_relit: RelitErrors,
+    sep_out: &'a process::EstimationOutput,
+    reference: &'a Timed,
+    scan: &'a Timed,
+    material: &'a Session,
+    reference_session: &'a Session,
+}
+
+impl Figures<'_> {
+    /// The last output line (`README.md`, `tests/truth/` read its keys).
+    fn json(&self) -> Value {
+        let result = self.scan.result();
+        let chan = &result["channels"][0];
+        let sep_chan = &self.sep_out.summary["channels"][0];
+        let (relit, sep_relit) = (&self.relit, &self.sep_relit);
+        json!({
+            "seconds": self.seconds,
+            "frames": self.frames,
+            "input": self.input,
+            "relit_rel_rmse": relit.uniform,
+            "relit_line_rel_rmse": relit.line,
+            "relit_disc_rel_rmse": relit.disc,
+            "relit_everywhere_rel_rmse": relit.uniform_everywhere,
+            "rel_residual": chan["rel_residual"],
+            "heldout_rel_rmse": chan["heldout_rel_rmse"],
+            "noise_rel_rmse": self.noise,
+            "separated_relit_rel_rmse": sep_relit.uniform,
+            "separated_relit_line_rel_rmse": sep_relit.line,
+            "separated_relit_disc_rel_rmse": sep_relit.disc,
+            "separated_relit_everywhere_rel_rmse": sep_relit.uniform_everywhere,
+            "separated_rel_residual": sep_chan["rel_residual"],
+            "separated_heldout_rel_rmse": sep_chan["heldout_rel_rmse"],
+            "separated_estimator_seconds": self.sep_out.seconds,
+            "reference_seconds": self.reference.seconds,
+            "scan_seconds": self.scan.seconds,
+            "estimator_seconds": self.scan.estimator_seconds(),
+            "session": self.material.dir(),
+            "reference": self.reference_session.dir(),
+        })
     }
-    Ok((variance / signal.max(f64::MIN_POSITIVE)).sqrt())
 }
 
 fn config_input(service: &Service) -> String {
     service.config().estimator.input.to_string()
 }
 
-fn print_relit(what: &str, relit: &Value) {
+fn print_relit(what: &str, relit: &RelitErrors) {
     println!(
         "relit vs ground truth, {what} (rel. RMSE): uniform {:.3e}, line {:.3e}, disc {:.3e}; uniform also beyond the ROI {:.3e}",
-        relit["uniform"].as_f64().unwrap_or(f64::NAN),
-        relit["line"].as_f64().unwrap_or(f64::NAN),
-        relit["disc"].as_f64().unwrap_or(f64::NAN),
-        relit["uniform_everywhere"].as_f64().unwrap_or(f64::NAN)
+        relit.uniform, relit.line, relit.disc, relit.uniform_everywhere
     );
 }

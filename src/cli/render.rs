@@ -54,6 +54,7 @@ use crate::cli::exit::{Exit, ExitContext};
 use crate::engine::process::{self, StoredEstimate};
 use crate::estimator::{relight_as, Appearance};
 use crate::image::Plane;
+use crate::light::{self, Light};
 use crate::session::atomic::write_atomic;
 use crate::session::exr_io::encode_planes;
 use crate::session::{read_planes_file, Session};
@@ -104,181 +105,6 @@ impl From<AppearanceArg> for Appearance {
             AppearanceArg::Subsurface => Appearance::Subsurface,
             AppearanceArg::Total => Appearance::Total,
         }
-    }
-}
-
-/// An incident light, as `--light` gives it; defaults (`None`) are
-/// resolved against the ROI by [`Light::planes`].
-#[derive(Clone, Debug, PartialEq)]
-pub enum Light {
-    Uniform,
-    /// Vertical at column `x`, or horizontal at row `y` (at most one given).
-    Line {
-        x: Option<usize>,
-        y: Option<usize>,
-    },
-    Disc {
-        r: Option<f64>,
-        cx: Option<f64>,
-        cy: Option<f64>,
-    },
-    Point {
-        x: Option<usize>,
-        y: Option<usize>,
-    },
-    Image(PathBuf),
-}
-
-/// `key=value` pairs of a light spec, each key at most once and one of `keys`.
-fn params<'a>(
-    kind: &str,
-    list: Option<&'a str>,
-    keys: &[&str],
-) -> Result<Vec<(&'a str, &'a str)>, String> {
-    let Some(list) = list else {
-        return Ok(Vec::new());
-    };
-    let mut out: Vec<(&str, &str)> = Vec::new();
-    for item in list.split(',') {
-        let (k, v) = item
-            .split_once('=')
-            .ok_or_else(|| format!("{kind} parameter {item:?} is not key=value"))?;
-        if !keys.contains(&k) {
-            return Err(format!(
-                "{kind} has no parameter {k:?} (it takes {})",
-                keys.join(", ")
-            ));
-        }
-        if out.iter().any(|(seen, _)| *seen == k) {
-            return Err(format!("{kind} parameter {k} is given twice"));
-        }
-        out.push((k, v));
-    }
-    Ok(out)
-}
-
-fn pixel(kind: &str, key: &str, v: &str) -> Result<usize, String> {
-    v.parse()
-        .map_err(|_| format!("{kind} {key} = {v:?} is not a pixel index (a whole number from 0)"))
-}
-
-fn number(kind: &str, key: &str, v: &str) -> Result<f64, String> {
-    match v.parse::<f64>() {
-        Ok(n) if n.is_finite() => Ok(n),
-        _ => Err(format!("{kind} {key} = {v:?} is not a finite number")),
-    }
-}
-
-impl std::str::FromStr for Light {
-    type Err = String;
-
-    fn from_str(spec: &str) -> Result<Light, String> {
-        let (kind, list) = match spec.split_once(':') {
-            Some((k, rest)) => (k, Some(rest)),
-            None => (spec, None),
-        };
-        let get = |pairs: &[(&str, &str)], key: &str| {
-            pairs
-                .iter()
-                .find(|(k, _)| *k == key)
-                .map(|(_, v)| v.to_string())
-        };
-        match kind {
-            "uniform" => match list {
-                None => Ok(Light::Uniform),
-                Some(_) => Err("uniform takes no parameters".into()),
-            },
-            "line" => {
-                let p = params(kind, list, &["x", "y"])?;
-                if p.len() > 1 {
-                    return Err(
-                        "line takes x=COLUMN (vertical) or y=ROW (horizontal), not both".into(),
-                    );
-                }
-                Ok(Light::Line {
-                    x: get(&p, "x").map(|v| pixel(kind, "x", &v)).transpose()?,
-                    y: get(&p, "y").map(|v| pixel(kind, "y", &v)).transpose()?,
-                })
-            }
-            "point" => {
-                let p = params(kind, list, &["x", "y"])?;
-                Ok(Light::Point {
-                    x: get(&p, "x").map(|v| pixel(kind, "x", &v)).transpose()?,
-                    y: get(&p, "y").map(|v| pixel(kind, "y", &v)).transpose()?,
-                })
-            }
-            "disc" => {
-                let p = params(kind, list, &["r", "cx", "cy"])?;
-                let r = get(&p, "r").map(|v| number(kind, "r", &v)).transpose()?;
-                if let Some(r) = r.filter(|r| *r <= 0.0) {
-                    return Err(format!("disc r = {r} must be > 0"));
-                }
-                Ok(Light::Disc {
-                    r,
-                    cx: get(&p, "cx").map(|v| number(kind, "cx", &v)).transpose()?,
-                    cy: get(&p, "cy").map(|v| number(kind, "cy", &v)).transpose()?,
-                })
-            }
-            "image" => match list {
-                Some(path) if !path.is_empty() => Ok(Light::Image(PathBuf::from(path))),
-                _ => Err("image needs a file: image:PATH".into()),
-            },
-            _ => Err(format!(
-                "unknown light {kind:?}: use uniform, line, disc, point or image:PATH"
-            )),
-        }
-    }
-}
-
-impl Light {
-    /// The light on a `width x height` ROI: one plane (every colour channel)
-    /// or three (R, G, B, from an RGB image).
-    pub fn planes(&self, width: usize, height: usize) -> anyhow::Result<Vec<Plane<f32>>> {
-        let (cx, cy) = (width / 2, height / 2);
-        let inside = |what: &str, v: usize, side: usize, axis: &str| {
-            if v < side {
-                Ok(v)
-            } else {
-                Err(anyhow::anyhow!(
-                    "{what} {axis} = {v} lies outside the {width}x{height} ROI ({axis} is 0 to {})",
-                    side - 1
-                ))
-            }
-        };
-        let lit = |f: &dyn Fn(usize, usize) -> bool| {
-            Plane::from_fn(width, height, |x, y| if f(x, y) { 1.0f32 } else { 0.0 })
-        };
-        Ok(match self {
-            Light::Uniform => vec![Plane::filled(width, height, 1.0)],
-            Light::Line { x: _, y: Some(y) } => {
-                let y = inside("line", *y, height, "y")?;
-                vec![lit(&|_, j| j == y)]
-            }
-            Light::Line { x, y: None } => {
-                let x = inside("line", x.unwrap_or(cx), width, "x")?;
-                vec![lit(&|i, _| i == x)]
-            }
-            Light::Point { x, y } => {
-                let x = inside("point", x.unwrap_or(cx), width, "x")?;
-                let y = inside("point", y.unwrap_or(cy), height, "y")?;
-                vec![lit(&|i, j| (i, j) == (x, y))]
-            }
-            Light::Disc { r, cx: dx, cy: dy } => {
-                let r = r.unwrap_or((width.min(height) / 8).max(1) as f64);
-                let (ox, oy) = (dx.unwrap_or(cx as f64), dy.unwrap_or(cy as f64));
-                let plane = lit(&|i, j| {
-                    let (u, v) = (i as f64 - ox, j as f64 - oy);
-                    u * u + v * v <= r * r
-                });
-                if plane.data.iter().all(|&v| v == 0.0) {
-                    bail!(
-                        "disc r = {r} at ({ox}, {oy}) lights no pixel of the {width}x{height} ROI"
-                    );
-                }
-                vec![plane]
-            }
-            Light::Image(path) => read_light_image(path, width, height)?,
-        })
     }
 }
 
@@ -346,38 +172,30 @@ fn png_light(path: &Path) -> anyhow::Result<Vec<Plane<f32>>> {
         .collect())
 }
 
-fn read_light_image(path: &Path, width: usize, height: usize) -> anyhow::Result<Vec<Plane<f32>>> {
+/// The planes of the light image at `path` (`.exr` or `.png`), as stored;
+/// [`light::check_image`] checks them against the ROI.
+fn read_light_image(path: &Path) -> anyhow::Result<Vec<Plane<f32>>> {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
         .map(str::to_ascii_lowercase);
-    let planes = match ext.as_deref() {
-        Some("exr") => exr_light(path)?,
-        Some("png") => png_light(path)?,
+    match ext.as_deref() {
+        Some("exr") => exr_light(path),
+        Some("png") => png_light(path),
         _ => bail!(
             "light image {}: give an .exr or a .png file",
             path.display()
         ),
-    };
-    let (w, h) = (planes[0].width, planes[0].height);
-    if (w, h) != (width, height) {
-        bail!(
-            "light image {} is {w}x{h}; the estimate (the session's ROI) is {width}x{height}",
-            path.display()
-        );
     }
-    for (c, p) in planes.iter().enumerate() {
-        if let Some(i) = p.data.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
-            bail!(
-                "light image {}: channel {c}, pixel ({}, {}) is {}; light must be finite and >= 0",
-                path.display(),
-                i % w,
-                i / w,
-                p.data[i]
-            );
-        }
-    }
-    Ok(planes)
+}
+
+/// The light `spec` on a `width x height` ROI: rasterised, or read from
+/// its image file and checked.
+fn light_planes(light: &Light, width: usize, height: usize) -> anyhow::Result<Vec<Plane<f32>>> {
+    Ok(match light {
+        Light::Image(path) => light::check_image(path, read_light_image(path)?, width, height)?,
+        other => other.planes(width, height)?,
+    })
 }
 
 /// The estimate stored in the session at `dir`, with context naming it.
@@ -483,9 +301,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         check_surface(&args.session, &estimate)?;
     }
     let (w, h) = (estimate.models[0].width(), estimate.models[0].height());
-    let lights = light
-        .planes(w, h)
-        .with_context(|| format!("--light {:?}", args.light))?;
+    let lights = light_planes(&light, w, h).with_context(|| format!("--light {:?}", args.light))?;
     if lights.len() == 3 && estimate.channels.len() == 1 {
         bail!(
             "--light {:?}: the light image has R, G, B but the estimate is mono (Y); give a one-channel image",
