@@ -15,6 +15,7 @@ pub mod capture;
 pub mod job;
 pub mod plan;
 pub mod process;
+pub mod replay;
 pub mod request;
 pub mod settings;
 
