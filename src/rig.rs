@@ -160,13 +160,20 @@ enum OpenedProjector {
 }
 
 impl OpenedProjector {
-    fn open(config: &Config, clock: Arc<dyn Clock>) -> Result<Self, RigError> {
+    fn open(
+        config: &Config,
+        clock: Arc<dyn Clock>,
+        options: &RigOptions,
+    ) -> Result<Self, RigError> {
         let p = &config.projector;
         Ok(match p.backend {
             ProjectorBackendKind::Memory => OpenedProjector::Memory(MemoryProjector::with_timing(
                 p.width,
                 p.height,
-                MemoryTiming::default(),
+                MemoryTiming {
+                    latency: options.memory_latency,
+                    ..MemoryTiming::default()
+                },
                 clock,
             )),
             ProjectorBackendKind::Offscreen => {
@@ -221,21 +228,178 @@ impl OpenedProjector {
     }
 }
 
-impl Rig {
-    /// Build the rig `config` describes (blocking: cameras take a while to open).
-    pub fn open(config: &Config) -> Result<Rig, RigError> {
+/// What a caller of [`RigParts::open_with`] changes from what the
+/// configuration says (the defaults change nothing).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RigOptions {
+    /// The memory projector's display latency (`projector.backend =
+    /// "memory"`): a simulated projector latency, what `calibrate`
+    /// measures.
+    pub memory_latency: Duration,
+}
+
+/// The rig `config` describes, opened, before its camera is put on a
+/// thread of its own ([`Rig::from_parts`]): what the service drives, and
+/// what `calibrate` measures through the blocking traits.
+pub struct RigParts {
+    pub camera: Box<dyn Camera>,
+    pub projector: Box<dyn Projector>,
+    pub clock: Arc<dyn Clock>,
+    /// What every session taken on this rig records about it.
+    pub template: session::Rig,
+    pub description: String,
+    /// The simulator behind a simulated rig, and the scene it shows.
+    pub sim: Option<(hw_sim::Rig, SimScene)>,
+    /// How to open a real camera again after it was lost.
+    reopen: Option<CameraReopen>,
+}
+
+/// What a session records of the rig, apart from what the config says.
+struct Recorded<'a> {
+    camera: CameraRecord,
+    projector: &'a crate::projector::ProjectorInfo,
+    pattern_region: Rect,
+    captured: Rect,
+    roi: Rect,
+    plate_albedo: f64,
+    black_leakage: f64,
+    sensor_model: &'a SensorModel,
+}
+
+/// The session record of a rig: `r` and the config's capture settings.
+fn rig_template(config: &Config, r: Recorded) -> session::Rig {
+    session::Rig {
+        camera: r.camera,
+        projector: ProjectorRecord {
+            output: r.projector.name.clone(),
+            width: r.projector.width,
+            height: r.projector.height,
+        },
+        pattern_region: r.pattern_region,
+        roi: r.captured,
+        reported_roi: Some(r.roi),
+        exposure_bracket_s: config.capture.exposures_s.clone(),
+        gain: config.camera.gain,
+        plate_albedo: r.plate_albedo,
+        pixel_pitch_mm: config.capture.pixel_pitch_mm,
+        projector_black_leakage: r.black_leakage,
+        sensor_model: serde_json::to_value(r.sensor_model).unwrap_or(Value::Null),
+        software_version: format!("scatterscan {}", env!("CARGO_PKG_VERSION")),
+        projector_calibration: config.calibration_record(),
+    }
+}
+
+/// The simulator's clock `sim.clock` names.
+fn sim_clock(config: &Config) -> hw_sim::SimClock {
+    match config.sim.clock {
+        ClockKind::Virtual => hw_sim::SimClock::virtual_time(),
+        ClockKind::Realtime => hw_sim::SimClock::real_time(),
+    }
+}
+
+/// The projector region that lights the captured region (ROI and margin)
+/// on a `pw x ph` projector: `projector.pattern_rect`, else centred, its
+/// sides the captured region's rounded up to a multiple of 256 projector
+/// pixels, so the 64-cycle separation stripes have whole-pixel periods
+/// divisible by 4 (see `patterns::default_region`); a 256x256 captured
+/// region sees them at 4 camera pixels per period, the finest a camera
+/// resolves.
+fn sim_pattern_region(
+    config: &Config,
+    captured: Rect,
+    projector: &crate::projector::ProjectorInfo,
+) -> Result<Rect, RigError> {
+    let (pw, ph) = (projector.width, projector.height);
+    let region = config.projector.pattern_rect.unwrap_or_else(|| {
+        let side = |n: usize, max: usize| (n.div_ceil(256) * 256).max(256).min(max);
+        let (w, h) = (side(captured.width, pw), side(captured.height, ph));
+        Rect::new((pw - w) / 2, (ph - h) / 2, w, h)
+    });
+    if !region.fits_in(pw, ph) {
+        return Err(RigError::Config(format!(
+            "projector.pattern_rect {region:?} does not fit the {pw}x{ph} projector {}",
+            projector.name
+        )));
+    }
+    Ok(region)
+}
+
+/// The noise model of the simulated sensor at `bits` per sample.
+fn sim_sensor_model(sim: &hw_sim::Rig, bits: u8) -> SensorModel {
+    let sc = &sim.config().sensor;
+    let black = f64::from((1u32 << bits) / 64);
+    let max = f64::from(hw_sim::SensorConfig::max_dn(bits));
+    SensorModel {
+        black_level_dn: black,
+        saturation_dn: max,
+        conversion_gain_e_per_dn: sc.full_well_e / max,
+        read_noise_e: sc.read_noise_e,
+    }
+}
+
+/// The simulated camera looking at `screen`, reading out `captured`.
+fn sim_camera(
+    sim: &hw_sim::Rig,
+    screen: Arc<dyn Screen>,
+    settings: &CameraSettings,
+) -> Result<SimCamera, RigError> {
+    // One trigger per capture: retries are the engine's, so they are
+    // counted, reported and bounded by `capture.frame_retries`.
+    let mut camera = SimCamera::new(format!("sim:{}", sim.config().serial), sim.clone(), screen)
+        .with_options(SimCameraOptions {
+            max_attempts: 1,
+            ..SimCameraOptions::default()
+        });
+    camera.configure(settings)?;
+    Ok(camera)
+}
+
+/// The camera `config.camera.id` names on `backend`, else the first it finds.
+fn open_named(config: &Config, backend: &dyn CameraBackend) -> Result<Box<dyn Camera>, RigError> {
+    let id = if config.camera.id.is_empty() {
+        backend
+            .enumerate()?
+            .first()
+            .map(|l| l.id.clone())
+            .ok_or_else(|| CameraError::NotFound("(any)".into()))?
+    } else {
+        config.camera.id.clone()
+    };
+    Ok(backend.open(&id)?)
+}
+
+/// The deepest pixel format of `info` within `camera.bits`, else its first.
+fn pixel_format(
+    config: &Config,
+    info: &crate::camera::CameraInfo,
+) -> Result<PixelFormat, RigError> {
+    info.pixel_formats
+        .iter()
+        .copied()
+        .filter(|f| f.bits() <= config.camera.bits)
+        .max_by_key(|f| f.bits())
+        .or_else(|| info.pixel_formats.first().copied())
+        .ok_or_else(|| RigError::Config(format!("camera {} offers no pixel format", info.id)))
+}
+
+impl RigParts {
+    /// Open the rig `config` describes (blocking: cameras take a while to
+    /// open).
+    pub fn open(config: &Config) -> Result<RigParts, RigError> {
+        Self::open_with(config, &RigOptions::default())
+    }
+
+    /// [`RigParts::open`], with `options` over the configuration.
+    pub fn open_with(config: &Config, options: &RigOptions) -> Result<RigParts, RigError> {
         match config.camera.backend {
-            CameraBackendKind::Sim => Self::open_sim(config),
-            CameraBackendKind::Aravis => Self::open_real(config, aravis_backend()?),
-            CameraBackendKind::V4l2 => Self::open_real(config, v4l2_backend()?),
+            CameraBackendKind::Sim => Self::open_sim(config, options),
+            CameraBackendKind::Aravis => Self::open_real(config, options, aravis_backend()?),
+            CameraBackendKind::V4l2 => Self::open_real(config, options, v4l2_backend()?),
         }
     }
 
-    fn open_sim(config: &Config) -> Result<Rig, RigError> {
-        let sim_clock = match config.sim.clock {
-            ClockKind::Virtual => hw_sim::SimClock::virtual_time(),
-            ClockKind::Realtime => hw_sim::SimClock::real_time(),
-        };
+    fn open_sim(config: &Config, options: &RigOptions) -> Result<RigParts, RigError> {
+        let sim_clock = sim_clock(config);
         let clock: Arc<dyn Clock> = Arc::new(RigClock::new(sim_clock.clone()));
         let mut cfg = hw_sim::RigConfig {
             seed: config.sim.seed,
@@ -253,28 +417,11 @@ impl Rig {
         let captured = captured_region(roi, config.capture.margin_px(), sw, sh)?;
         // hw-sim's projector is the configured one: the memory or offscreen
         // raster, or the window on its monitor (at the monitor's size).
-        let projector = OpenedProjector::open(config, clock.clone())?;
+        let projector = OpenedProjector::open(config, clock.clone(), options)?;
         let pinfo = projector.info().clone();
-        let (pw, ph) = (pinfo.width, pinfo.height);
-        cfg.projector.width = pw;
-        cfg.projector.height = ph;
-        // The projector region that lights the captured region (ROI and
-        // margin): its sides are the captured region's rounded up to a
-        // multiple of 256 projector pixels, so the 64-cycle separation
-        // stripes have whole-pixel periods divisible by 4 (see
-        // `patterns::default_region`); a 256x256 captured region sees them
-        // at 4 camera pixels per period, the finest a camera resolves.
-        let region = config.projector.pattern_rect.unwrap_or_else(|| {
-            let side = |n: usize, max: usize| (n.div_ceil(256) * 256).max(256).min(max);
-            let (w, h) = (side(captured.width, pw), side(captured.height, ph));
-            Rect::new((pw - w) / 2, (ph - h) / 2, w, h)
-        });
-        if !region.fits_in(pw, ph) {
-            return Err(RigError::Config(format!(
-                "projector.pattern_rect {region:?} does not fit the {pw}x{ph} projector {}",
-                pinfo.name
-            )));
-        }
+        cfg.projector.width = pinfo.width;
+        cfg.projector.height = pinfo.height;
+        let region = sim_pattern_region(config, captured, &pinfo)?;
         // Mapped onto the captured region: the whole of it is lit.
         cfg.map_pattern_region(
             hw_sim::Rect::new(captured.x, captured.y, captured.width, captured.height),
@@ -284,28 +431,8 @@ impl Rig {
         let sim = hw_sim::Rig::new(cfg, sim_clock).map_err(|e| RigError::Sim(e.to_string()))?;
         let screen = projector.screen()?;
         let bits = sim_bits(config.camera.bits);
-        let sc = &sim.config().sensor;
-        let black = f64::from((1u32 << bits) / 64);
-        let max = f64::from(hw_sim::SensorConfig::max_dn(bits));
-        let sensor_model = SensorModel {
-            black_level_dn: black,
-            saturation_dn: max,
-            conversion_gain_e_per_dn: sc.full_well_e / max,
-            read_noise_e: sc.read_noise_e,
-        };
-        let leakage = sim.config().projector.black_leakage;
-        let plate_albedo = config
-            .capture
-            .plate_albedo
-            .unwrap_or(sim.config().scene.plate.albedo);
-        // One trigger per capture: retries are the engine's, so they are
-        // counted, reported and bounded by `capture.frame_retries`.
-        let mut camera =
-            SimCamera::new(format!("sim:{}", sim.config().serial), sim.clone(), screen)
-                .with_options(SimCameraOptions {
-                    max_attempts: 1,
-                    ..SimCameraOptions::default()
-                });
+        let sensor_model = sim_sensor_model(&sim, bits);
+        let black = sensor_model.black_level_dn;
         let settings = CameraSettings {
             roi: Some(captured),
             binning: 1,
@@ -313,95 +440,57 @@ impl Rig {
             gain: config.camera.gain,
             black_level: Some(black),
         };
-        camera.configure(&settings)?;
-        let template = session::Rig {
+        let camera = sim_camera(&sim, screen, &settings)?;
+        let info = camera.info();
+        let recorded = Recorded {
             camera: CameraRecord {
-                vendor: camera.info().vendor.clone(),
-                model: camera.info().model.clone(),
-                serial: camera.info().serial.clone(),
-                backend: camera.info().backend.clone(),
+                vendor: info.vendor.clone(),
+                model: info.model.clone(),
+                serial: info.serial.clone(),
+                backend: info.backend.clone(),
                 sensor_width: sw,
                 sensor_height: sh,
                 pixel_format: Some(PixelFormat::Mono { bits }),
                 black_level: Some(black),
             },
-            projector: ProjectorRecord {
-                output: pinfo.name.clone(),
-                width: pw,
-                height: ph,
-            },
+            projector: &pinfo,
             pattern_region: region,
-            roi: captured,
-            reported_roi: Some(roi),
-            exposure_bracket_s: config.capture.exposures_s.clone(),
-            gain: config.camera.gain,
-            plate_albedo,
-            pixel_pitch_mm: config.capture.pixel_pitch_mm,
-            projector_black_leakage: leakage,
-            sensor_model: serde_json::to_value(&sensor_model).unwrap_or(Value::Null),
-            software_version: format!("scatterscan {}", env!("CARGO_PKG_VERSION")),
-            projector_calibration: config.calibration_record(),
+            captured,
+            roi,
+            plate_albedo: config
+                .capture
+                .plate_albedo
+                .unwrap_or(sim.config().scene.plate.albedo),
+            black_leakage: sim.config().projector.black_leakage,
+            sensor_model: &sensor_model,
         };
-        let description = format!(
-            "simulated (hw-sim {}, {} clock, seed {}, ROI {}x{}, captured {}x{}) with projector {}",
-            sim.config().serial,
-            match config.sim.clock {
-                ClockKind::Virtual => "virtual",
-                ClockKind::Realtime => "real-time",
-            },
-            config.sim.seed,
-            roi.width,
-            roi.height,
-            captured.width,
-            captured.height,
-            pinfo.name
-        );
-        Ok(Rig {
-            camera: Some(CameraWorker::spawn(Box::new(camera))?),
-            reopen: None,
-            projector: Arc::new(Mutex::new(projector.into_projector())),
+        let template = rig_template(config, recorded);
+        let description = sim_description(config, &sim, roi, captured, &pinfo.name);
+        Ok(RigParts {
+            camera: Box::new(camera),
+            projector: projector.into_projector(),
             clock,
             template,
             description,
             sim: Some((sim, config.sim.scene)),
+            reopen: None,
         })
     }
 
-    fn open_real(config: &Config, backend: Box<dyn CameraBackend>) -> Result<Rig, RigError> {
-        let id = if config.camera.id.is_empty() {
-            backend
-                .enumerate()?
-                .first()
-                .map(|l| l.id.clone())
-                .ok_or_else(|| CameraError::NotFound("(any)".into()))?
-        } else {
-            config.camera.id.clone()
-        };
-        let mut camera = backend.open(&id)?;
+    fn open_real(
+        config: &Config,
+        options: &RigOptions,
+        backend: Box<dyn CameraBackend>,
+    ) -> Result<RigParts, RigError> {
+        let mut camera = open_named(config, backend.as_ref())?;
         let info = camera.info().clone();
-        let format = info
-            .pixel_formats
-            .iter()
-            .copied()
-            .filter(|f| f.bits() <= config.camera.bits)
-            .max_by_key(|f| f.bits())
-            .or_else(|| info.pixel_formats.first().copied())
-            .ok_or_else(|| {
-                RigError::Config(format!("camera {} offers no pixel format", info.id))
-            })?;
-        let roi = config.capture.roi.unwrap_or_else(|| {
-            centred(
-                config.capture.default_roi_size,
-                info.sensor_width,
-                info.sensor_height,
-            )
-        });
-        let captured = captured_region(
-            roi,
-            config.capture.margin_px(),
-            info.sensor_width,
-            info.sensor_height,
-        )?;
+        let format = pixel_format(config, &info)?;
+        let (sw, sh) = (info.sensor_width, info.sensor_height);
+        let roi = config
+            .capture
+            .roi
+            .unwrap_or_else(|| centred(config.capture.default_roi_size, sw, sh));
+        let captured = captured_region(roi, config.capture.margin_px(), sw, sh)?;
         let settings = CameraSettings {
             roi: Some(captured),
             binning: 1,
@@ -411,62 +500,97 @@ impl Rig {
         };
         camera.configure(&settings)?;
         let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
-        let projector = OpenedProjector::open(config, clock.clone())?.into_projector();
+        let projector = OpenedProjector::open(config, clock.clone(), options)?.into_projector();
         let pinfo = projector.info().clone();
-        let region = config
-            .projector
-            .pattern_rect
-            .unwrap_or_else(|| crate::patterns::default_region(pinfo.width, pinfo.height));
         let sensor_model = SensorModel {
             black_level_dn: config.camera.black_level_dn.unwrap_or(0.0),
             saturation_dn: f64::from(format.max_value()),
             conversion_gain_e_per_dn: config.camera.conversion_gain_e_per_dn,
             read_noise_e: config.camera.read_noise_e,
         };
-        let template = session::Rig {
+        let recorded = Recorded {
             camera: CameraRecord {
                 vendor: info.vendor.clone(),
                 model: info.model.clone(),
                 serial: info.serial.clone(),
                 backend: info.backend.clone(),
-                sensor_width: info.sensor_width,
-                sensor_height: info.sensor_height,
+                sensor_width: sw,
+                sensor_height: sh,
                 pixel_format: Some(format),
                 black_level: config.camera.black_level_dn,
             },
-            projector: ProjectorRecord {
-                output: pinfo.name.clone(),
-                width: pinfo.width,
-                height: pinfo.height,
-            },
-            pattern_region: region,
-            roi: captured,
-            reported_roi: Some(roi),
-            exposure_bracket_s: config.capture.exposures_s.clone(),
-            gain: config.camera.gain,
+            projector: &pinfo,
+            pattern_region: config
+                .projector
+                .pattern_rect
+                .unwrap_or_else(|| crate::patterns::default_region(pinfo.width, pinfo.height)),
+            captured,
+            roi,
             plate_albedo: config.capture.plate_albedo.unwrap_or(0.99),
-            pixel_pitch_mm: config.capture.pixel_pitch_mm,
-            projector_black_leakage: config.projector.black_leakage,
-            sensor_model: serde_json::to_value(&sensor_model).unwrap_or(Value::Null),
-            software_version: format!("scatterscan {}", env!("CARGO_PKG_VERSION")),
-            projector_calibration: config.calibration_record(),
+            black_leakage: config.projector.black_leakage,
+            sensor_model: &sensor_model,
         };
+        let template = rig_template(config, recorded);
         let description = format!(
             "{} {} ({}) with projector {}",
             info.vendor, info.model, info.backend, pinfo.name
         );
-        Ok(Rig {
-            camera: Some(CameraWorker::spawn(camera)?),
+        Ok(RigParts {
+            camera,
+            projector,
+            clock,
+            template,
+            description,
+            sim: None,
             reopen: Some(CameraReopen {
                 backend,
                 id: info.id.clone(),
                 settings,
             }),
-            projector: Arc::new(Mutex::new(projector)),
-            clock,
-            template,
-            description,
-            sim: None,
+        })
+    }
+}
+
+/// How a simulated rig describes itself.
+fn sim_description(
+    config: &Config,
+    sim: &hw_sim::Rig,
+    roi: Rect,
+    captured: Rect,
+    projector: &str,
+) -> String {
+    format!(
+        "simulated (hw-sim {}, {} clock, seed {}, ROI {}x{}, captured {}x{}) with projector {}",
+        sim.config().serial,
+        match config.sim.clock {
+            ClockKind::Virtual => "virtual",
+            ClockKind::Realtime => "real-time",
+        },
+        config.sim.seed,
+        roi.width,
+        roi.height,
+        captured.width,
+        captured.height,
+        projector
+    )
+}
+
+impl Rig {
+    /// Build the rig `config` describes (blocking: cameras take a while to open).
+    pub fn open(config: &Config) -> Result<Rig, RigError> {
+        Self::from_parts(RigParts::open(config)?)
+    }
+
+    /// The rig of `parts`, its camera driven from a thread of its own.
+    pub fn from_parts(parts: RigParts) -> Result<Rig, RigError> {
+        Ok(Rig {
+            camera: Some(CameraWorker::spawn(parts.camera)?),
+            reopen: parts.reopen,
+            projector: Arc::new(Mutex::new(parts.projector)),
+            clock: parts.clock,
+            template: parts.template,
+            description: parts.description,
+            sim: parts.sim,
         })
     }
 

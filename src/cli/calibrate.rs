@@ -4,23 +4,15 @@
 //! simulated rig (hw-sim's camera and a memory projector, virtual clock).
 
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{bail, Context};
 
-use crate::camera::sim::{RigClock, SimCamera};
-use crate::camera::{self, Camera, CameraSettings};
-use crate::clock::{Clock, SystemClock};
-use crate::config::{CameraBackendKind, Config, ProjectorBackendKind};
+use crate::config::{CameraBackendKind, Config};
 use crate::projector::calibrate::{
     measure_latency, measure_response, LatencyOptions, ProjectorCalibration, ResponseOptions,
 };
-use crate::projector::memory::{MemoryProjector, MemoryTiming};
-use crate::projector::monitor::MonitorChoice;
-use crate::projector::offscreen::OffscreenProjector;
-use crate::projector::window::{WindowConfig, WindowProjector};
-use crate::projector::Projector;
+use crate::rig::{RigOptions, RigParts};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -49,121 +41,47 @@ pub struct Args {
     pub sim_latency_ms: u64,
 }
 
-struct Bench {
-    projector: Box<dyn Projector>,
-    camera: Box<dyn Camera>,
-    clock: Arc<dyn Clock>,
-    black_level_dn: f64,
+/// The rig `config` describes, through the builder the service uses
+/// ([`RigParts`]), with the memory projector showing each image
+/// `sim_latency` after it is asked to (a simulated projector latency) and
+/// no settle time, so the latency measured is all the projector's. On the
+/// simulated rig the plate is put in front of the camera.
+fn open_rig(config: &Config, sim_latency: Duration) -> anyhow::Result<RigParts> {
+    let options = RigOptions {
+        memory_latency: sim_latency,
+    };
+    let parts = RigParts::open_with(config, &options).context("opening the rig")?;
+    if let Some((sim, _)) = &parts.sim {
+        sim.set_target(hw_sim::Target::Plate);
+    }
+    Ok(parts)
 }
 
-fn simulated(latency: Duration) -> anyhow::Result<Bench> {
-    let sim_clock = hw_sim::SimClock::virtual_time();
-    let clock: Arc<dyn Clock> = Arc::new(RigClock::new(sim_clock.clone()));
-    let rig = hw_sim::Rig::new(hw_sim::RigConfig::default(), sim_clock)
-        .context("building the simulated rig")?;
-    rig.set_target(hw_sim::Target::Plate);
-    let (w, h) = (rig.config().projector.width, rig.config().projector.height);
-    let timing = MemoryTiming {
-        settle: Duration::ZERO,
-        latency,
-    };
-    let projector = MemoryProjector::with_timing(w, h, timing, clock.clone());
-    let black_level_dn = rig.settings().black_level_dn;
-    let camera = SimCamera::new("sim:0", rig, projector.screen());
-    Ok(Bench {
-        projector: Box::new(projector),
-        camera: Box::new(camera),
-        clock,
-        black_level_dn,
-    })
-}
-
-fn real(config: &Config) -> anyhow::Result<Bench> {
-    let wanted = match config.camera.backend {
-        CameraBackendKind::Sim => "sim",
-        CameraBackendKind::Aravis => "aravis",
-        CameraBackendKind::V4l2 => "v4l2",
-    };
-    let backend = camera::backends()
-        .into_iter()
-        .find(|b| b.name() == wanted)
-        .with_context(|| {
-            format!("camera backend {wanted} is not compiled in (`scatterscan cameras` lists them)")
-        })?;
-    let id = if config.camera.id.is_empty() {
-        backend
-            .enumerate()?
-            .first()
-            .map(|l| l.id.clone())
-            .with_context(|| format!("no {wanted} camera found"))?
-    } else {
-        config.camera.id.clone()
-    };
-    let mut camera = backend
-        .open(&id)
-        .with_context(|| format!("opening camera {id}"))?;
-    let info = camera.info().clone();
-    let format = info
-        .pixel_formats
-        .iter()
-        .copied()
-        .filter(|f| f.bits() <= config.camera.bits)
-        .max_by_key(|f| f.bits())
-        .or_else(|| info.pixel_formats.first().copied())
-        .with_context(|| format!("camera {} offers no pixel format", info.id))?;
-    camera.configure(&CameraSettings {
-        roi: config.capture.roi,
-        binning: 1,
-        pixel_format: format,
-        gain: config.camera.gain,
-        black_level: config.camera.black_level_dn,
-    })?;
-    let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
-    let p = &config.projector;
-    // Settle zero: the latency measured is then all the projector's.
-    let projector: Box<dyn Projector> = match p.backend {
-        ProjectorBackendKind::Memory => Box::new(MemoryProjector::new(p.width, p.height)),
-        ProjectorBackendKind::Offscreen => Box::new(OffscreenProjector::new(p.width, p.height)?),
-        ProjectorBackendKind::Window => {
-            let monitor: MonitorChoice = p.monitor.parse()?;
-            let wc = WindowConfig {
-                monitor,
-                settle: Duration::ZERO,
-                ..WindowConfig::default()
-            };
-            Box::new(
-                WindowProjector::open(wc, clock.clone()).context("opening the projector window")?,
-            )
+/// The rig to calibrate: the one `--config` names, else the simulated rig.
+fn rig_of(args: &Args) -> anyhow::Result<RigParts> {
+    let config = match &args.config {
+        Some(path) => {
+            let config =
+                Config::load(path).with_context(|| format!("loading {}", path.display()))?;
+            if config.camera.backend == CameraBackendKind::Sim {
+                eprintln!("calibrating the simulated rig (camera backend \"sim\")");
+            }
+            config
+        }
+        None => {
+            eprintln!("no --config: calibrating the simulated rig");
+            Config::default()
         }
     };
-    Ok(Bench {
-        projector,
-        camera,
-        clock,
-        black_level_dn: config.camera.black_level_dn.unwrap_or(0.0),
-    })
+    open_rig(&config, Duration::from_millis(args.sim_latency_ms))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.trials == 0 {
         bail!("--trials must be at least 1");
     }
-    let mut bench = match &args.config {
-        Some(path) => {
-            let config =
-                Config::load(path).with_context(|| format!("loading {}", path.display()))?;
-            if config.camera.backend == CameraBackendKind::Sim {
-                eprintln!("calibrating the simulated rig (camera backend \"sim\")");
-                simulated(Duration::from_millis(args.sim_latency_ms))?
-            } else {
-                real(&config)?
-            }
-        }
-        None => {
-            eprintln!("no --config: calibrating the simulated rig");
-            simulated(Duration::from_millis(args.sim_latency_ms))?
-        }
-    };
+    let mut bench = rig_of(&args)?;
+    let black_level_dn = bench.template.camera.black_level.unwrap_or(0.0);
     let latency = measure_latency(
         bench.projector.as_mut(),
         bench.camera.as_mut(),
@@ -171,7 +89,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &LatencyOptions {
             exposure_s: args.latency_exposure,
             trials: args.trials,
-            black_level_dn: bench.black_level_dn,
+            black_level_dn,
             ..LatencyOptions::default()
         },
     )
@@ -183,7 +101,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bench.clock.as_ref(),
         &ResponseOptions {
             exposure_s: args.exposure,
-            black_level_dn: bench.black_level_dn,
+            black_level_dn,
             settle,
             ..ResponseOptions::default()
         },
