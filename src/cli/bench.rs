@@ -178,7 +178,7 @@ fn stage_total(e: &estimator::Estimate, f: fn(&estimator::TracePoint) -> usize) 
         .sum()
 }
 
-fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
+fn check_args(a: &EstimatorArgs) -> anyhow::Result<()> {
     if a.channels != 1 && a.channels != 3 {
         bail!("--channels must be 1 or 3, got {}", a.channels);
     }
@@ -188,13 +188,11 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
     if a.patterns == 0 || a.patterns > 32 {
         bail!("--patterns must be 1..=32, got {}", a.patterns);
     }
-    let pick: Vec<usize> = (0..a.patterns).map(|k| k * 32 / a.patterns).collect();
-    let threads = rayon::current_num_threads();
-    println!(
-        "synthetic {0}x{0}, {1} patterns, {2} Gaussians, {3} channel(s), noise {4}; {threads} threads",
-        a.size, a.patterns, a.gaussians, a.channels, a.noise
-    );
-    let gen_start = Instant::now();
+    Ok(())
+}
+
+/// One synthetic measurement per channel, each its own truth.
+fn generate(a: &EstimatorArgs) -> anyhow::Result<Vec<synthetic::Dataset>> {
     let mut datasets = Vec::new();
     for c in 0..a.channels {
         let mut cfg = DatasetConfig::square(
@@ -212,25 +210,12 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
         let ds = synthetic::generate(&cfg).context("generating synthetic data")?;
         datasets.push(ds);
     }
-    println!("generated in {:.1} s", gen_start.elapsed().as_secs_f64());
-    let planes: Vec<Stacks> = datasets
-        .iter()
-        .map(|d| {
-            (
-                pick.iter().map(|&i| to_plane(&d.irradiance[i])).collect(),
-                pick.iter().map(|&i| to_plane(&d.observed[i])).collect(),
-            )
-        })
-        .collect();
-    let inputs: Vec<ChannelData> = planes
-        .iter()
-        .map(|(e, i)| ChannelData {
-            irradiance: e,
-            observed: i,
-            valid: None,
-        })
-        .collect();
-    let cfg = EstimatorConfig {
+    Ok(datasets)
+}
+
+/// The estimator's settings the flags give.
+fn estimator_config(a: &EstimatorArgs) -> EstimatorConfig {
+    EstimatorConfig {
         gaussians: a.gaussians,
         heldout: if a.heldout == 0 {
             HeldOut::None
@@ -245,48 +230,54 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
             across_scales: a.scale_prior,
         },
         ..EstimatorConfig::default()
-    };
-    let roi = Rect::new(0, 0, a.size, a.size);
-    let load_average = load_average();
-    // The peak should be the estimation's (inputs resident), not the
-    // synthetic generator's: reset the high-water mark first.
-    reset_peak_rss();
-    let t0 = Instant::now();
-    let estimates = estimator::estimate_channels(&inputs, roi, &cfg).context("estimating")?;
-    let seconds = t0.elapsed().as_secs_f64();
-    let peak_rss = peak_rss_mib();
-    let lights = synthetic::standard_lights(a.size, a.size);
+    }
+}
+
+/// The relit error under hw-sim's standard lights (uniform, line, disc),
+/// the worst channel's each.
+fn relit_errors(
+    estimates: &[estimator::Estimate],
+    datasets: &[synthetic::Dataset],
+    size: usize,
+) -> anyhow::Result<[f64; 3]> {
+    let lights = synthetic::standard_lights(size, size);
     let mut errs = [0.0f64; 3];
-    for (est, ds) in estimates.iter().zip(&datasets) {
+    for (est, ds) in estimates.iter().zip(datasets) {
         let model: ScatteringModel = est.model();
         for (k, (_, light)) in lights.iter().enumerate() {
             let truth = synthetic::relight_truth(&ds.truth, *light, Renderer::Fft)
                 .context("relighting the truth")?;
-            let pred = estimator::relight(&model, &to_plane(&light.field(a.size, a.size)))
+            let pred = estimator::relight(&model, &to_plane(&light.field(size, size)))
                 .context("relighting")?;
             // Worst channel.
             errs[k] = errs[k].max(rel_rmse(&pred, &truth));
         }
     }
-    if a.trace {
-        for (c, est) in estimates.iter().enumerate() {
-            for t in &est.trace {
-                println!(
-                    "ch{c} {:?} it {:3} steps {:4} t {:7.2}s rel {:.3e} σ {:?}",
-                    t.stage,
-                    t.iteration,
-                    t.weight_steps,
-                    t.seconds,
-                    t.rel_residual,
-                    t.sigmas_px
-                        .iter()
-                        .map(|s| (s * 100.0).round() / 100.0)
-                        .collect::<Vec<_>>()
-                );
-            }
+    Ok(errs)
+}
+
+fn print_trace(estimates: &[estimator::Estimate]) {
+    for (c, est) in estimates.iter().enumerate() {
+        for t in &est.trace {
+            println!(
+                "ch{c} {:?} it {:3} steps {:4} t {:7.2}s rel {:.3e} σ {:?}",
+                t.stage,
+                t.iteration,
+                t.weight_steps,
+                t.seconds,
+                t.rel_residual,
+                t.sigmas_px
+                    .iter()
+                    .map(|s| (s * 100.0).round() / 100.0)
+                    .collect::<Vec<_>>()
+            );
         }
     }
-    let worst = |f: fn(&estimator::Estimate) -> f64| estimates.iter().map(f).fold(0.0, f64::max);
+}
+
+/// Seconds of the held-out fits, and until every final fit reached a
+/// relative residual of 1e-3 (held-out fits included), if all did.
+fn stage_seconds(estimates: &[estimator::Estimate]) -> (f64, Option<f64>) {
     let heldout_time: f64 = estimates
         .iter()
         .map(|e| {
@@ -307,14 +298,34 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
         })
         .collect::<Option<Vec<f64>>>()
         .map(|v| v.iter().sum::<f64>() + heldout_time);
-    let report = Report {
+    (heldout_time, to_target)
+}
+
+/// What a timed fit measured, beside the estimates.
+struct Timing {
+    threads: usize,
+    seconds: f64,
+    peak_rss: Option<f64>,
+    load_average: Option<f64>,
+}
+
+fn report(
+    a: &EstimatorArgs,
+    estimates: &[estimator::Estimate],
+    datasets: &[synthetic::Dataset],
+    errs: [f64; 3],
+    timing: Timing,
+) -> Report {
+    let worst = |f: fn(&estimator::Estimate) -> f64| estimates.iter().map(f).fold(0.0, f64::max);
+    let (heldout_time, to_target) = stage_seconds(estimates);
+    Report {
         size: a.size,
         patterns: a.patterns,
         gaussians: a.gaussians,
         channels: a.channels,
         noise: a.noise,
-        threads,
-        seconds,
+        threads: timing.threads,
+        seconds: timing.seconds,
         seconds_heldout_fit: heldout_time,
         seconds_to_1e3: to_target,
         iterations: estimates
@@ -334,15 +345,66 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
         uniform_rel_rmse: errs[0],
         line_rel_rmse: errs[1],
         disc_rel_rmse: errs[2],
-        peak_rss_mib: peak_rss,
-        load_average,
+        peak_rss_mib: timing.peak_rss,
+        load_average: timing.load_average,
         pattern_rank: estimates.iter().map(|e| e.pattern_rank).max().unwrap_or(0),
         stop: estimates
             .last()
             .map_or(estimator::StopReason::MaxIterations, |e| e.stop),
         sigmas_px: estimates.iter().map(|e| e.sigmas_px.clone()).collect(),
         truth_sigmas_px: datasets.iter().map(|d| d.truth.sigmas.clone()).collect(),
+    }
+}
+
+fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
+    check_args(a)?;
+    let pick: Vec<usize> = (0..a.patterns).map(|k| k * 32 / a.patterns).collect();
+    let threads = rayon::current_num_threads();
+    println!(
+        "synthetic {0}x{0}, {1} patterns, {2} Gaussians, {3} channel(s), noise {4}; {threads} threads",
+        a.size, a.patterns, a.gaussians, a.channels, a.noise
+    );
+    let gen_start = Instant::now();
+    let datasets = generate(a)?;
+    println!("generated in {:.1} s", gen_start.elapsed().as_secs_f64());
+    let planes: Vec<Stacks> = datasets
+        .iter()
+        .map(|d| {
+            (
+                pick.iter().map(|&i| to_plane(&d.irradiance[i])).collect(),
+                pick.iter().map(|&i| to_plane(&d.observed[i])).collect(),
+            )
+        })
+        .collect();
+    let inputs: Vec<ChannelData> = planes
+        .iter()
+        .map(|(e, i)| ChannelData {
+            irradiance: e,
+            observed: i,
+            valid: None,
+        })
+        .collect();
+    let cfg = estimator_config(a);
+    let roi = Rect::new(0, 0, a.size, a.size);
+    let load_average = load_average();
+    // The peak should be the estimation's (inputs resident), not the
+    // synthetic generator's: reset the high-water mark first.
+    reset_peak_rss();
+    let t0 = Instant::now();
+    let estimates = estimator::estimate_channels(&inputs, roi, &cfg).context("estimating")?;
+    let seconds = t0.elapsed().as_secs_f64();
+    let peak_rss = peak_rss_mib();
+    let errs = relit_errors(&estimates, &datasets, a.size)?;
+    if a.trace {
+        print_trace(&estimates);
+    }
+    let timing = Timing {
+        threads,
+        seconds,
+        peak_rss,
+        load_average,
     };
+    let report = report(a, &estimates, &datasets, errs, timing);
     println!(
         "estimated in {:.2} s: rel_residual {:.2e}, held-out {:?}, relit uniform {:.2e} line {:.2e} disc {:.2e}",
         report.seconds,
