@@ -22,6 +22,7 @@ pub mod job;
 pub mod plan;
 pub mod process;
 pub mod reference;
+pub mod replay;
 pub mod request;
 pub mod resume;
 pub mod settings;
