@@ -402,24 +402,19 @@ mod tests {
 
     #[test]
     fn pixels_outside_the_roi_are_refused_naming_the_range() {
-        let err = "line:x=4"
-            .parse::<Light>()
-            .unwrap()
-            .planes(4, 3)
-            .unwrap_err();
-        assert_eq!(
-            err.to_string(),
-            "line x = 4 lies outside the 4x3 ROI (x is 0 to 3)"
-        );
-        let err = "point:y=3"
-            .parse::<Light>()
-            .unwrap()
-            .planes(4, 3)
-            .unwrap_err();
-        assert_eq!(
-            err.to_string(),
-            "point y = 3 lies outside the 4x3 ROI (y is 0 to 2)"
-        );
+        for (light, message) in [
+            (
+                "line:x=4",
+                "line x = 4 lies outside the 4x3 ROI (x is 0 to 3)",
+            ),
+            (
+                "point:y=3",
+                "point y = 3 lies outside the 4x3 ROI (y is 0 to 2)",
+            ),
+        ] {
+            let err = light.parse::<Light>().unwrap().planes(4, 3).unwrap_err();
+            assert_eq!(err.to_string(), message);
+        }
     }
 
     #[test]

@@ -433,34 +433,26 @@ mod tests {
 
     #[test]
     fn a_recorded_session_reads_as_the_job_that_wrote_it() {
-        let m: Manifest = serde_json::from_value(serde_json::json!({
-            "format_version": crate::session::FORMAT_VERSION, "id": "mat-1", "kind": "material",
-            "reference": "ref-1", "created": "2026-12-21T09:00:00Z",
-            "finished": "2026-12-21T09:30:00Z",
-            "status": { "state": "interrupted", "reason": "power cut" },
-            "rig": {
-                "camera": { "sensor_width": 64, "sensor_height": 64 },
-                "projector": { "width": 64, "height": 64 },
-                "pattern_region": { "x": 0, "y": 0, "width": 64, "height": 64 },
-                "roi": { "x": 0, "y": 0, "width": 64, "height": 64 },
-                "exposure_bracket_s": [0.1], "plate_albedo": 1.0, "pixel_pitch_mm": 0.1,
-                "software_version": "test"
+        let m = crate::engine::fixtures::manifest(
+            "mat-1",
+            SessionKind::Material,
+            Status::Interrupted {
+                reason: "power cut".into(),
             },
-            "plan": ["black", "white"],
-        }))
-        .unwrap();
+        );
         let s = JobStatus::of_session(&m, 1, 2, None);
         assert_eq!(s.kind, JobKind::Material);
         assert_eq!(s.state, JobState::Interrupted);
         assert_eq!(s.error.as_deref(), Some("power cut"));
-        assert_eq!(s.reference.as_deref(), Some("ref-1"));
+        assert_eq!(s.reference.as_deref(), Some("ref-a"));
+        // The dark bracket and the 128 products.
         assert_eq!(
             (
                 s.progress.frames_done,
                 s.progress.frames_total,
                 s.progress.patterns_total
             ),
-            (1, 2, 2)
+            (1, 2, 129)
         );
     }
 

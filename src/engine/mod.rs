@@ -18,6 +18,8 @@
 //!   blocking pool, never on the async workers.
 
 pub mod capture;
+#[cfg(test)]
+mod fixtures;
 pub mod job;
 pub mod plan;
 pub mod process;

@@ -164,36 +164,14 @@ pub fn choose<'a>(candidates: &'a [Candidate<'a>], use_: &Use) -> Result<usize, 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use serde_json::json;
+    use crate::engine::fixtures::{all, manifest, rig};
 
-    fn rig() -> session::Rig {
-        serde_json::from_value(json!({
-            "camera": { "vendor": "V", "model": "M", "serial": "1", "backend": "sim",
-                        "sensor_width": 640, "sensor_height": 480 },
-            "projector": { "width": 1280, "height": 800 },
-            "pattern_region": { "x": 0, "y": 0, "width": 512, "height": 512 },
-            "roi": { "x": 0, "y": 0, "width": 64, "height": 64 },
-            "exposure_bracket_s": [0.01, 0.1], "plate_albedo": 0.99, "pixel_pitch_mm": 0.05,
-            "software_version": "test"
-        }))
-        .unwrap()
-    }
-
-    fn manifest(id: &str, kind: SessionKind, status: Status) -> Manifest {
-        let finished = (!status.is_running()).then(|| json!("2026-12-21T10:00:00Z"));
-        let mut v = json!({
-            "format_version": session::FORMAT_VERSION, "id": id, "kind": kind,
-            "created": "2026-12-21T09:00:00Z", "finished": finished, "status": status,
-            "rig": rig(), "plan": ["black"],
-        });
-        if kind == SessionKind::Material {
-            v["reference"] = json!("ref-a");
+    fn use_total(rig: &session::Rig) -> Use<'_> {
+        Use {
+            rig,
+            bracket: None,
+            input: Some(EstimatorInput::Total),
         }
-        serde_json::from_value(v).unwrap()
-    }
-
-    fn all(_: &str) -> bool {
-        true
     }
 
     /// A reference captured before the joint fit: no products (`E+S`).
@@ -204,11 +182,7 @@ mod tests {
     #[test]
     fn a_reference_fits_only_a_completed_plate_on_the_same_rig() {
         let r = rig();
-        let use_ = Use {
-            rig: &r,
-            bracket: None,
-            input: Some(EstimatorInput::Total),
-        };
+        let use_ = use_total(&r);
         let ok = manifest("ref-a", SessionKind::Reference, Status::Completed);
         assert_eq!(
             check(
@@ -273,11 +247,7 @@ mod tests {
     #[test]
     fn the_bracket_and_the_plate_are_per_capture_unless_a_bracket_is_named() {
         let r = rig();
-        let use_ = Use {
-            rig: &r,
-            bracket: None,
-            input: Some(EstimatorInput::Total),
-        };
+        let use_ = use_total(&r);
         let ok = manifest("ref-a", SessionKind::Reference, Status::Completed);
         let mut other = ok.clone();
         other.rig.plate_albedo = 0.5;

@@ -170,40 +170,20 @@ fn checked_reference(
 mod tests {
     use super::*;
     use crate::config::EstimatorInput;
+    use crate::engine::fixtures::{all, manifest, rig};
     use serde_json::json;
 
-    fn rig() -> session::Rig {
-        serde_json::from_value(json!({
-            "camera": { "vendor": "V", "model": "M", "serial": "1", "backend": "sim",
-                        "sensor_width": 640, "sensor_height": 480 },
-            "projector": { "width": 1280, "height": 800 },
-            "pattern_region": { "x": 0, "y": 0, "width": 512, "height": 512 },
-            "roi": { "x": 0, "y": 0, "width": 64, "height": 64 },
-            "exposure_bracket_s": [0.01, 0.1], "plate_albedo": 0.9, "pixel_pitch_mm": 0.05,
-            "software_version": "test"
-        }))
-        .unwrap()
-    }
-
-    /// A session as a capture of `kind` started with a 0.25 s settle time
-    /// records it, ended by `status`.
-    fn manifest(id: &str, kind: SessionKind, status: Status) -> Manifest {
-        let plan = Plan::for_capture(kind, vec![0.01, 0.1], 0.25).unwrap();
-        let finished = (!status.is_running()).then(|| json!("2026-12-21T10:00:00Z"));
-        let mut v = json!({
-            "format_version": session::FORMAT_VERSION, "id": id, "kind": kind,
-            "created": "2026-12-21T09:00:00Z", "finished": finished, "status": status,
-            "rig": rig(), "plan": plan.all_patterns().collect::<Vec<_>>(),
-            "extra": { "settle_s": 0.25, "label": "jade" },
-        });
-        if kind == SessionKind::Material {
-            v["reference"] = json!("ref-a");
+    /// What the service knows of `m`, idle, with `plate` as its reference.
+    fn idle_with<'a>(m: &'a Manifest, plate: &'a Manifest) -> Facts<'a> {
+        Facts {
+            manifest: m,
+            capturing_here: false,
+            writer_alive: false,
+            reference: Some(Candidate {
+                manifest: plate,
+                has_hdr: &all,
+            }),
         }
-        serde_json::from_value(v).unwrap()
-    }
-
-    fn all(_: &str) -> bool {
-        true
     }
 
     fn interrupted() -> Status {
@@ -225,15 +205,7 @@ mod tests {
         .resolve(&config)
         .unwrap();
         m.extra.insert(EXTRA_ESTIMATE.into(), json!(params));
-        let facts = Facts {
-            manifest: &m,
-            capturing_here: false,
-            writer_alive: false,
-            reference: Some(Candidate {
-                manifest: &plate,
-                has_hdr: &all,
-            }),
-        };
+        let facts = idle_with(&m, &plate);
         let spec = resume_spec(&facts, &r, &ResumeRequest::default(), &config).unwrap();
         assert!(spec.resume);
         assert_eq!(spec.kind, SessionKind::Material);
@@ -256,15 +228,7 @@ mod tests {
         // A scan started without an estimate resumes without one, unless
         // the request asks; then with the config's settings.
         m.extra.insert(EXTRA_ESTIMATE.into(), Value::Null);
-        let facts = Facts {
-            manifest: &m,
-            capturing_here: false,
-            writer_alive: false,
-            reference: Some(Candidate {
-                manifest: &plate,
-                has_hdr: &all,
-            }),
-        };
+        let facts = idle_with(&m, &plate);
         let spec = resume_spec(&facts, &r, &ResumeRequest::default(), &config).unwrap();
         assert_eq!(spec.estimate, None);
         let on = ResumeRequest {
@@ -308,15 +272,7 @@ mod tests {
         ));
         assert!(why(refusal(&running, false, true, Some(&plate))).contains("another process"));
         // Running with no live writer: the process died; resumable.
-        let facts = Facts {
-            manifest: &running,
-            capturing_here: false,
-            writer_alive: false,
-            reference: Some(Candidate {
-                manifest: &plate,
-                has_hdr: &all,
-            }),
-        };
+        let facts = idle_with(&running, &plate);
         assert!(resume_spec(&facts, &r, &req, &config).is_ok());
 
         let mut built = manifest("mat-a", SessionKind::Material, interrupted());
