@@ -23,7 +23,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 async fn wait(service: &Arc<Service>, s: JobStatus) -> JobStatus {
-    let done = service.job(&s.id).expect("job").wait().await;
+    let done = service.job(&s.id).await.expect("job").wait().await;
     assert_eq!(done.state, JobState::Completed, "{:?}", done.error);
     done
 }
@@ -87,6 +87,7 @@ fn main() {
                 estimate: Some(false),
                 ..ScanRequest::default()
             })
+            .await
             .unwrap();
         wait(&service, s).await;
         let engine_s = t.elapsed().as_secs_f64();
@@ -122,6 +123,7 @@ fn main() {
                 estimate: Some(false),
                 ..ScanRequest::default()
             })
+            .await
             .unwrap();
         wait(&service, s).await;
         let wall = t.elapsed().as_secs_f64();
