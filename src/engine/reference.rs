@@ -222,7 +222,8 @@ mod tests {
         assert!(e.contains("not completed"), "{e}");
 
         // Each part of the rig that the images depend on.
-        let changes: [(&str, fn(&mut session::Rig)); 5] = [
+        type Change = fn(&mut session::Rig);
+        let changes: [(&str, Change); 5] = [
             ("camera", |r| r.camera.serial = "2".into()),
             ("captured region", |r| r.roi.width = 32),
             ("pattern region", |r| r.pattern_region.x = 8),
