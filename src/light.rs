@@ -328,7 +328,7 @@ mod tests {
         for y in 0..p.height {
             for x in 0..p.width {
                 match p.get(x, y) {
-                    v if v == 1.0 => out.push((x, y)),
+                    1.0 => out.push((x, y)),
                     v => assert_eq!(v, 0.0, "pixel ({x}, {y})"),
                 }
             }

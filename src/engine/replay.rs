@@ -116,7 +116,7 @@ pub enum StepError {
     #[error(transparent)]
     Session(#[from] SessionError),
     #[error(transparent)]
-    Process(#[from] ProcessError),
+    Process(Box<ProcessError>),
     #[error(transparent)]
     Plan(#[from] PlanError),
     #[error(transparent)]
@@ -126,20 +126,26 @@ pub enum StepError {
         id: String,
         root: PathBuf,
         #[source]
-        source: SessionError,
+        source: Box<SessionError>,
     },
     #[error("reading the raw bracket of {pattern}")]
     RawBracket {
         pattern: String,
         #[source]
-        source: SessionError,
+        source: Box<SessionError>,
     },
     #[error("reading the HDR image of {pattern}")]
     Hdr {
         pattern: String,
         #[source]
-        source: SessionError,
+        source: Box<SessionError>,
     },
+}
+
+impl From<ProcessError> for StepError {
+    fn from(e: ProcessError) -> Self {
+        StepError::Process(Box::new(e))
+    }
 }
 
 /// `error` and its sources, joined by ": " (what a failed run records).
@@ -266,7 +272,7 @@ fn create_replay(
     SessionWriter::create(out_root, start).map_err(|source| StepError::Create {
         id: src.id().to_string(),
         root: out_root.to_path_buf(),
-        source,
+        source: Box::new(source),
     })
 }
 
@@ -357,7 +363,7 @@ fn replay_into(
                     .collect::<Result<Vec<_>, _>>()
                     .map_err(|source| StepError::RawBracket {
                         pattern: pattern.to_string(),
-                        source,
+                        source: Box::new(source),
                     })?;
                 processor.add(pattern, frames)?;
             }
@@ -366,7 +372,7 @@ fn replay_into(
             for pattern in &plan.patterns {
                 let planes = src.read_hdr(pattern).map_err(|source| StepError::Hdr {
                     pattern: pattern.clone(),
-                    source,
+                    source: Box::new(source),
                 })?;
                 processor.add_hdr(pattern, hdr_from_planes(&planes, bracket_len), true)?;
             }
