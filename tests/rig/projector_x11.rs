@@ -192,7 +192,7 @@ fn simulated_camera_watches_the_offscreen_projector() {
     let captured = rig.template().roi;
     let frames: Vec<Vec<f32>> = runtime.block_on(async {
         // The white plate, as for a reference capture.
-        rig.prepare(scatterscan::engine::job::JobKind::Reference)
+        rig.prepare(scatterscan::session::SessionKind::Reference)
             .await
             .unwrap();
         let mut out = Vec::new();
