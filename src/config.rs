@@ -183,7 +183,7 @@ impl Default for CaptureConfig {
 }
 
 /// Which material images the estimator fits.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum EstimatorInput {
     /// The 128 product images as captured (surface plus subsurface light),
@@ -638,6 +638,10 @@ pub const MAX_BRACKET_LEN: usize = 16;
 pub const MAX_SETTLE_S: f64 = 10.0;
 /// Most Gaussians per profile.
 pub const MAX_GAUSSIANS: usize = 32;
+/// Most patterns held out of the fit: half of the 32.
+pub const MAX_HELDOUT: usize = 16;
+/// Most outer iterations of a fit.
+pub const MAX_OUTER_ITERATIONS: usize = 10_000;
 
 pub fn validate_bracket(field: &'static str, bracket: &[f64]) -> Result<(), ConfigError> {
     if bracket.is_empty() || bracket.len() > MAX_BRACKET_LEN {
@@ -694,18 +698,18 @@ pub fn validate_estimator(
     min_progress: f64,
 ) -> Result<(), ConfigError> {
     validate_gaussians("estimator.gaussians", gaussians)?;
-    if heldout > 16 {
+    if heldout > MAX_HELDOUT {
         return Err(invalid(
             "estimator.heldout",
             heldout,
-            "at most 16 of the 32 patterns",
+            format!("at most {MAX_HELDOUT} of the 32 patterns"),
         ));
     }
-    if max_outer_iterations == 0 || max_outer_iterations > 10_000 {
+    if max_outer_iterations == 0 || max_outer_iterations > MAX_OUTER_ITERATIONS {
         return Err(invalid(
             "estimator.max_outer_iterations",
             max_outer_iterations,
-            "must be 1..=10000",
+            format!("must be 1..={MAX_OUTER_ITERATIONS}"),
         ));
     }
     for (field, v) in [

@@ -12,7 +12,7 @@ use tokio::sync::broadcast;
 /// a status snapshot.
 const EVENT_BUFFER: usize = 1024;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum JobKind {
     /// White plate under the 32 estimation patterns.
@@ -30,7 +30,7 @@ impl JobKind {
     }
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum JobState {
     Queued,
@@ -55,7 +55,7 @@ impl JobState {
     }
 }
 
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Progress {
     pub frames_done: usize,
     pub frames_total: usize,
@@ -69,7 +69,7 @@ pub struct Progress {
     pub eta_s: Option<f64>,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct JobStatus {
     pub id: String,
     pub kind: JobKind,
@@ -84,6 +84,7 @@ pub struct JobStatus {
     /// Why the job failed or was cancelled.
     pub error: Option<String>,
     /// Estimation summary once there is one (figures as the estimator reports them).
+    #[schema(value_type = Option<Object>)]
     pub result: Option<serde_json::Value>,
 }
 

@@ -7,58 +7,75 @@ use crate::config::{self, Config, ConfigError, EstimatorInput};
 use serde::{Deserialize, Serialize};
 
 /// Body of `POST /v1/references`.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReferenceRequest {
     /// Exposure bracket, seconds, strictly increasing. Default `capture.exposures_s`.
+    #[schema(schema_with = crate::http::openapi::exposures_s)]
     pub exposures_s: Option<Vec<f64>>,
     /// Default `capture.settle_s`.
+    #[schema(schema_with = crate::http::openapi::settle_s)]
     pub settle_s: Option<f64>,
     /// Albedo of the plate in place. Default `capture.plate_albedo`.
+    #[schema(exclusive_minimum = 0, maximum = 1)]
     pub plate_albedo: Option<f64>,
     /// Free text recorded in the session.
+    #[schema(schema_with = crate::http::openapi::label)]
     pub label: Option<String>,
 }
 
 /// Estimator settings; each defaults to the `[estimator]` config section.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct EstimatorSettings {
     /// `total` (default) or `separated`.
     pub input: Option<EstimatorInput>,
+    #[schema(schema_with = crate::http::openapi::gaussians)]
     pub gaussians: Option<usize>,
+    #[schema(schema_with = crate::http::openapi::heldout)]
     pub heldout: Option<usize>,
+    #[schema(schema_with = crate::http::openapi::max_outer_iterations)]
     pub max_outer_iterations: Option<usize>,
+    #[schema(minimum = 0, exclusive_maximum = 1)]
     pub target_rel_residual: Option<f64>,
 }
 
 /// Body of `POST /v1/scans`.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ScanRequest {
     /// Reference session to use. Default: the latest completed reference
     /// compatible with this scan.
+    #[schema(schema_with = crate::http::openapi::reference)]
     pub reference: Option<String>,
     /// Default: the reference's bracket (a different one is refused).
+    #[schema(schema_with = crate::http::openapi::exposures_s)]
     pub exposures_s: Option<Vec<f64>>,
     /// Default `capture.settle_s`.
+    #[schema(schema_with = crate::http::openapi::settle_s)]
     pub settle_s: Option<f64>,
     /// Run the estimator after capture. Default true.
     pub estimate: Option<bool>,
     pub estimator: EstimatorSettings,
+    #[schema(schema_with = crate::http::openapi::label)]
     pub label: Option<String>,
 }
 
 /// Body of `POST /v1/sessions/{id}/estimate`.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct EstimateRequest {
     /// Reference session. Default: the one the material scan used.
+    #[schema(schema_with = crate::http::openapi::reference)]
     pub reference: Option<String>,
     pub input: Option<EstimatorInput>,
+    #[schema(schema_with = crate::http::openapi::gaussians)]
     pub gaussians: Option<usize>,
+    #[schema(schema_with = crate::http::openapi::heldout)]
     pub heldout: Option<usize>,
+    #[schema(schema_with = crate::http::openapi::max_outer_iterations)]
     pub max_outer_iterations: Option<usize>,
+    #[schema(minimum = 0, exclusive_maximum = 1)]
     pub target_rel_residual: Option<f64>,
 }
 
@@ -75,7 +92,7 @@ impl EstimateRequest {
 }
 
 /// Body of `POST /v1/scans/{id}/resume`.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ResumeRequest {
     /// Run the estimator once a resumed material scan completes. Default:

@@ -1,17 +1,34 @@
 //! JSON errors: every failure the API reports is
-//! `{"error": {"code": "...", "message": "..."}}` with a 4xx status for
-//! anything the client can fix and a 5xx only for faults of the service.
+//! `{"error": {"code": "...", "message": "..."}}` ([`ErrorBody`], the
+//! document's `ErrorBody` schema) with a 4xx status for anything the client
+//! can fix and a 5xx only for faults of the service.
 
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde_json::json;
+use serde::Serialize;
+use utoipa::ToSchema;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct ApiError {
     pub status: StatusCode,
     /// Stable, machine-readable: `invalid_json`, `invalid_field`, `not_found`, ...
     pub code: &'static str,
+    pub message: String,
+}
+
+/// The body of every error response. The response and its schema in
+/// `/openapi.json` are both this type, so they cannot disagree.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ErrorBody {
+    pub error: ErrorDetail,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ErrorDetail {
+    /// Stable and machine-readable (`docs/http-api.md` lists them).
+    pub code: String,
+    /// For a person: what is wrong, naming the field or path.
     pub message: String,
 }
 
@@ -46,7 +63,12 @@ impl IntoResponse for ApiError {
         if self.status.is_server_error() {
             tracing::error!(code = self.code, message = %self.message, "request failed");
         }
-        let body = json!({"error": {"code": self.code, "message": self.message}});
+        let body = ErrorBody {
+            error: ErrorDetail {
+                code: self.code.to_string(),
+                message: self.message,
+            },
+        };
         (self.status, Json(body)).into_response()
     }
 }

@@ -10,19 +10,25 @@ pub mod extract;
 pub mod openapi;
 pub mod sse;
 
+use crate::engine::job::JobStatus;
 use crate::engine::request::{EstimateRequest, ReferenceRequest, ResumeRequest, ScanRequest};
 use crate::engine::Service;
 use axum::body::Body;
+use axum::extract::rejection::PathRejection;
 use axum::extract::{DefaultBodyLimit, Path, Request, State};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::get;
 use axum::{Json, Router};
-use error::ApiError;
+use error::{ApiError, ErrorBody};
 use extract::{check_id, JsonBody, PathId};
+use openapi::{BodyErrors, GuardedErrors, Id, PathErrors, SessionList};
 use std::sync::atomic::Ordering;
-use std::sync::Arc;
+use std::sync::{Arc, LazyLock};
+use utoipa::OpenApi;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 #[derive(Clone)]
 pub struct AppState {
@@ -31,25 +37,59 @@ pub struct AppState {
     pub token: Option<Arc<str>>,
 }
 
+/// Where a job's status is read: the `Location` of every 202.
+pub fn job_url(id: &str) -> String {
+    format!("/v1/scans/{id}")
+}
+
+/// The routes anyone may call. `routes!` registers each handler at the
+/// path its `#[utoipa::path]` names, so a route cannot be served without
+/// being in the document.
+fn open_routes() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(get_health))
+        .routes(routes!(get_openapi))
+}
+
+/// The routes behind the bearer token, when one is configured.
+fn guarded_routes() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(post_reference))
+        .routes(routes!(post_scan))
+        .routes(routes!(get_scan))
+        .routes(routes!(get_events))
+        .routes(routes!(post_cancel))
+        .routes(routes!(post_resume))
+        .routes(routes!(get_sessions))
+        .routes(routes!(get_session))
+        .routes(routes!(post_estimate))
+        .routes(routes!(get_metrics))
+        // axum's wildcard `{*name}` is no OpenAPI path template: this one
+        // route is registered by hand and documented through `ApiDoc`.
+        .route("/v1/sessions/{id}/files/{*name}", get(get_session_file))
+}
+
+/// The OpenAPI document of [`router`]'s routes.
+pub fn document() -> utoipa::openapi::OpenApi {
+    let mut doc = OpenApiRouter::<AppState>::with_openapi(openapi::ApiDoc::openapi())
+        .merge(open_routes())
+        .merge(guarded_routes())
+        .into_openapi();
+    openapi::bodies_may_be_absent(&mut doc);
+    doc
+}
+
+static DOCUMENT: LazyLock<utoipa::openapi::OpenApi> = LazyLock::new(document);
+
 /// The whole API. `max_body_bytes` bounds every request body.
 pub fn router(state: AppState, max_body_bytes: usize) -> Router {
-    let api = Router::new()
-        .route("/v1/references", post(post_reference))
-        .route("/v1/scans", post(post_scan))
-        .route("/v1/scans/{id}", get(get_scan))
-        .route("/v1/scans/{id}/events", get(get_events))
-        .route("/v1/scans/{id}/cancel", post(post_cancel))
-        .route("/v1/scans/{id}/resume", post(post_resume))
-        .route("/v1/sessions", get(get_sessions))
-        .route("/v1/sessions/{id}", get(get_session))
-        .route("/v1/sessions/{id}/files/{*name}", get(get_session_file))
-        .route("/v1/sessions/{id}/estimate", post(post_estimate))
-        .route("/metrics", get(get_metrics))
-        .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
-    Router::new()
-        .route("/healthz", get(get_health))
-        .route("/openapi.json", get(get_openapi))
-        .merge(api)
+    let guarded =
+        guarded_routes().route_layer(middleware::from_fn_with_state(state.clone(), require_token));
+    let (routes, _) = OpenApiRouter::new()
+        .merge(open_routes())
+        .merge(guarded)
+        .split_for_parts();
+    routes
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(max_body_bytes))
@@ -58,6 +98,19 @@ pub fn router(state: AppState, max_body_bytes: usize) -> Router {
             count_requests,
         ))
         .with_state(state)
+}
+
+/// 202 Accepted with the job's status, and its `Location`.
+fn accepted(status: JobStatus) -> Result<Response, ApiError> {
+    let location = HeaderValue::try_from(job_url(&status.id)).map_err(|e| {
+        ApiError::internal(format!("job id {:?} is no header value: {e}", status.id))
+    })?;
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, location)],
+        Json(status),
+    )
+        .into_response())
 }
 
 async fn require_token(State(st): State<AppState>, req: Request, next: Next) -> Response {
@@ -100,14 +153,40 @@ async fn method_not_allowed(req: Request) -> ApiError {
     )
 }
 
+#[utoipa::path(
+    get,
+    path = "/healthz",
+    operation_id = "get_health",
+    summary = "Liveness and what the service runs on.",
+    security(()),
+    responses((status = 200, description = "Healthy.", body = Object))
+)]
 async fn get_health(State(st): State<AppState>) -> Json<serde_json::Value> {
     Json(st.service.health())
 }
 
-async fn get_openapi() -> Json<serde_json::Value> {
-    Json(openapi::document())
+#[utoipa::path(
+    get,
+    path = "/openapi.json",
+    operation_id = "get_openapi",
+    summary = "This document.",
+    security(()),
+    responses((status = 200, description = "OpenAPI 3.1 document.", body = Object))
+)]
+async fn get_openapi() -> Json<utoipa::openapi::OpenApi> {
+    Json(DOCUMENT.clone())
 }
 
+#[utoipa::path(
+    get,
+    path = "/metrics",
+    operation_id = "get_metrics",
+    summary = "Prometheus text metrics.",
+    responses(
+        (status = 200, description = "Exposition format 0.0.4.", body = String, content_type = "text/plain"),
+        GuardedErrors
+    )
+)]
 async fn get_metrics(State(st): State<AppState>) -> impl IntoResponse {
     (
         [(
@@ -118,55 +197,134 @@ async fn get_metrics(State(st): State<AppState>) -> impl IntoResponse {
     )
 }
 
+#[utoipa::path(
+    post,
+    path = "/v1/references",
+    operation_id = "start_reference",
+    summary = "Capture a reference: the white plate under the 32 estimation patterns.",
+    request_body(content = Option<ReferenceRequest>, description = "Empty or `{}` takes the configured values."),
+    responses(
+        (status = 202, description = "Capture started.", body = JobStatus, headers(("Location" = String, description = "The job: `GET` it for its status (`/v1/scans/{id}`)."))),
+        (status = 409, description = "Another capture is running (code `busy`).", body = ErrorBody),
+        BodyErrors,
+        GuardedErrors
+    )
+)]
 async fn post_reference(
     State(st): State<AppState>,
     JsonBody(req): JsonBody<ReferenceRequest>,
-) -> Result<(StatusCode, Json<crate::engine::job::JobStatus>), ApiError> {
-    let status = st.service.start_reference(req)?;
-    Ok((StatusCode::ACCEPTED, Json(status)))
+) -> Result<Response, ApiError> {
+    accepted(st.service.start_reference(req)?)
 }
 
+#[utoipa::path(
+    post,
+    path = "/v1/scans",
+    operation_id = "start_scan",
+    summary = "Scan the material under the 128 patterns, separate, estimate.",
+    request_body(content = Option<ScanRequest>, description = "Empty or `{}` takes the configured values and the latest compatible reference."),
+    responses(
+        (status = 202, description = "Capture started.", body = JobStatus, headers(("Location" = String, description = "The job: `GET` it for its status (`/v1/scans/{id}`)."))),
+        (status = 404, description = "The named reference does not exist (code `not_found`).", body = ErrorBody),
+        (status = 409, description = "Another capture is running (code `busy`), or no reference exists yet (code `no_reference`).", body = ErrorBody),
+        BodyErrors,
+        GuardedErrors
+    )
+)]
 async fn post_scan(
     State(st): State<AppState>,
     JsonBody(req): JsonBody<ScanRequest>,
-) -> Result<(StatusCode, Json<crate::engine::job::JobStatus>), ApiError> {
-    let status = st.service.start_scan(req)?;
-    Ok((StatusCode::ACCEPTED, Json(status)))
+) -> Result<Response, ApiError> {
+    accepted(st.service.start_scan(req)?)
 }
 
+#[utoipa::path(
+    get,
+    path = "/v1/scans/{id}",
+    operation_id = "get_job",
+    summary = "A job's status.",
+    params(("id" = Id, Path, description = "Job id (a capture's id is its session id).")),
+    responses(
+        (status = 200, description = "Status.", body = JobStatus),
+        PathErrors,
+        GuardedErrors
+    )
+)]
 async fn get_scan(
     State(st): State<AppState>,
     PathId(id): PathId,
-) -> Result<Json<crate::engine::job::JobStatus>, ApiError> {
+) -> Result<Json<JobStatus>, ApiError> {
     Ok(Json(st.service.job(&id)?.snapshot()))
 }
 
+#[utoipa::path(
+    get,
+    path = "/v1/scans/{id}/events",
+    operation_id = "follow_job",
+    summary = "The job's progress as Server-Sent Events: status, then state/frame/retry/processed events, then end.",
+    params(("id" = Id, Path, description = "Job id.")),
+    responses(
+        (status = 200, description = "Server-Sent Events; each event's data is one JSON object (docs/http-api.md).", body = String, content_type = "text/event-stream"),
+        PathErrors,
+        GuardedErrors
+    )
+)]
 async fn get_events(State(st): State<AppState>, PathId(id): PathId) -> Result<Response, ApiError> {
     let job = st.service.job(&id)?;
     Ok(sse::events(job).into_response())
 }
 
-async fn post_cancel(
-    State(st): State<AppState>,
-    PathId(id): PathId,
-) -> Result<(StatusCode, Json<crate::engine::job::JobStatus>), ApiError> {
-    let status = st.service.cancel(&id)?;
-    Ok((StatusCode::ACCEPTED, Json(status)))
+#[utoipa::path(
+    post,
+    path = "/v1/scans/{id}/cancel",
+    operation_id = "cancel_job",
+    summary = "Stop a job after the frame in progress; its session is marked cancelled.",
+    params(("id" = Id, Path, description = "Job id.")),
+    responses(
+        (status = 202, description = "Cancel requested (or the job had already ended).", body = JobStatus, headers(("Location" = String, description = "The job: `GET` it for its status (`/v1/scans/{id}`)."))),
+        PathErrors,
+        GuardedErrors
+    )
+)]
+async fn post_cancel(State(st): State<AppState>, PathId(id): PathId) -> Result<Response, ApiError> {
+    accepted(st.service.cancel(&id)?)
 }
 
+#[utoipa::path(
+    post,
+    path = "/v1/scans/{id}/resume",
+    operation_id = "resume_scan",
+    summary = "Continue an interrupted, failed or cancelled capture in the same session: only the missing frames are taken, with the settings it was started with.",
+    params(("id" = Id, Path, description = "Job (session) id.")),
+    request_body(content = Option<ResumeRequest>, description = "Empty or `{}` resumes as the scan was started."),
+    responses(
+        (status = 202, description = "Resumed; follow its events.", body = JobStatus, headers(("Location" = String, description = "The job: `GET` it for its status (`/v1/scans/{id}`)."))),
+        (status = 409, description = "A capture runs (code `busy`), or the session cannot be resumed (code `not_resumable`: completed, built by hand, its reference is gone).", body = ErrorBody),
+        PathErrors,
+        BodyErrors,
+        GuardedErrors
+    )
+)]
 async fn post_resume(
     State(st): State<AppState>,
     PathId(id): PathId,
     JsonBody(req): JsonBody<ResumeRequest>,
-) -> Result<(StatusCode, Json<crate::engine::job::JobStatus>), ApiError> {
+) -> Result<Response, ApiError> {
     let service = st.service.clone();
     // Opening the session reads its journal: off the async threads.
     let status = tokio::task::spawn_blocking(move || service.resume(&id, req))
         .await
         .map_err(|e| ApiError::internal(format!("resuming: {e}")))??;
-    Ok((StatusCode::ACCEPTED, Json(status)))
+    accepted(status)
 }
 
+#[utoipa::path(
+    get,
+    path = "/v1/sessions",
+    operation_id = "list_sessions",
+    summary = "Every recorded session, newest first.",
+    responses((status = 200, description = "List.", body = SessionList), GuardedErrors)
+)]
 async fn get_sessions(State(st): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
     let service = st.service.clone();
     let list = tokio::task::spawn_blocking(move || service.list_sessions())
@@ -175,6 +333,18 @@ async fn get_sessions(State(st): State<AppState>) -> Result<Json<serde_json::Val
     Ok(Json(serde_json::json!({ "sessions": list })))
 }
 
+#[utoipa::path(
+    get,
+    path = "/v1/sessions/{id}",
+    operation_id = "get_session",
+    summary = "A session's manifest summary and its files.",
+    params(("id" = Id, Path, description = "Session id.")),
+    responses(
+        (status = 200, description = "Session.", body = Object),
+        PathErrors,
+        GuardedErrors
+    )
+)]
 async fn get_session(
     State(st): State<AppState>,
     PathId(id): PathId,
@@ -186,10 +356,28 @@ async fn get_session(
     Ok(Json(v))
 }
 
+#[utoipa::path(
+    get,
+    path = "/v1/sessions/{id}/files/{name}",
+    operation_id = "get_session_file",
+    summary = "One file of a session (name relative to the session directory, e.g. results/estimate.json).",
+    params(
+        ("id" = Id, Path, description = "Session id."),
+        ("name" = String, Path, description = "Relative path inside the session; '..', absolute and hidden paths are refused.")
+    ),
+    responses(
+        (status = 200, description = "The file's bytes.", body = String, content_type = "application/octet-stream"),
+        PathErrors,
+        (status = 404, description = "No such session or file (code `not_found`).", body = ErrorBody),
+        GuardedErrors
+    )
+)]
 async fn get_session_file(
     State(st): State<AppState>,
-    Path((id, name)): Path<(String, String)>,
+    path: Result<Path<(String, String)>, PathRejection>,
 ) -> Result<Response, ApiError> {
+    let Path((id, name)) =
+        path.map_err(|e| ApiError::bad_request("invalid_path", e.body_text()))?;
     check_id("session", &id)?;
     let path = st.service.session_file(&id, &name)?;
     let file = tokio::fs::File::open(&path).await.map_err(|e| {
@@ -233,11 +421,25 @@ fn file_chunks(
     })
 }
 
+#[utoipa::path(
+    post,
+    path = "/v1/sessions/{id}/estimate",
+    operation_id = "start_estimate",
+    summary = "Estimate again from a recorded material session with other settings.",
+    params(("id" = Id, Path, description = "Material session id.")),
+    request_body(content = Option<EstimateRequest>, description = "Empty or `{}` takes the configured estimator settings and the scan's reference."),
+    responses(
+        (status = 202, description = "Estimation started.", body = JobStatus, headers(("Location" = String, description = "The job: `GET` it for its status (`/v1/scans/{id}`)."))),
+        (status = 409, description = "The session is not a finished material scan (code `not_finished`), or an estimate of it runs (code `busy`).", body = ErrorBody),
+        PathErrors,
+        BodyErrors,
+        GuardedErrors
+    )
+)]
 async fn post_estimate(
     State(st): State<AppState>,
     PathId(id): PathId,
     JsonBody(req): JsonBody<EstimateRequest>,
-) -> Result<(StatusCode, Json<crate::engine::job::JobStatus>), ApiError> {
-    let status = st.service.start_estimate(&id, req)?;
-    Ok((StatusCode::ACCEPTED, Json(status)))
+) -> Result<Response, ApiError> {
+    accepted(st.service.start_estimate(&id, req)?)
 }
