@@ -297,7 +297,7 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
         "no 5xx was sent: {text}"
     );
     let (s, doc) = server.get("/openapi.json").await;
-    assert_eq!((s, doc["openapi"].as_str()), (200, Some("3.0.3")));
+    assert_eq!((s, doc["openapi"].as_str()), (200, Some("3.1.0")));
     assert!(doc["paths"]["/v1/scans/{id}/events"].is_object());
 }
 
