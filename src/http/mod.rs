@@ -264,7 +264,7 @@ async fn get_scan(
     summary = "The job's progress as Server-Sent Events: status, then state/frame/retry/processed events, then end.",
     params(("id" = Id, Path, description = "Job id.")),
     responses(
-        (status = 200, description = "Server-Sent Events; each event's data is one JSON object (docs/http-api.md).", body = String, content_type = "text/event-stream"),
+        (status = 200, description = "Server-Sent Events; each event's data is one JSON object (docs/http-api.md).", body = sse::SseEvent, content_type = "text/event-stream"),
         PathErrors,
         GuardedErrors
     )

@@ -13,7 +13,43 @@ use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::broadcast::error::RecvError;
 
-fn status_event(name: &str, status: &JobStatus) -> Event {
+/// The names events are sent under; the document's `SseEvent` states them
+/// from this type.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, utoipa::ToSchema)]
+#[schema(rename_all = "snake_case")]
+pub enum EventName {
+    Status,
+    State,
+    Frame,
+    Retry,
+    Processed,
+    End,
+}
+
+impl EventName {
+    fn as_str(self) -> &'static str {
+        match self {
+            EventName::Status => "status",
+            EventName::State => "state",
+            EventName::Frame => "frame",
+            EventName::Retry => "retry",
+            EventName::Processed => "processed",
+            EventName::End => "end",
+        }
+    }
+}
+
+/// One event of the stream, as the document describes it.
+#[derive(utoipa::ToSchema)]
+pub struct SseEvent {
+    pub event: EventName,
+    /// One JSON object: a `JobStatus` for `status` and `end`, the
+    /// `JobEvent` otherwise (`docs/http-api.md`).
+    pub data: String,
+}
+
+fn status_event(name: EventName, status: &JobStatus) -> Event {
+    let name = name.as_str();
     Event::default()
         .event(name)
         .json_data(status)
@@ -22,12 +58,13 @@ fn status_event(name: &str, status: &JobStatus) -> Event {
 
 fn job_event(e: &JobEvent) -> Event {
     let name = match e {
-        JobEvent::State { .. } => "state",
-        JobEvent::Frame { .. } => "frame",
-        JobEvent::Retry { .. } => "retry",
-        JobEvent::Processed { .. } => "processed",
-        JobEvent::End { status } => return status_event("end", status),
-    };
+        JobEvent::State { .. } => EventName::State,
+        JobEvent::Frame { .. } => EventName::Frame,
+        JobEvent::Retry { .. } => EventName::Retry,
+        JobEvent::Processed { .. } => EventName::Processed,
+        JobEvent::End { status } => return status_event(EventName::End, status),
+    }
+    .as_str();
     Event::default()
         .event(name)
         .json_data(e)
@@ -44,10 +81,10 @@ struct Follow {
 pub fn events(job: Arc<JobHandle>) -> Sse<impl Stream<Item = Result<Event, Infallible>>> {
     let (rx, snapshot) = job.follow();
     let mut pending = VecDeque::new();
-    pending.push_back(status_event("status", &snapshot));
+    pending.push_back(status_event(EventName::Status, &snapshot));
     let ended = snapshot.state.is_terminal();
     if ended {
-        pending.push_back(status_event("end", &snapshot));
+        pending.push_back(status_event(EventName::End, &snapshot));
     }
     let state = Follow {
         job,
@@ -70,9 +107,9 @@ pub fn events(job: Arc<JobHandle>) -> Sse<impl Stream<Item = Result<Event, Infal
                 }
                 Err(RecvError::Lagged(_)) => {
                     let snap = st.job.snapshot();
-                    st.pending.push_back(status_event("status", &snap));
+                    st.pending.push_back(status_event(EventName::Status, &snap));
                     if snap.state.is_terminal() {
-                        st.pending.push_back(status_event("end", &snap));
+                        st.pending.push_back(status_event(EventName::End, &snap));
                         st.ended = true;
                     }
                 }
@@ -80,7 +117,7 @@ pub fn events(job: Arc<JobHandle>) -> Sse<impl Stream<Item = Result<Event, Infal
                     // The job is gone without an `end` (cannot normally happen:
                     // the handle owns the sender). Close with what is known.
                     let snap = st.job.snapshot();
-                    st.pending.push_back(status_event("end", &snap));
+                    st.pending.push_back(status_event(EventName::End, &snap));
                     st.ended = true;
                 }
             }
