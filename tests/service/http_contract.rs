@@ -417,13 +417,24 @@ async fn every_202_carries_a_location_that_gets_the_job() {
     assert_eq!(service_support::final_status(&ev)["state"], "completed");
 }
 
+/// A request and the refusal it must get: method, path, content type,
+/// body; status, error code.
+type Rejection = (
+    &'static str,
+    &'static str,
+    Option<&'static str>,
+    Vec<u8>,
+    u16,
+    &'static str,
+);
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn axum_rejections_answer_in_the_one_error_shape() {
     let _running = crate::beside_others();
     let server = Server::start(QUICK_RIG);
     let client = reqwest::Client::new();
     let json = "application/json";
-    let cases: Vec<(&str, &str, Option<&str>, Vec<u8>, u16, &str)> = vec![
+    let cases: Vec<Rejection> = vec![
         ("GET", "/v1/scans/%FF", None, vec![], 400, "invalid_path"),
         ("GET", "/v1/sessions/%FF", None, vec![], 400, "invalid_path"),
         (
