@@ -13,7 +13,7 @@ use tokio::sync::broadcast;
 /// a status snapshot.
 const EVENT_BUFFER: usize = 1024;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum JobKind {
     /// White plate under the 32 estimation patterns.
@@ -50,7 +50,7 @@ impl From<SessionKind> for JobKind {
     }
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum JobState {
     Queued,
@@ -118,7 +118,7 @@ impl JobState {
     }
 }
 
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Progress {
     pub frames_done: usize,
     pub frames_total: usize,
@@ -132,7 +132,7 @@ pub struct Progress {
     pub eta_s: Option<f64>,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct JobStatus {
     pub id: String,
     pub kind: JobKind,
@@ -147,6 +147,7 @@ pub struct JobStatus {
     /// Why the job failed or was cancelled.
     pub error: Option<String>,
     /// Estimation summary once there is one (figures as the estimator reports them).
+    #[schema(value_type = Option<Object>)]
     pub result: Option<serde_json::Value>,
 }
 
