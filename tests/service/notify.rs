@@ -3,7 +3,7 @@
 //! say READY=1 once it listens, feed the watchdog while idle and while it
 //! captures, and report the capture's progress as STATUS lines.
 
-use crate::service_support::listening_url;
+use crate::service_support::{listening_url, QUICK_RIG};
 use std::io::{BufRead, BufReader};
 use std::os::unix::net::UnixDatagram;
 use std::path::Path;
@@ -125,7 +125,10 @@ fn serve_reports_ready_watchdog_and_scan_progress() {
     let dir = tempfile::tempdir().unwrap();
     let socket_path = dir.path().join("notify.sock");
     let sock = UnixDatagram::bind(&socket_path).expect("bind the notify socket");
-    let server = start_server(dir.path(), &socket_path, None);
+    // The quickest rig (the default one, 336x336 frames and 5 exposures,
+    // took 99 s here): its 161 patterns still give many STATUS lines and a
+    // capture of several watchdog periods.
+    let server = start_server(dir.path(), &socket_path, Some(QUICK_RIG));
 
     // READY=1 comes once the listener is bound, which it is: we read the
     // address it printed after binding.
