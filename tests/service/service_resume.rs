@@ -81,19 +81,65 @@ fn assert_consistent(dir: &Path) -> Session {
     s
 }
 
-/// A reference and a material scan, never interrupted, on a fresh simulated
-/// rig: what a resumed scan must reproduce. hw-sim draws each frame's noise
-/// from the seed, what the camera sees and how often this rig delivered
-/// that before, so a fresh rig with the same seed and history repeats it.
-async fn uninterrupted(cfg: &str) -> (Server, Session) {
-    let server = Server::start(cfg);
-    completed(&server, "/v1/references", "{}").await;
-    let a = completed(&server, "/v1/scans", "{}").await;
-    let s = Session::open(&server.state_dir().join(&a)).unwrap();
-    (server, s)
+/// Every plane of a session's image `name`, as bits.
+type Planes = Vec<(String, Vec<u32>)>;
+
+/// What a scan holds, bit for bit: its HDR and separated images by name,
+/// and its estimate's weights and summary channels where it has one.
+struct Results {
+    id: String,
+    images: Vec<(String, Planes)>,
+    estimate: Option<(Planes, Value)>,
 }
 
-fn bits(s: &Session, name: &str) -> Vec<(String, Vec<u32>)> {
+impl Results {
+    fn of(s: &Session) -> Results {
+        let mut names: Vec<String> = s
+            .files()
+            .unwrap()
+            .into_iter()
+            .filter(|n| n.starts_with("hdr/") || n.starts_with("separated/"))
+            .collect();
+        names.sort();
+        let images = names
+            .into_iter()
+            .map(|n| (n.clone(), bits(s, &n)))
+            .collect();
+        let estimate = s
+            .file_path(process::WEIGHTS_FILE)
+            .is_ok_and(|p| p.exists())
+            .then(|| {
+                let summary: Value = s.read_json(process::SUMMARY_FILE).unwrap();
+                (bits(s, process::WEIGHTS_FILE), summary["channels"].clone())
+            });
+        Results {
+            id: s.id().to_string(),
+            images,
+            estimate,
+        }
+    }
+}
+
+/// A reference and a material scan, never interrupted, on a fresh simulated
+/// rig (`config("virtual", VIRTUAL, "")`): what a resumed scan must
+/// reproduce. hw-sim draws each frame's noise from the seed, what the
+/// camera sees and how often this rig delivered that before, so a fresh rig
+/// with the same seed and history repeats it. Taken once for the tests
+/// that compare with it (a reference, a scan and an estimate each time
+/// before), on whichever of them asks first; the others wait for it.
+async fn uninterrupted() -> &'static Results {
+    static ONCE: tokio::sync::OnceCell<Results> = tokio::sync::OnceCell::const_new();
+    ONCE.get_or_init(|| async {
+        let server = Server::start(&config("virtual", VIRTUAL, ""));
+        completed(&server, "/v1/references", "{}").await;
+        let a = completed(&server, "/v1/scans", "{}").await;
+        let s = Session::open(&server.state_dir().join(&a)).unwrap();
+        Results::of(&s)
+    })
+    .await
+}
+
+fn bits(s: &Session, name: &str) -> Planes {
     s.read_planes(name)
         .unwrap_or_else(|e| panic!("{name}: {e}"))
         .channels
@@ -104,36 +150,29 @@ fn bits(s: &Session, name: &str) -> Vec<(String, Vec<u32>)> {
 
 /// `b` (resumed) holds exactly what `a` (never interrupted) holds: the same
 /// HDR and separated images and the same estimate, bit for bit.
-fn assert_same_results(a: &Session, b: &Session) {
-    let images = |s: &Session| -> Vec<String> {
-        let mut v: Vec<String> = s
-            .files()
-            .unwrap()
-            .into_iter()
-            .filter(|n| n.starts_with("hdr/") || n.starts_with("separated/"))
-            .collect();
-        v.sort();
-        v
-    };
-    let names = images(a);
+fn assert_same_results(a: &Results, b: &Session) {
+    let b = Results::of(b);
+    let names = |r: &Results| -> Vec<String> { r.images.iter().map(|(n, _)| n.clone()).collect() };
     assert_eq!(
-        names.len(),
+        a.images.len(),
         128 + 32,
         "HDR and separated images of {}",
-        a.id()
+        a.id
     );
-    assert_eq!(names, images(b));
-    for n in &names {
-        assert!(bits(a, n) == bits(b, n), "{n} differs after the resume");
+    assert_eq!(names(a), names(&b));
+    for ((n, pa), (_, pb)) in a.images.iter().zip(&b.images) {
+        assert!(pa == pb, "{n} differs after the resume");
     }
-    if a.file_path(process::WEIGHTS_FILE).is_ok_and(|p| p.exists()) {
+    if let Some((weights, channels)) = &a.estimate {
+        let (resumed_weights, resumed_channels) = b
+            .estimate
+            .as_ref()
+            .expect("the resumed scan has an estimate");
         assert!(
-            bits(a, process::WEIGHTS_FILE) == bits(b, process::WEIGHTS_FILE),
+            weights == resumed_weights,
             "the weights differ after the resume"
         );
-        let sa: Value = a.read_json(process::SUMMARY_FILE).unwrap();
-        let sb: Value = b.read_json(process::SUMMARY_FILE).unwrap();
-        assert_eq!(sa["channels"], sb["channels"]);
+        assert_eq!(channels, resumed_channels);
     }
 }
 
@@ -145,7 +184,6 @@ async fn camera_lost_mid_scan_fails_clearly_and_resume_completes_it_identically(
         "[sim.faults]\nseed = 1\ndisconnect_after = {}\ndisconnect_detect_s = 1.0\nslow_delay_s = 0.5\n",
         REFERENCE_FRAMES + TAKEN
     );
-    let (_a_server, uninterrupted) = uninterrupted(&config("virtual", VIRTUAL, "")).await;
     let server = Server::start(&config("virtual", VIRTUAL, &faults));
     completed(&server, "/v1/references", "{}").await;
 
@@ -199,7 +237,7 @@ async fn camera_lost_mid_scan_fails_clearly_and_resume_completes_it_identically(
     assert_eq!(runs.len(), 2, "{runs:?}");
     assert!(matches!(&runs[0].exit, Some(Status::Failed { .. })));
     assert_eq!(runs[1].exit, Some(Status::Completed));
-    assert_same_results(&uninterrupted, &resumed);
+    assert_same_results(uninterrupted().await, &resumed);
 
     // Nothing left to resume; an unknown id is 404.
     let (s, body) = server.post(&format!("/v1/scans/{b}/resume"), "{}").await;
@@ -224,7 +262,6 @@ async fn killed_again_and_again_the_scan_resumes_to_the_uninterrupted_result() {
     let _running = crate::beside_others();
     let root = tempfile::tempdir().unwrap();
     let cfg = config("virtual", VIRTUAL, "");
-    let (_a_server, uninterrupted) = uninterrupted(&cfg).await;
     let mut server = Server::start_at(root.path(), "", &cfg);
     completed(&server, "/v1/references", "{}").await;
     let (s, job) = server.post("/v1/scans", "{}").await;
@@ -289,7 +326,7 @@ async fn killed_again_and_again_the_scan_resumes_to_the_uninterrupted_result() {
     assert_eq!(resumed.status(), &Status::Completed);
     assert_eq!(resumed.journal().len() as u64, SCAN_FRAMES);
     assert!(resumed.manifest().runs.len() > 1, "the scan was resumed");
-    assert_same_results(&uninterrupted, &resumed);
+    assert_same_results(uninterrupted().await, &resumed);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -332,7 +369,11 @@ async fn sigterm_mid_capture_finishes_the_frame_marks_interrupted_and_exits_with
         "{taken} frames recorded, {done_at_signal} done when signalled"
     );
 
-    let server = Server::start_at(root.path(), "", &cfg);
+    // The same rig on the virtual clock takes the rest: only the signal
+    // needed real time (a long exposure in progress), and the resume's
+    // ~310 frames took over a minute of it (the rig and bracket are the
+    // same; the simulated clock is no part of the session).
+    let server = Server::start_at(root.path(), "", &config("virtual", "[0.02, 0.4]", ""));
     let events = resume(&server, &id).await;
     assert_eq!(final_status(&events)["state"], "completed");
     let s = assert_consistent(&server.state_dir().join(&id));
