@@ -23,6 +23,16 @@ mod x11_harness;
 // Built only with the `aravis` feature (needs libaravis).
 #[cfg(feature = "aravis")]
 mod aravis_fake;
+/// Without the feature none of the Aravis tests exist: under CI that is a
+/// failure (`.ci/run` builds with it), not a suite that passes without them.
+#[cfg(not(feature = "aravis"))]
+#[test]
+fn aravis_fake_camera() {
+    skip_support::skip(
+        "the Aravis backend against the fake GigE camera",
+        "built without `--features aravis` (needs libaravis-dev and libusb-1.0-0-dev)",
+    );
+}
 mod camera_sim;
 mod projector_x11;
 mod systemd_unit;

@@ -2,7 +2,9 @@
 //! (a lab machine with a UVC camera); elsewhere it reports why it skipped.
 //! CI machines have no V4L2 devices and no kernel media support, so the
 //! V4L2 code is covered there only by the unit tests (`cargo test --features
-//! v4l --lib v4l2`).
+//! v4l --lib v4l2`). Under CI (`CI` set) every skip fails but one: no camera
+//! on a machine that declares it has none (`SCATTERSCAN_NO_V4L2_CAMERA`, as
+//! `.ci/run` does); a build without `--features v4l` fails there too.
 
 use std::io::Write;
 
@@ -12,9 +14,42 @@ fn say(msg: &str) {
     let _ = writeln!(std::io::stderr(), "v4l2_live: {msg}");
 }
 
+/// Set where the machine is known to have no V4L2 camera (`.ci/run` on the
+/// CI machines, which have no kernel media support): there, and only there,
+/// a missing camera is not a failure under CI.
+const NO_CAMERA_ENV: &str = "SCATTERSCAN_NO_V4L2_CAMERA";
+
+/// No camera to test with: a skip where the machine says it has none
+/// ([`NO_CAMERA_ENV`]) or outside CI, a failure under CI otherwise.
+#[cfg(feature = "v4l")]
+fn no_camera(why: &str) {
+    if std::env::var_os(NO_CAMERA_ENV).is_some() {
+        say(&format!("SKIPPED: {why} ({NO_CAMERA_ENV} is set)"));
+    } else {
+        crate::skip_support::skip(
+            "the live V4L2 camera",
+            &format!("{why}; set {NO_CAMERA_ENV}=1 where the machine has none by design"),
+        );
+        say(&format!("SKIPPED: {why}"));
+    }
+}
+
+/// A camera this test cannot drive: a skip outside CI, a failure under it.
+#[cfg(feature = "v4l")]
+fn unusable(why: &str) {
+    crate::skip_support::skip("the live V4L2 camera", why);
+    say(&format!("SKIPPED: {why}"));
+}
+
 #[cfg(not(feature = "v4l"))]
 #[test]
 fn live_v4l2_camera() {
+    // Under CI the V4L2 backend must have been built: a build without it
+    // tests none of it.
+    crate::skip_support::skip(
+        "the live V4L2 camera",
+        "built without `--features v4l` (needs libclang1-14 to build)",
+    );
     say("SKIPPED: built without `--features v4l` (needs libclang1-14 to build)");
 }
 
@@ -27,7 +62,7 @@ fn live_v4l2_camera() {
     let backend = V4l2Backend::new();
     let probes = backend.probe();
     if probes.is_empty() {
-        say("SKIPPED: no /dev/video* nodes on this machine (no camera or no kernel media support)");
+        no_camera("no /dev/video* nodes on this machine (no camera or no kernel media support)");
         return;
     }
     for p in &probes {
@@ -37,7 +72,7 @@ fn live_v4l2_camera() {
         }
     }
     let Some(listing) = probes.iter().find_map(|p| p.result.as_ref().ok()) else {
-        say("SKIPPED: /dev/video* nodes exist but none is a streaming capture camera");
+        no_camera("/dev/video* nodes exist but none is a streaming capture camera");
         return;
     };
     let mut cam = backend.open_camera(&listing.id).expect("open");
@@ -49,18 +84,15 @@ fn live_v4l2_camera() {
     ]
     .iter()
     .find(|f| info.pixel_formats.contains(f)) else {
-        say(&format!(
-            "SKIPPED: {} offers no GREY/Y16/YUYV format ({:?})",
+        unusable(&format!(
+            "{} offers no GREY/Y16/YUYV format ({:?})",
             info.id, info.pixel_formats
         ));
         return;
     };
     let (lo, hi) = info.exposure_range;
     if hi <= 0.0 {
-        say(&format!(
-            "SKIPPED: {} has no exposure_absolute control",
-            info.id
-        ));
+        unusable(&format!("{} has no exposure_absolute control", info.id));
         return;
     }
     cam.configure(&CameraSettings {
