@@ -850,6 +850,10 @@ state_dir = {state_dir:?}
 
 [capture]
 default_roi_size = 64
+# The ROI alone: frames of 64x64 rather than 144x144 with the default
+# 2 mm margin. The window path, the frames and the stripes' phases are
+# what these tests check, not the fit's border.
+margin_mm = 0.0
 exposures_s = [0.1]
 settle_s = 0.0
 
