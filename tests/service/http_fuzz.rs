@@ -32,12 +32,16 @@ max_outer_iterations = 3
 clock = "virtual"
 "#;
 
-/// Seconds of fuzzing; `SCATTERSCAN_FUZZ_SECONDS` runs longer.
+/// Seconds of random fuzzing and stateful sequences after the whole
+/// coverage phase; `SCATTERSCAN_FUZZ_SECONDS` runs longer. 30 s sent about
+/// 900 requests beside the coverage phase's 400 here (60 s sent 940 of
+/// them, the fuzzing phase ending on its own in 40 s). Not a case count:
+/// `--max-examples 25` ran 2352 cases in 300 s, longer than the default.
 fn budget() -> u64 {
     std::env::var("SCATTERSCAN_FUZZ_SECONDS")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(60)
+        .unwrap_or(30)
 }
 
 fn schemathesis() -> Option<PathBuf> {
