@@ -175,7 +175,8 @@ impl PartialSchema for Id {
 
 impl ToSchema for Id {}
 
-/// One entry of `GET /v1/sessions` (built as JSON by the service).
+/// One entry of `GET /v1/sessions` (built as JSON by the service). Every
+/// key is always there, `null` where it has no value.
 #[derive(ToSchema)]
 pub struct SessionEntry {
     pub id: String,
@@ -185,11 +186,18 @@ pub struct SessionEntry {
     #[schema(value_type = Object)]
     pub status: serde_json::Value,
     pub created: String,
+    /// `null` while it runs.
+    #[schema(required = true)]
     pub finished: Option<String>,
+    #[schema(required = true)]
     pub reference: Option<String>,
+    #[schema(required = true)]
     pub label: Option<String>,
-    pub frames_recorded: usize,
-    pub frames_planned: usize,
+    /// `null` where the journal cannot be read.
+    #[schema(required = true)]
+    pub frames_recorded: Option<usize>,
+    #[schema(required = true)]
+    pub frames_planned: Option<usize>,
 }
 
 /// The body of `GET /v1/sessions`, newest first.
