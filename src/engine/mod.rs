@@ -442,6 +442,11 @@ impl Service {
         id: &str,
         req: ResumeRequest,
     ) -> Result<JobStatus, ServiceError> {
+        // A capture started a moment ago may have no session on disk yet:
+        // it is busy, not missing.
+        if self.running_capture().as_deref() == Some(id) {
+            self.check_idle()?;
+        }
         let id = id.to_string();
         self.on_storage(move |s| {
             let session = s.open_session(&id)?;

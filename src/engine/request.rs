@@ -6,21 +6,23 @@
 use crate::config::{self, Config, ConfigError, EstimatorInput};
 use serde::{Deserialize, Serialize};
 
+pub mod schema;
+
 /// Body of `POST /v1/references`.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReferenceRequest {
     /// Exposure bracket, seconds, strictly increasing. Default `capture.exposures_s`.
-    #[schema(schema_with = crate::http::openapi::exposures_s)]
+    #[schema(schema_with = schema::exposures_s)]
     pub exposures_s: Option<Vec<f64>>,
     /// Default `capture.settle_s`.
-    #[schema(schema_with = crate::http::openapi::settle_s)]
+    #[schema(schema_with = schema::settle_s)]
     pub settle_s: Option<f64>,
     /// Albedo of the plate in place. Default `capture.plate_albedo`.
     #[schema(exclusive_minimum = 0, maximum = 1)]
     pub plate_albedo: Option<f64>,
     /// Free text recorded in the session.
-    #[schema(schema_with = crate::http::openapi::label)]
+    #[schema(schema_with = schema::label)]
     pub label: Option<String>,
 }
 
@@ -30,11 +32,11 @@ pub struct ReferenceRequest {
 pub struct EstimatorSettings {
     /// `total` (default) or `separated`.
     pub input: Option<EstimatorInput>,
-    #[schema(schema_with = crate::http::openapi::gaussians)]
+    #[schema(schema_with = schema::gaussians)]
     pub gaussians: Option<usize>,
-    #[schema(schema_with = crate::http::openapi::heldout)]
+    #[schema(schema_with = schema::heldout)]
     pub heldout: Option<usize>,
-    #[schema(schema_with = crate::http::openapi::max_outer_iterations)]
+    #[schema(schema_with = schema::max_outer_iterations)]
     pub max_outer_iterations: Option<usize>,
     #[schema(minimum = 0, exclusive_maximum = 1)]
     pub target_rel_residual: Option<f64>,
@@ -46,18 +48,18 @@ pub struct EstimatorSettings {
 pub struct ScanRequest {
     /// Reference session to use. Default: the latest completed reference
     /// compatible with this scan.
-    #[schema(schema_with = crate::http::openapi::reference)]
+    #[schema(schema_with = schema::reference)]
     pub reference: Option<String>,
     /// Default: the reference's bracket (a different one is refused).
-    #[schema(schema_with = crate::http::openapi::exposures_s)]
+    #[schema(schema_with = schema::exposures_s)]
     pub exposures_s: Option<Vec<f64>>,
     /// Default `capture.settle_s`.
-    #[schema(schema_with = crate::http::openapi::settle_s)]
+    #[schema(schema_with = schema::settle_s)]
     pub settle_s: Option<f64>,
     /// Run the estimator after capture. Default true.
     pub estimate: Option<bool>,
     pub estimator: EstimatorSettings,
-    #[schema(schema_with = crate::http::openapi::label)]
+    #[schema(schema_with = schema::label)]
     pub label: Option<String>,
 }
 
@@ -66,14 +68,14 @@ pub struct ScanRequest {
 #[serde(default, deny_unknown_fields)]
 pub struct EstimateRequest {
     /// Reference session. Default: the one the material scan used.
-    #[schema(schema_with = crate::http::openapi::reference)]
+    #[schema(schema_with = schema::reference)]
     pub reference: Option<String>,
     pub input: Option<EstimatorInput>,
-    #[schema(schema_with = crate::http::openapi::gaussians)]
+    #[schema(schema_with = schema::gaussians)]
     pub gaussians: Option<usize>,
-    #[schema(schema_with = crate::http::openapi::heldout)]
+    #[schema(schema_with = schema::heldout)]
     pub heldout: Option<usize>,
-    #[schema(schema_with = crate::http::openapi::max_outer_iterations)]
+    #[schema(schema_with = schema::max_outer_iterations)]
     pub max_outer_iterations: Option<usize>,
     #[schema(minimum = 0, exclusive_maximum = 1)]
     pub target_rel_residual: Option<f64>,

@@ -90,7 +90,7 @@ fn json_kind(v: &serde_json::Value) -> &'static str {
 
 /// An id in the path: letters, digits, `-`, `_`, `.`, at most 128 of them,
 /// not starting with `.` (so it can never name a parent or hidden path) or
-/// `-` (so it never reads as an option); `openapi::ID_PATTERN` says the same.
+/// `-` (so it never reads as an option); `engine::request::schema::ID_PATTERN` says the same.
 pub struct PathId(pub String);
 
 pub fn check_id(what: &str, id: &str) -> Result<(), ApiError> {

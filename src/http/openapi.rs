@@ -1,24 +1,19 @@
 //! The OpenAPI 3.1 description of the API, served at `GET /openapi.json`,
 //! generated from the handlers' `#[utoipa::path]` attributes and the
-//! request and response types' `ToSchema` derives. The bounds it states are
-//! built here from the constants the request validation checks against
-//! (`config::MAX_*`, `request::MAX_LABEL_LEN`), so the two cannot drift.
+//! request and response types' `ToSchema` derives. The bounds of request
+//! fields are stated beside the requests (`engine::request::schema`), built
+//! from the constants the validation checks against, so the two cannot
+//! drift.
 
 use super::error::{ErrorBody, ErrorDetail};
-use crate::config::{
-    MAX_BRACKET_LEN, MAX_EXPOSURE_S, MAX_GAUSSIANS, MAX_HELDOUT, MAX_OUTER_ITERATIONS, MAX_SETTLE_S,
-};
-use crate::engine::request::MAX_LABEL_LEN;
+use crate::engine::request::schema::ID_PATTERN;
 use std::collections::BTreeMap;
 use utoipa::openapi::header::HeaderBuilder;
 use utoipa::openapi::response::{Response, ResponseBuilder};
-use utoipa::openapi::schema::{ArrayBuilder, Object, ObjectBuilder, SchemaType, Type};
+use utoipa::openapi::schema::{ObjectBuilder, Type};
 use utoipa::openapi::security::{Http, HttpAuthScheme, SecurityScheme};
 use utoipa::openapi::{ContentBuilder, Ref, RefOr, Schema};
 use utoipa::{IntoResponses, Modify, OpenApi, PartialSchema, ToSchema};
-
-/// Job and session ids, as `extract::check_id` accepts them.
-pub const ID_PATTERN: &str = "^[A-Za-z0-9_][A-Za-z0-9._-]{0,127}$";
 
 /// The document's frame: what no handler says. Operations come from
 /// `http::document`, which registers the handlers with their routes.
@@ -83,82 +78,6 @@ pub fn bodies_may_be_absent(doc: &mut utoipa::openapi::OpenApi) {
             }
         }
     }
-}
-
-/// Every request field may be left out, and `null` reads as leaving it out
-/// (serde's `Option`): the schemas say so, so clients and fuzzers know.
-fn or_null(t: Type) -> SchemaType {
-    SchemaType::from_iter([t, Type::Null])
-}
-
-pub fn exposures_s() -> impl Into<RefOr<Schema>> {
-    ArrayBuilder::new()
-        .schema_type(or_null(Type::Array))
-        .description(Some("Exposure bracket in seconds, strictly increasing."))
-        .min_items(Some(1))
-        .max_items(Some(MAX_BRACKET_LEN))
-        .items(
-            ObjectBuilder::new()
-                .schema_type(Type::Number)
-                .exclusive_minimum(Some(0.0))
-                .maximum(Some(MAX_EXPOSURE_S)),
-        )
-}
-
-pub fn settle_s() -> Object {
-    ObjectBuilder::new()
-        .schema_type(or_null(Type::Number))
-        .description(Some("Wait after each pattern change, seconds."))
-        .minimum(Some(0.0))
-        .maximum(Some(MAX_SETTLE_S))
-        .build()
-}
-
-pub fn label() -> Object {
-    ObjectBuilder::new()
-        .schema_type(or_null(Type::String))
-        .description(Some(
-            "Free text kept in the session (bytes; no control characters).",
-        ))
-        .max_length(Some(MAX_LABEL_LEN))
-        .build()
-}
-
-pub fn reference() -> Object {
-    ObjectBuilder::new()
-        .schema_type(or_null(Type::String))
-        .description(Some("Reference session id."))
-        .pattern(Some(ID_PATTERN))
-        .build()
-}
-
-fn count(description: &str, min: usize, max: usize) -> Object {
-    ObjectBuilder::new()
-        .schema_type(or_null(Type::Integer))
-        .description(Some(description))
-        .minimum(Some(min))
-        .maximum(Some(max))
-        .build()
-}
-
-pub fn gaussians() -> Object {
-    count("Gaussians per profile (NG).", 1, MAX_GAUSSIANS)
-}
-
-pub fn heldout() -> Object {
-    count(
-        "Patterns held out to report a prediction error.",
-        0,
-        MAX_HELDOUT,
-    )
-}
-
-pub fn max_outer_iterations() -> Object {
-    count(
-        "Cap on outer iterations (each: weight steps, then a width step).",
-        1,
-        MAX_OUTER_ITERATIONS,
-    )
 }
 
 /// A job or session id in a path.

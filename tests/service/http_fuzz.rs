@@ -8,13 +8,7 @@
 //! Schemathesis's `positive_data_acceptance` check is left out: OpenAPI 3.0
 //! cannot state cross-field rules (a strictly increasing bracket, an id that
 //! names an existing compatible reference), so schema-valid requests are
-//! rightly refused with 4xx (see docs/reliability.md). So is
-//! `ensure_resource_availability`: the stateful phase follows each 202's
-//! `Location` to the job's other operations, and a resume sent in the
-//! moment between a scan's 202 and its session directory being written is
-//! answered 404 (no session yet) instead of 409 busy: a race in
-//! `Service::resume`'s order of checks (it opens the session before it
-//! asks whether that capture runs), left to the engine. One worker: with
+//! rightly refused with 4xx (see docs/reliability.md). One worker: with
 //! two, schemathesis 4.32 sometimes fails inside its own value cache.
 
 use crate::skip_support;
@@ -72,7 +66,7 @@ async fn fuzz(st: &std::path::Path, schema: &str, phase_args: &[&str]) -> String
                 "--checks",
                 "all",
                 "--exclude-checks",
-                "positive_data_acceptance,ensure_resource_availability",
+                "positive_data_acceptance",
             ])
             .args(["--workers", "1", "--seed", "20261213"])
             .args(["--continue-on-failure", "--warnings", "off"])

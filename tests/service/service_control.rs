@@ -17,8 +17,11 @@ async fn second_capture_is_409_and_cancel_leaves_a_consistent_cancelled_session(
     let (s, job) = server.post("/v1/references", "{}").await;
     assert_eq!(s, 202);
     let ref_id = job["id"].as_str().unwrap().to_string();
-    // While it runs, both kinds of capture are refused, naming it.
-    for path in ["/v1/references", "/v1/scans"] {
+    // While it runs, both kinds of capture are refused, naming it, and so
+    // is its own resume, asked at once: its session may not be on disk
+    // yet, but it is running, not missing.
+    let resume = format!("/v1/scans/{ref_id}/resume");
+    for path in [resume.as_str(), "/v1/references", "/v1/scans"] {
         let (s, body) = server.post(path, "{}").await;
         assert_eq!(s, 409, "{path}: {body}");
         assert_eq!(body["error"]["code"], "busy");
