@@ -17,6 +17,7 @@ fn say(msg: &str) {
 /// Set where the machine is known to have no V4L2 camera (`.ci/run` on the
 /// CI machines, which have no kernel media support): there, and only there,
 /// a missing camera is not a failure under CI.
+#[cfg(feature = "v4l")]
 const NO_CAMERA_ENV: &str = "SCATTERSCAN_NO_V4L2_CAMERA";
 
 /// No camera to test with: a skip where the machine says it has none
