@@ -178,17 +178,19 @@ impl IntoResponses for GuardedErrors {
     }
 }
 
+/// The 400 of a route with a path parameter or a body: both are checked
+/// before the handler runs, so either may be what is wrong.
+const MALFORMED: &str =
+    "The path or the body is malformed (code `invalid_path`, `invalid_json` or \
+                         `unreadable_body`).";
+
 /// What a route with an `{id}` in its path can answer besides its own.
 pub struct PathErrors;
 
 impl IntoResponses for PathErrors {
     fn responses() -> BTreeMap<String, RefOr<Response>> {
         responses(&[
-            (
-                400,
-                "The path or the body is malformed (code `invalid_path`, `invalid_json` or \
-                 `unreadable_body`).",
-            ),
+            (400, MALFORMED),
             (404, "No such job or session (code `not_found`)."),
         ])
     }
@@ -200,11 +202,7 @@ pub struct BodyErrors;
 impl IntoResponses for BodyErrors {
     fn responses() -> BTreeMap<String, RefOr<Response>> {
         responses(&[
-            (
-                400,
-                "The path or the body is malformed (code `invalid_path`, `invalid_json` or \
-                 `unreadable_body`).",
-            ),
+            (400, MALFORMED),
             (
                 413,
                 "Body larger than `server.max_body_bytes` (code `body_too_large`).",
