@@ -51,7 +51,7 @@ fn direct_sim_seconds(service: &Service, bracket: &[f64]) -> (f64, usize) {
     ] {
         rig.set_target(target);
         for p in std::iter::once(PatternId::Black).chain(seq) {
-            let img = p.render(pw, ph, region).unwrap();
+            let img = patterns::render(&p, pw, ph, region).unwrap();
             let raster = hw_sim::GreyRaster {
                 width: img.width,
                 height: img.height,

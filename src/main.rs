@@ -1,14 +1,18 @@
-//! The `scatterscan` binary: a thin shell over the library's commands.
+//! The `scatterscan` binary: the command line over the library
+//! (`scatterscan-core`, named `scatterscan`). One module per command in
+//! `cli`; no measurement logic lives here.
 
 use clap::Parser;
 
+mod cli;
+
 fn main() -> std::process::ExitCode {
-    let cli = scatterscan::cli::Cli::parse();
-    match scatterscan::cli::run(cli) {
+    let cli = cli::Cli::parse();
+    match cli::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(err) => {
             eprintln!("error: {err:#}");
-            std::process::ExitCode::from(scatterscan::cli::exit::Exit::of(&err) as u8)
+            std::process::ExitCode::from(cli::exit::Exit::of(&err) as u8)
         }
     }
 }

@@ -2,10 +2,12 @@
 //! known truth (hw-sim), timed. The last output line is one JSON object
 //! (fields in docs/performance.md); earlier lines are for people.
 
-use crate::estimator::{self, ChannelData, EstimatorConfig, HeldOut, Priors, ScatteringModel};
-use crate::image::{Plane, Rect};
 use anyhow::{bail, Context};
 use hw_sim::synthetic::{self, DatasetConfig, Field, MaterialConfig, Renderer};
+use scatterscan::estimator::{
+    self, ChannelData, EstimatorConfig, HeldOut, Priors, ScatteringModel,
+};
+use scatterscan::image::{Plane, Rect};
 use serde::Serialize;
 use std::time::Instant;
 

@@ -8,11 +8,11 @@ use std::time::Duration;
 
 use anyhow::{bail, Context};
 
-use crate::config::{CameraBackendKind, Config};
-use crate::projector::calibrate::{
+use scatterscan::config::{CameraBackendKind, Config};
+use scatterscan::projector::calibrate::{
     measure_latency, measure_response, LatencyOptions, ProjectorCalibration, ResponseOptions,
 };
-use crate::rig::{RigOptions, RigParts};
+use scatterscan::rig::{RigOptions, RigParts};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -126,7 +126,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     let json = serde_json::to_string_pretty(&calibration)?;
     match &args.out {
-        Some(path) => crate::session::atomic::write_atomic(path, (json + "\n").as_bytes())
+        Some(path) => scatterscan::session::atomic::write_atomic(path, (json + "\n").as_bytes())
             .with_context(|| format!("writing {}", path.display()))?,
         None => println!("{json}"),
     }

@@ -1,7 +1,7 @@
 //! `scatterscan cameras [--json]`: every camera each compiled-in backend
 //! finds, and which backends this build has.
 
-use crate::camera::{self, CameraBackend, CameraListing};
+use scatterscan::camera::{self, CameraBackend, CameraListing};
 use serde::Serialize;
 
 #[derive(clap::Args, Debug)]
@@ -119,7 +119,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::{Camera, CameraError};
+    use scatterscan::camera::{Camera, CameraError};
 
     struct Broken;
 

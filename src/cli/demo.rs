@@ -8,15 +8,15 @@
 //! `relit_rel_rmse` (uniform light over the ROI), `session` (the material session's
 //! directory), and the other figures printed above it.
 
-use crate::config::{ClockKind, Config, EstimatorInput};
-use crate::engine::job::{JobState, JobStatus};
-use crate::engine::process;
-use crate::engine::request::{EstimatorSettings, ReferenceRequest, ScanRequest};
-use crate::engine::Service;
-use crate::estimator::ScatteringModel;
-use crate::session::Session;
-use crate::truth::{self, RelitErrors};
 use anyhow::{bail, Context};
+use scatterscan::config::{ClockKind, Config, EstimatorInput};
+use scatterscan::engine::job::{JobState, JobStatus};
+use scatterscan::engine::process;
+use scatterscan::engine::request::{EstimatorSettings, ReferenceRequest, ScanRequest};
+use scatterscan::engine::Service;
+use scatterscan::estimator::ScatteringModel;
+use scatterscan::session::Session;
+use scatterscan::truth::{self, RelitErrors};
 use serde_json::{json, Value};
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;

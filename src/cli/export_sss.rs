@@ -1,14 +1,14 @@
 //! `scatterscan export-sss SESSION --out FILE.sss`: the estimate stored in a
 //! session as a LinSSS `.sss` file: the same bytes the engine stores as
 //! `results/estimate.sss` after every estimation
-//! ([`crate::engine::process::SSS_FILE`]), for sessions estimated before
+//! ([`scatterscan::engine::process::SSS_FILE`]), for sessions estimated before
 //! that file existed or to put it elsewhere. Written atomically. The last
 //! output line is one JSON object: `session`, `out`, `channels`,
 //! `gaussians`, `width`, `height`.
 
-use crate::engine::process;
-use crate::session::atomic::write_atomic;
 use anyhow::Context;
+use scatterscan::engine::process;
+use scatterscan::session::atomic::write_atomic;
 use serde_json::json;
 use std::path::PathBuf;
 

@@ -1,9 +1,9 @@
 //! `scatterscan patterns --out DIR`: every projector pattern as an 8-bit
 //! grey PNG named by its id, plus `index.json` (layout in docs/patterns.md).
 
-use crate::image::Rect;
-use crate::patterns::{self, PatternId, PatternKind, SEPARATION_CYCLES};
 use anyhow::{bail, Context};
+use scatterscan::image::Rect;
+use scatterscan::patterns::{self, PatternId, PatternKind, SEPARATION_CYCLES};
 use serde::Serialize;
 use std::fs;
 use std::io::BufWriter;
@@ -94,7 +94,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut entries = Vec::new();
     for id in patterns::all_patterns() {
         let file = format!("{id}.png");
-        let image = id.render(args.width, args.height, region)?;
+        let image = patterns::render(&id, args.width, args.height, region)?;
         let path = args.out.join(&file);
         write_png(&path, args.width, args.height, &image.data)
             .with_context(|| format!("writing pattern {id} to {}", path.display()))?;

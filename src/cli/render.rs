@@ -1,6 +1,6 @@
 //! `scatterscan render SESSION --light SPEC --out FILE.exr [--appearance
 //! subsurface|total]`: the image a stored estimate predicts under an
-//! incident light ([`crate::estimator::relight_as`], eq. 8 on the ROI, no
+//! incident light ([`scatterscan::estimator::relight_as`], eq. 8 on the ROI, no
 //! light or material outside it): the subsurface light (the default, what
 //! the estimate is for), or the total appearance, the subsurface light plus
 //! the surface reflection `ρ ⊙ E`. The total appearance needs the surface
@@ -51,14 +51,14 @@
 //! `session`.
 
 use crate::cli::exit::{Exit, ExitContext};
-use crate::engine::process::{self, StoredEstimate};
-use crate::estimator::{relight_as, Appearance};
-use crate::image::Plane;
-use crate::light::{self, Light};
-use crate::session::atomic::write_atomic;
-use crate::session::exr_io::encode_planes;
-use crate::session::{read_planes_file, Session};
 use anyhow::{bail, Context};
+use scatterscan::engine::process::{self, StoredEstimate};
+use scatterscan::estimator::{relight_as, Appearance};
+use scatterscan::image::Plane;
+use scatterscan::light::{self, Light};
+use scatterscan::session::atomic::write_atomic;
+use scatterscan::session::exr_io::encode_planes;
+use scatterscan::session::{read_planes_file, Session};
 use serde_json::json;
 use std::fs::File;
 use std::io::BufReader;

@@ -1,5 +1,5 @@
 //! `scatterscan replay SESSION [--out DIR]`: the command line of
-//! [`crate::engine::replay`] (HDR merge, separation and estimation run
+//! [`scatterscan::engine::replay`] (HDR merge, separation and estimation run
 //! again, offline, from what a session recorded, and compared with it).
 //! This module parses the flags, prints the comparison and maps failures
 //! to exit statuses. User guide: `docs/replay.md`.
@@ -7,16 +7,14 @@
 //! Estimator settings, lowest first: the config's `[estimator]` section
 //! (`--config`, else the defaults), the session's `extra.estimate`, the
 //! `settings` of its stored results, `--estimator FILE`, `--gaussians`
-//! ([`crate::engine::settings`]).
+//! ([`scatterscan::engine::settings`]).
 
 use crate::cli::exit::{mark, Exit, ExitContext};
-use crate::engine::replay::{Replay, ReplayError, ReplayErrorKind, ReplayReport};
-use crate::engine::request::EstimatorSettings;
-use crate::engine::settings::SettingsLayer;
+use scatterscan::engine::replay::{Replay, ReplayError, ReplayErrorKind, ReplayReport};
+use scatterscan::engine::request::EstimatorSettings;
+use scatterscan::engine::settings::SettingsLayer;
 use serde_json::json;
 use std::path::PathBuf;
-
-pub use crate::engine::replay::REPLAYED_FROM;
 
 #[derive(clap::Args, Debug)]
 #[command(

@@ -2,10 +2,10 @@
 //! service. Without a config file it runs on the simulated rig and says so.
 
 use crate::cli::exit::{Exit, ExitContext};
-use crate::config::Config;
-use crate::engine::Service;
-use crate::http::{self, AppState};
 use anyhow::{bail, Context};
+use scatterscan::config::Config;
+use scatterscan::engine::Service;
+use scatterscan::http::{self, AppState};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -33,7 +33,7 @@ pub fn init_logging(json: bool) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     // Under systemd: native journal entries, span fields kept as fields.
-    if let Some(journal) = crate::notify::journald_layer() {
+    if let Some(journal) = scatterscan::notify::journald_layer() {
         use tracing_subscriber::layer::SubscriberExt as _;
         use tracing_subscriber::util::SubscriberInitExt as _;
         let _ = tracing_subscriber::registry()

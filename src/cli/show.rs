@@ -7,12 +7,14 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 
-use crate::clock::SystemClock;
-use crate::image::Rect;
-use crate::patterns::{default_region, PatternId};
-use crate::projector::monitor::MonitorChoice;
-use crate::projector::window::{list_monitors, DisplayBackend, WindowConfig, WindowProjector};
-use crate::projector::Projector;
+use scatterscan::clock::SystemClock;
+use scatterscan::image::Rect;
+use scatterscan::patterns::{self, default_region, PatternId};
+use scatterscan::projector::monitor::MonitorChoice;
+use scatterscan::projector::window::{
+    list_monitors, DisplayBackend, WindowConfig, WindowProjector,
+};
+use scatterscan::projector::Projector;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -71,8 +73,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .with_context(|| format!("opening the projector window on monitor {}", args.monitor))?;
     let (w, h) = (projector.info().width, projector.info().height);
     let region = args.region.unwrap_or_else(|| default_region(w, h));
-    let image = id
-        .render(w, h, region)
+    let image = patterns::render(&id, w, h, region)
         .with_context(|| format!("rendering {id} for the {w}x{h} projector"))?;
     projector
         .show(&image)

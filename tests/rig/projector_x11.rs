@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use crate::x11_harness::{prerequisite, ChildIo, ChildSession, XServer};
 use scatterscan::clock::SystemClock;
-use scatterscan::patterns::{default_region, PatternId};
+use scatterscan::patterns::{self, default_region, PatternId};
 use scatterscan::projector::offscreen::OffscreenProjector;
 use scatterscan::projector::window::{Confirm, WindowConfig, WindowProjector};
 use scatterscan::projector::{Projector, ProjectorError, ProjectorImage};
@@ -50,7 +50,7 @@ fn test_patterns(width: usize, height: usize) -> Vec<(String, ProjectorImage)> {
         let pattern: PatternId = id.parse().expect("a documented pattern id");
         (
             id.to_string(),
-            pattern.render(width, height, region).expect("region fits"),
+            patterns::render(&pattern, width, height, region).expect("region fits"),
         )
     })
     .collect();
@@ -637,9 +637,7 @@ fn show_command_holds_the_pattern_until_the_window_is_closed() {
         .spawn()
         .unwrap();
     let expected: PatternId = "est-x-c04-p045".parse().unwrap();
-    let expected = expected
-        .render(1280, 800, default_region(1280, 800))
-        .unwrap();
+    let expected = patterns::render(&expected, 1280, 800, default_region(1280, 800)).unwrap();
     let t0 = Instant::now();
     loop {
         let shot = screenshot(&display, 0, 0, 1280, 800);
@@ -772,7 +770,7 @@ fn child_closed_loop() {
     let mut means = Vec::new();
     for id in sequence {
         let pattern: PatternId = id.parse().unwrap();
-        let image = pattern.render(1280, 800, region).unwrap();
+        let image = patterns::render(&pattern, 1280, 800, region).unwrap();
         projector
             .show(&image)
             .unwrap_or_else(|e| panic!("show {id}: {e}"));
@@ -1062,7 +1060,7 @@ fn check_stripe_phases(
                     "{what} {id}: stripes at {depth:.2} modulation, not visible"
                 );
                 let pattern: PatternId = id.parse().unwrap();
-                let raster = pattern.render(pw, ph, region).unwrap();
+                let raster = patterns::render(&pattern, pw, ph, region).unwrap();
                 let inside: Vec<f32> = (region.y..region.y + region.height)
                     .flat_map(|y| &raster.data[y * pw + region.x..y * pw + region.x + region.width])
                     .map(|&v| f32::from(v))

@@ -8,7 +8,7 @@ use crate::service_support;
 
 use crate::service_support::{final_status, last_json, run_cli, Server};
 use scatterscan::estimator::sss::read_sss;
-use scatterscan::patterns::PatternId;
+use scatterscan::patterns::{self, PatternId};
 use scatterscan::session::exr_io::decode_planes;
 use scatterscan::session::Manifest;
 use serde_json::Value;
@@ -85,13 +85,13 @@ fn sim_rig(manifest: &Manifest, seed: u64) -> hw_sim::Rig {
 
 fn raster(manifest: &Manifest, id: &str) -> hw_sim::GreyRaster {
     let pattern: PatternId = id.parse().expect("pattern id");
-    let img = pattern
-        .render(
-            manifest.rig.projector.width,
-            manifest.rig.projector.height,
-            manifest.rig.pattern_region,
-        )
-        .expect("render");
+    let img = patterns::render(
+        &pattern,
+        manifest.rig.projector.width,
+        manifest.rig.projector.height,
+        manifest.rig.pattern_region,
+    )
+    .expect("render");
     hw_sim::GreyRaster {
         width: img.width,
         height: img.height,

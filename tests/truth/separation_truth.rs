@@ -36,7 +36,7 @@ use crate::engine_support;
 use scatterscan::config::Config;
 use scatterscan::engine::request::ScanRequest;
 use scatterscan::hdr::SensorModel;
-use scatterscan::patterns::{estimation_patterns, separation_group, Axis, PatternId};
+use scatterscan::patterns::{self, estimation_patterns, separation_group, Axis, PatternId};
 use scatterscan::session::Session;
 use std::time::Instant;
 
@@ -45,13 +45,13 @@ const FREQUENCIES: [u32; 4] = [4, 8, 16, 32];
 
 fn raster(id: PatternId, session: &Session) -> hw_sim::GreyRaster {
     let rig = session.rig();
-    let img = id
-        .render(
-            rig.projector.width,
-            rig.projector.height,
-            rig.pattern_region,
-        )
-        .expect("render a protocol pattern");
+    let img = patterns::render(
+        &id,
+        rig.projector.width,
+        rig.projector.height,
+        rig.pattern_region,
+    )
+    .expect("render a protocol pattern");
     hw_sim::GreyRaster {
         width: img.width,
         height: img.height,

@@ -243,7 +243,7 @@ impl Projector for OffscreenProjector {
     }
 
     fn show(&mut self, image: &ProjectorImage) -> Result<(), ProjectorError> {
-        image.check_size(&self.info)?;
+        self.info.check_image(image)?;
         let _span = tracing::debug_span!("projector_show", backend = "offscreen").entered();
         self.renderer.upload(&self.ctx, image)?;
         let frame = self.render_and_read()?;

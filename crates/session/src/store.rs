@@ -25,9 +25,9 @@ use super::manifest::{
 use super::names::{
     hdr_name, raw_frame_name, separated_name, validate_component, validate_relative_path,
 };
-use crate::camera::{PixelFormat, RawFrame};
-use crate::image::Plane;
 use chrono::{DateTime, Utc};
+use scatterscan_types::frame::{PixelFormat, RawFrame};
+use scatterscan_types::image::Plane;
 use std::collections::HashMap;
 use std::fs::{self, File, OpenOptions};
 use std::io;

@@ -12,48 +12,7 @@ mod serde_secs;
 pub mod window;
 pub mod x11_screen;
 
-/// An 8-bit grey raster the size of the projector, row-major. The same value
-/// drives the red, green and blue sub-pixels.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ProjectorImage {
-    pub width: usize,
-    pub height: usize,
-    pub data: Vec<u8>,
-}
-
-impl ProjectorImage {
-    /// Every pixel `value`.
-    pub fn filled(width: usize, height: usize, value: u8) -> Self {
-        ProjectorImage {
-            width,
-            height,
-            data: vec![value; width * height],
-        }
-    }
-
-    /// `Ok` when this image has exactly the projector's size and a
-    /// consistent buffer; projectors never scale.
-    pub fn check_size(&self, info: &ProjectorInfo) -> Result<(), ProjectorError> {
-        if self.width != info.width || self.height != info.height {
-            return Err(ProjectorError::SizeMismatch {
-                got_w: self.width,
-                got_h: self.height,
-                want_w: info.width,
-                want_h: info.height,
-            });
-        }
-        if self.data.len() != self.width * self.height {
-            return Err(ProjectorError::Backend(format!(
-                "pattern image {}x{} has {} bytes, expected {}",
-                self.width,
-                self.height,
-                self.data.len(),
-                self.width * self.height
-            )));
-        }
-        Ok(())
-    }
-}
+pub use scatterscan_types::projector_image::ProjectorImage;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ProjectorInfo {
@@ -61,6 +20,31 @@ pub struct ProjectorInfo {
     pub name: String,
     pub width: usize,
     pub height: usize,
+}
+
+impl ProjectorInfo {
+    /// `Ok` when `image` has exactly this projector's size and a
+    /// consistent buffer; projectors never scale.
+    pub fn check_image(&self, image: &ProjectorImage) -> Result<(), ProjectorError> {
+        if image.width != self.width || image.height != self.height {
+            return Err(ProjectorError::SizeMismatch {
+                got_w: image.width,
+                got_h: image.height,
+                want_w: self.width,
+                want_h: self.height,
+            });
+        }
+        if image.data.len() != image.width * image.height {
+            return Err(ProjectorError::Backend(format!(
+                "pattern image {}x{} has {} bytes, expected {}",
+                image.width,
+                image.height,
+                image.data.len(),
+                image.width * image.height
+            )));
+        }
+        Ok(())
+    }
 }
 
 #[derive(Debug, thiserror::Error)]

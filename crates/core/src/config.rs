@@ -9,6 +9,8 @@ use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
+pub use scatterscan_types::estimate::EstimatorInput;
+
 /// The port `serve` listens on unless told otherwise ("7878" has no meaning
 /// beyond being unassigned and easy to type).
 pub const DEFAULT_PORT: u16 = 7878;
@@ -179,38 +181,6 @@ impl Default for CaptureConfig {
             pixel_pitch_mm: 0.05,
             margin_mm: DEFAULT_MARGIN_MM,
         }
-    }
-}
-
-/// Which material images the estimator fits.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum EstimatorInput {
-    /// The 128 product images as captured (surface plus subsurface light),
-    /// with a surface reflectance fitted beside the Gaussians and the
-    /// products' irradiance measured on the reference plate: no
-    /// separation step, so none of its bias (`docs/estimator.md`).
-    #[default]
-    Total,
-    /// The paper's path: the 32 global images of the fast direct/global
-    /// separation. Kept for comparison and for sessions without the
-    /// reference plate's product images.
-    Separated,
-}
-
-impl std::fmt::Display for EstimatorInput {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            EstimatorInput::Total => "total",
-            EstimatorInput::Separated => "separated",
-        })
-    }
-}
-
-impl EstimatorInput {
-    /// What sessions estimated before the choice existed used.
-    pub fn recorded_default() -> Self {
-        EstimatorInput::Separated
     }
 }
 

@@ -105,7 +105,7 @@ impl Projector for MemoryProjector {
     }
 
     fn show(&mut self, image: &ProjectorImage) -> Result<(), ProjectorError> {
-        image.check_size(&self.info)?;
+        self.info.check_image(image)?;
         {
             let mut frames =
                 self.screen.frames.lock().map_err(|_| {

@@ -11,7 +11,6 @@
 
 use super::atomic::write_atomic_with;
 use super::error::{Result, SessionError};
-use crate::image::Plane;
 use exr::image::{AnyChannel, AnyChannels, Encoding, FlatSamples, Image, Layer};
 use exr::meta::attribute::SampleType;
 use exr::meta::header::Header;
@@ -19,6 +18,7 @@ use exr::meta::header::LayerAttributes;
 use exr::prelude::{
     Blocks, Compression, LineOrder, ReadChannels, ReadLayers, SmallVec, WritableImage,
 };
+use scatterscan_types::image::Plane;
 use std::io::{Cursor, Write};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;

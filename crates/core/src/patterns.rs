@@ -7,15 +7,16 @@
 //! the two in step, because sessions on disk name frames by these ids.
 //!
 //! Every pattern is separable, `value(x, y) = f_x(x) · f_y(y)`, which is what
-//! lets [`PatternId::render`] evaluate two 1-D profiles instead of a sine per
+//! lets [`render`] evaluate two 1-D profiles instead of a sine per
 //! projector pixel.
 
 use crate::image::Rect;
 use crate::projector::ProjectorImage;
-use serde::{Deserialize, Serialize};
 use std::f64::consts::TAU;
-use std::fmt;
-use std::str::FromStr;
+
+pub use scatterscan_types::pattern::{
+    Axis, EstimationPattern, PatternId, PatternIdError, PatternKind, SeparationPattern,
+};
 
 /// Cycles across the region of the estimation sinusoids.
 pub const ESTIMATION_CYCLES: [u32; 4] = [4, 8, 16, 32];
@@ -30,113 +31,6 @@ pub const SEPARATION_SHIFTS_DEG: [u32; 4] = [0, 90, 180, 270];
 /// their sinusoid.
 pub const STANDALONE_SEPARATION_AXIS: Axis = Axis::X;
 
-/// The image axis a pattern varies along (x: columns, y: rows).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Axis {
-    X,
-    Y,
-}
-
-impl Axis {
-    pub fn perpendicular(self) -> Axis {
-        match self {
-            Axis::X => Axis::Y,
-            Axis::Y => Axis::X,
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Axis::X => "x",
-            Axis::Y => "y",
-        }
-    }
-}
-
-impl fmt::Display for Axis {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-/// `0.5 + 0.5·sin(2π·cycles·u + phase)` along `axis`, constant across it.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-pub struct EstimationPattern {
-    pub axis: Axis,
-    pub cycles: u32,
-    pub phase_deg: u32,
-}
-
-impl EstimationPattern {
-    /// The sinusoid at normalised coordinate `u` (0..1 across the region).
-    pub fn profile(&self, u: f64) -> f64 {
-        0.5 + 0.5
-            * (TAU * f64::from(self.cycles) * u + f64::from(self.phase_deg).to_radians()).sin()
-    }
-}
-
-/// A 50%-duty binary square wave of [`SEPARATION_CYCLES`] cycles along
-/// `axis`, shifted by `shift_deg` degrees of its period.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-pub struct SeparationPattern {
-    pub axis: Axis,
-    pub shift_deg: u32,
-}
-
-impl SeparationPattern {
-    /// Whether pixel `i` of `extent` pixels along the axis is lit: lit iff
-    /// `frac(64·(i + 0.5)/extent + shift/360) < 1/2`.
-    ///
-    /// Evaluated in integers (everything scaled by `720·extent`) so the duty
-    /// cycle is exact and shifts 0/180 (90/270) are exact complements: with
-    /// the four shifts every pixel is lit in exactly two of them, whatever
-    /// the region size, which the separation's max/min relies on.
-    pub fn is_lit(&self, i: usize, extent: usize) -> bool {
-        let extent = extent as u128;
-        let period = 720 * extent;
-        let phase = 360 * u128::from(SEPARATION_CYCLES) * (2 * i as u128 + 1)
-            + 2 * extent * u128::from(self.shift_deg);
-        phase % period < period / 2
-    }
-}
-
-/// What a pattern is, for indexes and session manifests.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum PatternKind {
-    Black,
-    White,
-    Estimation,
-    Separation,
-    Product,
-}
-
-/// One projector pattern, named by a stable id (see `docs/patterns.md`):
-/// `black`, `white`, `est-x-c04-p045`, `sep-x-s090`,
-/// `est-x-c04-p045+sep-y-s090`. Serialised as its id string.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum PatternId {
-    Black,
-    White,
-    Estimation(EstimationPattern),
-    Separation(SeparationPattern),
-    /// An estimation sinusoid times the separation square wave along the
-    /// perpendicular axis (the only orientation the protocol uses, so the
-    /// type cannot express another).
-    Product {
-        estimation: EstimationPattern,
-        shift_deg: u32,
-    },
-}
-
-#[derive(Debug, thiserror::Error, PartialEq, Eq)]
-#[error("invalid pattern id {id:?}: {reason}")]
-pub struct PatternIdError {
-    pub id: String,
-    pub reason: String,
-}
-
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 pub enum PatternError {
     #[error("pattern region {region:?} does not fit in the {width}x{height} projector raster (or is empty)")]
@@ -147,277 +41,94 @@ pub enum PatternError {
     },
 }
 
-impl PatternId {
-    pub fn kind(&self) -> PatternKind {
-        match self {
-            PatternId::Black => PatternKind::Black,
-            PatternId::White => PatternKind::White,
-            PatternId::Estimation(_) => PatternKind::Estimation,
-            PatternId::Separation(_) => PatternKind::Separation,
-            PatternId::Product { .. } => PatternKind::Product,
-        }
-    }
+/// The sinusoid of `e` at normalised coordinate `u` (0..1 across the region).
+pub fn sinusoid(e: &EstimationPattern, u: f64) -> f64 {
+    0.5 + 0.5 * (TAU * f64::from(e.cycles) * u + f64::from(e.phase_deg).to_radians()).sin()
+}
 
-    /// The sinusoid this pattern carries, if any.
-    pub fn estimation(&self) -> Option<EstimationPattern> {
-        match *self {
-            PatternId::Estimation(e) | PatternId::Product { estimation: e, .. } => Some(e),
-            _ => None,
-        }
-    }
+/// Whether pixel `i` of `s`'s `extent` pixels along the axis is lit: lit iff
+/// `frac(64·(i + 0.5)/extent + shift/360) < 1/2`.
+///
+/// Evaluated in integers (everything scaled by `720·extent`) so the duty
+/// cycle is exact and shifts 0/180 (90/270) are exact complements: with
+/// the four shifts every pixel is lit in exactly two of them, whatever
+/// the region size, which the separation's max/min relies on.
+pub fn is_lit(s: &SeparationPattern, i: usize, extent: usize) -> bool {
+    let extent = extent as u128;
+    let period = 720 * extent;
+    let phase = 360 * u128::from(SEPARATION_CYCLES) * (2 * i as u128 + 1)
+        + 2 * extent * u128::from(s.shift_deg);
+    phase % period < period / 2
+}
 
-    /// The square wave this pattern carries, if any.
-    pub fn separation(&self) -> Option<SeparationPattern> {
-        match *self {
-            PatternId::Separation(s) => Some(s),
-            PatternId::Product {
-                estimation,
-                shift_deg,
-            } => Some(SeparationPattern {
-                axis: estimation.axis.perpendicular(),
-                shift_deg,
-            }),
-            _ => None,
-        }
-    }
-
-    /// The factor of the pattern along `axis` at pixel `i` of `extent`.
-    fn factor(&self, axis: Axis, i: usize, extent: usize) -> f64 {
-        let u = (i as f64 + 0.5) / extent as f64;
-        match self {
-            PatternId::Black => 0.0,
-            PatternId::White => 1.0,
-            _ => {
-                let mut f = 1.0;
-                if let Some(e) = self.estimation().filter(|e| e.axis == axis) {
-                    f *= e.profile(u);
-                }
-                if let Some(s) = self.separation().filter(|s| s.axis == axis) {
-                    f *= if s.is_lit(i, extent) { 1.0 } else { 0.0 };
-                }
-                f
+/// The factor of pattern `id` along `axis` at pixel `i` of `extent`.
+fn factor(id: &PatternId, axis: Axis, i: usize, extent: usize) -> f64 {
+    let u = (i as f64 + 0.5) / extent as f64;
+    match id {
+        PatternId::Black => 0.0,
+        PatternId::White => 1.0,
+        _ => {
+            let mut f = 1.0;
+            if let Some(e) = id.estimation().filter(|e| e.axis == axis) {
+                f *= sinusoid(&e, u);
             }
-        }
-    }
-
-    /// Analytic value in [0, 1] at the centre of pixel (`x`, `y`) of a
-    /// `region_width` x `region_height` pattern region (region-local pixel
-    /// indices; 0 outside the region).
-    pub fn value(&self, x: usize, y: usize, region_width: usize, region_height: usize) -> f64 {
-        if x >= region_width || y >= region_height {
-            return 0.0;
-        }
-        self.factor(Axis::X, x, region_width) * self.factor(Axis::Y, y, region_height)
-    }
-
-    /// The 8-bit raster the projector shows: [`quantize`] of [`Self::value`]
-    /// inside `region`, 0 (black) outside it.
-    pub fn render(
-        &self,
-        projector_width: usize,
-        projector_height: usize,
-        region: Rect,
-    ) -> Result<ProjectorImage, PatternError> {
-        if !region.fits_in(projector_width, projector_height) {
-            return Err(PatternError::RegionOutside {
-                region,
-                width: projector_width,
-                height: projector_height,
-            });
-        }
-        let fx: Vec<f64> = (0..region.width)
-            .map(|i| self.factor(Axis::X, i, region.width))
-            .collect();
-        let fy: Vec<f64> = (0..region.height)
-            .map(|i| self.factor(Axis::Y, i, region.height))
-            .collect();
-        let mut data = vec![0u8; projector_width * projector_height];
-        for (j, &vy) in fy.iter().enumerate() {
-            let start = (region.y + j) * projector_width + region.x;
-            for (px, &vx) in data[start..start + region.width].iter_mut().zip(&fx) {
-                *px = quantize(vx * vy);
+            if let Some(s) = id.separation().filter(|s| s.axis == axis) {
+                f *= if is_lit(&s, i, extent) { 1.0 } else { 0.0 };
             }
+            f
         }
-        Ok(ProjectorImage {
+    }
+}
+
+/// Analytic value in [0, 1] at the centre of pixel (`x`, `y`) of a
+/// `region_width` x `region_height` pattern region (region-local pixel
+/// indices; 0 outside the region).
+pub fn value(id: &PatternId, x: usize, y: usize, region_width: usize, region_height: usize) -> f64 {
+    if x >= region_width || y >= region_height {
+        return 0.0;
+    }
+    factor(id, Axis::X, x, region_width) * factor(id, Axis::Y, y, region_height)
+}
+
+/// The 8-bit raster the projector shows: [`quantize`] of [`value`]
+/// inside `region`, 0 (black) outside it.
+pub fn render(
+    id: &PatternId,
+    projector_width: usize,
+    projector_height: usize,
+    region: Rect,
+) -> Result<ProjectorImage, PatternError> {
+    if !region.fits_in(projector_width, projector_height) {
+        return Err(PatternError::RegionOutside {
+            region,
             width: projector_width,
             height: projector_height,
-            data,
-        })
+        });
     }
+    let fx: Vec<f64> = (0..region.width)
+        .map(|i| factor(id, Axis::X, i, region.width))
+        .collect();
+    let fy: Vec<f64> = (0..region.height)
+        .map(|i| factor(id, Axis::Y, i, region.height))
+        .collect();
+    let mut data = vec![0u8; projector_width * projector_height];
+    for (j, &vy) in fy.iter().enumerate() {
+        let start = (region.y + j) * projector_width + region.x;
+        for (px, &vx) in data[start..start + region.width].iter_mut().zip(&fx) {
+            *px = quantize(vx * vy);
+        }
+    }
+    Ok(ProjectorImage {
+        width: projector_width,
+        height: projector_height,
+        data,
+    })
 }
 
 /// 8-bit projector level of a value in [0, 1]: `round(255·v)` (halves away
 /// from zero), values outside [0, 1] clamped first.
 pub fn quantize(v: f64) -> u8 {
     (255.0 * v.clamp(0.0, 1.0)).round() as u8
-}
-
-impl fmt::Display for EstimationPattern {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "est-{}-c{:02}-p{:03}",
-            self.axis, self.cycles, self.phase_deg
-        )
-    }
-}
-
-impl fmt::Display for SeparationPattern {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "sep-{}-s{:03}", self.axis, self.shift_deg)
-    }
-}
-
-impl fmt::Display for PatternId {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            PatternId::Black => f.write_str("black"),
-            PatternId::White => f.write_str("white"),
-            PatternId::Estimation(e) => e.fmt(f),
-            PatternId::Separation(s) => s.fmt(f),
-            PatternId::Product { estimation, .. } => {
-                let sep = self.separation().ok_or(fmt::Error)?;
-                write!(f, "{estimation}+{sep}")
-            }
-        }
-    }
-}
-
-/// Splits `"<prefix><axis>-<letter><digits>..."` pieces; returns the number
-/// after `letter` in `part`.
-fn parse_number(part: &str, letter: char, id: &str) -> Result<u32, PatternIdError> {
-    let digits = part.strip_prefix(letter).ok_or_else(|| PatternIdError {
-        id: id.to_string(),
-        reason: format!("expected `{letter}` followed by digits, found {part:?}"),
-    })?;
-    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
-        return Err(PatternIdError {
-            id: id.to_string(),
-            reason: format!("expected digits after `{letter}`, found {digits:?}"),
-        });
-    }
-    digits.parse().map_err(|_| PatternIdError {
-        id: id.to_string(),
-        reason: format!("number {digits:?} is too large"),
-    })
-}
-
-fn parse_axis(part: &str, id: &str) -> Result<Axis, PatternIdError> {
-    match part {
-        "x" => Ok(Axis::X),
-        "y" => Ok(Axis::Y),
-        _ => Err(PatternIdError {
-            id: id.to_string(),
-            reason: format!("axis must be `x` or `y`, found {part:?}"),
-        }),
-    }
-}
-
-fn parse_estimation(s: &str, id: &str) -> Result<EstimationPattern, PatternIdError> {
-    let fields: Vec<&str> = s.split('-').collect();
-    let [_, axis, cycles, phase] = fields[..] else {
-        return Err(PatternIdError {
-            id: id.to_string(),
-            reason: "an estimation pattern reads est-<x|y>-c<cycles>-p<phase>".into(),
-        });
-    };
-    let pattern = EstimationPattern {
-        axis: parse_axis(axis, id)?,
-        cycles: parse_number(cycles, 'c', id)?,
-        phase_deg: parse_number(phase, 'p', id)?,
-    };
-    if pattern.cycles == 0 {
-        return Err(PatternIdError {
-            id: id.to_string(),
-            reason: "cycles must be at least 1".into(),
-        });
-    }
-    if pattern.phase_deg >= 360 {
-        return Err(PatternIdError {
-            id: id.to_string(),
-            reason: format!("phase {} must be below 360 degrees", pattern.phase_deg),
-        });
-    }
-    Ok(pattern)
-}
-
-fn parse_separation(s: &str, id: &str) -> Result<SeparationPattern, PatternIdError> {
-    let fields: Vec<&str> = s.split('-').collect();
-    let [_, axis, shift] = fields[..] else {
-        return Err(PatternIdError {
-            id: id.to_string(),
-            reason: "a separation pattern reads sep-<x|y>-s<shift>".into(),
-        });
-    };
-    let pattern = SeparationPattern {
-        axis: parse_axis(axis, id)?,
-        shift_deg: parse_number(shift, 's', id)?,
-    };
-    if pattern.shift_deg >= 360 {
-        return Err(PatternIdError {
-            id: id.to_string(),
-            reason: format!("shift {} must be below 360 degrees", pattern.shift_deg),
-        });
-    }
-    Ok(pattern)
-}
-
-impl FromStr for PatternId {
-    type Err = PatternIdError;
-
-    fn from_str(id: &str) -> Result<Self, Self::Err> {
-        let err = |reason: String| PatternIdError {
-            id: id.to_string(),
-            reason,
-        };
-        let parsed = match id.split_once('+') {
-            Some((est, sep)) => {
-                if !est.starts_with("est-") || !sep.starts_with("sep-") {
-                    return Err(err("a product reads est-...+sep-...".into()));
-                }
-                let estimation = parse_estimation(est, id)?;
-                let separation = parse_separation(sep, id)?;
-                if separation.axis == estimation.axis {
-                    return Err(err(format!(
-                        "the separation square wave must be perpendicular to the sinusoid (sep-{}-...)",
-                        estimation.axis.perpendicular()
-                    )));
-                }
-                PatternId::Product {
-                    estimation,
-                    shift_deg: separation.shift_deg,
-                }
-            }
-            None if id == "black" => PatternId::Black,
-            None if id == "white" => PatternId::White,
-            None if id.starts_with("est-") => PatternId::Estimation(parse_estimation(id, id)?),
-            None if id.starts_with("sep-") => PatternId::Separation(parse_separation(id, id)?),
-            None => {
-                return Err(err(
-                    "expected black, white, est-..., sep-... or est-...+sep-...".into(),
-                ))
-            }
-        };
-        // One pattern, one spelling: ids name files and manifest entries.
-        let canonical = parsed.to_string();
-        if canonical != id {
-            return Err(err(format!("not in canonical form (write {canonical:?})")));
-        }
-        Ok(parsed)
-    }
-}
-
-impl Serialize for PatternId {
-    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
-        serializer.collect_str(self)
-    }
-}
-
-impl<'de> Deserialize<'de> for PatternId {
-    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
-        let id = String::deserialize(deserializer)?;
-        id.parse().map_err(serde::de::Error::custom)
-    }
 }
 
 /// The 32 estimation patterns: axis x then y; within an axis cycles 4, 8,
@@ -621,7 +332,7 @@ mod tests {
             est(Axis::Y, 32, 135),
             est(Axis::X, 16, 45),
         ] {
-            let img = PatternId::Estimation(e).render(W, H, region).unwrap();
+            let img = render(&PatternId::Estimation(e), W, H, region).unwrap();
             for y in 0..region.height {
                 for x in 0..region.width {
                     let (i, n) = match e.axis {
@@ -642,14 +353,16 @@ mod tests {
         let p0 = PatternId::Estimation(est(Axis::X, 4, 0));
         let p45 = PatternId::Estimation(est(Axis::X, 4, 45));
         for x in 0..256 - 64 {
-            let v = p0.value(x, 10, 256, 256);
-            assert!((v - p0.value(x + 64, 10, 256, 256)).abs() < 1e-12);
+            let v = value(&p0, x, 10, 256, 256);
+            assert!((v - value(&p0, x + 64, 10, 256, 256)).abs() < 1e-12);
             if x >= 8 {
                 // sin(2π·4·u + π/4) at x equals sin(2π·4·u') at x + 8.
-                assert!((p45.value(x, 3, 256, 256) - p0.value(x + 8, 3, 256, 256)).abs() < 1e-12);
+                assert!(
+                    (value(&p45, x, 3, 256, 256) - value(&p0, x + 8, 3, 256, 256)).abs() < 1e-12
+                );
             }
         }
-        let img = p0.render(256, 256, region).unwrap();
+        let img = render(&p0, 256, 256, region).unwrap();
         // Peaks of the quantised raster: 4 per row, one per period.
         let row: Vec<u8> = (0..256).map(|x| px(&img, x, 0)).collect();
         let peaks = (1..255)
@@ -670,7 +383,7 @@ mod tests {
                     axis: Axis::X,
                     shift_deg: shift,
                 };
-                let lit: Vec<bool> = (0..extent).map(|i| s.is_lit(i, extent)).collect();
+                let lit: Vec<bool> = (0..extent).map(|i| is_lit(&s, i, extent)).collect();
                 for (i, &l) in lit.iter().enumerate() {
                     assert_eq!(
                         l,
@@ -693,11 +406,11 @@ mod tests {
                 let lit_in = SEPARATION_SHIFTS_DEG
                     .iter()
                     .filter(|&&shift_deg| {
-                        SeparationPattern {
+                        let s = SeparationPattern {
                             axis: Axis::Y,
                             shift_deg,
-                        }
-                        .is_lit(i, extent)
+                        };
+                        is_lit(&s, i, extent)
                     })
                     .count();
                 assert_eq!(lit_in, 2, "pixel {i} of {extent}");
@@ -713,8 +426,8 @@ mod tests {
             shift_deg: 90,
         };
         for i in 0..255 {
-            assert_eq!(s90.is_lit(i, 256), s0.is_lit(i + 1, 256));
-            assert_eq!(s0.is_lit(i, 256), i % 4 < 2);
+            assert_eq!(is_lit(&s90, i, 256), is_lit(&s0, i + 1, 256));
+            assert_eq!(is_lit(&s0, i, 256), i % 4 < 2);
         }
     }
 
@@ -722,13 +435,13 @@ mod tests {
     fn products_are_sinusoid_times_perpendicular_square_wave() {
         let region = Rect::new(256, 16, 768, 768);
         for e in [est(Axis::X, 8, 90), est(Axis::Y, 4, 45)] {
-            let sin_img = PatternId::Estimation(e).render(W, H, region).unwrap();
+            let sin_img = render(&PatternId::Estimation(e), W, H, region).unwrap();
             for shift in SEPARATION_SHIFTS_DEG {
                 let p = PatternId::Product {
                     estimation: e,
                     shift_deg: shift,
                 };
-                let img = p.render(W, H, region).unwrap();
+                let img = render(&p, W, H, region).unwrap();
                 for y in 0..region.height {
                     for x in 0..region.width {
                         // The square wave runs along the axis perpendicular to the sinusoid.
@@ -752,12 +465,11 @@ mod tests {
     fn standalone_separation_patterns_vary_along_x_only() {
         let region = Rect::new(0, 0, 256, 128);
         for shift in SEPARATION_SHIFTS_DEG {
-            let img = PatternId::Separation(SeparationPattern {
+            let id = PatternId::Separation(SeparationPattern {
                 axis: STANDALONE_SEPARATION_AXIS,
                 shift_deg: shift,
-            })
-            .render(256, 128, region)
-            .unwrap();
+            });
+            let img = render(&id, 256, 128, region).unwrap();
             for y in 0..128 {
                 for x in 0..256 {
                     assert_eq!(px(&img, x, y), level(square(shift as f64, x, 256)));
@@ -770,7 +482,7 @@ mod tests {
     fn every_pattern_is_black_outside_the_region_and_placed_in_it() {
         let region = Rect::new(300, 100, 512, 384);
         for p in all_patterns() {
-            let img = p.render(W, H, region).unwrap();
+            let img = render(&p, W, H, region).unwrap();
             assert_eq!((img.width, img.height, img.data.len()), (W, H, W * H));
             for y in 0..H {
                 for x in 0..W {
@@ -786,7 +498,7 @@ mod tests {
         }
         // The region's first pixel is u = 0.5/512 of the sinusoid.
         let e = est(Axis::X, 32, 90);
-        let img = PatternId::Estimation(e).render(W, H, region).unwrap();
+        let img = render(&PatternId::Estimation(e), W, H, region).unwrap();
         assert_eq!(px(&img, 300, 100), level(sinus(32.0, 90.0, 0, 512)));
         assert_eq!(px(&img, 811, 483), level(sinus(32.0, 90.0, 511, 512)));
     }
@@ -799,7 +511,7 @@ mod tests {
             Rect::new(0, 700, 10, 101),
         ] {
             assert_eq!(
-                PatternId::White.render(W, H, region),
+                render(&PatternId::White, W, H, region),
                 Err(PatternError::RegionOutside {
                     region,
                     width: W,

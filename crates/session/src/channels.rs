@@ -22,7 +22,7 @@
 
 use super::error::{Result, SessionError};
 use super::exr_io::Planes;
-use crate::image::Plane;
+use scatterscan_types::image::Plane;
 use std::path::Path;
 
 pub const VALID: &str = "valid";

@@ -13,7 +13,7 @@
 use super::error::{Result, SessionError};
 use super::manifest::{json_error, json_message, Manifest};
 use super::names::raw_frame_name;
-use crate::camera::FrameMeta;
+use scatterscan_types::frame::FrameMeta;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::fs::{File, OpenOptions};

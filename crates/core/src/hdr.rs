@@ -9,7 +9,7 @@
 //! never from the sample itself: weighting a sample by its own value makes
 //! low draws count more than high ones and biases the mean.
 
-use crate::camera::{BayerPattern, PixelFormat, RawFrame};
+use crate::frame::{BayerPattern, PixelFormat, RawFrame};
 use crate::image::Plane;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -617,7 +617,7 @@ fn merge_pixel(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::{FrameMeta, FrameStatus};
+    use crate::frame::{FrameMeta, FrameStatus};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
     use rand_distr::{Distribution, Normal, Poisson};

@@ -7,9 +7,9 @@
 use super::atomic::write_atomic;
 use super::error::{Result, SessionError};
 use super::names::validate_component;
-use crate::camera::PixelFormat;
-use crate::image::Rect;
 use chrono::{DateTime, Utc};
+use scatterscan_types::frame::PixelFormat;
+use scatterscan_types::image::Rect;
 use serde::{Deserialize, Serialize};
 use std::collections::HashSet;
 use std::path::Path;
@@ -530,7 +530,7 @@ pub(crate) fn json_error(
 
 /// serde_json's message without the " at line L column C" it appends (we
 /// report those as separate fields).
-pub(crate) fn json_message(e: &serde_json::Error) -> String {
+pub fn json_message(e: &serde_json::Error) -> String {
     let msg = e.to_string();
     match msg.rfind(" at line ") {
         Some(i) => msg[..i].to_string(),

@@ -14,7 +14,7 @@ use crate::clock::{Clock, SystemClock};
 use crate::config::{CameraBackendKind, ClockKind, Config, ProjectorBackendKind, SimScene};
 use crate::hdr::SensorModel;
 use crate::image::Rect;
-use crate::patterns::PatternId;
+use crate::patterns::{self, PatternId};
 use crate::projector::memory::{MemoryProjector, MemoryTiming};
 use crate::projector::monitor::MonitorChoice;
 use crate::projector::offscreen::OffscreenProjector;
@@ -522,7 +522,7 @@ impl RigParts {
             pattern_region: config
                 .projector
                 .pattern_rect
-                .unwrap_or_else(|| crate::patterns::default_region(pinfo.width, pinfo.height)),
+                .unwrap_or_else(|| patterns::default_region(pinfo.width, pinfo.height)),
             captured,
             roi,
             plate_albedo: config.capture.plate_albedo.unwrap_or(0.99),
@@ -653,7 +653,8 @@ impl Rig {
         let projector = self.projector.clone();
         let clock = self.clock.clone();
         tokio::task::spawn_blocking(move || {
-            let image: ProjectorImage = id.render(w, h, region).map_err(|e| e.to_string())?;
+            let image: ProjectorImage =
+                patterns::render(&id, w, h, region).map_err(|e| e.to_string())?;
             let mut p = projector
                 .lock()
                 .map_err(|_| "projector lock poisoned".to_string())?;

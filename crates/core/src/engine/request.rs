@@ -6,6 +6,8 @@
 use crate::config::{self, Config, ConfigError, EstimatorInput};
 use serde::{Deserialize, Serialize};
 
+pub use scatterscan_types::estimate::EstimatorParams;
+
 pub mod schema;
 
 /// Body of `POST /v1/references`.
@@ -100,20 +102,6 @@ pub struct ResumeRequest {
     /// Run the estimator once a resumed material scan completes. Default:
     /// what the scan was started with.
     pub estimate: Option<bool>,
-}
-
-/// Fully resolved estimator settings.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct EstimatorParams {
-    /// Absent from settings recorded before the choice existed: those
-    /// estimates fitted the separated images.
-    #[serde(default = "EstimatorInput::recorded_default")]
-    pub input: EstimatorInput,
-    pub gaussians: usize,
-    pub heldout: usize,
-    pub max_outer_iterations: usize,
-    pub target_rel_residual: f64,
-    pub min_progress: f64,
 }
 
 pub const MAX_LABEL_LEN: usize = 200;

@@ -213,7 +213,7 @@ impl WindowProjector {
 
     /// Present `image` and confirm it is on screen; no settle wait.
     fn show_frame(&mut self, image: &ProjectorImage) -> Result<(), ProjectorError> {
-        image.check_size(&self.info)?;
+        self.info.check_image(image)?;
         if let Some(reason) = self.lost() {
             return Err(ProjectorError::Lost(reason));
         }
