@@ -164,6 +164,10 @@ fn main() {
             rig: rig.clone(),
             plan: plan.clone(),
             replay_from: ReplayFrom::Raw,
+            label: None,
+            capture: None,
+            estimator: None,
+            replayed_from: None,
             extra: serde_json::Map::new(),
         };
         let mut writer = SessionWriter::create(tmp.path(), start).expect("create session");

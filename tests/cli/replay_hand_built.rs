@@ -243,7 +243,9 @@ fn check_walkthrough(colours: &[&str]) {
     assert_eq!(rm["status"]["state"], "completed");
     let mm = manifest(&out.join(mat_id));
     assert_eq!(mm["status"]["state"], "completed");
-    assert_eq!(mm["extra"]["estimate"], line["estimator"]);
+    assert_eq!(mm["estimator"], line["estimator"]);
+    // What the hand-built manifest asked for stays its request.
+    assert_eq!(mm["extra"]["estimate"], *asked);
     let finished: chrono::DateTime<chrono::Utc> = mm["finished"].as_str().unwrap().parse().unwrap();
     assert_eq!(mm["runs"][0]["ended"], mm["finished"]);
     for f in [

@@ -81,6 +81,10 @@ fn start(id: &str, kind: SessionKind, plan: &[String], rig: Rig) -> SessionStart
         rig,
         plan: plan.to_vec(),
         replay_from: ReplayFrom::Raw,
+        label: None,
+        capture: None,
+        estimator: None,
+        replayed_from: None,
         extra: serde_json::Map::new(),
     }
 }
@@ -386,9 +390,9 @@ fn manifest_errors_name_file_and_field() {
     }
     restore();
 
-    edit_manifest(&dir, |v| v["format_version"] = serde_json::json!(2));
+    edit_manifest(&dir, |v| v["format_version"] = serde_json::json!(3));
     assert!(matches!(
-        expect(&["manifest.json", "format_version 2"]),
+        expect(&["manifest.json", "format_version 3", "reads 1 and 2"]),
         SessionError::UnsupportedVersion { .. }
     ));
     restore();

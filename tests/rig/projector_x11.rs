@@ -197,7 +197,7 @@ fn simulated_camera_watches_the_offscreen_projector() {
             .unwrap();
         let mut out = Vec::new();
         for id in ["black", "white", "est-x-c04-p000", "est-x-c04-p090"] {
-            rig.show(id, 0.0).await.unwrap();
+            rig.show(id.parse().unwrap(), 0.0).await.unwrap();
             let frame = rig.capture(0.1).await.unwrap();
             assert_eq!(
                 (frame.width, frame.height),

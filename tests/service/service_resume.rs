@@ -559,3 +559,79 @@ async fn a_run_failing_before_its_first_frame_ends_failed_with_its_reason() {
     assert!(runs[1].ended.is_some(), "{runs:?}");
     assert_eq!(session.manifest().finished, runs[1].ended);
 }
+
+/// The sessions of `tests/fixtures/format-1`: taken by scatterscan at
+/// session format 1 on the rig of [`FORMAT_1_RIG`], a plate and a material
+/// scan (2 Gaussians, at most 3 outer iterations, label `jade, format 1`)
+/// stopped by SIGTERM after 61 of its 129 frames.
+const FORMAT_1_MATERIAL: &str = "mat-20261223T135854Z-b5304c01";
+const FORMAT_1_RIG: &str = r#"
+[capture]
+default_roi_size = 8
+margin_mm = 0.0
+exposures_s = [0.004]
+settle_s = 0.02
+
+[sim]
+clock = "virtual"
+"#;
+
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let dest = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_tree(&entry.path(), &dest);
+        } else {
+            std::fs::copy(entry.path(), dest).unwrap();
+        }
+    }
+}
+
+/// A session from format 1 lists with its label, resumes with the settle
+/// time and estimator settings it was started with, and is rewritten as
+/// format 2 with them in their typed fields.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_format_1_session_resumes_as_it_was_started_and_is_rewritten_as_format_2() {
+    let _running = crate::beside_others();
+    let root = tempfile::tempdir().unwrap();
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/format-1/sessions");
+    copy_tree(&fixture, &root.path().join("sessions"));
+    let server = Server::start_at(root.path(), "", FORMAT_1_RIG);
+
+    let (s, list) = server.get("/v1/sessions").await;
+    assert_eq!(s, 200, "{list}");
+    let labels: Vec<&str> = list["sessions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|s| s["label"].as_str())
+        .collect();
+    assert_eq!(labels.len(), 2, "{list}");
+    assert!(labels.contains(&"jade, format 1") && labels.contains(&"plate, format 1"));
+
+    let events = resume(&server, FORMAT_1_MATERIAL).await;
+    assert_eq!(final_status(&events)["state"], "completed", "{events:?}");
+    let dir = server.state_dir().join(FORMAT_1_MATERIAL);
+    let session = Session::open(&dir).unwrap();
+    assert_eq!(session.journal().len(), 129);
+    let m = session.manifest();
+    assert_eq!(m.format_version, 2);
+    assert_eq!(m.label.as_deref(), Some("jade, format 1"));
+    assert_eq!(m.capture.as_ref().map(|c| c.settle_s), Some(0.02));
+    let recorded = m
+        .estimator
+        .as_ref()
+        .expect("the settings it was started with");
+    assert_eq!((recorded.gaussians, recorded.max_outer_iterations), (2, 3));
+    assert!(m.extra.is_empty(), "{:?}", m.extra);
+    let on_disk: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(on_disk["format_version"], 2);
+    assert!(on_disk.get("extra").is_none(), "{on_disk}");
+    // The estimate ran with them, not with the config's (8 Gaussians, 60 iterations).
+    let summary: Value = session.read_json(process::SUMMARY_FILE).unwrap();
+    assert_eq!(summary["settings"]["gaussians"], 2, "{summary}");
+    assert_eq!(summary["settings"]["max_outer_iterations"], 3, "{summary}");
+}

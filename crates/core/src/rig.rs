@@ -640,11 +640,8 @@ impl Rig {
         Ok(())
     }
 
-    /// Put `pattern` on the projector, then wait `settle_s` on the rig's clock.
-    pub async fn show(&mut self, pattern: &str, settle_s: f64) -> Result<(), String> {
-        let id: PatternId = pattern
-            .parse()
-            .map_err(|e: crate::patterns::PatternIdError| e.to_string())?;
+    /// Put pattern `id` on the projector, then wait `settle_s` on the rig's clock.
+    pub async fn show(&mut self, id: PatternId, settle_s: f64) -> Result<(), String> {
         let (w, h) = (
             self.template.projector.width,
             self.template.projector.height,

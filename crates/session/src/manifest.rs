@@ -8,14 +8,18 @@ use super::atomic::write_atomic;
 use super::error::{Result, SessionError};
 use super::names::validate_component;
 use chrono::{DateTime, Utc};
+use scatterscan_types::estimate::EstimatorParams;
 use scatterscan_types::frame::PixelFormat;
 use scatterscan_types::image::Rect;
 use serde::{Deserialize, Serialize};
 use std::collections::HashSet;
 use std::path::Path;
 
-/// The manifest format this build writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// The manifest format this build writes. It reads this one and
+/// [`FORMAT_VERSION_1`], which it migrates on read ([`migrate_from_1`]).
+pub const FORMAT_VERSION: u32 = 2;
+/// The first format: what a capture was started with lay in `extra`.
+pub const FORMAT_VERSION_1: u32 = 1;
 pub const MANIFEST_FILE: &str = "manifest.json";
 
 /// Most patterns a plan may hold (the paper's material scan has 129).
@@ -221,6 +225,20 @@ pub fn field_path(prefix: &str, inner: &serde_path_to_error::Path) -> String {
     }
 }
 
+/// How the service captured a session: what a resume reads to finish the
+/// capture as it was started.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CaptureRecord {
+    /// Wait after each pattern is shown, seconds.
+    pub settle_s: f64,
+    /// Whether a material scan estimates once its capture completes: with
+    /// [`Manifest::estimator`], or with the config's settings where a
+    /// format-1 session recorded none.
+    #[serde(default)]
+    pub estimate: bool,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Manifest {
@@ -243,6 +261,19 @@ pub struct Manifest {
     /// Pattern ids in capture order; each is taken at every exposure of the
     /// bracket.
     pub plan: Vec<String>,
+    /// Free text the session was started with (the request's `label`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub label: Option<String>,
+    /// How the service captured the session; absent in one built by hand.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub capture: Option<CaptureRecord>,
+    /// The resolved estimator settings of the session's estimate: what a
+    /// material scan was started with, or what a replay estimated with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimator: Option<EstimatorParams>,
+    /// The session directory a replay was made from (replays only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replayed_from: Option<String>,
     /// Free-form annotations (operator, sample name, renderer settings).
     #[serde(default, skip_serializing_if = "serde_json::Map::is_empty")]
     pub extra: serde_json::Map<String, serde_json::Value>,
@@ -490,6 +521,7 @@ impl Manifest {
                     .into()
             },
         )?;
+        self.validate_record(path)?;
         let n = self.plan.len();
         check(path, "plan", (1..=MAX_PLAN_LEN).contains(&n), || {
             format!("has {n} patterns; 1 to {MAX_PLAN_LEN} are allowed")
@@ -503,6 +535,37 @@ impl Manifest {
                 seen.insert(id.as_str()),
                 || format!("pattern {id:?} is planned twice"),
             )?;
+        }
+        Ok(())
+    }
+
+    /// The typed record of how the session was started: values JSON cannot
+    /// hold (non-finite floats) and an estimate no reference session has.
+    fn validate_record(&self, path: &Path) -> Result<()> {
+        if let Some(c) = &self.capture {
+            finite_in(
+                path,
+                "capture.settle_s",
+                c.settle_s,
+                0.0,
+                true,
+                3600.0,
+                true,
+            )?;
+            check(
+                path,
+                "capture.estimate",
+                !c.estimate || self.kind == SessionKind::Material,
+                || "only a material session is estimated".into(),
+            )?;
+        }
+        if let Some(e) = &self.estimator {
+            for (field, v) in [
+                ("estimator.target_rel_residual", e.target_rel_residual),
+                ("estimator.min_progress", e.min_progress),
+            ] {
+                check(path, field, v.is_finite(), || format!("{v} is not finite"))?;
+            }
         }
         Ok(())
     }
@@ -551,22 +614,82 @@ pub(crate) fn parse_manifest(path: &Path, bytes: &[u8]) -> Result<Manifest> {
             "must be a JSON object",
         ));
     };
-    match obj.get("format_version") {
+    let version = match obj.get("format_version") {
         None => return Err(SessionError::field(path, "format_version", "is missing")),
-        Some(v) if v.as_u64() == Some(u64::from(FORMAT_VERSION)) => {}
-        Some(v) => {
-            return Err(SessionError::UnsupportedVersion {
-                path: path.to_path_buf(),
-                found: v.to_string(),
-                supported: FORMAT_VERSION,
-            })
-        }
+        Some(v) => v.as_u64(),
+    };
+    if version == Some(u64::from(FORMAT_VERSION_1)) {
+        let migrated = migrate_from_1(obj.clone());
+        return serde_path_to_error::deserialize(migrated).map_err(|e| {
+            SessionError::field(path, field_path("", e.path()), e.inner().to_string())
+        });
+    }
+    if version != Some(u64::from(FORMAT_VERSION)) {
+        return Err(SessionError::UnsupportedVersion {
+            path: path.to_path_buf(),
+            found: obj["format_version"].to_string(),
+            supported: FORMAT_VERSION,
+        });
     }
     let mut de = serde_json::Deserializer::from_slice(bytes);
     serde_path_to_error::deserialize(&mut de).map_err(|e| {
         let field = e.path().to_string();
         json_error(path, e.inner(), Some(field))
     })
+}
+
+/// A format-1 manifest as format 2. Format 1 kept what the service
+/// started a capture with in `extra`: `label`, `settle_s`, `estimate` (the
+/// resolved settings, `null` for no estimate, absent in sessions from
+/// before it was recorded, which estimate with the config's settings) and a
+/// replay's `replayed_from`. These move to their typed fields. A hand-built
+/// session's `extra.estimate` (settings a replay is asked to use, often
+/// partial) is no capture record and stays where it is.
+pub fn migrate_from_1(
+    mut manifest: serde_json::Map<String, serde_json::Value>,
+) -> serde_json::Map<String, serde_json::Value> {
+    use serde_json::Value;
+    manifest.insert("format_version".into(), FORMAT_VERSION.into());
+    let is_material = manifest.get("kind").and_then(Value::as_str) == Some("material");
+    let Some(Value::Object(mut extra)) = manifest.remove("extra") else {
+        return manifest;
+    };
+    let mut take_string = |key: &str, extra: &mut serde_json::Map<String, Value>| {
+        if matches!(extra.get(key), Some(Value::String(_))) {
+            manifest.insert(key.into(), extra.remove(key).unwrap_or_default());
+        }
+    };
+    take_string("label", &mut extra);
+    take_string("replayed_from", &mut extra);
+    let resolved = |v: &Value| serde_json::from_value::<EstimatorParams>(v.clone()).is_ok();
+    let recorded = extra.get("estimate").filter(|v| resolved(v)).cloned();
+    if let Some(settle_s) = extra.get("settle_s").filter(|v| v.is_number()).cloned() {
+        let estimate = match extra.get("estimate") {
+            None => is_material,
+            Some(v) => !v.is_null(),
+        };
+        extra.remove("settle_s");
+        if recorded.is_some() || extra.get("estimate").is_some_and(Value::is_null) {
+            extra.remove("estimate");
+        }
+        manifest.insert(
+            "capture".into(),
+            serde_json::json!({ "settle_s": settle_s, "estimate": estimate }),
+        );
+    } else if recorded.is_some() && manifest.contains_key("replayed_from") {
+        extra.remove("estimate");
+    } else {
+        // Hand-built: its `extra.estimate` is a request, read by replay.
+        manifest.insert("extra".into(), Value::Object(extra));
+        return manifest;
+    }
+    if let Some(params) = recorded {
+        manifest.insert("estimator".into(), params);
+    }
+    if !extra.is_empty() {
+        manifest.insert("extra".into(), Value::Object(extra));
+    }
+    manifest
 }
 
 /// Reads and validates `dir/manifest.json`; `id` must equal the directory name.
@@ -676,5 +799,74 @@ mod tests {
             field(serde_json::json!({"gain": 1.0, "taps": [1.0, "x"]})),
             "rig.sensor_model.taps[1]"
         );
+    }
+
+    /// A manifest the format-1 service wrote (`tests/fixtures/format-1`,
+    /// taken with scatterscan at format 1), read by this build.
+    fn format_1(relative: &str) -> Manifest {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../tests/fixtures/format-1")
+            .join(relative);
+        let bytes = std::fs::read(&path).unwrap();
+        let m = parse_manifest(&path, &bytes).unwrap();
+        m.validate(&path, None).unwrap();
+        m
+    }
+
+    #[test]
+    fn a_format_1_capture_record_moves_to_its_typed_fields() {
+        let material = format_1("sessions/mat-20261223T135854Z-b5304c01/manifest.json");
+        assert_eq!(material.format_version, FORMAT_VERSION);
+        assert_eq!(material.label.as_deref(), Some("jade, format 1"));
+        let capture = material.capture.as_ref().unwrap();
+        assert_eq!((capture.settle_s, capture.estimate), (0.02, true));
+        let params = material.estimator.as_ref().unwrap();
+        assert_eq!((params.gaussians, params.max_outer_iterations), (2, 3));
+        assert!(material.extra.is_empty(), "{:?}", material.extra);
+        assert_eq!(material.replayed_from, None);
+
+        let plate = format_1("sessions/ref-20261223T135845Z-a9424700/manifest.json");
+        assert_eq!(plate.label.as_deref(), Some("plate, format 1"));
+        let capture = plate.capture.as_ref().unwrap();
+        assert_eq!((capture.settle_s, capture.estimate), (0.02, false));
+        assert_eq!(plate.estimator, None);
+
+        let replay = format_1("replay-manifest.json");
+        assert_eq!(
+            replay.replayed_from.as_deref(),
+            Some("sessions/ref-20261223T135845Z-a9424700")
+        );
+        assert_eq!(replay.capture, plate.capture);
+        assert!(replay.extra.is_empty(), "{:?}", replay.extra);
+    }
+
+    /// `extra` of a format-1 material manifest, migrated.
+    fn migrated(extra: serde_json::Value) -> serde_json::Map<String, serde_json::Value> {
+        let serde_json::Value::Object(m) = serde_json::json!({
+            "format_version": 1, "kind": "material", "extra": extra,
+        }) else {
+            unreachable!()
+        };
+        migrate_from_1(m)
+    }
+
+    #[test]
+    fn format_1_estimates_absent_null_and_asked_for_by_hand_are_told_apart() {
+        use serde_json::json;
+        // Before the settings were recorded: estimate, with the config's.
+        let m = migrated(json!({ "settle_s": 0.1 }));
+        assert_eq!(m["capture"], json!({ "settle_s": 0.1, "estimate": true }));
+        assert!(!m.contains_key("estimator") && !m.contains_key("extra"));
+        // Started without an estimate.
+        let m = migrated(json!({ "settle_s": 0.1, "estimate": null, "operator": "ak" }));
+        assert_eq!(m["capture"]["estimate"], json!(false));
+        assert_eq!(m["extra"], json!({ "operator": "ak" }));
+        // Built by hand: no capture; the settings asked for stay a request.
+        let asked = json!({ "gaussians": 3 });
+        let m = migrated(json!({ "estimate": asked, "label": "renderer" }));
+        assert!(!m.contains_key("capture"));
+        assert_eq!(m["label"], json!("renderer"));
+        assert_eq!(m["extra"], json!({ "estimate": asked }));
+        assert_eq!(m["format_version"], json!(FORMAT_VERSION));
     }
 }

@@ -19,13 +19,14 @@ use super::journal::{
     check_record, parse_journal, FrameRecord, JournalWriter, ParsedJournal, TornTail, JOURNAL_FILE,
 };
 use super::manifest::{
-    read_manifest, write_manifest, Manifest, ReplayFrom, Rig, Run, SessionKind, Status,
-    FORMAT_VERSION, MANIFEST_FILE,
+    read_manifest, write_manifest, CaptureRecord, Manifest, ReplayFrom, Rig, Run, SessionKind,
+    Status, FORMAT_VERSION, MANIFEST_FILE,
 };
 use super::names::{
     hdr_name, raw_frame_name, separated_name, validate_component, validate_relative_path,
 };
 use chrono::{DateTime, Utc};
+use scatterscan_types::estimate::EstimatorParams;
 use scatterscan_types::frame::{PixelFormat, RawFrame};
 use scatterscan_types::image::Plane;
 use std::collections::HashMap;
@@ -72,6 +73,10 @@ pub struct SessionStart {
     pub rig: Rig,
     pub plan: Vec<String>,
     pub replay_from: ReplayFrom,
+    pub label: Option<String>,
+    pub capture: Option<CaptureRecord>,
+    pub estimator: Option<EstimatorParams>,
+    pub replayed_from: Option<String>,
     pub extra: serde_json::Map<String, serde_json::Value>,
 }
 
@@ -709,6 +714,10 @@ impl SessionWriter {
             replay_from: start.replay_from,
             rig: start.rig,
             plan: start.plan,
+            label: start.label,
+            capture: start.capture,
+            estimator: start.estimator,
+            replayed_from: start.replayed_from,
             extra: start.extra,
         };
         let final_dir = root.join(&start.id);

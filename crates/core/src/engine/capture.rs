@@ -27,9 +27,11 @@ use super::request::EstimatorParams;
 use crate::camera::{CameraError, RawFrame};
 use crate::metrics::Metrics;
 use crate::notify::{Notifier, Watchdog};
+use crate::patterns::PatternId;
 use crate::rig::Rig;
 use crate::session::{
-    self, ReplayFrom, Session, SessionError, SessionKind, SessionStart, SessionWriter, Status,
+    self, CaptureRecord, ReplayFrom, Session, SessionError, SessionKind, SessionStart,
+    SessionWriter, Status,
 };
 use chrono::Utc;
 use std::collections::HashMap;
@@ -79,13 +81,6 @@ impl CaptureContext {
         }
     }
 }
-
-/// Key of the manifest's `extra` under which a material scan records the
-/// estimator settings it was started with (`null`: no estimate), so a
-/// resume finishes it the same way.
-pub const EXTRA_ESTIMATE: &str = "estimate";
-/// Key of the manifest's `extra` holding the settle time, seconds.
-pub const EXTRA_SETTLE: &str = "settle_s";
 
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {
@@ -163,26 +158,22 @@ fn session_start(spec: &CaptureSpec, plan: &Plan, template: &session::Rig) -> Se
     if let Some(a) = spec.plate_albedo {
         rig.plate_albedo = a;
     }
-    let mut extra = serde_json::Map::new();
-    if let Some(l) = &spec.label {
-        extra.insert("label".into(), l.clone().into());
-    }
-    extra.insert(EXTRA_SETTLE.into(), spec.settle_s.into());
-    if spec.kind == SessionKind::Material {
-        extra.insert(
-            EXTRA_ESTIMATE.into(),
-            serde_json::to_value(&spec.estimate).unwrap_or(serde_json::Value::Null),
-        );
-    }
     SessionStart {
         id: spec.session_id.clone(),
         kind: spec.kind,
         reference: spec.reference.clone(),
         created: Utc::now(),
         rig,
-        plan: plan.all_patterns().cloned().collect(),
+        plan: plan.all_patterns().map(PatternId::to_string).collect(),
         replay_from: ReplayFrom::Raw,
-        extra,
+        label: spec.label.clone(),
+        capture: Some(CaptureRecord {
+            settle_s: spec.settle_s,
+            estimate: spec.estimate.is_some(),
+        }),
+        estimator: spec.estimate.clone(),
+        replayed_from: None,
+        extra: serde_json::Map::new(),
     }
 }
 
@@ -312,7 +303,11 @@ async fn fail_unfinished_run(dir: PathBuf, reason: String) {
 
 /// The steps of `plan` whose frames `session` has not recorded, in plan order.
 fn missing_steps(plan: &Plan, session: &Session) -> Vec<Step> {
-    plan.missing(|pattern, exposure_index| session.frame(pattern, exposure_index).is_some())
+    plan.missing(|pattern, exposure_index| {
+        session
+            .frame(&pattern.to_string(), exposure_index)
+            .is_some()
+    })
 }
 
 /// Run blocking work off the async threads.
@@ -338,7 +333,7 @@ pub(crate) fn spawn_blocking_in_span<T: Send + 'static>(
 type StageResult = Result<Option<StopReason>, EngineError>;
 
 /// A pattern's whole bracket, on its way from the recorder to processing.
-type Bracket = (String, Vec<RawFrame>);
+type Bracket = (PatternId, Vec<RawFrame>);
 
 /// Take `steps` (a subset of `plan`, in plan order) into `writer`'s session.
 /// Returns the writer (so the caller records how the run ended) and how the
@@ -438,7 +433,7 @@ struct Recorder {
     frames_total: usize,
     /// Exposures recorded in this run of patterns whose bracket is not
     /// complete yet.
-    pending: HashMap<String, Vec<(usize, RawFrame)>>,
+    pending: HashMap<PatternId, Vec<(usize, RawFrame)>>,
 }
 
 impl Recorder {
@@ -462,13 +457,13 @@ impl Recorder {
     fn record(&mut self, t: Taken, brackets: &mpsc::Sender<Bracket>) -> Result<(), EngineError> {
         let step = &t.step;
         self.writer
-            .record_frame(&step.pattern, step.exposure_index, &t.frame)?;
+            .record_frame(&step.pattern.to_string(), step.exposure_index, &t.frame)?;
         // Announced only now: a client told of a frame finds it in the
         // session's journal.
         self.announce(&t);
-        let pattern = step.pattern.clone();
+        let pattern = step.pattern;
         self.pending
-            .entry(pattern.clone())
+            .entry(pattern)
             .or_default()
             .push((step.exposure_index, t.frame));
         if !t.closes_pattern {
@@ -497,7 +492,7 @@ impl Recorder {
                 }
             },
             Some(JobEvent::Frame {
-                pattern: step.pattern.clone(),
+                pattern: step.pattern.to_string(),
                 pattern_index: step.pattern_index + 1,
                 patterns_total: self.patterns_total,
                 exposure_index: step.exposure_index + 1,
@@ -512,12 +507,13 @@ impl Recorder {
 
     /// The whole bracket of `pattern`: what this run took, and what an
     /// earlier run took, read from the session.
-    fn bracket(&mut self, pattern: &str) -> Result<Vec<RawFrame>, EngineError> {
+    fn bracket(&mut self, pattern: &PatternId) -> Result<Vec<RawFrame>, EngineError> {
         let mut got = self.pending.remove(pattern).unwrap_or_default();
+        let name = pattern.to_string();
         (0..self.exposures)
             .map(|k| match got.iter().position(|(e, _)| *e == k) {
                 Some(i) => Ok(got.swap_remove(i).1),
-                None => Ok(self.writer.session().read_raw(pattern, k)?),
+                None => Ok(self.writer.session().read_raw(&name, k)?),
             })
             .collect()
     }
@@ -597,17 +593,20 @@ async fn capture_pattern(
     pace: &mut Pace,
     frame_tx: &mpsc::Sender<Taken>,
 ) -> StageResult {
-    let pattern = &group[0].pattern;
+    let pattern = group[0].pattern;
     ctx.watchdog
         .alive_for(Duration::from_secs_f64(plan.settle_s));
     rig.show(pattern, plan.settle_s)
         .await
         .map_err(|why| EngineError::Projector {
-            pattern: pattern.clone(),
+            pattern: pattern.to_string(),
             why,
         })?;
     pace.nominal_done_s += plan.settle_s;
-    job.update(|s| s.progress.current_pattern = Some(pattern.clone()), None);
+    job.update(
+        |s| s.progress.current_pattern = Some(pattern.to_string()),
+        None,
+    );
     for (k, step) in group.iter().enumerate() {
         if k > 0 {
             if let Some(stop) = job.stop_requested() {
@@ -662,7 +661,7 @@ async fn take_frame(
                 job.update(
                     |s| s.progress.frames_retried += 1,
                     Some(JobEvent::Retry {
-                        pattern: step.pattern.clone(),
+                        pattern: step.pattern.to_string(),
                         exposure_s: step.exposure_s,
                         attempt,
                         why: e.to_string(),
@@ -672,7 +671,7 @@ async fn take_frame(
             Err(e) => {
                 ctx.metrics.frames_failed.fetch_add(1, Ordering::Relaxed);
                 return Err(EngineError::Frame {
-                    pattern: step.pattern.clone(),
+                    pattern: step.pattern.to_string(),
                     exposure_index: step.exposure_index,
                     exposure_s: step.exposure_s,
                     attempts: attempt,

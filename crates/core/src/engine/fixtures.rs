@@ -2,6 +2,8 @@
 //! as a capture on it writes them.
 
 use super::plan::Plan;
+use super::request::EstimatorSettings;
+use crate::config::Config;
 use crate::session::{self, Manifest, SessionKind, Status};
 use serde_json::json;
 
@@ -20,7 +22,8 @@ pub fn rig() -> session::Rig {
 }
 
 /// The manifest a capture of `kind` on [`rig`], started with a 0.25 s
-/// settle time and the label `jade`, leaves when it ends with `status`
+/// settle time and the label `jade` (a material with the config's estimator
+/// settings), leaves when it ends with `status`
 /// (a material names `ref-a`).
 pub fn manifest(id: &str, kind: SessionKind, status: Status) -> Manifest {
     let plan = Plan::for_capture(kind, vec![0.01, 0.1], 0.25).unwrap();
@@ -29,10 +32,15 @@ pub fn manifest(id: &str, kind: SessionKind, status: Status) -> Manifest {
         "format_version": session::FORMAT_VERSION, "id": id, "kind": kind,
         "created": "2026-12-21T09:00:00Z", "finished": finished, "status": status,
         "rig": rig(), "plan": plan.all_patterns().collect::<Vec<_>>(),
-        "extra": { "settle_s": 0.25, "label": "jade" },
+        "label": "jade", "capture": { "settle_s": 0.25, "estimate": false },
     });
     if kind == SessionKind::Material {
         v["reference"] = json!("ref-a");
+        let params = EstimatorSettings::default()
+            .resolve(&Config::default())
+            .unwrap();
+        v["capture"]["estimate"] = json!(true);
+        v["estimator"] = json!(params);
     }
     serde_json::from_value(v).unwrap()
 }

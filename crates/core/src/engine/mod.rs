@@ -762,7 +762,7 @@ impl Service {
                     "created": m.created,
                     "finished": m.finished,
                     "reference": m.reference,
-                    "label": m.extra.get("label"),
+                    "label": m.label,
                     "frames_recorded": frames.map(|(recorded, _)| recorded),
                     "frames_planned": frames.map(|(_, planned)| planned),
                 })

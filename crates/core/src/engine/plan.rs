@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 /// pattern.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SeparationGroup {
-    pub estimation: String,
-    pub shifts: [String; 4],
+    pub estimation: PatternId,
+    pub shifts: [PatternId; 4],
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -22,9 +22,9 @@ pub struct Plan {
     /// Wait after each pattern change, seconds.
     pub settle_s: f64,
     /// The all-black pattern captured first (the dark bracket).
-    pub dark: String,
+    pub dark: PatternId,
     /// The lit patterns, in capture order, after the dark one.
-    pub patterns: Vec<String>,
+    pub patterns: Vec<PatternId>,
     /// How the lit patterns group for separation (material scans only).
     pub separation: Vec<SeparationGroup>,
 }
@@ -34,17 +34,22 @@ pub struct Plan {
 pub struct Step {
     /// Index into [`Plan::all_patterns`] (0 is the dark bracket).
     pub pattern_index: usize,
-    pub pattern: String,
+    pub pattern: PatternId,
     pub exposure_index: usize,
     pub exposure_s: f64,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum PlanError {
-    #[error("separation group for {estimation:?} names pattern {pattern:?}, which the plan does not capture")]
-    UnknownShift { estimation: String, pattern: String },
-    #[error("pattern {0:?} appears twice in the plan")]
-    Duplicate(String),
+    #[error("separation group for {estimation} names pattern {pattern}, which the plan does not capture")]
+    UnknownShift {
+        estimation: PatternId,
+        pattern: PatternId,
+    },
+    #[error("pattern {0} appears twice in the plan")]
+    Duplicate(PatternId),
+    #[error(transparent)]
+    NotAPattern(#[from] patterns::PatternIdError),
     #[error("a plan needs at least one exposure")]
     NoExposure,
 }
@@ -53,8 +58,8 @@ impl Plan {
     pub fn new(
         exposures_s: Vec<f64>,
         settle_s: f64,
-        dark: String,
-        patterns: Vec<String>,
+        dark: PatternId,
+        patterns: Vec<PatternId>,
         separation: Vec<SeparationGroup>,
     ) -> Result<Plan, PlanError> {
         if exposures_s.is_empty() {
@@ -62,16 +67,16 @@ impl Plan {
         }
         let mut seen = std::collections::HashSet::new();
         for p in std::iter::once(&dark).chain(&patterns) {
-            if !seen.insert(p.as_str()) {
-                return Err(PlanError::Duplicate(p.clone()));
+            if !seen.insert(p) {
+                return Err(PlanError::Duplicate(*p));
             }
         }
         for g in &separation {
             for s in &g.shifts {
                 if !patterns.contains(s) {
                     return Err(PlanError::UnknownShift {
-                        estimation: g.estimation.clone(),
-                        pattern: s.clone(),
+                        estimation: g.estimation,
+                        pattern: *s,
                     });
                 }
             }
@@ -93,29 +98,28 @@ impl Plan {
         exposures_s: Vec<f64>,
         settle_s: f64,
     ) -> Result<Plan, PlanError> {
-        let dark = PatternId::Black.to_string();
-        let names = |ids: &[PatternId]| ids.iter().map(|p| p.to_string()).collect();
+        let dark = PatternId::Black;
         match kind {
             SessionKind::Material => {
                 let groups = patterns::estimation_patterns()
                     .into_iter()
                     .map(|e| SeparationGroup {
-                        estimation: PatternId::Estimation(e).to_string(),
-                        shifts: patterns::separation_group(e).map(|p| p.to_string()),
+                        estimation: PatternId::Estimation(e),
+                        shifts: patterns::separation_group(e),
                     })
                     .collect();
-                let lit = names(&patterns::material_sequence());
+                let lit = patterns::material_sequence();
                 Plan::new(exposures_s, settle_s, dark, lit, groups)
             }
             SessionKind::Reference => {
-                let lit = names(&patterns::reference_sequence());
+                let lit = patterns::reference_sequence();
                 Plan::new(exposures_s, settle_s, dark, lit, Vec::new())
             }
         }
     }
 
     /// Dark first, then the lit patterns.
-    pub fn all_patterns(&self) -> impl Iterator<Item = &String> {
+    pub fn all_patterns(&self) -> impl Iterator<Item = &PatternId> {
         std::iter::once(&self.dark).chain(&self.patterns)
     }
 
@@ -138,7 +142,7 @@ impl Plan {
                     .enumerate()
                     .map(move |(ei, &e)| Step {
                         pattern_index: pi,
-                        pattern: p.clone(),
+                        pattern: *p,
                         exposure_index: ei,
                         exposure_s: e,
                     })
@@ -148,7 +152,7 @@ impl Plan {
 
     /// The steps whose frame `have(pattern, exposure_index)` says is not yet
     /// recorded, in plan order.
-    pub fn missing(&self, have: impl Fn(&str, usize) -> bool) -> Vec<Step> {
+    pub fn missing(&self, have: impl Fn(&PatternId, usize) -> bool) -> Vec<Step> {
         self.steps()
             .into_iter()
             .filter(|s| !have(&s.pattern, s.exposure_index))
@@ -168,7 +172,7 @@ impl Plan {
     }
 
     /// The separation group a lit pattern belongs to.
-    pub fn group_of(&self, pattern: &str) -> Option<&SeparationGroup> {
+    pub fn group_of(&self, pattern: &PatternId) -> Option<&SeparationGroup> {
         self.separation
             .iter()
             .find(|g| g.shifts.iter().any(|s| s == pattern))
@@ -178,18 +182,35 @@ impl Plan {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::patterns::{Axis, EstimationPattern};
 
+    fn estimation(cycles: u32) -> EstimationPattern {
+        EstimationPattern {
+            axis: Axis::X,
+            cycles,
+            phase_deg: 0,
+        }
+    }
+
+    /// Two separation groups of four products, three exposures.
     fn plan() -> Plan {
-        let patterns: Vec<String> = ["a0", "a1", "a2", "a3", "b0", "b1", "b2", "b3"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        let group = |e: &str, p: &[String]| SeparationGroup {
-            estimation: e.into(),
-            shifts: [p[0].clone(), p[1].clone(), p[2].clone(), p[3].clone()],
+        let (a, b) = (estimation(4), estimation(8));
+        let group = |e| SeparationGroup {
+            estimation: PatternId::Estimation(e),
+            shifts: patterns::separation_group(e),
         };
-        let sep = vec![group("a", &patterns[0..4]), group("b", &patterns[4..8])];
-        Plan::new(vec![0.5, 1.0, 2.0], 0.25, "black".into(), patterns, sep).unwrap()
+        let lit = [a, b]
+            .into_iter()
+            .flat_map(patterns::separation_group)
+            .collect();
+        Plan::new(
+            vec![0.5, 1.0, 2.0],
+            0.25,
+            PatternId::Black,
+            lit,
+            vec![group(a), group(b)],
+        )
+        .unwrap()
     }
 
     #[test]
@@ -198,11 +219,11 @@ mod tests {
         let steps = p.steps();
         assert_eq!(steps.len(), 27);
         assert_eq!(p.frame_count(), 27);
-        assert_eq!(steps[0].pattern, "black");
+        assert_eq!(steps[0].pattern, PatternId::Black);
         assert_eq!(steps[2].exposure_s, 2.0);
-        assert_eq!(steps[3].pattern, "a0");
+        assert_eq!(steps[3].pattern.to_string(), "est-x-c04-p000+sep-y-s000");
         assert_eq!(steps[3].exposure_index, 0);
-        assert_eq!(steps[26].pattern, "b3");
+        assert_eq!(steps[26].pattern.to_string(), "est-x-c08-p000+sep-y-s270");
     }
 
     #[test]
@@ -215,36 +236,43 @@ mod tests {
     #[test]
     fn missing_skips_recorded_frames_and_keeps_order() {
         let p = plan();
-        let have = |pat: &str, e: usize| pat == "black" || (pat == "a0" && e < 2);
+        let first = p.patterns[0];
+        let have = |pat: &PatternId, e: usize| *pat == PatternId::Black || (*pat == first && e < 2);
         let missing = p.missing(have);
         assert_eq!(missing.len(), 27 - 3 - 2);
-        assert_eq!(
-            (missing[0].pattern.as_str(), missing[0].exposure_index),
-            ("a0", 2)
-        );
+        assert_eq!((missing[0].pattern, missing[0].exposure_index), (first, 2));
         // Resuming mid-pattern costs a settle for that pattern again.
         assert!((p.nominal_seconds(&missing) - (2.0 + 7.0 * 3.5 + 8.0 * 0.25)).abs() < 1e-12);
     }
 
     #[test]
     fn malformed_plans_are_refused() {
-        let e =
-            Plan::new(vec![1.0], 0.0, "black".into(), vec!["black".into()], vec![]).unwrap_err();
-        assert_eq!(e, PlanError::Duplicate("black".into()));
+        let black = PatternId::Black;
+        let e = Plan::new(vec![1.0], 0.0, black, vec![black], vec![]).unwrap_err();
+        assert_eq!(e, PlanError::Duplicate(black));
+        let a = estimation(4);
+        let mut shifts = patterns::separation_group(a);
+        let lit = shifts.to_vec();
+        shifts[3] = PatternId::White;
         let sep = vec![SeparationGroup {
-            estimation: "a".into(),
-            shifts: ["a0".into(), "a1".into(), "a2".into(), "zz".into()],
+            estimation: PatternId::Estimation(a),
+            shifts,
         }];
-        let pats = vec!["a0".into(), "a1".into(), "a2".into(), "a3".into()];
-        let e = Plan::new(vec![1.0], 0.0, "black".into(), pats, sep).unwrap_err();
-        assert!(matches!(e, PlanError::UnknownShift { .. }));
+        let e = Plan::new(vec![1.0], 0.0, black, lit, sep).unwrap_err();
+        assert!(matches!(
+            e,
+            PlanError::UnknownShift {
+                pattern: PatternId::White,
+                ..
+            }
+        ));
         assert_eq!(group_count(&plan()), 2);
     }
 
     #[test]
     fn a_capture_plans_the_dark_bracket_then_its_kind_of_patterns() {
         let r = Plan::for_capture(SessionKind::Reference, vec![0.01, 0.1], 0.2).unwrap();
-        assert_eq!(r.dark, "black");
+        assert_eq!(r.dark, PatternId::Black);
         assert_eq!((r.pattern_count(), r.frame_count()), (161, 322));
         assert!(r.separation.is_empty());
         let m = Plan::for_capture(SessionKind::Material, vec![0.01], 0.2).unwrap();
@@ -254,10 +282,8 @@ mod tests {
         for g in &m.separation {
             let at = m.patterns.iter().position(|p| p == &g.shifts[0]).unwrap();
             assert_eq!(m.patterns[at..at + 4], g.shifts);
-            assert!(g
-                .shifts
-                .iter()
-                .all(|s| s.starts_with(&format!("{}+", g.estimation))));
+            let estimation = g.estimation.estimation();
+            assert!(g.shifts.iter().all(|s| s.estimation() == estimation));
         }
     }
 

@@ -16,7 +16,7 @@ use crate::estimator::sss::{default_ksize, write_sss, SssError};
 use crate::estimator::{self, ChannelData, EstimateError, HeldOut, ScatteringModel};
 use crate::hdr::{self, Channel, HdrChannel, HdrError, HdrImage, PixelState, SensorModel};
 use crate::image::{Plane, Rect};
-use crate::patterns;
+use crate::patterns::{self, PatternId};
 use crate::separation::{self, Separated, SeparationError};
 use crate::session::{self, ImageWriter, Planes, Session, SessionError, SessionWriter};
 use serde::{Deserialize, Serialize};
@@ -182,7 +182,7 @@ pub struct Processor {
     /// in (a session built from HDR or separated images needs none).
     sensor: Option<SensorModel>,
     dark: Option<Vec<RawFrame>>,
-    pending: HashMap<String, HdrImage>,
+    pending: HashMap<PatternId, HdrImage>,
 }
 
 impl Processor {
@@ -221,7 +221,7 @@ impl Processor {
     fn dark(&mut self) -> Result<&[RawFrame], ProcessError> {
         if self.dark.is_none() {
             let frames = (0..self.plan.exposures_s.len())
-                .map(|k| self.session.read_raw(&self.plan.dark, k))
+                .map(|k| self.session.read_raw(&self.plan.dark.to_string(), k))
                 .collect::<Result<Vec<_>, _>>()?;
             self.dark = Some(frames);
         }
@@ -233,10 +233,10 @@ impl Processor {
     /// `(estimation pattern, "separation")`.
     pub fn add(
         &mut self,
-        pattern: &str,
+        pattern: &PatternId,
         frames: Vec<RawFrame>,
     ) -> Result<Vec<(String, &'static str)>, ProcessError> {
-        if pattern == self.plan.dark {
+        if *pattern == self.plan.dark {
             self.dark = Some(frames);
             return Ok(Vec::new());
         }
@@ -244,7 +244,7 @@ impl Processor {
             return Err(ProcessError::Input {
                 session: self.session.dir().display().to_string(),
                 why: format!(
-                    "raw bracket of {pattern:?}: no sensor model to merge it with (rig.sensor_model)"
+                    "raw bracket of {pattern}: no sensor model to merge it with (rig.sensor_model)"
                 ),
             });
         };
@@ -261,20 +261,21 @@ impl Processor {
     /// store it when `store`, and separate its group when complete.
     pub fn add_hdr(
         &mut self,
-        pattern: &str,
+        pattern: &PatternId,
         img: HdrImage,
         store: bool,
     ) -> Result<Vec<(String, &'static str)>, ProcessError> {
         let mut done = Vec::new();
         if store {
             let planes = hdr_planes(&img);
-            self.images.write_hdr(pattern, &as_refs(&planes))?;
+            self.images
+                .write_hdr(&pattern.to_string(), &as_refs(&planes))?;
             done.push((pattern.to_string(), "hdr"));
         }
         let Some(group) = self.plan.group_of(pattern).cloned() else {
             return Ok(done);
         };
-        self.pending.insert(pattern.to_string(), img);
+        self.pending.insert(*pattern, img);
         let have = group
             .shifts
             .iter()
@@ -285,7 +286,7 @@ impl Processor {
             || group
                 .shifts
                 .iter()
-                .all(|s| self.pending.contains_key(s) || self.session.has_hdr(s));
+                .all(|s| self.pending.contains_key(s) || self.session.has_hdr(&s.to_string()));
         if !complete {
             return Ok(done);
         }
@@ -294,7 +295,7 @@ impl Processor {
             match self.pending.remove(s) {
                 Some(img) => four.push(img),
                 None => four.push(hdr_from_planes(
-                    &self.session.read_hdr(s)?,
+                    &self.session.read_hdr(&s.to_string())?,
                     self.plan.exposures_s.len(),
                 )),
             }
@@ -303,13 +304,14 @@ impl Processor {
         // removes the projector's leakage: separating with β > 0 on top would
         // correct it twice (docs/hdr-and-separation.md, "Which β to pass").
         let sep = separation::separate(&four, 0.0).map_err(|source| ProcessError::Separation {
-            pattern: group.estimation.clone(),
+            pattern: group.estimation.to_string(),
             source,
         })?;
         let planes = separated_planes(&sep);
+        let estimation = group.estimation.to_string();
         self.images
-            .write_separated(&group.estimation, &as_refs(&planes))?;
-        done.push((group.estimation.clone(), "separation"));
+            .write_separated(&estimation, &as_refs(&planes))?;
+        done.push((estimation, "separation"));
         Ok(done)
     }
 
@@ -322,18 +324,19 @@ impl Processor {
         let exposures = self.plan.exposures_s.len();
         let session = self.session.clone();
         let recorded = |p: &str| (0..exposures).all(|k| session.frame(p, k).is_some());
-        if !recorded(&self.plan.dark) {
+        if !recorded(&self.plan.dark.to_string()) {
             return Ok(Vec::new());
         }
         let mut done = Vec::new();
-        for p in self.plan.patterns.clone() {
+        for id in self.plan.patterns.clone() {
+            let p = id.to_string();
             if session.has_hdr(&p) || !recorded(&p) {
                 continue;
             }
             let frames = (0..exposures)
                 .map(|k| session.read_raw(&p, k))
                 .collect::<Result<Vec<_>, _>>()?;
-            done.extend(self.add(&p, frames)?);
+            done.extend(self.add(&id, frames)?);
         }
         // `has_hdr` and `has_separated` look at the files, so they see what
         // the loop before just stored.
@@ -341,12 +344,12 @@ impl Processor {
             let Some(last) = group.shifts.last() else {
                 continue;
             };
-            if session.has_separated(&group.estimation)
-                || !group.shifts.iter().all(|s| session.has_hdr(s))
+            if session.has_separated(&group.estimation.to_string())
+                || !group.shifts.iter().all(|s| session.has_hdr(&s.to_string()))
             {
                 continue;
             }
-            let img = hdr_from_planes(&session.read_hdr(last)?, exposures);
+            let img = hdr_from_planes(&session.read_hdr(&last.to_string())?, exposures);
             done.extend(self.add_hdr(last, img, false)?);
         }
         Ok(done)

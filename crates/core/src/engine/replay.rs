@@ -13,14 +13,14 @@
 //! with the reason) only after its estimate is stored.
 //!
 //! Estimator settings, lowest first: the config's `[estimator]` section,
-//! the session's `extra.estimate`, the `settings` of its stored results,
-//! then the caller's overrides ([`super::settings`]).
+//! what a hand-built session asks for (`extra.estimate`), the settings the
+//! session was started or replayed with (`estimator`), the `settings` of
+//! its stored results, then the caller's overrides ([`super::settings`]).
 //!
 //! A replay is prepared ([`Replay::prepare`]: the inputs opened, the
 //! settings resolved, the destinations checked; nothing written), then run
 //! ([`Replay::run`]).
 
-use super::capture::EXTRA_ESTIMATE;
 use super::plan::{Plan, PlanError, SeparationGroup};
 use super::process::{self, hdr_from_planes, ProcessError, Processor};
 use super::request::EstimatorParams;
@@ -32,12 +32,12 @@ use crate::patterns::{self, PatternId};
 use crate::session::{
     Planes, ReplayFrom, Session, SessionError, SessionKind, SessionStart, SessionWriter, Status,
 };
-use serde_json::{json, Value};
+use serde_json::Value;
 use std::path::{Path, PathBuf};
 
-/// The `extra` key that marks a session as a replay (the directory it was
-/// replayed from); replay replaces only sessions that carry it.
-pub const REPLAYED_FROM: &str = "replayed_from";
+/// The `extra` key under which a hand-built session asks a replay for
+/// estimator settings (an object of [`super::request::EstimatorSettings`]).
+pub const EXTRA_ESTIMATE: &str = "estimate";
 
 /// Why a replay stopped.
 #[derive(Debug, thiserror::Error)]
@@ -165,17 +165,23 @@ fn chain(error: &dyn std::error::Error) -> String {
 /// forms a separation group.
 pub fn plan_of(session: &Session) -> Result<Plan, PlanError> {
     let m = session.manifest();
-    let dark = PatternId::Black.to_string();
-    let patterns: Vec<String> = m.plan.iter().filter(|p| **p != dark).cloned().collect();
+    let dark = PatternId::Black;
+    let mut patterns = Vec::with_capacity(m.plan.len());
+    for name in &m.plan {
+        let id: PatternId = name.parse()?;
+        if id != dark {
+            patterns.push(id);
+        }
+    }
     let groups: Vec<SeparationGroup> = patterns::estimation_patterns()
         .into_iter()
         .filter_map(|e| {
-            let shifts = patterns::separation_group(e).map(|p| p.to_string());
+            let shifts = patterns::separation_group(e);
             shifts
                 .iter()
                 .all(|s| patterns.contains(s))
-                .then(|| SeparationGroup {
-                    estimation: PatternId::Estimation(e).to_string(),
+                .then_some(SeparationGroup {
+                    estimation: PatternId::Estimation(e),
                     shifts,
                 })
         })
@@ -240,12 +246,6 @@ fn start_for(
     estimate: Option<&EstimatorParams>,
 ) -> Result<SessionStart, StepError> {
     let m = src.manifest();
-    let mut extra = m.extra.clone();
-    extra.insert(REPLAYED_FROM.into(), json!(origin.display().to_string()));
-    if let Some(params) = estimate {
-        // What the replay estimated with, recorded where a scan records it.
-        extra.insert(EXTRA_ESTIMATE.into(), serde_json::to_value(params)?);
-    }
     Ok(SessionStart {
         id: m.id.clone(),
         kind: m.kind,
@@ -254,7 +254,12 @@ fn start_for(
         rig: m.rig.clone(),
         plan: m.plan.clone(),
         replay_from,
-        extra,
+        label: m.label.clone(),
+        capture: m.capture.clone(),
+        // What the replay estimated with, recorded where a scan records it.
+        estimator: estimate.cloned().or_else(|| m.estimator.clone()),
+        replayed_from: Some(origin.display().to_string()),
+        extra: m.extra.clone(),
     })
 }
 
@@ -280,7 +285,7 @@ fn create_replay(
 /// `work` on it (the estimation of a material session). The replay's run
 /// ends only after `work`: completed, or failed with the reason of whatever
 /// stopped it, so partial output is never taken for a complete one.
-/// `estimate` is recorded in the replay's `extra.estimate`.
+/// `estimate` is recorded in the replay's `estimator`.
 fn replay_session<T>(
     src: &Session,
     out_root: &Path,
@@ -323,23 +328,22 @@ fn compare_images(
         return Ok(());
     }
     let plan = plan_of(src)?;
-    for p in &plan.patterns {
-        if src.has_hdr(p) {
-            let same = planes_identical(&src.read_hdr(p)?, &out.read_hdr(p)?);
+    for id in &plan.patterns {
+        let p = id.to_string();
+        if src.has_hdr(&p) {
+            let same = planes_identical(&src.read_hdr(&p)?, &out.read_hdr(&p)?);
             report
                 .compared
                 .push((format!("{}/hdr/{p}.exr", src.id()), same));
         }
     }
     for g in &plan.separation {
-        if src.has_separated(&g.estimation) {
-            let same = planes_identical(
-                &src.read_separated(&g.estimation)?,
-                &out.read_separated(&g.estimation)?,
-            );
+        let e = g.estimation.to_string();
+        if src.has_separated(&e) {
+            let same = planes_identical(&src.read_separated(&e)?, &out.read_separated(&e)?);
             report
                 .compared
-                .push((format!("{}/separated/{}.exr", src.id(), g.estimation), same));
+                .push((format!("{}/separated/{e}.exr", src.id()), same));
         }
     }
     Ok(())
@@ -358,11 +362,12 @@ fn replay_into(
     match src.manifest().replay_from {
         ReplayFrom::Raw => {
             for pattern in plan.all_patterns() {
+                let name = pattern.to_string();
                 let frames = (0..bracket_len)
-                    .map(|k| src.read_raw(pattern, k))
+                    .map(|k| src.read_raw(&name, k))
                     .collect::<Result<Vec<_>, _>>()
                     .map_err(|source| StepError::RawBracket {
-                        pattern: pattern.to_string(),
+                        pattern: name.clone(),
                         source: Box::new(source),
                     })?;
                 processor.add(pattern, frames)?;
@@ -370,8 +375,9 @@ fn replay_into(
         }
         ReplayFrom::Hdr => {
             for pattern in &plan.patterns {
-                let planes = src.read_hdr(pattern).map_err(|source| StepError::Hdr {
-                    pattern: pattern.clone(),
+                let name = pattern.to_string();
+                let planes = src.read_hdr(&name).map_err(|source| StepError::Hdr {
+                    pattern: name.clone(),
                     source: Box::new(source),
                 })?;
                 processor.add_hdr(pattern, hdr_from_planes(&planes, bracket_len), true)?;
@@ -420,15 +426,25 @@ fn copy_separated(src: &Session, writer: &SessionWriter) -> Result<(), StepError
     Ok(())
 }
 
-/// The estimator settings a material session records, lowest first: its
-/// manifest's `extra.estimate` (what the scan was started with, or what a
-/// hand-built manifest asks for), then the `settings` its stored results
-/// were made with (so a re-estimated session replays to its results).
+/// The estimator settings a material session records, lowest first: what
+/// a hand-built manifest asks for (`extra.estimate`), what the scan was
+/// started or the session replayed with (`estimator`), then the `settings`
+/// its stored results were made with (so a re-estimated session replays to
+/// its results).
 pub fn recorded_layers(material: &Session) -> Result<Vec<SettingsLayer>, ReplayError> {
     let mut layers = Vec::new();
+    let manifest = material.dir().join(crate::session::MANIFEST_FILE);
     if let Some(v) = material.manifest().extra.get(EXTRA_ESTIMATE) {
-        let path = material.dir().join(crate::session::MANIFEST_FILE);
-        layers.extend(SettingsLayer::from_record(&path, "extra.estimate", v)?);
+        let prefix = format!("extra.{EXTRA_ESTIMATE}");
+        layers.extend(SettingsLayer::from_record(&manifest, &prefix, v)?);
+    }
+    if let Some(params) = &material.manifest().estimator {
+        let v = serde_json::to_value(params).map_err(|e| SettingsError::Field {
+            origin: manifest.display().to_string(),
+            field: "estimator".into(),
+            problem: e.to_string(),
+        })?;
+        layers.extend(SettingsLayer::from_record(&manifest, "estimator", &v)?);
     }
     if material.dir().join(process::SUMMARY_FILE).is_file() {
         let summary: Value = material
@@ -436,18 +452,19 @@ pub fn recorded_layers(material: &Session) -> Result<Vec<SettingsLayer>, ReplayE
             .map_err(ReplayError::Record)?;
         if let Some(v) = summary.get("settings") {
             let path = material.dir().join(process::SUMMARY_FILE);
-            layers.extend(SettingsLayer::from_record(&path, "settings", v)?);
-        }
-    }
-    if let [manifest, results] = layers.as_slice() {
-        if layered(&manifest.settings, &results.settings)
-            != layered(&results.settings, &manifest.settings)
-        {
-            tracing::warn!(
-                "{} and {} record different estimator settings; the results' win (give --estimator FILE to choose)",
-                manifest.origin,
-                results.origin
-            );
+            let results = SettingsLayer::from_record(&path, "settings", v)?;
+            if let (Some(recorded), Some(results)) = (layers.last(), &results) {
+                if layered(&recorded.settings, &results.settings)
+                    != layered(&results.settings, &recorded.settings)
+                {
+                    tracing::warn!(
+                        "{} and {} record different estimator settings; the results' win (give --estimator FILE to choose)",
+                        recorded.origin,
+                        results.origin
+                    );
+                }
+            }
+            layers.extend(results);
         }
     }
     Ok(layers)
@@ -482,9 +499,9 @@ fn check_destination(out_root: &Path, id: &str, inputs: &[&Path]) -> Result<bool
             ))
         }
     };
-    if !earlier.manifest().extra.contains_key(REPLAYED_FROM) {
+    if earlier.manifest().replayed_from.is_none() {
         return refuse(format!(
-            "{} exists and is not a replay (its manifest has no extra.{REPLAYED_FROM}), so replay \
+            "{} exists and is not a replay (its manifest has no replayed_from), so replay \
              leaves it alone; move it away or give another --out",
             dest.display()
         ));

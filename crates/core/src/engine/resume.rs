@@ -6,13 +6,13 @@
 //! bracket, settle time and estimator settings the capture was started
 //! with, so it ends like an uninterrupted capture.
 
-use super::capture::{CaptureSpec, EXTRA_ESTIMATE, EXTRA_SETTLE};
+use super::capture::CaptureSpec;
 use super::plan::Plan;
 use super::reference::{self, Candidate};
 use super::request::{EstimatorParams, EstimatorSettings, ResumeRequest};
 use crate::config::{Config, ConfigError};
-use crate::session::{self, Manifest, ReplayFrom, SessionKind, Status};
-use serde_json::Value;
+use crate::patterns::PatternId;
+use crate::session::{self, CaptureRecord, Manifest, ReplayFrom, SessionKind, Status};
 
 /// What the service knows of the session to resume.
 pub struct Facts<'a> {
@@ -56,21 +56,26 @@ pub fn resume_spec(
     check_resumable(facts)?;
     reference::check_rig(&m.rig, template)
         .map_err(|why| refuse(format!("this rig differs from the one that took it: {why}")))?;
-    let settle_s = m
-        .extra
-        .get(EXTRA_SETTLE)
-        .and_then(Value::as_f64)
-        .ok_or_else(|| refuse(format!("its manifest records no {EXTRA_SETTLE}")))?;
+    let Some(capture) = &m.capture else {
+        return Err(refuse(
+            "its manifest records no capture (settle time, estimate)".into(),
+        ));
+    };
+    let settle_s = capture.settle_s;
     let bracket = m.rig.exposure_bracket_s.clone();
     let plan = Plan::for_capture(m.kind, bracket.clone(), settle_s)
         .map_err(|e| refuse(format!("its plan cannot be rebuilt: {e}")))?;
-    if !plan.all_patterns().eq(m.plan.iter()) {
+    if !plan
+        .all_patterns()
+        .map(PatternId::to_string)
+        .eq(m.plan.iter().cloned())
+    {
         return Err(refuse(
             "its plan differs from the plan this version captures".into(),
         ));
     }
     let estimate = match m.kind {
-        SessionKind::Material => recorded_estimate(m, req, config)?,
+        SessionKind::Material => recorded_estimate(m, capture, req, config)?,
         SessionKind::Reference => None,
     };
     let reference = match m.kind {
@@ -84,11 +89,7 @@ pub fn resume_spec(
         exposures_s: bracket,
         settle_s,
         plate_albedo: Some(m.rig.plate_albedo),
-        label: m
-            .extra
-            .get("label")
-            .and_then(Value::as_str)
-            .map(str::to_string),
+        label: m.label.clone(),
         estimate,
         resume: true,
     })
@@ -114,30 +115,23 @@ fn check_resumable(facts: &Facts) -> Result<(), Refusal> {
     }
 }
 
-/// What a material scan was started with: settings, or `null` for no
-/// estimate; sessions from before this was recorded get the config's. The
+/// What a material scan was started with: its settings, or no estimate;
+/// a session from before the settings were recorded gets the config's. The
 /// request may turn the estimate off, or on where the scan had none.
 fn recorded_estimate(
     m: &Manifest,
+    capture: &CaptureRecord,
     req: &ResumeRequest,
     config: &Config,
 ) -> Result<Option<EstimatorParams>, Refusal> {
-    if req.estimate == Some(false) {
+    let wanted = req.estimate.unwrap_or(capture.estimate);
+    if !wanted {
         return Ok(None);
     }
-    let defaults = || EstimatorSettings::default().resolve(config);
-    let recorded: Option<EstimatorParams> = match m.extra.get(EXTRA_ESTIMATE) {
-        Some(v) => serde_json::from_value(v.clone()).map_err(|e| {
-            Refusal::NotResumable(format!(
-                "its manifest's extra.{EXTRA_ESTIMATE} is not estimator settings: {e}"
-            ))
-        })?,
-        None => Some(defaults()?),
-    };
-    Ok(match recorded {
-        None if req.estimate == Some(true) => Some(defaults()?),
-        recorded => recorded,
-    })
+    match (&m.estimator, capture.estimate) {
+        (Some(params), true) => Ok(Some(params.clone())),
+        _ => Ok(Some(EstimatorSettings::default().resolve(config)?)),
+    }
 }
 
 /// The material's reference, checked by the rules a new scan applies.
@@ -171,7 +165,6 @@ mod tests {
     use super::*;
     use crate::config::EstimatorInput;
     use crate::engine::fixtures::{all, manifest, rig};
-    use serde_json::json;
 
     /// What the service knows of `m`, idle, with `plate` as its reference.
     fn idle_with<'a>(m: &'a Manifest, plate: &'a Manifest) -> Facts<'a> {
@@ -204,7 +197,7 @@ mod tests {
         }
         .resolve(&config)
         .unwrap();
-        m.extra.insert(EXTRA_ESTIMATE.into(), json!(params));
+        m.estimator = Some(params);
         let facts = idle_with(&m, &plate);
         let spec = resume_spec(&facts, &r, &ResumeRequest::default(), &config).unwrap();
         assert!(spec.resume);
@@ -227,7 +220,8 @@ mod tests {
 
         // A scan started without an estimate resumes without one, unless
         // the request asks; then with the config's settings.
-        m.extra.insert(EXTRA_ESTIMATE.into(), Value::Null);
+        m.estimator = None;
+        m.capture.as_mut().unwrap().estimate = false;
         let facts = idle_with(&m, &plate);
         let spec = resume_spec(&facts, &r, &ResumeRequest::default(), &config).unwrap();
         assert_eq!(spec.estimate, None);
@@ -238,6 +232,16 @@ mod tests {
         assert_eq!(
             spec.estimate.map(|p| p.gaussians),
             Some(config.estimator.gaussians)
+        );
+
+        // A format-1 scan that recorded no settings estimates with the
+        // config's.
+        m.capture.as_mut().unwrap().estimate = true;
+        let facts = idle_with(&m, &plate);
+        let spec = resume_spec(&facts, &r, &ResumeRequest::default(), &config).unwrap();
+        assert_eq!(
+            spec.estimate,
+            Some(EstimatorSettings::default().resolve(&config).unwrap())
         );
     }
 
@@ -283,18 +287,13 @@ mod tests {
         other_rig.rig.camera.serial = "2".into();
         assert!(why(refusal(&other_rig, false, false, Some(&plate))).contains("rig differs"));
 
-        let mut no_settle = manifest("mat-a", SessionKind::Material, interrupted());
-        no_settle.extra.remove(EXTRA_SETTLE);
-        assert!(why(refusal(&no_settle, false, false, Some(&plate))).contains("settle_s"));
+        let mut not_captured = manifest("mat-a", SessionKind::Material, interrupted());
+        not_captured.capture = None;
+        assert!(why(refusal(&not_captured, false, false, Some(&plate))).contains("no capture"));
 
         let mut other_plan = manifest("mat-a", SessionKind::Material, interrupted());
         other_plan.plan.pop();
         assert!(why(refusal(&other_plan, false, false, Some(&plate))).contains("plan differs"));
-
-        let mut bad = manifest("mat-a", SessionKind::Material, interrupted());
-        bad.extra
-            .insert(EXTRA_ESTIMATE.into(), json!({ "gaussians": "many" }));
-        assert!(why(refusal(&bad, false, false, Some(&plate))).contains("extra.estimate"));
 
         let orphan = manifest("mat-a", SessionKind::Material, interrupted());
         assert!(why(refusal(&orphan, false, false, None)).contains("is gone"));
