@@ -3,6 +3,7 @@
 //! field-by-field reference is `docs/configuration.md`, the commented example
 //! `systemd/scatterscan.toml`.
 
+use crate::http::guard::Authority;
 use crate::image::Rect;
 use crate::projector::calibrate::ProjectorCalibration;
 use serde::{Deserialize, Serialize};
@@ -72,6 +73,12 @@ pub struct ServerConfig {
     pub state_dir: PathBuf,
     /// Largest request body accepted, bytes.
     pub max_body_bytes: usize,
+    /// Names (or addresses) the API answers for besides the address it
+    /// listens on, as a browser sends them in `Host`: `"labpc.local"` (the
+    /// listening port) or `"labpc.local:80"` (behind a proxy). Any other
+    /// `Host` is refused, so a page on a name rebound to this machine
+    /// cannot call the API (`docs/http-api.md`, "Browser safety").
+    pub allowed_hosts: Vec<String>,
 }
 
 impl Default for ServerConfig {
@@ -82,6 +89,7 @@ impl Default for ServerConfig {
             bearer_token_file: None,
             state_dir: PathBuf::new(),
             max_body_bytes: 64 * 1024,
+            allowed_hosts: Vec::new(),
         }
     }
 }
@@ -570,6 +578,7 @@ impl Config {
                 "at least 1024",
             ));
         }
+        self.allowed_hosts()?;
         Ok(())
     }
 
@@ -603,6 +612,24 @@ impl Config {
             return check_token("server.bearer_token_file", first).map(Some);
         }
         Ok(None)
+    }
+
+    /// `server.allowed_hosts`, parsed as a `Host` header is.
+    pub fn allowed_hosts(&self) -> Result<Vec<Authority>, ConfigError> {
+        self.server
+            .allowed_hosts
+            .iter()
+            .map(|host| {
+                Authority::parse(host).ok_or_else(|| {
+                    invalid(
+                        "server.allowed_hosts",
+                        format!("{host:?}"),
+                        "each must be a host name or address, optionally with `:port` \
+                         (no scheme, no path)",
+                    )
+                })
+            })
+            .collect()
     }
 
     /// Whether this is the simulated rig (camera and projector simulated).
@@ -830,6 +857,31 @@ mod tests {
             msg.contains("capture.margin_mm") && msg.contains("50000"),
             "{msg}"
         );
+    }
+
+    #[test]
+    fn allowed_hosts_are_names_or_addresses_with_an_optional_port() {
+        let c = Config::from_toml(
+            "[server]\nallowed_hosts = [\"LabPC.local\", \"proxy.lab:80\", \"[::1]:8080\"]\n",
+            Path::new("x"),
+        )
+        .unwrap();
+        let hosts: Vec<String> = c
+            .allowed_hosts()
+            .unwrap()
+            .iter()
+            .map(ToString::to_string)
+            .collect();
+        assert_eq!(hosts, ["labpc.local", "proxy.lab:80", "[::1]:8080"]);
+        assert!(Config::default().allowed_hosts().unwrap().is_empty());
+        for bad in ["http://labpc.local", "labpc.local/", "", "a b", "x:70000"] {
+            let e = Config::from_toml(
+                &format!("[server]\nallowed_hosts = [{bad:?}]\n"),
+                Path::new("x"),
+            )
+            .unwrap_err();
+            assert!(e.to_string().contains("server.allowed_hosts"), "{bad}: {e}");
+        }
     }
 
     #[test]

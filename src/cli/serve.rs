@@ -4,6 +4,8 @@
 use crate::cli::exit::{Exit, ExitContext};
 use crate::config::Config;
 use crate::engine::Service;
+use crate::http::auth::Credentials;
+use crate::http::guard::{Authority, HostPolicy};
 use crate::http::{self, AppState};
 use anyhow::{bail, Context};
 use std::net::SocketAddr;
@@ -75,6 +77,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     config.validate()?;
     let token = config.bearer_token()?;
+    let allowed_hosts = config.allowed_hosts()?;
     let listen = config.server.listen;
     if !listen.ip().is_loopback() && token.is_none() {
         bail!(
@@ -100,10 +103,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .enable_all()
         .build()
         .context("starting the async runtime")?;
-    rt.block_on(serve(config, token))
+    rt.block_on(serve(config, token, allowed_hosts))
 }
 
-async fn serve(config: Config, token: Option<String>) -> anyhow::Result<()> {
+async fn serve(
+    config: Config,
+    token: Option<String>,
+    allowed_hosts: Vec<Authority>,
+) -> anyhow::Result<()> {
     let max_body = config.server.max_body_bytes;
     let listen = config.server.listen;
     let service = Service::start(config)
@@ -115,7 +122,9 @@ async fn serve(config: Config, token: Option<String>) -> anyhow::Result<()> {
     let bound = listener.local_addr().context("reading the bound address")?;
     let state = AppState {
         service: service.clone(),
-        token: token.map(Arc::from),
+        credentials: Arc::new(Credentials::new(token)),
+        // The bound address: with `--listen ...:0` only it has the port.
+        hosts: Arc::new(HostPolicy::new(bound, allowed_hosts)),
     };
     let app = http::router(state, max_body);
     tracing::info!(address = %bound, "listening on http://{bound}");

@@ -7,22 +7,25 @@
 pub mod auth;
 pub mod error;
 pub mod extract;
+pub mod guard;
 pub mod openapi;
 pub mod sse;
 
 use crate::engine::job::JobStatus;
 use crate::engine::request::{EstimateRequest, ReferenceRequest, ResumeRequest, ScanRequest};
 use crate::engine::Service;
+use auth::{Credentials, LoginRequest};
 use axum::body::Body;
 use axum::extract::rejection::PathRejection;
 use axum::extract::{DefaultBodyLimit, Path, Request, State};
-use axum::http::{header, HeaderValue, StatusCode};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
 use error::{ApiError, ErrorBody};
 use extract::{check_id, JsonBody, PathId};
+use guard::HostPolicy;
 use openapi::{BodyErrors, GuardedErrors, Id, PathErrors, SessionList};
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, LazyLock};
@@ -33,8 +36,10 @@ use utoipa_axum::routes;
 #[derive(Clone)]
 pub struct AppState {
     pub service: Arc<Service>,
-    /// Required bearer token, if any.
-    pub token: Option<Arc<str>>,
+    /// The token, if one is required, and the browser sessions opened with it.
+    pub credentials: Arc<Credentials>,
+    /// The hosts the daemon answers for.
+    pub hosts: Arc<HostPolicy>,
 }
 
 /// Where a job's status is read: the `Location` of every 202.
@@ -49,6 +54,8 @@ fn open_routes() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(get_health))
         .routes(routes!(get_openapi))
+        .routes(routes!(post_login))
+        .routes(routes!(post_logout))
 }
 
 /// The routes behind the bearer token, when one is configured.
@@ -76,17 +83,26 @@ pub fn document() -> utoipa::openapi::OpenApi {
         .merge(guarded_routes())
         .into_openapi();
     openapi::bodies_may_be_absent(&mut doc);
+    openapi::browser_refusals(&mut doc);
     doc
 }
 
 static DOCUMENT: LazyLock<utoipa::openapi::OpenApi> = LazyLock::new(document);
 
 /// The whole API. `max_body_bytes` bounds every request body.
+///
+/// Outermost first: the security headers go on every response, refusals
+/// included; every request is counted; foreign hosts and origins are
+/// refused before any route is looked up (`guard`). The token is checked
+/// before the content type, and both only where a route matched, so an
+/// unknown route is still a 404 and a wrong method a 405.
 pub fn router(state: AppState, max_body_bytes: usize) -> Router {
-    let guarded =
-        guarded_routes().route_layer(middleware::from_fn_with_state(state.clone(), require_token));
+    let guarded = guarded_routes()
+        .route_layer(middleware::from_fn(guard::require_json))
+        .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
+    let open = open_routes().route_layer(middleware::from_fn(guard::require_json));
     let (routes, _) = OpenApiRouter::new()
-        .merge(open_routes())
+        .merge(open)
         .merge(guarded)
         .split_for_parts();
     routes
@@ -94,9 +110,14 @@ pub fn router(state: AppState, max_body_bytes: usize) -> Router {
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(max_body_bytes))
         .layer(middleware::from_fn_with_state(
+            state.hosts.clone(),
+            guard::refuse_foreign,
+        ))
+        .layer(middleware::from_fn_with_state(
             state.clone(),
             count_requests,
         ))
+        .layer(middleware::from_fn(guard::security_headers))
         .with_state(state)
 }
 
@@ -114,15 +135,21 @@ fn accepted(status: JobStatus) -> Result<Response, ApiError> {
 }
 
 async fn require_token(State(st): State<AppState>, req: Request, next: Next) -> Response {
-    match auth::check(st.token.as_deref(), req.headers()) {
+    match st.credentials.check(req.headers()) {
         Ok(()) => next.run(req).await,
-        Err(e) => {
-            let mut resp = e.into_response();
-            resp.headers_mut()
-                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
-            resp
-        }
+        Err(e) => challenge(e),
     }
+}
+
+/// A 401 names the scheme that would be accepted.
+fn challenge(e: ApiError) -> Response {
+    let unauthorized = e.status == StatusCode::UNAUTHORIZED;
+    let mut resp = e.into_response();
+    if unauthorized {
+        resp.headers_mut()
+            .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+    }
+    resp
 }
 
 async fn count_requests(State(st): State<AppState>, req: Request, next: Next) -> Response {
@@ -175,6 +202,42 @@ async fn get_health(State(st): State<AppState>) -> Json<serde_json::Value> {
 )]
 async fn get_openapi() -> Json<utoipa::openapi::OpenApi> {
     Json(DOCUMENT.clone())
+}
+
+#[utoipa::path(
+    post,
+    path = "/v1/login",
+    operation_id = "login",
+    summary = "Exchange the token for a session cookie, so a browser page need not hold the token or put it in a URL.",
+    security(()),
+    request_body(content = LoginRequest),
+    responses(
+        (status = 204, description = "The token matches: `Set-Cookie` carries a new session (`HttpOnly; SameSite=Strict`), accepted by every guarded route until logout or a restart. Without a configured token: no cookie, none is needed.", headers(("Set-Cookie" = String, description = "`scatterscan_session=...; HttpOnly; SameSite=Strict; Path=/`"))),
+        (status = 401, description = "Wrong token (code `unauthorized`).", body = ErrorBody, headers(("WWW-Authenticate" = String, description = "`Bearer`"))),
+        BodyErrors
+    )
+)]
+async fn post_login(State(st): State<AppState>, JsonBody(req): JsonBody<LoginRequest>) -> Response {
+    match st.credentials.login(&req.token) {
+        Ok(Some(cookie)) => {
+            (StatusCode::NO_CONTENT, [(header::SET_COOKIE, cookie)]).into_response()
+        }
+        Ok(None) => StatusCode::NO_CONTENT.into_response(),
+        Err(e) => challenge(e),
+    }
+}
+
+#[utoipa::path(
+    post,
+    path = "/v1/logout",
+    operation_id = "logout",
+    summary = "End the request's browser session (if any) and clear its cookie.",
+    security(()),
+    responses((status = 204, description = "Logged out.", headers(("Set-Cookie" = String, description = "The session cookie, expired."))))
+)]
+async fn post_logout(State(st): State<AppState>, headers: HeaderMap) -> Response {
+    let expired = st.credentials.logout(&headers);
+    (StatusCode::NO_CONTENT, [(header::SET_COOKIE, expired)]).into_response()
 }
 
 #[utoipa::path(

@@ -5,13 +5,15 @@
 //! from the constants the validation checks against, so the two cannot
 //! drift.
 
+use super::auth::SESSION_COOKIE;
 use super::error::{ErrorBody, ErrorDetail};
 use crate::engine::request::schema::ID_PATTERN;
 use std::collections::BTreeMap;
 use utoipa::openapi::header::HeaderBuilder;
+use utoipa::openapi::path::Operation;
 use utoipa::openapi::response::{Response, ResponseBuilder};
 use utoipa::openapi::schema::{ObjectBuilder, Type};
-use utoipa::openapi::security::{Http, HttpAuthScheme, SecurityScheme};
+use utoipa::openapi::security::{ApiKey, ApiKeyValue, Http, HttpAuthScheme, SecurityScheme};
 use utoipa::openapi::{ContentBuilder, Ref, RefOr, Schema};
 use utoipa::{IntoResponses, Modify, OpenApi, PartialSchema, ToSchema};
 
@@ -26,23 +28,26 @@ use utoipa::{IntoResponses, Modify, OpenApi, PartialSchema, ToSchema};
     paths(super::get_session_file),
     // `Id` names path parameters, whose schemas no route registers.
     components(schemas(ErrorBody, ErrorDetail, Id)),
-    // A token is needed only where the service is configured with one.
-    security((), ("bearer" = [])),
-    modifiers(&BearerScheme)
+    // A token is needed only where the service is configured with one;
+    // a browser presents the session cookie `POST /v1/login` hands out.
+    security((), ("bearer" = []), ("session" = [])),
+    modifiers(&SecuritySchemes)
 )]
 pub struct ApiDoc;
 
-struct BearerScheme;
+struct SecuritySchemes;
 
-impl Modify for BearerScheme {
+impl Modify for SecuritySchemes {
     fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
-        openapi
-            .components
-            .get_or_insert_with(Default::default)
-            .add_security_scheme(
-                "bearer",
-                SecurityScheme::Http(Http::new(HttpAuthScheme::Bearer)),
-            );
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(Http::new(HttpAuthScheme::Bearer)),
+        );
+        components.add_security_scheme(
+            "session",
+            SecurityScheme::ApiKey(ApiKey::Cookie(ApiKeyValue::new(SESSION_COOKIE))),
+        );
     }
 }
 
@@ -50,32 +55,71 @@ impl Modify for BearerScheme {
 /// body: utoipa states an optional body (`Option<T>`) as "`T` or `null`",
 /// so this keeps its `T` alone, still not required.
 pub fn bodies_may_be_absent(doc: &mut utoipa::openapi::OpenApi) {
-    for item in doc.paths.paths.values_mut() {
-        for op in [
-            &mut item.get,
-            &mut item.put,
-            &mut item.post,
-            &mut item.delete,
-            &mut item.patch,
-        ]
-        .into_iter()
-        .flatten()
-        {
-            let Some(body) = op.request_body.as_mut() else {
-                continue;
-            };
-            for content in body.content.values_mut() {
-                if let Some(RefOr::T(Schema::OneOf(one_of))) = &content.schema {
-                    let refs: Vec<&RefOr<Schema>> = one_of
-                        .items
-                        .iter()
-                        .filter(|s| matches!(s, RefOr::Ref(_)))
-                        .collect();
-                    if let [only] = refs[..] {
-                        content.schema = Some(only.clone());
-                    }
+    for (_, op) in operations(doc) {
+        let Some(body) = op.request_body.as_mut() else {
+            continue;
+        };
+        for content in body.content.values_mut() {
+            if let Some(RefOr::T(Schema::OneOf(one_of))) = &content.schema {
+                let refs: Vec<&RefOr<Schema>> = one_of
+                    .items
+                    .iter()
+                    .filter(|s| matches!(s, RefOr::Ref(_)))
+                    .collect();
+                if let [only] = refs[..] {
+                    content.schema = Some(only.clone());
                 }
             }
+        }
+    }
+}
+
+/// Every operation of the document, with whether its method may change
+/// state (all but `GET`).
+fn operations(doc: &mut utoipa::openapi::OpenApi) -> impl Iterator<Item = (bool, &mut Operation)> {
+    doc.paths.paths.values_mut().flat_map(|item| {
+        [
+            (false, &mut item.get),
+            (true, &mut item.put),
+            (true, &mut item.post),
+            (true, &mut item.delete),
+            (true, &mut item.patch),
+        ]
+        .into_iter()
+        .filter_map(|(changes_state, op)| Some((changes_state, op.as_mut()?)))
+    })
+}
+
+/// What `http::guard` refuses before any route runs, stated once for
+/// every operation: a foreign `Host` or origin on any, a missing or
+/// non-JSON content type on those that may change state.
+pub fn browser_refusals(doc: &mut utoipa::openapi::OpenApi) {
+    let any = responses(&[
+        (
+            403,
+            "Sent from a page of another origin or site (`Origin`, `Sec-Fetch-Site`; code \
+             `cross_site`).",
+        ),
+        (
+            421,
+            "The `Host` is not one the daemon answers for: its listening address, or \
+             `server.allowed_hosts` (code `unknown_host`).",
+        ),
+    ]);
+    let changing = responses(&[(
+        415,
+        "No `Content-Type: application/json`, also required with an empty body (code \
+         `unsupported_media_type`).",
+    )]);
+    for (changes_state, op) in operations(doc) {
+        let declared = &mut op.responses.responses;
+        let refusals = any
+            .iter()
+            .chain(changes_state.then_some(&changing).into_iter().flatten());
+        for (status, response) in refusals {
+            declared
+                .entry(status.clone())
+                .or_insert_with(|| response.clone());
         }
     }
 }
@@ -206,10 +250,6 @@ impl IntoResponses for BodyErrors {
             (
                 413,
                 "Body larger than `server.max_body_bytes` (code `body_too_large`).",
-            ),
-            (
-                415,
-                "Body is not `application/json` (code `unsupported_media_type`).",
             ),
             (
                 422,

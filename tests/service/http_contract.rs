@@ -108,9 +108,10 @@ async fn every_operation_is_served_has_the_documented_id_and_declares_its_errors
     }
 
     for (id, method, path, op) in &ops {
-        // An empty body is `{}`: bodies are optional, and `null` is none.
+        // An empty body is `{}`: bodies are optional, and `null` is none;
+        // but a login must carry the token.
         if let Some(body) = op.get("requestBody") {
-            assert_ne!(body["required"], true, "{id}: {body}");
+            assert_eq!(body["required"] == true, id == "login", "{id}: {body}");
             assert!(
                 body["content"]["application/json"]["schema"]["$ref"].is_string(),
                 "{id}: {body}"

@@ -47,7 +47,9 @@ async fn second_capture_is_409_and_cancel_leaves_a_consistent_cancelled_session(
                 if seen == 20 && cancelled_at.is_none() {
                     cancelled_at = v["frames_done"].as_u64();
                     let (c, url) = (client.clone(), cancel_url.clone());
-                    tokio::spawn(async move { c.post(url).send().await });
+                    tokio::spawn(
+                        async move { c.post(url).json(&serde_json::json!({})).send().await },
+                    );
                 }
             }
             true

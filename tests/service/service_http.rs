@@ -338,7 +338,7 @@ async fn session_list_entries_carry_the_documented_fields() {
             if e == "frame" && !cancelled {
                 cancelled = true;
                 let (c, url) = (client.clone(), cancel_url.clone());
-                tokio::spawn(async move { c.post(url).send().await });
+                tokio::spawn(async move { c.post(url).json(&serde_json::json!({})).send().await });
             }
             true
         })
