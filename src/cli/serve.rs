@@ -3,10 +3,11 @@
 
 use crate::cli::exit::{Exit, ExitContext};
 use anyhow::{bail, Context};
+use scatterscan::authority::Authority;
 use scatterscan::config::Config;
 use scatterscan::engine::Service;
 use scatterscan::http::auth::Credentials;
-use scatterscan::http::guard::{Authority, HostPolicy};
+use scatterscan::http::guard::HostPolicy;
 use scatterscan::http::{self, AppState};
 use std::net::SocketAddr;
 use std::path::PathBuf;

@@ -3,7 +3,7 @@
 //! field-by-field reference is `docs/configuration.md`, the commented example
 //! `systemd/scatterscan.toml`.
 
-use crate::http::guard::Authority;
+use crate::authority::Authority;
 use crate::image::Rect;
 use crate::projector::calibrate::ProjectorCalibration;
 use serde::{Deserialize, Serialize};

@@ -3,6 +3,7 @@
 //! the `scatterscan` binary (the root crate) parses the command line over
 //! it. See `docs/architecture.md`.
 
+pub mod authority;
 pub mod camera;
 pub mod clock;
 pub mod config;

@@ -11,7 +11,7 @@
 //! projector pixel.
 
 use crate::image::Rect;
-use crate::projector::ProjectorImage;
+use scatterscan_types::projector_image::ProjectorImage;
 use std::f64::consts::TAU;
 
 pub use scatterscan_types::pattern::{
