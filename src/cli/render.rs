@@ -56,6 +56,7 @@ use scatterscan::engine::process::{self, StoredEstimate};
 use scatterscan::estimator::{relight_as, Appearance};
 use scatterscan::image::Plane;
 use scatterscan::light::{self, Light};
+use scatterscan::preview;
 use scatterscan::session::atomic::write_atomic;
 use scatterscan::session::exr_io::encode_planes;
 use scatterscan::session::{read_planes_file, Session};
@@ -233,56 +234,6 @@ fn check_surface(dir: &Path, estimate: &StoredEstimate) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// What the preview shows as white: the 99.5th percentile of all values
-/// (the value of rank ⌈0.995 n⌉ in ascending order), or the maximum if that
-/// is not positive, or 1 for an all-black image.
-pub fn preview_white(images: &[Plane<f32>]) -> f32 {
-    let mut v: Vec<f32> = images.iter().flat_map(|p| p.data.iter().copied()).collect();
-    if v.is_empty() {
-        return 1.0;
-    }
-    v.sort_by(f32::total_cmp);
-    let rank = ((0.995 * v.len() as f64).ceil() as usize).clamp(1, v.len());
-    let max = v[v.len() - 1];
-    [v[rank - 1], max, 1.0]
-        .into_iter()
-        .find(|w| w.is_finite() && *w > 0.0)
-        .unwrap_or(1.0)
-}
-
-/// Linear [0, 1] to the sRGB transfer curve, 8 bit.
-fn srgb8(v: f32) -> u8 {
-    let v = v.clamp(0.0, 1.0);
-    let e = if v <= 0.003_130_8 {
-        12.92 * v
-    } else {
-        1.055 * v.powf(1.0 / 2.4) - 0.055
-    };
-    (e * 255.0).round() as u8
-}
-
-/// The tone-mapped preview (grey for one image, RGB for three) as PNG bytes.
-fn preview_png(images: &[Plane<f32>], white: f32) -> anyhow::Result<Vec<u8>> {
-    let (w, h) = (images[0].width, images[0].height);
-    let mut data = Vec::with_capacity(w * h * images.len());
-    for i in 0..w * h {
-        data.extend(images.iter().map(|p| srgb8(p.data[i] / white)));
-    }
-    let mut bytes = Vec::new();
-    let mut encoder = png::Encoder::new(&mut bytes, w.try_into()?, h.try_into()?);
-    encoder.set_color(if images.len() == 3 {
-        png::ColorType::Rgb
-    } else {
-        png::ColorType::Grayscale
-    });
-    encoder.set_depth(png::BitDepth::Eight);
-    encoder.set_source_srgb(png::SrgbRenderingIntent::Perceptual);
-    let mut writer = encoder.write_header()?;
-    writer.write_image_data(&data)?;
-    writer.finish()?;
-    Ok(bytes)
-}
-
 pub fn run(args: Args) -> anyhow::Result<()> {
     let light: Light = args
         .light
@@ -327,8 +278,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .zip(&images)
         .collect();
     let exr = encode_planes(&args.out, &named)?;
-    let white = preview_white(&images);
-    let png = preview_png(&images, white)
+    let white = preview::white_point(&images);
+    let png = preview::png(&images, white)
         .with_context(|| format!("encoding the preview {}", preview.display()))?;
     write_atomic(&args.out, &exr)?;
     write_atomic(&preview, &png)?;

@@ -902,3 +902,65 @@ fn bad_input_fails_naming_the_problem_and_writes_nothing() {
         &["mono"],
     );
 }
+
+/// The Python with OpenEXR and numpy that `scripts/install-deps.sh` puts
+/// in `/opt/scatterscan-python` (or `$SCATTERSCAN_PYTHON`).
+fn python_with_openexr() -> Option<PathBuf> {
+    let python = std::env::var_os("SCATTERSCAN_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("/opt/scatterscan-python/bin/python3"));
+    let works = std::process::Command::new(&python)
+        .args(["-c", "import OpenEXR, numpy"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    works.then_some(python)
+}
+
+/// `examples/python/read_estimate.py`, the documented way to read a
+/// session's estimate outside scatterscan, reads what a session stores
+/// through the reference OpenEXR library: the widths, the region and the
+/// weights (their mean sums, computed here from the planes written).
+#[test]
+fn the_python_example_reads_a_stored_estimate_with_openexr_and_numpy() {
+    let Some(python) = python_with_openexr() else {
+        crate::skip_support::skip(
+            "the Python example",
+            "no Python with OpenEXR and numpy (/opt/scatterscan-python)",
+        );
+        return;
+    };
+    let root = tempfile::tempdir().unwrap();
+    let mut chans = mono();
+    chans[0].rho = Some(Plane::filled(W, H, 0.04));
+    let dir = make_session(root.path(), "mat-python", &chans);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/python/read_estimate.py");
+    let out = std::process::Command::new(python)
+        .arg(script)
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["channels"], json!(["Y"]));
+    assert_eq!(report["sigmas_px"]["Y"], json!(chans[0].sigmas));
+    assert_eq!(
+        (report["width"].as_u64(), report["height"].as_u64()),
+        (Some(W as u64), Some(H as u64))
+    );
+    let n = (W * H) as f64;
+    let albedo: f64 = (0..W * H)
+        .map(|i| {
+            chans[0]
+                .weights
+                .iter()
+                .map(|w| f64::from(w.data[i]))
+                .sum::<f64>()
+        })
+        .sum::<f64>()
+        / n;
+    let read = report["albedo_mean"]["Y"].as_f64().unwrap();
+    assert!((read - albedo).abs() < 1e-5 * albedo, "{read} vs {albedo}");
+    let rho = report["rho_mean"]["Y"].as_f64().unwrap();
+    assert!((rho - 0.04).abs() < 1e-6, "{rho}");
+}

@@ -100,6 +100,62 @@ fn total_albedo(model: &ScatteringModel) -> Vec<f32> {
         .collect()
 }
 
+/// 8-bit grey PNG `name` of `session`'s previews, decoded: size and pixels.
+fn preview_png(session: &scatterscan::session::Session, name: &str) -> ((u32, u32), Vec<u8>) {
+    let bytes = std::fs::read(session.dir().join(process::PREVIEW_DIR).join(name)).unwrap();
+    let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
+        .read_info()
+        .unwrap();
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    assert_eq!(info.color_type, png::ColorType::Grayscale, "{name}");
+    buf.truncate(info.buffer_size());
+    ((info.width, info.height), buf)
+}
+
+/// The estimate's previews cover the reported ROI, state their scales, and
+/// the albedo preview is the stored weights' sum on the sRGB curve with 1
+/// as white (the curve restated here, IEC 61966-2-1).
+fn assert_previews(session: &scatterscan::session::Session, model: &ScatteringModel) {
+    let scales: serde_json::Value = session.read_json(process::PREVIEW_SCALES_FILE).unwrap();
+    let gaussians = model.weights.len();
+    let mut names = vec![
+        "albedo.png".to_string(),
+        "rho.png".into(),
+        "relit-uniform.png".into(),
+    ];
+    names.extend((0..gaussians).map(|g| format!("w{g}.png")));
+    assert_eq!(scales.as_object().unwrap().len(), names.len(), "{scales}");
+    for name in &names {
+        let white = scales[name]["white"].as_f64().unwrap_or(0.0);
+        assert!(
+            white > 0.0 && scales[name]["unit"].is_string(),
+            "{name}: {scales}"
+        );
+        assert_eq!(
+            preview_png(session, name).0,
+            (ROI as u32, ROI as u32),
+            "{name}"
+        );
+    }
+    let srgb = |v: f32| {
+        let v = f64::from(v.clamp(0.0, 1.0));
+        let e = if v <= 0.0031308 {
+            12.92 * v
+        } else {
+            1.055 * v.powf(1.0 / 2.4) - 0.055
+        };
+        (e * 255.0).round()
+    };
+    let (_, albedo) = preview_png(session, "albedo.png");
+    for (px, a) in albedo.iter().zip(total_albedo(model)) {
+        assert!(
+            (f64::from(*px) - srgb(a)).abs() <= 1.0,
+            "albedo {a} shown as {px}"
+        );
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn margin_is_captured_fitted_and_not_reported_and_removes_the_border_bias() {
     let t0 = Instant::now();
@@ -178,6 +234,7 @@ async fn margin_is_captured_fitted_and_not_reported_and_removes_the_border_bias(
         assert_eq!((p.width, p.height), (ROI, ROI), "{WEIGHTS_FILE} {name}");
     }
     assert!(weights.get("rho.Y").is_some(), "total input fits ρ");
+    assert_previews(&material, &stored.models[0]);
     let summary: serde_json::Value = material.read_json(process::SUMMARY_FILE).unwrap();
     assert_eq!(summary["roi"], serde_json::to_value(roi).unwrap());
     assert_eq!(

@@ -14,6 +14,7 @@ pub mod light;
 pub mod metrics;
 pub mod notify;
 pub mod patterns;
+pub mod preview;
 pub mod projector;
 pub mod rig;
 pub mod separation;

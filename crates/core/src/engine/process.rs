@@ -17,6 +17,7 @@ use crate::estimator::{self, ChannelData, EstimateError, HeldOut, ScatteringMode
 use crate::hdr::{self, Channel, HdrChannel, HdrError, HdrImage, PixelState, SensorModel};
 use crate::image::{Plane, Rect};
 use crate::patterns::{self, PatternId};
+use crate::preview::{self, PreviewError};
 use crate::separation::{self, Separated, SeparationError};
 use crate::session::{self, ImageWriter, Planes, Session, SessionError, SessionWriter};
 use serde::{Deserialize, Serialize};
@@ -32,6 +33,10 @@ pub const TIMING_FILE: &str = "results/timing.json";
 /// The estimate as a LinSSS `.sss` file (the authors' real-time renderer;
 /// layout in [`crate::estimator::sss`]).
 pub const SSS_FILE: &str = "results/estimate.sss";
+/// The estimate's previews (8-bit sRGB PNGs, `crate::preview`).
+pub const PREVIEW_DIR: &str = "results/preview";
+/// What each preview shows, its unit and the value shown as white.
+pub const PREVIEW_SCALES_FILE: &str = "results/preview/scales.json";
 
 #[derive(Debug, thiserror::Error)]
 pub enum ProcessError {
@@ -48,6 +53,8 @@ pub enum ProcessError {
     Sss(#[from] SssError),
     #[error(transparent)]
     Session(#[from] SessionError),
+    #[error("estimate previews: {0}")]
+    Preview(#[from] PreviewError),
     #[error("session {session}: {why}")]
     Input { session: String, why: String },
 }
@@ -784,6 +791,19 @@ pub fn store_estimate(images: &ImageWriter, out: &EstimationOutput) -> Result<()
         "trace_seconds": out.estimates.iter().map(|e| e.trace.iter().map(|t| t.seconds).collect::<Vec<_>>()).collect::<Vec<_>>(),
     });
     images.write_json(TIMING_FILE, &timing)?;
+    store_previews(images, &models)
+}
+
+/// The estimate's previews as PNGs in [`PREVIEW_DIR`], with their scales
+/// in [`PREVIEW_SCALES_FILE`], so a file browser shows the result too.
+fn store_previews(images: &ImageWriter, models: &[ScatteringModel]) -> Result<(), ProcessError> {
+    let previews = preview::estimate_previews(models)?;
+    let mut scales = serde_json::Map::new();
+    for p in &previews {
+        images.write_file(&format!("{PREVIEW_DIR}/{}", p.name), &p.png)?;
+        scales.insert(p.name.clone(), json!(p.scale));
+    }
+    images.write_json(PREVIEW_SCALES_FILE, &scales)?;
     Ok(())
 }
 
