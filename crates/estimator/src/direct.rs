@@ -37,39 +37,42 @@ unsafe fn convolve_avx2<T: Real>(x: &[T], out: &mut [T], w: usize, h: usize, g: 
 fn convolve_any<T: Real>(x: &[T], out: &mut [T], w: usize, h: usize, g: &[T], t: &mut [T]) {
     debug_assert_eq!(x.len(), w * h);
     let r = g.len() - 1;
+    // The kernel is symmetric: each tap multiplies the sum of the two
+    // pixels it reaches (`g_k (x_{-k} + x_k)`), half the products and one
+    // pass over the output per tap instead of two. A pixel outside the
+    // region is zero, and `g_k (x + 0)` is exactly `g_k x`.
+    let mut padded = vec![T::zero(); w + 2 * r];
     for (src, dst) in x.chunks_exact(w).zip(t.chunks_exact_mut(w)) {
+        padded[r..r + w].copy_from_slice(src);
         for (d, &s) in dst.iter_mut().zip(src) {
             *d = g[0] * s;
         }
-        for (k, &gk) in g
-            .iter()
-            .enumerate()
-            .skip(1)
-            .take(r.min(w.saturating_sub(1)))
-        {
-            for (d, &s) in dst[k..].iter_mut().zip(&src[..w - k]) {
-                *d += gk * s;
-            }
-            for (d, &s) in dst[..w - k].iter_mut().zip(&src[k..]) {
-                *d += gk * s;
+        for (k, &gk) in g.iter().enumerate().skip(1) {
+            let (before, after) = (&padded[r - k..r - k + w], &padded[r + k..r + k + w]);
+            for ((d, &a), &b) in dst.iter_mut().zip(before).zip(after) {
+                *d += gk * (a + b);
             }
         }
     }
+    let row = |y: usize| &t[y * w..(y + 1) * w];
     for y in 0..h {
         let dst = &mut out[y * w..(y + 1) * w];
-        for (d, &s) in dst.iter_mut().zip(&t[y * w..(y + 1) * w]) {
+        for (d, &s) in dst.iter_mut().zip(row(y)) {
             *d = g[0] * s;
         }
         for (k, &gk) in g.iter().enumerate().skip(1) {
-            if y >= k {
-                for (d, &s) in dst.iter_mut().zip(&t[(y - k) * w..(y - k + 1) * w]) {
-                    *d += gk * s;
+            match (y.checked_sub(k), (y + k < h).then_some(y + k)) {
+                (Some(a), Some(b)) => {
+                    for ((d, &u), &v) in dst.iter_mut().zip(row(a)).zip(row(b)) {
+                        *d += gk * (u + v);
+                    }
                 }
-            }
-            if y + k < h {
-                for (d, &s) in dst.iter_mut().zip(&t[(y + k) * w..(y + k + 1) * w]) {
-                    *d += gk * s;
+                (Some(one), None) | (None, Some(one)) => {
+                    for (d, &u) in dst.iter_mut().zip(row(one)) {
+                        *d += gk * u;
+                    }
                 }
+                (None, None) => {}
             }
         }
     }
@@ -82,7 +85,13 @@ mod tests {
 
     #[test]
     fn equals_the_zero_padded_fft_convolution() {
-        let (w, h) = (23, 17);
+        for (w, h) in [(23, 17), (5, 3), (2, 9)] {
+            equals_the_definition_and_the_fft_on(w, h);
+        }
+    }
+
+    /// On a `w x h` region, which may be narrower than the kernel.
+    fn equals_the_definition_and_the_fft_on(w: usize, h: usize) {
         let g = [0.4f64, 0.2, 0.08, 0.02];
         let x: Vec<f64> = (0..w * h)
             .map(|i| ((i * 7919) % 101) as f64 / 101.0)
@@ -104,7 +113,11 @@ mod tests {
                 assert!((d - s).abs() < 1e-12, "({x0}, {y}): {d} vs {s}");
             }
         }
-        // And as the FFT path computes it.
+        // And as the FFT path computes it, where the region holds the
+        // kernel (the problem clips the taps to the region otherwise).
+        if w <= 3 || h <= 3 {
+            return;
+        }
         let conv = Conv2::<f64>::new(w, h, 3, 3);
         let spec = |n: usize, len: usize| crate::gaussian::spectrum(&g, n, len);
         let inv = 1.0 / (conv.px * conv.py) as f64;
