@@ -145,7 +145,11 @@ pub struct EstimatorConfig {
     pub rank_tolerance: f64,
     /// Pattern-space directions whose irradiance singular value is below
     /// this multiple of the noise floor (estimated from the smallest
-    /// quarter of the spectrum) are dropped as noise; 0 keeps them.
+    /// quarter of the spectrum) are dropped as noise; 0 keeps them. At 12
+    /// a kept direction's irradiance is at most 8 % noise (in amplitude);
+    /// on the simulated rig the protocol's directions stand 24x and more
+    /// above the floor, the projector gamma's faint harmonics 4-10x (see
+    /// `docs/estimator.md`, "Pattern space").
     pub noise_floor_factor: f64,
     pub priors: Priors,
     /// Fit a surface reflectance `ρ ≥ 0` beside the Gaussians: a kernel of
@@ -171,7 +175,7 @@ impl Default for EstimatorConfig {
             min_progress: 1e-2,
             max_outer_iterations: 60,
             rank_tolerance: 1e-5,
-            noise_floor_factor: 3.0,
+            noise_floor_factor: 12.0,
             priors: Priors::default(),
             surface_reflection: false,
         }

@@ -12,10 +12,11 @@
 //! instead of 32, exactly. Measured irradiance is full rank: its noise
 //! fills every direction. Directions whose energy is within
 //! `noise_floor_factor` (in amplitude) of the noise floor carry no light
-//! the patterns put there, only noise, and their observations only the
-//! material's noise: they are dropped like the empty ones, which is what
-//! makes the 128-image fit of total images affordable (56 directions kept
-//! on the simulated rig).
+//! the patterns put there, or so little that their irradiance is mostly
+//! noise, and their observations mostly the material's noise: they are
+//! dropped like the empty ones, which is what makes the 128-image fit of
+//! total images affordable (53 of 124 directions kept on the simulated
+//! rig).
 //!
 //! Scaling: irradiance and observations are divided by their RMS so that
 //! the solver works with weights of order one whatever the camera units;
@@ -258,5 +259,44 @@ pub fn prepare<T: Real>(
         target_energy,
         dropped_energy,
         rank,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::EstimatorConfig;
+    use scatterscan_types::image::Plane;
+
+    #[test]
+    fn directions_within_the_factor_of_the_noise_floor_are_dropped() {
+        // Eight patterns lighting disjoint 16-pixel blocks: the Gram matrix
+        // is diagonal, each direction's amplitude its pattern's. The two
+        // weakest (amplitude 1) are the noise floor by definition (the
+        // median of the smallest quarter of the spectrum).
+        let amplitudes = [200.0f32, 100.0, 30.0, 13.0, 11.0, 5.0, 1.0, 1.0];
+        let (w, h) = (16, 8);
+        let irradiance: Vec<Plane<f32>> = amplitudes
+            .iter()
+            .enumerate()
+            .map(|(l, &a)| Plane::from_fn(w, h, |_, y| if y == l { a } else { 0.0 }))
+            .collect();
+        let observed = irradiance.clone();
+        let data = ChannelData {
+            irradiance: &irradiance,
+            observed: &observed,
+            valid: None,
+        };
+        let all: Vec<usize> = (0..amplitudes.len()).collect();
+        let rank = |factor: f64| {
+            prepare::<f64>(&data, &all, Rect::new(0, 0, w, h), 1, 1, 1e-5, factor).rank
+        };
+        let above = |factor: f32| amplitudes.iter().filter(|&&a| a > factor).count();
+        for factor in [3.0, 12.0, 50.0] {
+            assert_eq!(rank(factor), above(factor as f32), "factor {factor}");
+        }
+        // The default keeps what stands 12x above the noise, no less.
+        let default = EstimatorConfig::default().noise_floor_factor;
+        assert_eq!(rank(default), 4);
     }
 }
