@@ -1,5 +1,8 @@
 //! `scatterscan bench estimator`: the estimator on synthetic data with a
-//! known truth (hw-sim), timed. The last output line is one JSON object
+//! known truth (hw-sim), timed. The defaults are the realistic case: RGB,
+//! 1 % noise, a truth of 16 Gaussians fitted with 8 (outside the model
+//! family); `--channels 1 --noise 0 --truth-gaussians 0` is the in-family
+//! case of the first benchmarks. The last output line is one JSON object
 //! (fields in docs/performance.md); earlier lines are for people.
 
 use crate::estimator::{self, ChannelData, EstimatorConfig, HeldOut, Priors, ScatteringModel};
@@ -29,15 +32,22 @@ pub struct EstimatorArgs {
     /// Number of estimation patterns (evenly chosen among the 32 sinusoids).
     #[arg(long, default_value_t = 32)]
     pub patterns: usize,
-    /// Number of Gaussians, in the truth and in the fit.
+    /// Number of Gaussians of the fit (and of the truth, unless
+    /// `--truth-gaussians` says otherwise).
     #[arg(long, default_value_t = 8)]
     pub gaussians: usize,
+    /// Number of Gaussians of the truth, over the same range of widths
+    /// (0: as many as the fit). More than `--gaussians` puts the truth
+    /// outside the model family: a denser profile than the fit can
+    /// represent, as a real material's is.
+    #[arg(long, default_value_t = 16)]
+    pub truth_gaussians: usize,
     /// 1 (mono) or 3 (RGB, each channel its own truth and fit).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 3)]
     pub channels: usize,
     /// Gaussian noise on irradiance and observations, relative to each
     /// image's RMS (0.01 = 1%).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.01)]
     pub noise: f64,
     /// Patterns held out for the check (0: none).
     #[arg(long, default_value_t = 4)]
@@ -77,6 +87,7 @@ struct Report {
     size: usize,
     patterns: usize,
     gaussians: usize,
+    truth_gaussians: usize,
     channels: usize,
     noise: f64,
     threads: usize,
@@ -191,13 +202,22 @@ fn check_args(a: &EstimatorArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// How many Gaussians the truth has.
+fn truth_gaussians(a: &EstimatorArgs) -> usize {
+    if a.truth_gaussians == 0 {
+        a.gaussians
+    } else {
+        a.truth_gaussians
+    }
+}
+
 /// One synthetic measurement per channel, each its own truth.
 fn generate(a: &EstimatorArgs) -> anyhow::Result<Vec<synthetic::Dataset>> {
     let mut datasets = Vec::new();
     for c in 0..a.channels {
         let mut cfg = DatasetConfig::square(
             a.size,
-            truth_sigmas(a.gaussians, c, a.sigma_hi),
+            truth_sigmas(truth_gaussians(a), c, a.sigma_hi),
             Renderer::Fft,
         );
         cfg.materials = MaterialConfig {
@@ -322,6 +342,7 @@ fn report(
         size: a.size,
         patterns: a.patterns,
         gaussians: a.gaussians,
+        truth_gaussians: truth_gaussians(a),
         channels: a.channels,
         noise: a.noise,
         threads: timing.threads,
@@ -361,8 +382,13 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
     let pick: Vec<usize> = (0..a.patterns).map(|k| k * 32 / a.patterns).collect();
     let threads = rayon::current_num_threads();
     println!(
-        "synthetic {0}x{0}, {1} patterns, {2} Gaussians, {3} channel(s), noise {4}; {threads} threads",
-        a.size, a.patterns, a.gaussians, a.channels, a.noise
+        "synthetic {0}x{0}, {1} patterns, {2} Gaussians ({5} in the truth), {3} channel(s), noise {4}; {threads} threads",
+        a.size,
+        a.patterns,
+        a.gaussians,
+        a.channels,
+        a.noise,
+        truth_gaussians(a)
     );
     let gen_start = Instant::now();
     let datasets = generate(a)?;
