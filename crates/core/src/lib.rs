@@ -3,6 +3,7 @@
 //! the `scatterscan` binary (the root crate) parses the command line over
 //! it. See `docs/architecture.md`.
 
+pub mod alignment;
 pub mod camera;
 pub mod clock;
 pub mod config;
@@ -10,6 +11,7 @@ pub mod engine;
 pub mod hdr;
 pub mod http;
 pub mod light;
+pub mod live;
 pub mod metrics;
 pub mod notify;
 pub mod patterns;

@@ -7,6 +7,7 @@
 //! the X server shows on its monitor), so the whole chain runs on a real
 //! display.
 
+use crate::alignment::{self, AlignmentAid};
 use crate::camera::sim::{RigClock, SimCamera, SimCameraOptions};
 use crate::camera::worker::CameraWorker;
 use crate::camera::{Camera, CameraBackend, CameraError, CameraSettings, PixelFormat, RawFrame};
@@ -642,6 +643,30 @@ impl Rig {
 
     /// Put pattern `id` on the projector, then wait `settle_s` on the rig's clock.
     pub async fn show(&mut self, id: PatternId, settle_s: f64) -> Result<(), String> {
+        self.display(
+            move |w, h, region| patterns::render(&id, w, h, region).map_err(|e| e.to_string()),
+            settle_s,
+        )
+        .await
+    }
+
+    /// Put alignment aid `aid` on the projector (no settle: a person looks).
+    pub async fn show_aid(&mut self, aid: AlignmentAid) -> Result<(), String> {
+        self.display(
+            move |w, h, region| alignment::render(aid, w, h, region).map_err(|e| e.to_string()),
+            0.0,
+        )
+        .await
+    }
+
+    /// Show what `render` draws for the projector's raster and pattern
+    /// region, then wait `settle_s` on the rig's clock; both on the
+    /// blocking pool (a full raster takes a while to draw and to upload).
+    async fn display(
+        &mut self,
+        render: impl FnOnce(usize, usize, Rect) -> Result<ProjectorImage, String> + Send + 'static,
+        settle_s: f64,
+    ) -> Result<(), String> {
         let (w, h) = (
             self.template.projector.width,
             self.template.projector.height,
@@ -650,8 +675,7 @@ impl Rig {
         let projector = self.projector.clone();
         let clock = self.clock.clone();
         tokio::task::spawn_blocking(move || {
-            let image: ProjectorImage =
-                patterns::render(&id, w, h, region).map_err(|e| e.to_string())?;
+            let image = render(w, h, region)?;
             let mut p = projector
                 .lock()
                 .map_err(|_| "projector lock poisoned".to_string())?;

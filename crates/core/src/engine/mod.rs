@@ -12,6 +12,8 @@
 //! - `capture`: running a plan on the rig, pipelined through bounded queues.
 //! - `process`: HDR merge, separation and estimation of recorded data; the
 //!   live pipeline and `replay` both call it, so they agree bit for bit.
+//! - `live`: the console's single frames and projector control between
+//!   captures, refused while one holds the rig.
 //! - [`Service`]: the jobs, the one-capture-at-a-time rule, references,
 //!   sessions; what the HTTP layer and the `demo` command drive. Its
 //!   methods that read sessions are async and do that reading on the
@@ -21,6 +23,7 @@ pub mod capture;
 #[cfg(test)]
 mod fixtures;
 pub mod job;
+pub mod live;
 pub mod plan;
 pub mod process;
 pub mod reference;
@@ -60,6 +63,9 @@ pub enum ServiceError {
     Incompatible { reference: String, why: String },
     #[error(transparent)]
     Invalid(#[from] ConfigError),
+    /// The camera is held by another live request (not by a capture).
+    #[error("the camera is busy: {0}")]
+    CameraBusy(String),
     #[error("{0}")]
     Internal(String),
 }
@@ -108,10 +114,19 @@ pub struct Service {
     watchdog: Watchdog,
     shutting_down: AtomicBool,
     estimate_seq: AtomicU64,
+    /// The console's latest live frame.
+    live: Mutex<Option<Arc<live::LiveFrame>>>,
+    live_seq: AtomicU64,
 }
 
 fn lock(t: &Mutex<Table>) -> std::sync::MutexGuard<'_, Table> {
     t.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn lock_live(
+    l: &Mutex<Option<Arc<live::LiveFrame>>>,
+) -> std::sync::MutexGuard<'_, Option<Arc<live::LiveFrame>>> {
+    l.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 impl Service {
@@ -173,6 +188,8 @@ impl Service {
             watchdog,
             shutting_down: AtomicBool::new(false),
             estimate_seq: AtomicU64::new(0),
+            live: Mutex::new(None),
+            live_seq: AtomicU64::new(0),
         });
         service.spawn_idle_watchdog();
         Ok(service)

@@ -3,7 +3,9 @@
 //! always a valid request; values are range-checked here, before any job
 //! starts, with messages that name the field.
 
+use crate::alignment::AlignmentAid;
 use crate::config::{self, Config, ConfigError, EstimatorInput};
+use crate::patterns::PatternId;
 use serde::{Deserialize, Serialize};
 
 pub use scatterscan_types::estimate::EstimatorParams;
@@ -102,6 +104,83 @@ pub struct ResumeRequest {
     /// Run the estimator once a resumed material scan completes. Default:
     /// what the scan was started with.
     pub estimate: Option<bool>,
+}
+
+/// Body of `POST /v1/live/frame`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct LiveFrameRequest {
+    /// Seconds. Default: the middle exposure of `capture.exposures_s`.
+    #[schema(schema_with = schema::live_exposure_s)]
+    pub exposure_s: Option<f64>,
+    /// Paint saturated pixels red and under-exposed ones blue. Default true.
+    pub overlays: Option<bool>,
+}
+
+/// The longest live-view exposure, seconds: the live view runs at a few
+/// frames a second; longer exposures are a scan's business.
+pub const MAX_LIVE_EXPOSURE_S: f64 = 2.0;
+
+impl LiveFrameRequest {
+    /// The exposure to take, checked against the live view's bound and
+    /// the camera's range (`None` where the camera does not say).
+    pub fn exposure(&self, config: &Config, range: Option<(f64, f64)>) -> Result<f64, ConfigError> {
+        let bracket = &config.capture.exposures_s;
+        let e = match self.exposure_s {
+            Some(e) => e,
+            None => bracket.get(bracket.len() / 2).copied().unwrap_or(0.01),
+        };
+        if !(e.is_finite() && e > 0.0 && e <= MAX_LIVE_EXPOSURE_S) {
+            return Err(invalid(
+                "exposure_s",
+                e,
+                format!("must be in (0, {MAX_LIVE_EXPOSURE_S}] seconds"),
+            ));
+        }
+        match range {
+            Some((lo, hi)) if e < lo || e > hi => Err(invalid(
+                "exposure_s",
+                e,
+                format!("the camera exposes from {lo:?} to {hi:?} s"),
+            )),
+            _ => Ok(e),
+        }
+    }
+}
+
+/// Body of `POST /v1/projector`: exactly one of `pattern` and `aid`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct ProjectorRequest {
+    /// A capture pattern's id (`docs/patterns.md`), e.g. `white`, `black`.
+    #[schema(max_length = 64)]
+    pub pattern: Option<String>,
+    /// An alignment aid over the pattern region.
+    pub aid: Option<AlignmentAid>,
+}
+
+/// What `POST /v1/projector` puts on the projector.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ProjectorChoice {
+    Pattern(PatternId),
+    Aid(AlignmentAid),
+}
+
+impl ProjectorRequest {
+    pub fn choice(&self) -> Result<ProjectorChoice, ConfigError> {
+        match (&self.pattern, self.aid) {
+            (Some(id), None) => id
+                .parse::<PatternId>()
+                .map(ProjectorChoice::Pattern)
+                .map_err(|e| invalid("pattern", format!("{id:?}"), e.reason)),
+            (None, Some(aid)) => Ok(ProjectorChoice::Aid(aid)),
+            _ => Err(invalid(
+                "pattern",
+                format!("{:?} with aid {:?}", self.pattern, self.aid),
+                "give exactly one of `pattern` and `aid`",
+            )),
+        }
+    }
 }
 
 pub const MAX_LABEL_LEN: usize = 200;

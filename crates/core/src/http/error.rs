@@ -78,7 +78,9 @@ impl From<crate::engine::ServiceError> for ApiError {
         use crate::engine::ServiceError as E;
         let message = e.to_string();
         match e {
-            E::Busy { .. } => ApiError::new(StatusCode::CONFLICT, "busy", message),
+            E::Busy { .. } | E::CameraBusy(_) => {
+                ApiError::new(StatusCode::CONFLICT, "busy", message)
+            }
             E::NoReference => ApiError::new(StatusCode::CONFLICT, "no_reference", message),
             E::NotFinished { .. } => ApiError::new(StatusCode::CONFLICT, "not_finished", message),
             E::NotResumable { .. } => ApiError::new(StatusCode::CONFLICT, "not_resumable", message),

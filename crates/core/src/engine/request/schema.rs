@@ -3,7 +3,7 @@
 //! [`super::MAX_LABEL_LEN`]), so the document's bounds and the service's
 //! cannot drift apart.
 
-use super::MAX_LABEL_LEN;
+use super::{MAX_LABEL_LEN, MAX_LIVE_EXPOSURE_S};
 use crate::config::{
     MAX_BRACKET_LEN, MAX_EXPOSURE_S, MAX_GAUSSIANS, MAX_HELDOUT, MAX_OUTER_ITERATIONS, MAX_SETTLE_S,
 };
@@ -31,6 +31,15 @@ pub fn exposures_s() -> impl Into<RefOr<Schema>> {
                 .exclusive_minimum(Some(0.0))
                 .maximum(Some(MAX_EXPOSURE_S)),
         )
+}
+
+pub fn live_exposure_s() -> Object {
+    ObjectBuilder::new()
+        .schema_type(or_null(Type::Number))
+        .description(Some("Exposure of the live frame, seconds."))
+        .exclusive_minimum(Some(0.0))
+        .maximum(Some(MAX_LIVE_EXPOSURE_S))
+        .build()
 }
 
 pub fn settle_s() -> Object {
