@@ -503,7 +503,8 @@ async fn axum_rejections_answer_in_the_one_error_shape() {
             "body_too_large",
         ),
         ("GET", "/v2/nothing", None, vec![], 404, "not_found"),
-        ("GET", "/", None, vec![], 404, "not_found"),
+        // `/` is the console; a page it does not have is no route.
+        ("GET", "/index.html", None, vec![], 404, "not_found"),
         (
             "DELETE",
             "/v1/scans",

@@ -5,9 +5,11 @@
 //! streaming a session file the service resolved.
 
 pub mod auth;
+pub mod console;
 pub mod error;
 pub mod extract;
 pub mod guard;
+pub mod live;
 pub mod openapi;
 pub mod sse;
 
@@ -56,6 +58,10 @@ fn open_routes() -> OpenApiRouter<AppState> {
         .routes(routes!(get_openapi))
         .routes(routes!(post_login))
         .routes(routes!(post_logout))
+        .routes(routes!(console::get_page))
+        .routes(routes!(console::get_script))
+        .routes(routes!(console::get_style))
+        .routes(routes!(console::get_icon))
 }
 
 /// The routes behind the bearer token, when one is configured.
@@ -71,6 +77,9 @@ fn guarded_routes() -> OpenApiRouter<AppState> {
         .routes(routes!(get_session))
         .routes(routes!(post_estimate))
         .routes(routes!(get_metrics))
+        .routes(routes!(live::post_live_frame))
+        .routes(routes!(live::get_live_frame))
+        .routes(routes!(live::post_projector))
         // axum's wildcard `{*name}` is no OpenAPI path template: this one
         // route is registered by hand and documented through `ApiDoc`.
         .route("/v1/sessions/{id}/files/{*name}", get(get_session_file))
