@@ -2,7 +2,8 @@
 # Installs every Debian package the full build (features aravis,v4l) and the
 # test suite need: libaravis + its fake GigE camera, libclang for v4l's
 # bindgen, Xvfb + Mesa lavapipe for the projector window tests, the Xorg dummy
-# driver for multi-monitor tests, systemd-analyze for the unit checks, and
+# driver for multi-monitor tests, systemd-analyze for the unit checks,
+# headless Chromium and chromedriver for the console's browser test, and
 # schemathesis (in a venv under /opt) to fuzz the HTTP API.
 # Run as root on Debian 12. The demo (`cargo run --release -- demo`) needs none of it.
 set -euo pipefail
@@ -14,7 +15,8 @@ apt-get install -y -q --no-install-recommends \
   libclang1-14 libclang-dev \
   xvfb xauth mesa-vulkan-drivers libvulkan1 x11-apps x11-xserver-utils \
   xserver-xorg-core xserver-xorg-video-dummy \
-  systemd
+  systemd \
+  chromium chromium-driver
 
 # schemathesis (PyPI) fuzzes the HTTP API from its /openapi.json
 # (tests/service/http_fuzz.rs); a venv, since Debian's Python is externally managed.

@@ -23,6 +23,7 @@ mod service_support;
 #[path = "../skip_support/mod.rs"]
 mod skip_support;
 
+mod console;
 mod http_browser;
 mod http_contract;
 mod http_fuzz;

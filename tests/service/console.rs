@@ -1,0 +1,445 @@
+//! The lab console (`GET /`) in a real browser: headless Chromium driven
+//! through chromedriver (WebDriver, the `fantoccini` client) against the
+//! real `serve` on the simulated rig, at the issue's ROI of 256 pixels.
+//! The live view must update, paint saturated pixels where the scene
+//! saturates and none where it does not, a pattern shown from the page
+//! must reach the projector (the simulated camera sees it), every control
+//! must be reachable by keyboard, and the browser log must stay free of
+//! errors. Screenshots land in `target/console-screenshots/` for a person
+//! to look at.
+
+use crate::service_support::Server;
+use crate::skip_support;
+use fantoccini::elements::Element;
+use fantoccini::wd::WebDriverCompatibleCommand;
+use fantoccini::{Client, ClientBuilder, Locator};
+use serde_json::{json, Value};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The simulated rig with the default ROI (256) and margin, on the virtual
+/// clock: exposures take no wall time, so latency is the daemon's and the
+/// browser's own.
+const CONFIG: &str = r#"
+[sim]
+clock = "virtual"
+"#;
+
+/// What a step of the page may take before the test gives up on it.
+const STEP: Duration = Duration::from_secs(10);
+
+/// WebDriver's code for the Tab key.
+const TAB: &str = "\u{E004}";
+const ENTER: &str = "\u{E007}";
+
+/// Every control of the console a person must reach by keyboard.
+const CONTROLS: [&str; 9] = [
+    "exposure-ms",
+    "exposure-slider",
+    "overlays",
+    "show-roi",
+    "live-toggle",
+    "pattern-id",
+    "show-pattern",
+    "aid-crosshair",
+    "aid-grid",
+];
+
+fn installed(env: &str, default: &str) -> Option<PathBuf> {
+    let path = std::env::var_os(env)
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(default));
+    path.is_file().then_some(path)
+}
+
+/// Where the screenshots go: beside the test build, kept after the run.
+fn screenshot_dir() -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .parent()
+        .expect("the target directory")
+        .join("console-screenshots");
+    std::fs::create_dir_all(&dir).expect("create the screenshot directory");
+    dir
+}
+
+/// chromedriver on a port of its own, and a headless Chromium session on it.
+struct Browser {
+    client: Client,
+    driver: Child,
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        // Ending chromedriver ends the browser it started.
+        let _ = self.driver.kill();
+        let _ = self.driver.wait();
+    }
+}
+
+impl Browser {
+    async fn start(chromium: &Path, chromedriver: &Path) -> Browser {
+        let port = {
+            let probe = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
+            probe.local_addr().unwrap().port()
+        };
+        let driver = Command::new(chromedriver)
+            .arg(format!("--port={port}"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("spawn chromedriver");
+        let mut caps = serde_json::Map::new();
+        caps.insert(
+            "goog:chromeOptions".into(),
+            json!({
+                "binary": chromium,
+                // No sandbox: CI runs as root in a container.
+                "args": ["--headless=new", "--no-sandbox", "--disable-gpu",
+                         "--disable-dev-shm-usage", "--window-size=1500,1000",
+                         "--force-device-scale-factor=1"],
+            }),
+        );
+        caps.insert("goog:loggingPrefs".into(), json!({ "browser": "ALL" }));
+        let connector = hyper_util::client::legacy::connect::HttpConnector::new();
+        let url = format!("http://127.0.0.1:{port}");
+        let deadline = Instant::now() + STEP;
+        let client = loop {
+            match ClientBuilder::new(connector.clone())
+                .capabilities(caps.clone())
+                .connect(&url)
+                .await
+            {
+                Ok(client) => break client,
+                // chromedriver is still starting.
+                Err(_) if Instant::now() < deadline => {
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+                Err(e) => panic!("chromedriver at {url} did not start a browser: {e}"),
+            }
+        };
+        Browser { client, driver }
+    }
+
+    async fn by_id(&self, id: &str) -> Element {
+        self.client
+            .find(Locator::Id(id))
+            .await
+            .unwrap_or_else(|e| panic!("#{id}: {e}"))
+    }
+
+    async fn data(&self, id: &str, key: &str) -> Option<String> {
+        self.by_id(id).await.attr(key).await.expect("attribute")
+    }
+
+    async fn text(&self, id: &str) -> String {
+        self.by_id(id).await.text().await.expect("text")
+    }
+
+    /// The live frame's `seq`, or 0 before the first.
+    async fn live_seq(&self) -> u64 {
+        self.data("live-image", "data-seq")
+            .await
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0)
+    }
+
+    /// A number the live view publishes on its image (`data-...`).
+    async fn live_figure(&self, key: &str) -> f64 {
+        self.data("live-image", key)
+            .await
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(f64::NAN)
+    }
+
+    /// Wait for the frames taken after now, the first of which may have
+    /// been asked for before; their `data-` figure `key`, once `frames`
+    /// have been seen.
+    async fn next_frames(&self, frames: usize, key: &str) -> Vec<f64> {
+        let mut seen = Vec::new();
+        // The request in flight may predate the change the caller made.
+        let mut last = self.live_seq().await + 1;
+        let deadline = Instant::now() + STEP;
+        while seen.len() < frames {
+            assert!(
+                Instant::now() < deadline,
+                "the live view stopped at frame {last}: {:?}",
+                self.text("live-status").await
+            );
+            let seq = self.live_seq().await;
+            if seq > last {
+                last = seq;
+                seen.push(self.live_figure(key).await);
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        seen
+    }
+
+    async fn wait_for_text(&self, id: &str, want: &str) {
+        let deadline = Instant::now() + STEP;
+        loop {
+            let text = self.text(id).await;
+            if text.contains(want) {
+                return;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "#{id} reads {text:?}, not {want:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    async fn set_exposure_ms(&self, ms: u32) {
+        let input = self.by_id("exposure-ms").await;
+        input.clear().await.expect("clear");
+        // Tab away: the page acts on `change`.
+        input.send_keys(&format!("{ms}{TAB}")).await.expect("type");
+    }
+
+    async fn save_screenshot(&self, name: &str) -> PathBuf {
+        // No focus ring on whatever the test typed into last.
+        self.client
+            .execute("document.activeElement.blur();", vec![])
+            .await
+            .expect("blur");
+        let png = self.client.screenshot().await.expect("screenshot");
+        let path = screenshot_dir().join(name);
+        std::fs::write(&path, png).expect("write screenshot");
+        eprintln!("screenshot: {}", path.display());
+        path
+    }
+
+    /// The browser's log since the last call (chromedriver's `se/log`).
+    async fn log(&self) -> Vec<Value> {
+        match self
+            .client
+            .issue_cmd(BrowserLog)
+            .await
+            .expect("browser log")
+        {
+            Value::Array(entries) => entries,
+            other => panic!("browser log: {other}"),
+        }
+    }
+}
+
+/// chromedriver's `POST /session/{id}/se/log` for the browser's console.
+#[derive(Debug)]
+struct BrowserLog;
+
+impl WebDriverCompatibleCommand for BrowserLog {
+    fn endpoint(
+        &self,
+        base: &url::Url,
+        session: Option<&str>,
+    ) -> Result<url::Url, url::ParseError> {
+        base.join(&format!("session/{}/se/log", session.unwrap_or_default()))
+    }
+
+    fn method_and_body(&self, _: &url::Url) -> (http::Method, Option<String>) {
+        (
+            http::Method::POST,
+            Some(json!({ "type": "browser" }).to_string()),
+        )
+    }
+}
+
+/// The fraction of `png`'s pixels that are the saturation overlay's red.
+fn red_fraction(png: &[u8]) -> f64 {
+    let mut reader = png::Decoder::new(std::io::Cursor::new(png))
+        .read_info()
+        .expect("a PNG");
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).expect("decode");
+    let channels = info.color_type.samples();
+    let pixels = buf[..info.buffer_size()].chunks(channels);
+    let total = pixels.len().max(1);
+    let red = pixels
+        .filter(|p| p[0] > 200 && p[1] < 60 && p[2] < 60)
+        .count();
+    red as f64 / total as f64
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_console_aligns_focuses_and_exposes_in_a_real_browser() {
+    let _running = crate::beside_others();
+    let (Some(chromium), Some(chromedriver)) = (
+        installed("CHROMIUM", "/usr/bin/chromium"),
+        installed("CHROMEDRIVER", "/usr/bin/chromedriver"),
+    ) else {
+        skip_support::skip(
+            "the console in a real browser",
+            "chromium or chromedriver is not installed (Debian: chromium chromium-driver)",
+        );
+        return;
+    };
+    let server = Server::start(CONFIG);
+    let browser = Browser::start(&chromium, &chromedriver).await;
+
+    browser
+        .client
+        .goto(&server.url("/"))
+        .await
+        .expect("open the console");
+    let title = browser.client.title().await.expect("title");
+    assert_eq!(title, "scatterscan console");
+    let load_ms = browser
+        .client
+        .execute(
+            "const n = performance.getEntriesByType('navigation')[0]; return n.loadEventEnd - n.startTime;",
+            vec![],
+        )
+        .await
+        .expect("navigation timing");
+    eprintln!("page load: {load_ms} ms (navigation start to load event)");
+
+    // The live view updates, a few times a second.
+    let started = Instant::now();
+    let latencies = browser.next_frames(12, "data-latency-ms").await;
+    let rate = 12.0 / started.elapsed().as_secs_f64();
+    let latency = median(latencies.clone());
+    eprintln!("live view: {rate:.1} frames/s, latency median {latency:.1} ms of {latencies:?}");
+    assert!(rate > 2.0, "the live view ran at {rate:.1} frames/s");
+    assert!(
+        latency < 200.0,
+        "live frames took {latency} ms (target 200 ms)"
+    );
+
+    // A pattern shown from the page reaches the projector: the camera
+    // sees black, then white (black is not dark: the projector leaks and
+    // the plate scatters ambient light, a third of white's level here).
+    let pattern = browser.by_id("pattern-id").await;
+    pattern.clear().await.unwrap();
+    pattern.send_keys("black").await.unwrap();
+    browser.by_id("show-pattern").await.click().await.unwrap();
+    browser
+        .wait_for_text("projector-status", "Showing pattern black")
+        .await;
+    let dark = median(browser.next_frames(2, "data-mean").await);
+    pattern.clear().await.unwrap();
+    pattern.send_keys(&format!("white{ENTER}")).await.unwrap();
+    browser
+        .wait_for_text("projector-status", "Showing pattern white")
+        .await;
+    let lit = median(browser.next_frames(2, "data-mean").await);
+    assert!(
+        lit > 2.0 * dark,
+        "under white the frame's mean is {lit}, under black {dark}"
+    );
+
+    // Every control is reached with Tab alone, and works from the keyboard:
+    // Enter on the grid button shows the grid.
+    browser
+        .client
+        .execute(
+            "document.activeElement.blur(); window.scrollTo(0, 0);",
+            vec![],
+        )
+        .await
+        .unwrap();
+    let mut reached = Vec::new();
+    for _ in 0..30 {
+        let active = browser.client.active_element().await.unwrap();
+        active.send_keys(TAB).await.unwrap();
+        let active = browser.client.active_element().await.unwrap();
+        let id = active.attr("id").await.unwrap().unwrap_or_default();
+        if id == "aid-grid" {
+            active.send_keys(ENTER).await.unwrap();
+        }
+        reached.push(id);
+    }
+    for control in CONTROLS {
+        assert!(
+            reached.iter().any(|id| id == control),
+            "#{control} is not reached by Tab: {reached:?}"
+        );
+    }
+    browser
+        .wait_for_text("projector-status", "Showing grid")
+        .await;
+
+    // A long exposure saturates the grid's lines, not its cells: the
+    // overlay paints as much of the picture red as the daemon counts
+    // saturated.
+    browser.set_exposure_ms(2000).await;
+    let saturated = median(browser.next_frames(2, "data-saturated-fraction").await);
+    assert!(
+        (0.02..0.9).contains(&saturated),
+        "at 2 s {saturated} of the grid saturates"
+    );
+    let picture = browser
+        .by_id("live-image")
+        .await
+        .screenshot()
+        .await
+        .unwrap();
+    let red = red_fraction(&picture);
+    assert!(
+        (red - saturated).abs() < 0.05,
+        "{red} of the picture is red, {saturated} of the frame saturated"
+    );
+    browser.save_screenshot("live-saturated.png").await;
+
+    browser.set_exposure_ms(200).await;
+    browser.next_frames(2, "data-seq").await;
+    browser.save_screenshot("live-grid.png").await;
+
+    // A short exposure saturates nothing, and nothing is painted red.
+    browser.set_exposure_ms(5).await;
+    let saturated = median(browser.next_frames(2, "data-saturated-fraction").await);
+    assert_eq!(saturated, 0.0);
+    let picture = browser
+        .by_id("live-image")
+        .await
+        .screenshot()
+        .await
+        .unwrap();
+    assert!(
+        red_fraction(&picture) < 0.001,
+        "red painted without saturation"
+    );
+
+    let errors: Vec<Value> = browser
+        .log()
+        .await
+        .into_iter()
+        .filter(|e| e["level"] == "SEVERE")
+        .collect();
+    assert!(errors.is_empty(), "the browser logged errors: {errors:#?}");
+
+    // A capture takes the camera over: the live view says whose it is,
+    // and resumes once the capture ends (here: is cancelled).
+    let (status, job) = server.post("/v1/references", "{}").await;
+    assert_eq!(status, 202, "{job}");
+    let id = job["id"].as_str().expect("job id");
+    browser
+        .wait_for_text("live-status", &format!("Camera in use by capture {id}"))
+        .await;
+    browser.save_screenshot("live-busy.png").await;
+    let (status, _) = server.post(&format!("/v1/scans/{id}/cancel"), "{}").await;
+    assert_eq!(status, 202);
+    browser.wait_for_text("live-status", "Live · frame").await;
+    // The one error Chromium logs is the refusal the page handled: the
+    // frame asked for as the capture took the camera.
+    for entry in browser.log().await {
+        let message = entry["message"].as_str().unwrap_or_default();
+        assert!(
+            entry["level"] != "SEVERE"
+                || (message.contains("/v1/live/frame") && message.contains("409")),
+            "the browser logged {entry}"
+        );
+    }
+    browser
+        .client
+        .clone()
+        .close()
+        .await
+        .expect("close the browser");
+}
