@@ -4,8 +4,9 @@
 //! The live view must update, paint saturated pixels where the scene
 //! saturates and none where it does not, a pattern shown from the page
 //! must reach the projector (the simulated camera sees it), every control
-//! must be reachable by keyboard, and the browser log must stay free of
-//! errors. Screenshots land in `target/console-screenshots/` for a person
+//! must be reachable by keyboard, a capture started from the page must
+//! show its progress, take the camera over (the live view says so) and
+//! cancel, and the browser log must stay free of errors. Screenshots land in `target/console-screenshots/` for a person
 //! to look at.
 
 use crate::service_support::Server;
@@ -34,7 +35,7 @@ const TAB: &str = "\u{E004}";
 const ENTER: &str = "\u{E007}";
 
 /// Every control of the console a person must reach by keyboard.
-const CONTROLS: [&str; 9] = [
+const CONTROLS: [&str; 12] = [
     "exposure-ms",
     "exposure-slider",
     "overlays",
@@ -44,6 +45,9 @@ const CONTROLS: [&str; 9] = [
     "show-pattern",
     "aid-crosshair",
     "aid-grid",
+    "scan-label",
+    "start-reference",
+    "start-scan",
 ];
 
 fn installed(env: &str, default: &str) -> Option<PathBuf> {
@@ -414,18 +418,41 @@ async fn the_console_aligns_focuses_and_exposes_in_a_real_browser() {
         .collect();
     assert!(errors.is_empty(), "the browser logged errors: {errors:#?}");
 
-    // A capture takes the camera over: the live view says whose it is,
-    // and resumes once the capture ends (here: is cancelled).
-    let (status, job) = server.post("/v1/references", "{}").await;
-    assert_eq!(status, 202, "{job}");
-    let id = job["id"].as_str().expect("job id");
+    // A reference capture started from the page shows its progress from
+    // the event stream and takes the camera over: the live view says
+    // whose it is. Cancelled from the page, it ends so, and the live view
+    // resumes.
+    let label = browser.by_id("scan-label").await;
+    label.send_keys("console test").await.unwrap();
     browser
-        .wait_for_text("live-status", &format!("Camera in use by capture {id}"))
+        .by_id("start-reference")
+        .await
+        .click()
+        .await
+        .unwrap();
+    browser.wait_for_text("scan-status", " of ").await;
+    browser
+        .wait_for_text("live-status", "Camera in use by capture ref-")
         .await;
-    browser.save_screenshot("live-busy.png").await;
-    let (status, _) = server.post(&format!("/v1/scans/{id}/cancel"), "{}").await;
-    assert_eq!(status, 202);
+    let deadline = Instant::now() + STEP;
+    while browser
+        .data("scan-progress", "value")
+        .await
+        .and_then(|v| v.parse::<f64>().ok())
+        .unwrap_or(0.0)
+        < 1.0
+    {
+        assert!(Instant::now() < deadline, "no frame of the capture shown");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    browser.save_screenshot("capture-running.png").await;
+    browser.by_id("cancel-scan").await.click().await.unwrap();
+    browser.wait_for_text("scan-status", "cancelled").await;
     browser.wait_for_text("live-status", "Live · frame").await;
+    let (_, sessions) = server.get("/v1/sessions").await;
+    let session = &sessions["sessions"][0];
+    assert_eq!(session["label"], "console test", "{sessions}");
+    assert_eq!(session["status"]["state"], "cancelled", "{sessions}");
     // The one error Chromium logs is the refusal the page handled: the
     // frame asked for as the capture took the camera.
     for entry in browser.log().await {

@@ -72,6 +72,8 @@ function showLiveStatus(text, kind) {
   const el = $("live-status");
   el.textContent = text;
   el.className = `live-status ${kind}`;
+  // The picture shown is no longer the camera's present one.
+  $("live-image").parentElement.classList.toggle("stale", kind !== "");
 }
 
 function scheduleLive(delayMs) {
@@ -201,14 +203,69 @@ function wireProjectorControls() {
   }
 }
 
+// --- Captures ------------------------------------------------------------------
+
+/** The job the page follows, and its event stream. */
+const capture = { id: null, events: null };
+
+function showJob(job) {
+  const { progress } = job;
+  $("scan-progress").max = Math.max(1, progress.frames_total);
+  $("scan-progress").value = progress.frames_done;
+  const error = job.error ? `: ${job.error}` : "";
+  $("scan-status").textContent = `${job.kind} ${job.id}: ${job.state}, frame ${progress.frames_done} of ${progress.frames_total}${error}`;
+}
+
+function showFrameEvent(frame) {
+  $("scan-progress").max = frame.frames_total;
+  $("scan-progress").value = frame.frames_done;
+  const eta = frame.eta_s == null ? "" : ` · ${Math.ceil(frame.eta_s)} s left`;
+  $("scan-status").textContent = `${capture.id}: frame ${frame.frames_done} of ${frame.frames_total} · pattern ${frame.pattern} · ${milliseconds(frame.exposure_s)} ms${eta}`;
+}
+
+/** Follow job `id`'s events (docs/http-api.md) until its `end`. */
+function followJob(id) {
+  capture.events?.close();
+  capture.id = id;
+  $("cancel-scan").disabled = false;
+  const events = new EventSource(`/v1/scans/${encodeURIComponent(id)}/events`);
+  capture.events = events;
+  events.addEventListener("status", (e) => showJob(JSON.parse(e.data)));
+  events.addEventListener("frame", (e) => showFrameEvent(JSON.parse(e.data)));
+  events.addEventListener("state", (e) => {
+    $("scan-status").textContent = `${id}: ${JSON.parse(e.data).state}`;
+  });
+  events.addEventListener("end", (e) => {
+    events.close();
+    showJob(JSON.parse(e.data));
+    $("cancel-scan").disabled = true;
+  });
+}
+
+async function startCapture(path) {
+  const label = $("scan-label").value.trim();
+  const answer = await api("POST", path, label ? { label } : {});
+  if (answer.status === 202) followJob(answer.body.id);
+  else $("scan-status").textContent = `Not started: ${errorMessage(answer)}`;
+}
+
+function wireCaptureControls() {
+  $("start-reference").addEventListener("click", () => startCapture("/v1/references"));
+  $("start-scan").addEventListener("click", () => startCapture("/v1/scans"));
+  $("cancel-scan").addEventListener("click", async () => {
+    if (!capture.id) return;
+    const answer = await api("POST", `/v1/scans/${encodeURIComponent(capture.id)}/cancel`);
+    if (answer.status !== 202) $("scan-status").textContent = `Not cancelled: ${errorMessage(answer)}`;
+  });
+}
+
 // --- Start-up and login --------------------------------------------------------
 
 async function describeRig() {
   const health = await api("GET", "/healthz");
   const rig = health.body?.rig;
   if (!rig) return;
-  const capture = health.body.capture ? ` · capture ${health.body.capture} running` : "";
-  $("rig-status").textContent = `${rig.description}${rig.simulated ? " (simulated)" : ""} · version ${health.body.version}${capture}`;
+  $("rig-status").textContent = `${rig.description}${rig.simulated ? " (simulated)" : ""} · version ${health.body.version}`;
   const range = rig.exposure_range_s;
   if (range) {
     $("exposure-ms").min = 1000 * range[0];
@@ -222,6 +279,13 @@ async function loggedIn() {
   return answer.status !== 401;
 }
 
+/** The live view, and the capture already running, if one is. */
+async function startFollowing() {
+  const running = (await api("GET", "/healthz")).body?.capture;
+  if (running) followJob(running);
+  scheduleLive(0);
+}
+
 function askForLogin() {
   $("console").hidden = true;
   $("login").hidden = false;
@@ -232,7 +296,7 @@ function askForLogin() {
     if (answer.status === 204) {
       $("login").hidden = true;
       $("console").hidden = false;
-      scheduleLive(0);
+      startFollowing();
     } else {
       $("login-error").textContent = errorMessage(answer);
     }
@@ -242,9 +306,10 @@ function askForLogin() {
 async function start() {
   wireCameraControls();
   wireProjectorControls();
+  wireCaptureControls();
   setExposureMs(1000 * exposureSeconds(), "number");
   await describeRig();
-  if (await loggedIn()) scheduleLive(0);
+  if (await loggedIn()) startFollowing();
   else askForLogin();
 }
 
