@@ -470,3 +470,69 @@ async fn the_console_aligns_focuses_and_exposes_in_a_real_browser() {
         .await
         .expect("close the browser");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_a_token_the_console_logs_in_for_a_cookie() {
+    let _running = crate::beside_others();
+    let (Some(chromium), Some(chromedriver)) = (
+        installed("CHROMIUM", "/usr/bin/chromium"),
+        installed("CHROMEDRIVER", "/usr/bin/chromedriver"),
+    ) else {
+        skip_support::skip(
+            "the console's login in a real browser",
+            "chromium or chromedriver is not installed (Debian: chromium chromium-driver)",
+        );
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let token_file = dir.path().join("token");
+    std::fs::write(&token_file, "correct-horse-battery-staple\n").unwrap();
+    let server = Server::start_with_server_table(
+        &format!(
+            "bearer_token_file = {:?}\n",
+            token_file.display().to_string()
+        ),
+        crate::service_support::QUICK_RIG,
+    );
+    let browser = Browser::start(&chromium, &chromedriver).await;
+    browser
+        .client
+        .goto(&server.url("/"))
+        .await
+        .expect("open the console");
+
+    // The page asks for the token, refuses a wrong one, and with the right
+    // one gets a cookie: the live view runs, with no token in any URL.
+    browser.wait_for_text("login", "Log in").await;
+    let token = browser.by_id("login-token").await;
+    token.send_keys("wrong-horse-battery-staple").await.unwrap();
+    token.send_keys(ENTER).await.unwrap();
+    browser.wait_for_text("login-error", "token").await;
+    token.clear().await.unwrap();
+    token
+        .send_keys(&format!("correct-horse-battery-staple{ENTER}"))
+        .await
+        .unwrap();
+    browser.next_frames(2, "data-seq").await;
+    let url = browser.client.current_url().await.unwrap();
+    assert!(
+        !url.as_str().contains("horse"),
+        "the token is in the URL {url}"
+    );
+
+    // The refusals Chromium logs are the page's own probe before the login
+    // and the wrong token, both answered 401.
+    for entry in browser.log().await {
+        let message = entry["message"].as_str().unwrap_or_default();
+        assert!(
+            entry["level"] != "SEVERE" || message.contains("401"),
+            "the browser logged {entry}"
+        );
+    }
+    browser
+        .client
+        .clone()
+        .close()
+        .await
+        .expect("close the browser");
+}

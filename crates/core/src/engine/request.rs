@@ -321,4 +321,54 @@ mod tests {
             .contains("estimator.gaussians"));
         assert!(check_label(&Some("a\nb".into())).is_err());
     }
+
+    #[test]
+    fn a_live_exposure_defaults_to_the_bracket_middle_and_is_bounded() {
+        let c = Config::default();
+        let middle = c.capture.exposures_s[c.capture.exposures_s.len() / 2];
+        let live = |e: Option<f64>| LiveFrameRequest {
+            exposure_s: e,
+            overlays: None,
+        };
+        assert_eq!(live(None).exposure(&c, None).unwrap(), middle);
+        assert_eq!(
+            live(Some(MAX_LIVE_EXPOSURE_S)).exposure(&c, None).unwrap(),
+            2.0
+        );
+        for bad in [0.0, -1.0, f64::NAN, MAX_LIVE_EXPOSURE_S.next_up()] {
+            let e = live(Some(bad)).exposure(&c, None).unwrap_err();
+            assert!(e.to_string().contains("exposure_s"), "{e}");
+        }
+        let e = live(Some(0.5)).exposure(&c, Some((1e-5, 0.1))).unwrap_err();
+        assert!(e.to_string().contains("the camera exposes"), "{e}");
+    }
+
+    #[test]
+    fn the_projector_shows_exactly_one_pattern_or_aid() {
+        let pattern = |id: &str| ProjectorRequest {
+            pattern: Some(id.into()),
+            aid: None,
+        };
+        assert_eq!(
+            pattern("white").choice().unwrap(),
+            ProjectorChoice::Pattern(PatternId::White)
+        );
+        assert!(pattern("est-x-c4-p0").choice().is_err(), "not canonical");
+        let aid = ProjectorRequest {
+            pattern: None,
+            aid: Some(AlignmentAid::Grid),
+        };
+        assert_eq!(
+            aid.choice().unwrap(),
+            ProjectorChoice::Aid(AlignmentAid::Grid)
+        );
+        let both = ProjectorRequest {
+            pattern: Some("white".into()),
+            aid: Some(AlignmentAid::Grid),
+        };
+        for wrong in [both, ProjectorRequest::default()] {
+            let e = wrong.choice().unwrap_err();
+            assert!(e.to_string().contains("exactly one"), "{e}");
+        }
+    }
 }
