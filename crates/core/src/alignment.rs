@@ -5,7 +5,7 @@
 
 use crate::image::Rect;
 use crate::patterns::PatternError;
-use crate::projector::ProjectorImage;
+use scatterscan_types::projector_image::ProjectorImage;
 use serde::{Deserialize, Serialize};
 
 /// Lines are this many projector pixels wide: thin enough to place
