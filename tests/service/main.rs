@@ -6,13 +6,22 @@
 //!
 //! The tests share this process and run in parallel threads (two at a time
 //! on the 2-core CI machines). One of them measures wall time against
-//! itself: `service_load` compares a capture under load with the same
+//! itself: `api_under_load` compares a capture under load with the same
 //! capture unloaded, and a sibling test starting or ending between the two
 //! would be measured instead. So it runs alone: it holds [`alone`] for its
 //! whole length, and every other test here holds [`beside_others`] (its
 //! first line: `let _running = crate::beside_others();`), so `alone` waits
 //! for the running ones to end and holds back the rest until it is done. A
-//! test added here without it could run beside `service_load`.
+//! test added here without it could run beside `api_under_load`.
+//!
+//! libtest starts the tests in the order of their names, and the binary
+//! ends when its last test does; two module names are chosen for that
+//! order. `api_under_load` sorts first, so it starts at once instead of
+//! waiting, its thread idle, for a running test to end.
+//! `end_to_end` (the service's longest capture and fit, a reference and a
+//! scan on a 64-pixel ROI with three exposures) sorts next, so the long
+//! tests start early and the short ones fill the threads at the end instead
+//! of one thread waiting for a long test that started last.
 
 // The guards below order whole tests; they protect no data. An async test
 // holds one across its awaits on purpose, on its own thread and runtime.
@@ -23,6 +32,8 @@ mod service_support;
 #[path = "../skip_support/mod.rs"]
 mod skip_support;
 
+mod api_under_load;
+mod end_to_end;
 mod http_browser;
 mod http_contract;
 mod http_fuzz;
@@ -32,9 +43,7 @@ mod notify;
 mod scan_cli;
 mod service_control;
 mod service_http;
-mod service_load;
 mod service_resume;
-mod service_scan;
 
 use std::sync::{PoisonError, RwLock, RwLockReadGuard, RwLockWriteGuard};
 
@@ -42,7 +51,7 @@ use std::sync::{PoisonError, RwLock, RwLockReadGuard, RwLockWriteGuard};
 static RUNNING: RwLock<()> = RwLock::new(());
 
 /// Held by a test that must have the machine to itself among this binary's
-/// tests (`service_load`): waits until no other test runs, and keeps any
+/// tests (`api_under_load`): waits until no other test runs, and keeps any
 /// from starting until it is dropped.
 pub fn alone() -> RwLockWriteGuard<'static, ()> {
     // A test that panicked while holding the lock has failed on its own;
