@@ -17,11 +17,12 @@
 //! libtest starts the tests in the order of their names, and the binary
 //! ends when its last test does; two module names are chosen for that
 //! order. `api_under_load` sorts first, so it starts before any long test
-//! has (at most the first `end_to_end` test, seconds long, gets its read
-//! guard before it) instead of waiting, its thread idle, for a long test
+//! has (at most the first test after it, seconds long, gets its read guard
+//! before it) instead of waiting, its thread idle, for a long test
 //! to end. `end_to_end` (the service's longest capture and fit, a
 //! reference and a scan on a 64-pixel ROI with three exposures) sorts
-//! next, so the long tests start early and the short ones fill the threads
+//! soon after (only the console's browser tests, seconds long, come
+//! between), so the long tests start early and the short ones fill the threads
 //! at the end instead of one thread waiting for a long test that started
 //! last.
 
