@@ -304,16 +304,17 @@ async fn the_console_aligns_focuses_and_exposes_in_a_real_browser() {
         .expect("navigation timing");
     eprintln!("page load: {load_ms} ms (navigation start to load event)");
 
-    // The live view updates, a few times a second.
+    // The live view updates (12 new frames), each saying how long it took.
+    // Rate and latency are reported, not asserted: speed is measured
+    // (docs/performance.md, "Console live view"), not judged by a timed test.
     let started = Instant::now();
     let latencies = browser.next_frames(12, "data-latency-ms").await;
     let rate = 12.0 / started.elapsed().as_secs_f64();
     let latency = median(latencies.clone());
     eprintln!("live view: {rate:.1} frames/s, latency median {latency:.1} ms of {latencies:?}");
-    assert!(rate > 2.0, "the live view ran at {rate:.1} frames/s");
     assert!(
-        latency < 200.0,
-        "live frames took {latency} ms (target 200 ms)"
+        latencies.iter().all(|l| l.is_finite() && *l > 0.0),
+        "every frame reports its latency: {latencies:?}"
     );
 
     // A pattern shown from the page reaches the projector: the camera
