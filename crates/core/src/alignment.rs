@@ -4,7 +4,7 @@
 //! they live beside `patterns` rather than in its id space. Pure.
 
 use crate::image::Rect;
-use crate::patterns::PatternError;
+use crate::patterns::{self, PatternError};
 use scatterscan_types::projector_image::ProjectorImage;
 use serde::{Deserialize, Serialize};
 
@@ -54,13 +54,7 @@ pub fn render(
     projector_height: usize,
     region: Rect,
 ) -> Result<ProjectorImage, PatternError> {
-    if !region.fits_in(projector_width, projector_height) {
-        return Err(PatternError::RegionOutside {
-            region,
-            width: projector_width,
-            height: projector_height,
-        });
-    }
+    patterns::check_region(region, projector_width, projector_height)?;
     let mut image = ProjectorImage::filled(projector_width, projector_height, 0);
     for y in 0..region.height {
         let row = (region.y + y) * projector_width + region.x;

@@ -4,6 +4,7 @@
 //! bytes out; taking the frame is the service's (`Service::live_frame`).
 
 use crate::frame::RawFrame;
+use crate::preview;
 use serde::Serialize;
 
 /// Bins of [`FrameStats::histogram`], equal widths over the format's range.
@@ -155,16 +156,14 @@ pub fn render_png(frame: &RawFrame, overlays: bool) -> Result<Vec<u8>, LiveError
     }
     let width = u32::try_from(frame.width).map_err(|_| shape_error(frame))?;
     let height = u32::try_from(frame.height).map_err(|_| shape_error(frame))?;
-    let mut bytes = Vec::new();
-    let mut encoder = png::Encoder::new(&mut bytes, width, height);
-    encoder.set_color(png::ColorType::Rgb);
-    encoder.set_depth(png::BitDepth::Eight);
     // A live frame is looked at once and replaced: encode fast, not small.
-    encoder.set_compression(png::Compression::Fast);
-    let mut writer = encoder.write_header()?;
-    writer.write_image_data(&rgb)?;
-    writer.finish()?;
-    Ok(bytes)
+    let fast = png::Compression::Fast;
+    Ok(preview::encode_srgb8(
+        (width, height),
+        png::ColorType::Rgb,
+        &rgb,
+        fast,
+    )?)
 }
 
 fn shape_error(frame: &RawFrame) -> LiveError {

@@ -90,6 +90,24 @@ pub fn value(id: &PatternId, x: usize, y: usize, region_width: usize, region_hei
     factor(id, Axis::X, x, region_width) * factor(id, Axis::Y, y, region_height)
 }
 
+/// `Ok` when `region` is non-empty and lies inside a `projector_width` x
+/// `projector_height` raster.
+pub fn check_region(
+    region: Rect,
+    projector_width: usize,
+    projector_height: usize,
+) -> Result<(), PatternError> {
+    if region.fits_in(projector_width, projector_height) {
+        Ok(())
+    } else {
+        Err(PatternError::RegionOutside {
+            region,
+            width: projector_width,
+            height: projector_height,
+        })
+    }
+}
+
 /// The 8-bit raster the projector shows: [`quantize`] of [`value`]
 /// inside `region`, 0 (black) outside it.
 pub fn render(
@@ -98,13 +116,7 @@ pub fn render(
     projector_height: usize,
     region: Rect,
 ) -> Result<ProjectorImage, PatternError> {
-    if !region.fits_in(projector_width, projector_height) {
-        return Err(PatternError::RegionOutside {
-            region,
-            width: projector_width,
-            height: projector_height,
-        });
-    }
+    check_region(region, projector_width, projector_height)?;
     let fx: Vec<f64> = (0..region.width)
         .map(|i| factor(id, Axis::X, i, region.width))
         .collect();

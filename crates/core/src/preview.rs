@@ -178,17 +178,34 @@ pub fn png(images: &[Plane<f32>], white: f32) -> Result<Vec<u8>, PreviewError> {
     for i in 0..w * h {
         data.extend(images.iter().map(|p| srgb8(p.data[i] / white)));
     }
-    let mut bytes = Vec::new();
-    let mut encoder = png::Encoder::new(&mut bytes, pw, ph);
-    encoder.set_color(if images.len() == 3 {
+    let color = if images.len() == 3 {
         png::ColorType::Rgb
     } else {
         png::ColorType::Grayscale
-    });
+    };
+    Ok(encode_srgb8(
+        (pw, ph),
+        color,
+        &data,
+        png::Compression::Default,
+    )?)
+}
+
+/// 8-bit sRGB samples (`color`: grey or RGB, row-major) as PNG bytes.
+pub fn encode_srgb8(
+    (width, height): (u32, u32),
+    color: png::ColorType,
+    data: &[u8],
+    compression: png::Compression,
+) -> Result<Vec<u8>, png::EncodingError> {
+    let mut bytes = Vec::new();
+    let mut encoder = png::Encoder::new(&mut bytes, width, height);
+    encoder.set_color(color);
     encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(compression);
     encoder.set_source_srgb(png::SrgbRenderingIntent::Perceptual);
     let mut writer = encoder.write_header()?;
-    writer.write_image_data(&data)?;
+    writer.write_image_data(data)?;
     writer.finish()?;
     Ok(bytes)
 }
