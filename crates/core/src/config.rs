@@ -33,7 +33,7 @@ pub enum ConfigError {
     },
 }
 
-fn invalid(
+pub(crate) fn invalid(
     field: &'static str,
     value: impl std::fmt::Display,
     why: impl Into<String>,

@@ -67,8 +67,8 @@ pub fn estimate_previews(models: &[ScatteringModel]) -> Result<Vec<Preview>, Pre
         fraction,
         1.0,
     )?;
-    if models.iter().all(|m| m.surface.is_some()) {
-        let rho = per_channel(&|m| m.surface.clone().unwrap_or_else(|| zeros(w, h)));
+    let rho: Vec<Plane<f32>> = models.iter().filter_map(|m| m.surface.clone()).collect();
+    if rho.len() == models.len() {
         add(
             "rho.png".into(),
             rho,

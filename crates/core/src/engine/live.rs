@@ -84,19 +84,19 @@ impl Service {
         let seq = self.live_seq.fetch_add(1, Ordering::Relaxed) + 1;
         *lock_live(&self.live) = Some(Arc::new(LiveFrame { seq, png }));
         let captured = self.template.roi;
-        let reported = self.template.reported();
+        // A validated rig's reported ROI lies inside the captured region;
+        // where it would not, the frame shows no margin.
+        let roi_in_frame = self
+            .template
+            .reported_in_frame()
+            .unwrap_or_else(|| Rect::new(0, 0, captured.width, captured.height));
         Ok(LiveFrameStatus {
             seq,
             image: live_frame_url(seq),
             exposure_s: frame.meta.exposure_s,
             gain: frame.meta.gain,
             stats,
-            roi_in_frame: Rect::new(
-                reported.x.saturating_sub(captured.x),
-                reported.y.saturating_sub(captured.y),
-                reported.width,
-                reported.height,
-            ),
+            roi_in_frame,
             captured_region: captured,
         })
     }

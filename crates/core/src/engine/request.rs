@@ -4,7 +4,7 @@
 //! starts, with messages that name the field.
 
 use crate::alignment::AlignmentAid;
-use crate::config::{self, Config, ConfigError, EstimatorInput};
+use crate::config::{self, invalid, Config, ConfigError, EstimatorInput};
 use crate::patterns::PatternId;
 use serde::{Deserialize, Serialize};
 
@@ -184,18 +184,6 @@ impl ProjectorRequest {
 }
 
 pub const MAX_LABEL_LEN: usize = 200;
-
-fn invalid(
-    field: &'static str,
-    value: impl std::fmt::Display,
-    why: impl Into<String>,
-) -> ConfigError {
-    ConfigError::Invalid {
-        field,
-        value: value.to_string(),
-        why: why.into(),
-    }
-}
 
 pub fn check_label(label: &Option<String>) -> Result<(), ConfigError> {
     if let Some(l) = label {
