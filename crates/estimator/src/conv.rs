@@ -1,9 +1,10 @@
 //! Linear (not circular) 2-D convolution of a `w x h` region by FFT.
 //!
-//! The region is zero-padded to `px x py` with `px ≥ w + rx`, `py ≥ h + ry`
-//! (`rx`, `ry` the kernel radii): a circular convolution on that grid then
-//! equals the linear one on every region pixel, i.e. the model sees zero
-//! light and zero material outside the region, never a wrapped-around copy.
+//! The region is zero-padded to `px x py` with `px ≥ w + rx`, `py ≥ h + ry`:
+//! for kernels of radius up to `rx`, `ry` a circular convolution on that
+//! grid equals the linear one on every region pixel, i.e. the model sees
+//! zero light and zero material outside the region, never a wrapped-around
+//! copy (the model pads by less than its taps reach; `gaussian`'s "Grid").
 //! The cost does not depend on σ.
 //!
 //! Real-to-complex transforms pack two real rows into one complex FFT and
@@ -24,7 +25,7 @@ use std::sync::Arc;
 /// The smallest even size `≥ need` of the form `2^a`, `3·2^a` or `9·2^a`
 /// (fast in rustfft, and never more than 1.34x the minimum). `9·2^a` fills
 /// the widest gap, between `3·2^a` and `2^(a+2)`: a 336 px region with a
-/// 240 px kernel radius transforms on 576², not 768² (1.8x fewer bins).
+/// 240 px padding transforms on 576², not 768² (1.8x fewer bins).
 pub fn fast_size(need: usize) -> usize {
     let need = need.max(2);
     let mut best = usize::MAX;

@@ -217,7 +217,7 @@ fn run_fit(
         used,
         fit,
         super::kernel_count(cfg),
-        bound.radius,
+        bound,
         cfg.rank_tolerance,
         cfg.noise_floor_factor,
     );

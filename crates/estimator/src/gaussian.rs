@@ -14,51 +14,75 @@
 //! of the centre tap for any admissible σ. Along an axis of `n` pixels only
 //! offsets below `n` can connect two pixels of the region, so taps are
 //! kept to `min(R, n-1)` and nothing is lost.
+//!
+//! Grid: the FFT grid pads the region by `5σ_max` ([`GRID_WIDTHS`]), not
+//! by `R`. Light a kernel carries further than the padding along an axis
+//! wraps around the grid onto the region's far side instead of leaving it;
+//! that is the Gaussian's one-sided tail beyond 5 widths, `Q(5) ≈ 2.9e-7`
+//! of the widest kernel's light at most (`Q(5.6) ≈ 1e-8` at the 31.5 px
+//! the demo's fit ends at), below the rounding of the `f32` sums it
+//! enters. Padding by `R` instead cost a 576² grid for the demo's 336²
+//! region where 512² holds it.
 
 /// Kernel support in widths: taps beyond it are below `f32`'s ε/100 of the
 /// centre, so the band-limited spectra stay exact (see `conv::Band`).
 const SUPPORT_WIDTHS: f64 = 6.5;
 
+/// Zero padding of the FFT grid in widths (see the module's "Grid").
+const GRID_WIDTHS: f64 = 5.0;
+
 /// Radius beyond which the kernel of the widest admissible σ is dropped.
 pub fn support_radius(sigma_max: f64, width: usize, height: usize) -> usize {
-    let r = (SUPPORT_WIDTHS * sigma_max).ceil().max(1.0) as usize;
+    widths_to_px(SUPPORT_WIDTHS, sigma_max, width, height)
+}
+
+/// `widths · σ` in whole pixels, at least 1 and no more than the longer
+/// side's `n - 1` offsets that connect region pixels.
+fn widths_to_px(widths: f64, sigma: f64, width: usize, height: usize) -> usize {
+    let r = (widths * sigma).ceil().max(1.0) as usize;
     r.min(width.max(height).saturating_sub(1)).max(1)
 }
 
-/// An upper bound on the widths and the support radius that holds them.
+/// An upper bound on the widths, the support radius that holds them and
+/// the grid padding they need.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct WidthBound {
     pub sigma_max: f64,
     pub radius: usize,
+    pub pad: usize,
 }
 
 impl WidthBound {
-    /// The admissible bound: `sigma_max`, its radius clipped to the region.
+    /// The admissible bound: `sigma_max`, its radius and padding clipped to
+    /// the region.
     pub fn full(sigma_max: f64, width: usize, height: usize) -> WidthBound {
         WidthBound {
             sigma_max,
             radius: support_radius(sigma_max, width, height),
+            pad: widths_to_px(GRID_WIDTHS, sigma_max, width, height),
         }
     }
 
     /// The bound a fit whose widths start at most at `start` works under
     /// first: the widest σ that the smallest fast FFT grid holding `start`
     /// holds too (never above `full`). A transform costs what its grid
-    /// costs, whatever σ: on a 336 px region the full bound of 64 px (radius
-    /// clipped to 335) needs a 768² grid, while widths up to 36.9 px fit on
-    /// 576². A fit whose widest width ends pressed against this bound goes
-    /// on under the full one (`fit`).
+    /// costs, whatever σ: on a 336 px region the full bound of 64 px
+    /// (padding clipped to 335) needs a 768² grid, while widths up to
+    /// 35.2 px fit on 512². A fit whose widest width ends pressed against
+    /// this bound goes on under the full one (`fit`).
     pub fn first(start: f64, full: WidthBound, width: usize, height: usize) -> WidthBound {
-        let r0 = support_radius(start, width, height);
+        let p0 = widths_to_px(GRID_WIDTHS, start, width, height);
         let room =
-            |side: usize| super::conv::fast_size(side + r0.min(side.saturating_sub(1))) - side;
-        let radius = room(width).min(room(height)).max(r0);
-        if radius >= full.radius {
+            |side: usize| super::conv::fast_size(side + p0.min(side.saturating_sub(1))) - side;
+        let pad = room(width).min(room(height)).max(p0);
+        if pad >= full.pad {
             return full;
         }
+        let sigma_max = (pad as f64 / GRID_WIDTHS).min(full.sigma_max);
         WidthBound {
-            sigma_max: (radius as f64 / SUPPORT_WIDTHS).min(full.sigma_max),
-            radius,
+            sigma_max,
+            radius: support_radius(sigma_max, width, height),
+            pad,
         }
     }
 
@@ -204,12 +228,13 @@ mod tests {
     #[test]
     fn first_bound_is_what_the_smallest_grid_holds() {
         let full = WidthBound::full(64.0, 336, 336);
-        assert_eq!(full.radius, 335);
-        // 336 + 6.5·32 = 544 needs a 576 grid, which holds a radius of 240.
+        assert_eq!((full.radius, full.pad), (335, 320));
+        // 336 + 5·32 = 496 needs a 512 grid, which pads by 176 = 5·35.2.
         let first = WidthBound::first(32.0, full, 336, 336);
-        assert_eq!(first.radius, 240);
-        assert!((first.sigma_max - 240.0 / 6.5).abs() < 1e-12);
-        assert!(support_radius(first.sigma_max, 336, 336) <= 241);
+        assert_eq!(first.pad, 176);
+        assert!((first.sigma_max - 176.0 / 5.0).abs() < 1e-12);
+        assert_eq!(super::super::conv::fast_size(336 + first.pad), 512);
+        assert_eq!(first.radius, (6.5f64 * 35.2).ceil() as usize);
         // Where the smallest grid already holds the whole region, nothing
         // is gained by a lower bound.
         let f256 = WidthBound::full(64.0, 256, 256);

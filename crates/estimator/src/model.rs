@@ -2,7 +2,8 @@
 //! its derivative with respect to the widths.
 //!
 //! `L_l = ½ Σ_h G_h ∗ (W_h ⊙ Ê_l) + ½ Σ_h W_h ⊙ (G_h ∗ Ê_l)`, with zero light
-//! and zero material outside the region (see `conv`). The residual of
+//! and zero material outside the region (see `conv`; the grid's padding
+//! lets through only the kernel tails that `gaussian`'s "Grid" bounds). The residual of
 //! pattern `l` is `D_l = M ⊙ (L_l - I_l)` for the validity mask `M`, and
 //! the objective `F = ½ Σ_l ‖D_l‖²`.
 //!
@@ -18,7 +19,7 @@
 
 use super::conv::{Band, Conv2, Workspace};
 use super::direct;
-use super::gaussian;
+use super::gaussian::{self, WidthBound};
 use super::real::Real;
 use rayon::prelude::*;
 use rustfft::num_complex::Complex;
@@ -92,12 +93,13 @@ pub fn dot<T: Real>(a: &[T], b: &[T]) -> f64 {
 }
 
 impl<T: Real> Problem<T> {
-    /// `e`, `target`: `r` planes of `w·h`; `mask`: `w·h`, 1 = valid.
+    /// `e`, `target`: `r` planes of `w·h`; `mask`: `w·h`, 1 = valid. Taps
+    /// reach `bound.radius`; the grid pads the region by `bound.pad`.
     pub fn new(
         w: usize,
         h: usize,
         ng: usize,
-        radius: usize,
+        bound: WidthBound,
         e: Vec<T>,
         target: Vec<T>,
         mask: Vec<T>,
@@ -107,9 +109,10 @@ impl<T: Real> Problem<T> {
         let conv = Conv2::new(
             w,
             h,
-            radius.min(w.saturating_sub(1)),
-            radius.min(h.saturating_sub(1)),
+            bound.pad.min(w.saturating_sub(1)),
+            bound.pad.min(h.saturating_sub(1)),
         );
+        let radius = bound.radius;
         let spec = conv.spec_len();
         let mut e_hat = vec![Complex::default(); r * spec];
         e_hat
@@ -522,5 +525,48 @@ impl<T: Real> Drop for Pooled<'_, T> {
         if let (Some(s), Ok(mut p)) = (self.s.take(), self.pool.lock()) {
             p.push(s);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The grid pads the region by 5 widths while the taps reach 6.5: the
+    /// light a kernel carries further along an axis wraps onto the far
+    /// side, and that is no more than the Gaussian's one-sided tail beyond
+    /// 5 widths, `Q(5) = 2.87e-7` of what enters.
+    #[test]
+    fn a_grid_padded_by_five_widths_wraps_only_the_tail_beyond_them() {
+        let (w, h, sigma) = (64usize, 48usize, 6.0);
+        // A line of light along the left edge, uniform material: the model
+        // is `G ∗ E`, and what wraps lands on the right edge.
+        let e: Vec<f64> = (0..w * h).map(|i| f64::from(i % w == 0)).collect();
+        let ones = vec![1.0; w * h];
+        let padded = WidthBound::full(sigma, w, h);
+        let exact = WidthBound {
+            pad: w - 1,
+            ..padded
+        };
+        assert!(padded.pad < padded.radius);
+        let predict = |bound| {
+            let p = Problem::new(w, h, 1, bound, e.clone(), e.clone(), ones.clone());
+            let k = p.kernels(&[sigma]);
+            let c = p.gathered(&k);
+            let mut out = vec![0.0; w * h];
+            let mut out_hat = vec![Complex::default(); p.spec_len()];
+            p.apply(&k, &c, &ones, &mut out, &mut out_hat);
+            (out, p.conv.px)
+        };
+        let ((a, grid_a), (b, grid_b)) = (predict(padded), predict(exact));
+        assert!(grid_a < grid_b, "{grid_a} vs {grid_b}");
+        // One unit of light enters in each row; about half leaves the region
+        // through the left edge.
+        let entering = h as f64;
+        let kept: f64 = b.iter().sum();
+        assert!(kept > 0.4 * entering, "{kept}");
+        let wrapped: f64 = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum();
+        assert!(wrapped > 0.0);
+        assert!(wrapped <= 2.87e-7 * entering, "{wrapped} of {entering}");
     }
 }

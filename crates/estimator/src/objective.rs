@@ -9,7 +9,7 @@
 //! compressed patterns; this type exists to check it (finite differences in
 //! `f64`) and for callers that want to drive their own optimiser.
 
-use super::gaussian::support_radius;
+use super::gaussian::WidthBound;
 use super::model::{dot, Problem};
 use super::real::Real;
 use super::EstimateError;
@@ -79,13 +79,13 @@ impl<T: Real> Objective<T> {
             None => vec![T::one(); n],
         };
         let flat = |s: &[Vec<T>]| s.iter().flat_map(|p| p.iter().copied()).collect::<Vec<T>>();
-        let radius = support_radius(sigma_max, width, height);
+        let bound = WidthBound::full(sigma_max, width, height);
         Ok(Objective {
             problem: Problem::new(
                 width,
                 height,
                 gaussians,
-                radius,
+                bound,
                 flat(irradiance),
                 flat(observed),
                 m,

@@ -409,6 +409,7 @@ impl<T: Real> Precond<T> {
 
 #[cfg(test)]
 mod tests {
+    use super::super::gaussian::WidthBound;
     use super::*;
 
     /// A later fit of the same region reuses the preconditioner (the
@@ -418,8 +419,11 @@ mod tests {
         let (w, h, ng) = (24, 20, 2);
         let e: Vec<f32> = (0..2 * w * h).map(|i| 1.0 + (i % 7) as f32 * 0.1).collect();
         let mask = vec![1.0f32; w * h];
-        let problem = |radius| Problem::new(w, h, ng, radius, e.clone(), e.clone(), mask.clone());
-        let narrow = problem(6);
+        let problem = |sigma_max| {
+            let bound = WidthBound::full(sigma_max, w, h);
+            Problem::new(w, h, ng, bound, e.clone(), e.clone(), mask.clone())
+        };
+        let narrow = problem(1.0);
         let none = Prior {
             ridge: 0.0,
             spatial: 0.0,
@@ -427,7 +431,7 @@ mod tests {
         };
         let pc = Precond::new(&narrow, &[3.0, 1.0], 1e-6, none);
         assert!(pc.fits(&narrow));
-        let wide = problem(20);
+        let wide = problem(3.0);
         assert_ne!(wide.spec_len(), narrow.spec_len());
         assert!(!pc.fits(&wide));
     }

@@ -22,6 +22,7 @@
 //! the solver works with weights of order one whatever the camera units;
 //! weights are scaled back on output.
 
+use super::gaussian::WidthBound;
 use super::linalg::symmetric_eigen;
 use super::model::Problem;
 use super::real::Real;
@@ -190,7 +191,7 @@ pub fn prepare<T: Real>(
     use_patterns: &[usize],
     rect: Rect,
     ng: usize,
-    radius: usize,
+    bound: WidthBound,
     rank_tolerance: f64,
     noise_floor_factor: f64,
 ) -> Prepared<T> {
@@ -248,7 +249,7 @@ pub fn prepare<T: Real>(
         rect.width,
         rect.height,
         ng,
-        radius,
+        bound,
         virt_e.planes(rank, n),
         virt_i.planes(rank, n),
         mask.iter().map(|&m| T::of(m)).collect(),
@@ -288,8 +289,9 @@ mod tests {
             valid: None,
         };
         let all: Vec<usize> = (0..amplitudes.len()).collect();
+        let bound = WidthBound::full(0.2, w, h);
         let rank = |factor: f64| {
-            prepare::<f64>(&data, &all, Rect::new(0, 0, w, h), 1, 1, 1e-5, factor).rank
+            prepare::<f64>(&data, &all, Rect::new(0, 0, w, h), 1, bound, 1e-5, factor).rank
         };
         let above = |factor: f32| amplitudes.iter().filter(|&&a| a > factor).count();
         for factor in [3.0, 12.0, 50.0] {

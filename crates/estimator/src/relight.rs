@@ -2,7 +2,7 @@
 //! light (uniform, a line, a disc, a point, any image), by eq. 8 on the
 //! estimate's region, with no light or material outside it.
 
-use super::gaussian::support_radius;
+use super::gaussian::WidthBound;
 use super::model::Problem;
 use super::real::Real;
 use scatterscan_types::image::Plane;
@@ -130,7 +130,7 @@ pub(crate) fn predict<T: Real>(
     let n = width * height;
     let ng = sigmas.len();
     let smax = sigmas.iter().cloned().fold(0.0, f64::max);
-    let radius = support_radius(smax, width, height);
+    let bound = WidthBound::full(smax, width, height);
     let mut out = Vec::with_capacity(lights.len());
     // Reused from batch to batch: every plane is written whole.
     let (mut c, mut l, mut l_hat) = (Vec::new(), Vec::new(), Vec::new());
@@ -138,7 +138,7 @@ pub(crate) fn predict<T: Real>(
         let e: Vec<T> = batch.iter().flat_map(|v| v.iter().copied()).collect();
         let zeros = vec![T::zero(); e.len()];
         let ones = vec![T::one(); n];
-        let p = Problem::new(width, height, ng, radius, e, zeros, ones);
+        let p = Problem::new(width, height, ng, bound, e, zeros, ones);
         let k = p.kernels(sigmas);
         p.gathered_into(&k, &mut c);
         l.resize(p.r * n, T::zero());

@@ -334,7 +334,7 @@ fn surface_reflection_is_told_apart_from_the_narrowest_gaussian() {
 #[test]
 fn a_width_beyond_the_first_grids_bound_is_reached() {
     // Widths starting at 6 px on an 80 px region transform on a 128 grid,
-    // which holds widths up to 48/6.5 ≈ 7.4 px; the truth's widest is 20 px.
+    // which holds widths up to 48/5 = 9.6 px; the truth's widest is 20 px.
     // The fit must notice it is held back and go on under the full bound.
     let truth = vec![20.0, 2.0];
     let ds = synthetic::generate(&DatasetConfig::square(80, truth, Renderer::Fft))
@@ -346,7 +346,7 @@ fn a_width_beyond_the_first_grids_bound_is_reached() {
         80,
         80,
     );
-    assert!(first.sigma_max < 8.0, "the first bound {first:?}");
+    assert!(first.sigma_max < 10.0, "the first bound {first:?}");
     // Widths move at most 0.09 in ln σ per outer iteration: let it walk.
     let cfg = EstimatorConfig {
         sigma_init_px: Some(start),
