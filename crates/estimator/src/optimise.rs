@@ -177,12 +177,14 @@ const FIRST_SIGMA_STEP: f64 = 0.005;
 /// Weight steps that re-fit the weights at trial widths.
 const REFIT_STEPS: usize = 2;
 
-/// The state a rejected width step returns to.
+/// The state a rejected width step returns to. Its gathered irradiance is
+/// not kept: the fit's largest buffer (`ng·r` planes, 2.3 GB at 2048²)
+/// would be held twice across every width step, and a rejected step is
+/// rare enough to recompute it from the restored widths (bit for bit).
 struct Saved<T: Real> {
     w: Vec<T>,
     grad: Vec<T>,
     kern: Kernels<T>,
-    c: Vec<T>,
     d: Vec<T>,
     d_hat: Vec<Complex<T>>,
     f: f64,
@@ -699,11 +701,12 @@ impl<'a, T: Real> Solver<'a, T> {
             w: self.w.clone(),
             grad: self.grad.clone(),
             kern: self.kern.clone(),
-            c: std::mem::take(&mut self.c),
             d: std::mem::take(&mut self.d),
             d_hat: std::mem::take(&mut self.d_hat),
             f: self.f,
         };
+        // The trial's gathered irradiance goes into the current one's storage.
+        self.spare.c = std::mem::take(&mut self.c);
         let trial = self.trial(&s1);
         self.install(trial);
         for _ in 0..REFIT_STEPS {
@@ -717,19 +720,17 @@ impl<'a, T: Real> Solver<'a, T> {
         if self.total() < before {
             self.last_t = Some((t, g));
             self.sigma_radius = (2.0 * self.sigma_radius).min(MAX_SIGMA_STEP);
-            self.spare = Spare {
-                c: saved.c,
-                d: saved.d,
-                d_hat: saved.d_hat,
-            };
+            self.spare.d = saved.d;
+            self.spare.d_hat = saved.d_hat;
             return true;
         }
         self.sigma_radius *= 0.25;
         self.w = saved.w;
         self.grad = saved.grad;
         self.kern = saved.kern;
+        self.p.gathered_into(&self.kern, &mut self.c);
         self.spare = Spare {
-            c: std::mem::replace(&mut self.c, saved.c),
+            c: Vec::new(),
             d: std::mem::replace(&mut self.d, saved.d),
             d_hat: std::mem::replace(&mut self.d_hat, saved.d_hat),
         };
