@@ -159,6 +159,7 @@ fn quick_first_look(example: &str) -> String {
     for line in example.lines() {
         let line = match line.split('=').next().map(str::trim) {
             Some("default_roi_size") => "default_roi_size = 64",
+            Some("exposures_s") => "exposures_s = [0.16, 3.0]",
             Some("gaussians") => "gaussians = 4",
             Some("max_outer_iterations") => "max_outer_iterations = 10",
             _ => line,
@@ -168,6 +169,7 @@ fn quick_first_look(example: &str) -> String {
     }
     for setting in [
         "default_roi_size = 64",
+        "exposures_s = [0.16, 3.0]",
         "gaussians = 4",
         "max_outer_iterations = 10",
     ] {
@@ -270,14 +272,14 @@ fn lab_setup_walkthrough_on_the_simulated_rig() {
         "{session}"
     );
     // A material scan: a dark bracket plus 128 patterns, each over the
-    // example config's 5-exposure bracket.
-    assert_eq!(planned, (1 + 128) * 5, "{session}");
+    // quick first look's 2-exposure bracket.
+    assert_eq!(planned, (1 + 128) * 2, "{session}");
     let reference_session = get_json(&rt, &format!("{}/v1/sessions/{reference_id}", service.base));
     // A reference: the dark bracket, the 32 estimation patterns and the
     // 128 products (the joint fit's irradiance).
     assert_eq!(
         reference_session["frames_planned"].as_u64(),
-        Some((1 + 32 + 128) * 5),
+        Some((1 + 32 + 128) * 2),
         "{reference_session}"
     );
     assert!(
@@ -300,7 +302,7 @@ fn lab_setup_walkthrough_on_the_simulated_rig() {
     let (status, metrics) = get(&rt, &format!("{}/metrics", service.base));
     assert_eq!(status, 200);
     let frames = metric(&metrics, "scatterscan_frames_captured_total");
-    assert_eq!(frames as u64, planned + (1 + 32 + 128) * 5, "{metrics}");
+    assert_eq!(frames as u64, planned + (1 + 32 + 128) * 2, "{metrics}");
     assert_eq!(metric(&metrics, "scatterscan_frames_failed_total"), 0.0);
 
     // `systemctl stop`: SIGTERM, and it exits promptly and cleanly.
