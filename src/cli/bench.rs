@@ -419,7 +419,8 @@ fn run_estimator(a: &EstimatorArgs) -> anyhow::Result<()> {
     // synthetic generator's: reset the high-water mark first.
     reset_peak_rss();
     let t0 = Instant::now();
-    let estimates = estimator::estimate_channels(&inputs, roi, &cfg).context("estimating")?;
+    let estimates =
+        estimator::estimate_channels(&inputs, roi, &cfg, &mut |_, _| ()).context("estimating")?;
     let seconds = t0.elapsed().as_secs_f64();
     let peak_rss = peak_rss_mib();
     let errs = relit_errors(&estimates, &datasets, a.size)?;

@@ -201,7 +201,7 @@ async fn separated_estimate(
     .resolve(service.config())?;
     let (reference, material) = (reference.clone(), material.clone());
     tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
-        let mut out = process::estimate(&reference, &material, &separated)?;
+        let mut out = process::estimate(&reference, &material, &separated, &mut |_| ())?;
         let model = out.estimates.remove(0).model();
         Ok((out, model))
     })

@@ -28,6 +28,19 @@ pub fn estimate(
     roi: Rect,
     cfg: &EstimatorConfig,
 ) -> Result<Estimate, EstimateError> {
+    estimate_observed(data, roi, cfg, &mut |_| ())
+}
+
+/// [`estimate`], telling `observe` each point of the trace as it is
+/// reached (after each outer iteration of each fit), so a caller can show
+/// a fit of minutes while it runs. One call per outer iteration: nothing
+/// the fit's time would notice.
+pub fn estimate_observed(
+    data: &ChannelData,
+    roi: Rect,
+    cfg: &EstimatorConfig,
+    observe: &mut dyn FnMut(&TracePoint),
+) -> Result<Estimate, EstimateError> {
     validate(data, roi, cfg)?;
     let (fw, fh) = (data.irradiance[0].width, data.irradiance[0].height);
     let fit = fit_rect(roi, cfg.margin_px, fw, fh);
@@ -65,7 +78,7 @@ pub fn estimate(
                 precond: None,
             },
             Stage::HeldOut,
-            &mut trace,
+            (&mut trace, &mut *observe),
         );
         let per = evaluate(data, &held, fit, roi_in_fit, &mask, &w, &sol.sigmas);
         let fit_rel = evaluate(data, &used, fit, roi_in_fit, &mask, &w, &sol.sigmas);
@@ -102,7 +115,7 @@ pub fn estimate(
         cfg,
         start,
         Stage::Final,
-        &mut trace,
+        (&mut trace, observe),
     );
     let per = evaluate(data, &all, fit, roi_in_fit, &mask, &w, &sol.sigmas);
     let n = fit.width * fit.height;
@@ -131,24 +144,33 @@ pub fn estimate(
     })
 }
 
-/// Estimates every channel independently (its own weights and widths).
+/// Estimates every channel independently (its own weights and widths),
+/// one after the other, telling `observe` each channel's trace points as
+/// [`estimate_observed`] does, with the channel's index.
 pub fn estimate_channels(
     channels: &[ChannelData],
     roi: Rect,
     cfg: &EstimatorConfig,
+    observe: &mut dyn FnMut(usize, &TracePoint),
 ) -> Result<Vec<Estimate>, EstimateError> {
     channels
         .iter()
         .enumerate()
         .map(|(channel, data)| {
             let _s = tracing::info_span!("channel", channel).entered();
-            estimate(data, roi, cfg).map_err(|e| EstimateError::Channel {
-                channel,
-                source: Box::new(e),
+            estimate_observed(data, roi, cfg, &mut |p| observe(channel, p)).map_err(|e| {
+                EstimateError::Channel {
+                    channel,
+                    source: Box::new(e),
+                }
             })
         })
         .collect()
 }
+
+/// Where a fit's trace points go: the estimate's trace, and the caller's
+/// observer as each is reached.
+type Trace<'a> = (&'a mut Vec<TracePoint>, &'a mut dyn FnMut(&TracePoint));
 
 /// Where a fit starts: widths, and optionally weights (camera units, fit
 /// region) and a preconditioner from an earlier fit of the same region.
@@ -173,17 +195,27 @@ fn run_fit_bounded(
     cfg: &EstimatorConfig,
     from: Start,
     stage: Stage,
-    trace: &mut Vec<TracePoint>,
+    trace: Trace<'_>,
 ) -> (Vec<f32>, Solution<f32>, usize) {
+    let (trace, observe) = trace;
     if *bound == full {
-        return run_fit(data, used, fit, full, cfg, from, stage, trace);
+        return run_fit(data, used, fit, full, cfg, from, stage, (trace, observe));
     }
     let again = Start {
         sigmas: from.sigmas.clone(),
         w: from.w.clone(),
         precond: None,
     };
-    let (w, sol, rank) = run_fit(data, used, fit, *bound, cfg, from, stage, trace);
+    let (w, sol, rank) = run_fit(
+        data,
+        used,
+        fit,
+        *bound,
+        cfg,
+        from,
+        stage,
+        (trace, &mut *observe),
+    );
     if !bound.presses(sol.sigmas[0]) {
         return (w, sol, rank);
     }
@@ -192,7 +224,8 @@ fn run_fit_bounded(
         "the widest width reached the first grid's bound: fitting again under the full bound"
     );
     *bound = full;
-    let (w, mut full_fit, rank) = run_fit(data, used, fit, full, cfg, again, stage, trace);
+    let (w, mut full_fit, rank) =
+        run_fit(data, used, fit, full, cfg, again, stage, (trace, observe));
     full_fit.iterations += sol.iterations;
     full_fit.weight_steps += sol.weight_steps;
     (w, full_fit, rank)
@@ -209,7 +242,7 @@ fn run_fit(
     cfg: &EstimatorConfig,
     from: Start,
     stage: Stage,
-    trace: &mut Vec<TracePoint>,
+    (trace, observe): Trace<'_>,
 ) -> (Vec<f32>, Solution<f32>, usize) {
     let start = Instant::now();
     let prep = prepare::<f32>(
@@ -250,7 +283,7 @@ fn run_fit(
             seconds = p.seconds,
             "fit progress"
         );
-        trace.push(TracePoint {
+        let point = TracePoint {
             stage,
             iteration: p.iteration,
             weight_steps: p.weight_steps,
@@ -258,7 +291,9 @@ fn run_fit(
             rel_residual: p.rel_residual,
             sigmas_px: p.sigmas[..cfg.gaussians].to_vec(),
             seconds: p.seconds,
-        });
+        };
+        observe(&point);
+        trace.push(point);
     });
     let w = sol.w.iter().map(|&v| v * scale).collect();
     (w, sol, prep.rank)

@@ -8,7 +8,8 @@
 //! figures are in `docs/estimator.md`.
 //!
 //! - [`estimate`] / [`estimate_channels`]: the whole fit, with held-out
-//!   check, margin and validity mask.
+//!   check, margin and validity mask; [`estimate_observed`] and
+//!   `estimate_channels` tell an observer each trace point as it is reached.
 //! - [`relight`]: predict the subsurface image under any light; [`relight_as`]
 //!   the total appearance too (surface reflection included).
 //! - [`sss`]: LinSSS `.sss` export and import.
@@ -30,7 +31,7 @@ pub mod real;
 pub mod relight;
 pub mod sss;
 
-pub use fit::{estimate, estimate_channels};
+pub use fit::{estimate, estimate_channels, estimate_observed};
 pub use optimise::StopReason;
 pub use relight::{relight, relight_as, relight_planes, Appearance, ScatteringModel};
 

@@ -267,10 +267,13 @@ async fn estimate_after_capture(
     job.set_state(JobState::Estimating);
     let root = ctx.state_dir.clone();
     let metrics = ctx.metrics.clone();
+    let progress = job.clone();
     let summary = blocking(move || {
         let reference = Session::open_in(&root, &reference_id)?;
         let started = std::time::Instant::now();
-        let out = process::estimate_into(&reference, &writer, &params);
+        let out = process::estimate_into(&reference, &writer, &params, &mut |p| {
+            progress.estimation_progress(p)
+        });
         metrics.estimator_finished(started.elapsed().as_secs_f64());
         out.map_err(EngineError::from)
     })

@@ -130,6 +130,41 @@ pub struct Progress {
     pub frames_retried: usize,
     /// Estimated seconds of capture left, from the rig's timing so far.
     pub eta_s: Option<f64>,
+    /// The estimator's latest outer iteration, once it runs.
+    pub estimation: Option<EstimationProgress>,
+}
+
+/// Which of the estimator's two fits an iteration belongs to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum FitStage {
+    /// The fit without the held-out patterns (its check comes from them).
+    HeldOut,
+    /// The final fit on all patterns, started where the first ended.
+    Final,
+}
+
+/// Where the estimator is: one outer iteration (a weight phase and a width
+/// step, seconds on a real scan) of one fit of one colour channel.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct EstimationProgress {
+    /// The colour channel fitted: `Y`, or `R`, `G`, `B` one after the other.
+    pub channel: String,
+    /// 1-based, of `channels`.
+    pub channel_index: usize,
+    pub channels: usize,
+    pub stage: FitStage,
+    /// Outer iteration within this fit (0: the starting guess), of at most
+    /// `max_iterations`; a fit usually stops earlier, when it stalls or
+    /// reaches its target.
+    pub iteration: usize,
+    pub max_iterations: usize,
+    /// `½ Σ D²` in the fit's scaled units: comparable within one fit only.
+    pub objective: f64,
+    /// `sqrt(Σ D² / Σ I²)` over the fitted pixels.
+    pub rel_residual: f64,
+    /// Seconds since this fit started.
+    pub seconds: f64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
@@ -241,6 +276,8 @@ pub enum JobEvent {
         pattern: String,
         stage: String,
     },
+    /// The estimator finished an outer iteration.
+    Estimation(EstimationProgress),
     /// The last event of every job: its final status.
     End {
         status: Box<JobStatus>,
@@ -311,6 +348,15 @@ impl JobHandle {
                 state,
                 at: Utc::now(),
             }),
+        );
+    }
+
+    /// Record the estimator's latest iteration and tell subscribers.
+    pub fn estimation_progress(&self, p: EstimationProgress) {
+        let kept = p.clone();
+        self.update(
+            |s| s.progress.estimation = Some(kept),
+            Some(JobEvent::Estimation(p)),
         );
     }
 
@@ -491,5 +537,30 @@ mod tests {
         let v = serde_json::to_value(&e).unwrap();
         assert_eq!(v["type"], "processed");
         assert_eq!(v["stage"], "hdr");
+    }
+
+    #[test]
+    fn an_estimation_iteration_is_an_event_and_the_status_keeps_the_latest() {
+        let job = JobHandle::new(status());
+        let (mut rx, _) = job.follow();
+        let p = EstimationProgress {
+            channel: "Y".into(),
+            channel_index: 1,
+            channels: 1,
+            stage: FitStage::HeldOut,
+            iteration: 2,
+            max_iterations: 40,
+            objective: 0.5,
+            rel_residual: 0.02,
+            seconds: 1.5,
+        };
+        job.estimation_progress(p.clone());
+        let event = rx.try_recv().unwrap();
+        let v = serde_json::to_value(&event).unwrap();
+        assert_eq!(v["type"], "estimation");
+        assert_eq!(v["stage"], "held_out");
+        assert_eq!(v["iteration"], 2);
+        assert_eq!(v["objective"], 0.5);
+        assert_eq!(job.snapshot().progress.estimation, Some(p));
     }
 }

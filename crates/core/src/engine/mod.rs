@@ -653,12 +653,15 @@ impl Service {
         // The capture's span, so a re-estimate logs under the same `SCAN=`
         // as the scan's own estimate.
         let span = tracing::info_span!("scan", scan = %material_id, kind = ?JobKind::Estimate);
+        let progress = job.clone();
         let outcome = span
             .in_scope(|| {
                 capture::spawn_blocking_in_span(move || {
                     let writer = session::SessionWriter::reopen(material.dir())?;
                     let started = std::time::Instant::now();
-                    let out = process::estimate_into(&reference, &writer, &params);
+                    let out = process::estimate_into(&reference, &writer, &params, &mut |p| {
+                        progress.estimation_progress(p)
+                    });
                     metrics.estimator_finished(started.elapsed().as_secs_f64());
                     out
                 })

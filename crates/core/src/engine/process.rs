@@ -7,6 +7,7 @@
 //! and estimator are deterministic, raw frames are stored losslessly, and
 //! f32 planes round-trip through OpenEXR exactly.
 
+use super::job::{EstimationProgress, FitStage};
 use super::plan::Plan;
 use super::reference;
 use super::request::EstimatorParams;
@@ -699,11 +700,12 @@ pub struct EstimationOutput {
 }
 
 /// Estimate from `reference` and `material` with `params` (pure apart from
-/// reading the two sessions).
+/// reading the two sessions), telling `observe` each outer iteration.
 pub fn estimate(
     reference: &Session,
     material: &Session,
     params: &EstimatorParams,
+    observe: &mut dyn FnMut(EstimationProgress),
 ) -> Result<EstimationOutput, ProcessError> {
     check_pair(reference, material, params.input).map_err(|why| ProcessError::Input {
         session: material.id().to_string(),
@@ -730,7 +732,23 @@ pub fn estimate(
         })
         .collect();
     let started = std::time::Instant::now();
-    let estimates = estimator::estimate_channels(&data, roi, &cfg)?;
+    let channel_count = input.channels.len();
+    let estimates = estimator::estimate_channels(&data, roi, &cfg, &mut |c, point| {
+        observe(EstimationProgress {
+            channel: input.channels[c].clone(),
+            channel_index: c + 1,
+            channels: channel_count,
+            stage: match point.stage {
+                estimator::Stage::HeldOut => FitStage::HeldOut,
+                estimator::Stage::Final => FitStage::Final,
+            },
+            iteration: point.iteration,
+            max_iterations: cfg.max_outer_iterations,
+            objective: point.objective,
+            rel_residual: point.rel_residual,
+            seconds: point.seconds,
+        })
+    })?;
     let seconds = started.elapsed().as_secs_f64();
     let pitch = rig.pixel_pitch_mm;
     let channels: Vec<ChannelSummary> = estimates
@@ -875,14 +893,16 @@ pub fn read_estimate(session: &Session) -> Result<StoredEstimate, ProcessError> 
     Ok(StoredEstimate { channels, models })
 }
 
-/// Estimate and store the results in the material session; returns the
-/// summary with the wall time added (what a job reports).
+/// Estimate and store the results in the material session, telling
+/// `observe` each outer iteration; returns the summary with the wall time
+/// added (what a job reports).
 pub fn estimate_into(
     reference: &Session,
     material: &SessionWriter,
     params: &EstimatorParams,
+    observe: &mut dyn FnMut(EstimationProgress),
 ) -> Result<Value, ProcessError> {
-    let out = estimate(reference, material.session(), params)?;
+    let out = estimate(reference, material.session(), params, observe)?;
     store_estimate(&material.images(), &out)?;
     let mut summary = out.summary.clone();
     summary["estimator_seconds"] = json!(out.seconds);

@@ -333,7 +333,7 @@ async fn get_scan(
     get,
     path = "/v1/scans/{id}/events",
     operation_id = "follow_job",
-    summary = "The job's progress as Server-Sent Events: status, then state/frame/retry/processed events, then end.",
+    summary = "The job's progress as Server-Sent Events: status, then state/frame/retry/processed/estimation events, then end.",
     params(("id" = Id, Path, description = "Job id.")),
     responses(
         (status = 200, description = "Server-Sent Events; each event's data is one JSON object (docs/http-api.md).", body = sse::SseEvent, content_type = "text/event-stream"),

@@ -23,6 +23,7 @@ pub enum EventName {
     Frame,
     Retry,
     Processed,
+    Estimation,
     End,
 }
 
@@ -34,6 +35,7 @@ impl EventName {
             EventName::Frame => "frame",
             EventName::Retry => "retry",
             EventName::Processed => "processed",
+            EventName::Estimation => "estimation",
             EventName::End => "end",
         }
     }
@@ -62,6 +64,7 @@ fn job_event(e: &JobEvent) -> Event {
         JobEvent::Frame { .. } => EventName::Frame,
         JobEvent::Retry { .. } => EventName::Retry,
         JobEvent::Processed { .. } => EventName::Processed,
+        JobEvent::Estimation(_) => EventName::Estimation,
         JobEvent::End { status } => return status_event(EventName::End, status),
     }
     .as_str();

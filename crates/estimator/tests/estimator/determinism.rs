@@ -1,5 +1,6 @@
-//! The estimate is bit-identical whatever the number of threads: every
-//! parallel reduction sums fixed chunks in a fixed order.
+//! The estimate is bit-identical whatever the number of threads (every
+//! parallel reduction sums fixed chunks in a fixed order) and whether an
+//! observer watches it.
 
 use hw_sim::synthetic::{self, DatasetConfig, Field, Renderer};
 use scatterscan_estimator as estimator;
@@ -25,9 +26,8 @@ fn estimate_with(threads: usize, data: &ChannelData, cfg: &EstimatorConfig) -> E
         .expect("valid input")
 }
 
-#[test]
-fn one_and_two_threads_give_bit_identical_estimates() {
-    // Large enough that every parallel loop has several chunks.
+/// A 64x48 synthetic scene of three widths, one invalid pixel.
+fn scene() -> (Vec<Plane<f32>>, Vec<Plane<f32>>, Plane<bool>) {
     let mut dc = DatasetConfig::square(64, vec![6.0, 2.0, 0.7], Renderer::Fft);
     dc.height = 48;
     dc.region.height = 48;
@@ -36,17 +36,28 @@ fn one_and_two_threads_give_bit_identical_estimates() {
     let (e, i) = (planes(&ds.irradiance), planes(&ds.observed));
     let mut valid = Plane::filled(64, 48, true);
     valid.set(10, 10, false);
+    (e, i, valid)
+}
+
+fn config() -> EstimatorConfig {
+    EstimatorConfig {
+        gaussians: 3,
+        heldout: HeldOut::Spread(2),
+        max_outer_iterations: 6,
+        ..EstimatorConfig::default()
+    }
+}
+
+#[test]
+fn one_and_two_threads_give_bit_identical_estimates() {
+    // Large enough that every parallel loop has several chunks.
+    let (e, i, valid) = scene();
     let data = ChannelData {
         irradiance: &e,
         observed: &i,
         valid: Some(&valid),
     };
-    let cfg = EstimatorConfig {
-        gaussians: 3,
-        heldout: HeldOut::Spread(2),
-        max_outer_iterations: 6,
-        ..EstimatorConfig::default()
-    };
+    let cfg = config();
     let a = estimate_with(1, &data, &cfg);
     let b = estimate_with(2, &data, &cfg);
     assert!(a.weight_steps > 0);
@@ -65,4 +76,47 @@ fn one_and_two_threads_give_bit_identical_estimates() {
     let objectives =
         |e: &Estimate| -> Vec<u64> { e.trace.iter().map(|t| t.objective.to_bits()).collect() };
     assert_eq!(objectives(&a), objectives(&b));
+}
+
+/// An observer sees every trace point as the fit reaches it, in order, and
+/// watching changes nothing of the estimate.
+#[test]
+fn an_observer_sees_the_trace_as_it_forms_and_changes_nothing() {
+    let (e, i, valid) = scene();
+    let data = ChannelData {
+        irradiance: &e,
+        observed: &i,
+        valid: Some(&valid),
+    };
+    let cfg = config();
+    let roi = Rect::new(0, 0, 64, 48);
+    let mut seen = Vec::new();
+    let watched = estimator::estimate_observed(&data, roi, &cfg, &mut |p| seen.push(p.clone()))
+        .expect("valid input");
+    let unwatched = estimator::estimate(&data, roi, &cfg).expect("valid input");
+    // Both fits (held-out, then final) report, the first point of each the
+    // starting guess.
+    assert!(seen.iter().any(|p| p.stage == estimator::Stage::HeldOut));
+    assert_eq!(seen.last().map(|p| p.stage), Some(estimator::Stage::Final));
+    assert_eq!(seen[0].iteration, 0);
+    let deterministic = |t: &[estimator::TracePoint]| -> Vec<(u64, usize)> {
+        t.iter()
+            .map(|p| (p.objective.to_bits(), p.iteration))
+            .collect()
+    };
+    assert_eq!(deterministic(&seen), deterministic(&watched.trace));
+    assert_eq!(
+        deterministic(&watched.trace),
+        deterministic(&unwatched.trace)
+    );
+    let bits = |e: &Estimate| -> Vec<u32> {
+        e.weights
+            .iter()
+            .flat_map(|p| p.data.iter().map(|v| v.to_bits()))
+            .collect()
+    };
+    assert!(
+        bits(&watched) == bits(&unwatched),
+        "watching changed the weights"
+    );
 }

@@ -351,7 +351,7 @@ fn channel_errors_name_the_channel() {
             valid: None,
         },
     ];
-    let err = estimator::estimate_channels(&chans, roi(), &cfg(2)).unwrap_err();
+    let err = estimator::estimate_channels(&chans, roi(), &cfg(2), &mut |_, _| ()).unwrap_err();
     assert!(
         matches!(err, EstimateError::Channel { channel: 1, .. }),
         "{err:?}"
