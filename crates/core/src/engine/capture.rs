@@ -484,6 +484,7 @@ impl Recorder {
 
     fn announce(&self, t: &Taken) {
         let step = &t.step;
+        self.job.keep_frame(Arc::new(t.frame.clone()));
         self.job.update(
             |s| {
                 let p = &mut s.progress;

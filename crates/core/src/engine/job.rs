@@ -2,11 +2,12 @@
 //! the events it emits. Pure data and bookkeeping: the engine drives it, the
 //! HTTP layer serialises it.
 
+use crate::camera::RawFrame;
 use crate::session::{Manifest, SessionKind, Status};
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicU8, Ordering};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use tokio::sync::broadcast;
 
 /// Events kept for a subscriber that falls behind before it must resync from
@@ -290,6 +291,9 @@ pub struct JobHandle {
     events: broadcast::Sender<JobEvent>,
     /// 0: run on; otherwise the [`StopReason`] asked for.
     stop: AtomicU8,
+    /// The capture's latest recorded frame, for the console's thumbnail;
+    /// dropped when the job ends, so finished jobs hold no pixels.
+    latest_frame: Mutex<Option<Arc<RawFrame>>>,
 }
 
 /// Why a job is asked to stop before it is done.
@@ -308,7 +312,23 @@ impl JobHandle {
             status: Mutex::new(status),
             events,
             stop: AtomicU8::new(0),
+            latest_frame: Mutex::new(None),
         }
+    }
+
+    /// Keep `frame` as the capture's latest, replacing the one before.
+    pub fn keep_frame(&self, frame: Arc<RawFrame>) {
+        *self.frame_slot() = Some(frame);
+    }
+
+    /// The capture's latest frame, while the job runs.
+    pub fn latest_frame(&self) -> Option<Arc<RawFrame>> {
+        self.frame_slot().clone()
+    }
+
+    fn frame_slot(&self) -> std::sync::MutexGuard<'_, Option<Arc<RawFrame>>> {
+        // A frame is replaced whole: a panic elsewhere leaves it usable.
+        self.latest_frame.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     pub fn id(&self) -> String {
@@ -377,6 +397,7 @@ impl JobHandle {
             s.progress.eta_s = None;
             s.clone()
         };
+        self.frame_slot().take();
         let _ = self.events.send(JobEvent::State {
             state,
             at: Utc::now(),

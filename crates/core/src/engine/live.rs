@@ -112,6 +112,22 @@ impl Service {
         }
     }
 
+    /// The latest frame capture `id` recorded, as the live view draws it
+    /// (overlays on); none before its first frame and once it ended.
+    pub async fn job_frame_png(
+        self: &Arc<Self>,
+        id: &str,
+    ) -> Result<Option<Vec<u8>>, ServiceError> {
+        let Some(frame) = self.job(id).await?.latest_frame() else {
+            return Ok(None);
+        };
+        tokio::task::spawn_blocking(move || live::render_png(&frame, true))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("the thumbnail thread stopped: {e}")))?
+            .map(Some)
+            .map_err(|e| ServiceError::Internal(e.to_string()))
+    }
+
     /// Show a pattern or an alignment aid on the projector.
     pub async fn show_on_projector(&self, req: ProjectorRequest) -> Result<(), ServiceError> {
         let choice = req.choice()?;

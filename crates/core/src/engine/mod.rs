@@ -277,6 +277,24 @@ impl Service {
             "rig": self.rig_summary,
             "capture": capture,
             "state_dir": self.state_dir.display().to_string(),
+            "defaults": self.request_defaults(),
+        })
+    }
+
+    /// What a capture request's absent fields become (`[capture]`,
+    /// `[estimator]`): the console shows them beside its fields.
+    fn request_defaults(&self) -> Value {
+        let e = &self.config.estimator;
+        json!({
+            "exposures_s": self.config.capture.exposures_s,
+            "settle_s": self.config.default_settle_s(),
+            "estimator": {
+                "input": e.input,
+                "gaussians": e.gaussians,
+                "heldout": e.heldout,
+                "max_outer_iterations": e.max_outer_iterations,
+                "target_rel_residual": e.target_rel_residual,
+            },
         })
     }
 

@@ -2,8 +2,8 @@
 //! handlers over `Service::live_frame` and `Service::show_on_projector`.
 
 use super::error::{ApiError, ErrorBody};
-use super::extract::JsonBody;
-use super::openapi::{BodyErrors, GuardedErrors};
+use super::extract::{JsonBody, PathId};
+use super::openapi::{BodyErrors, GuardedErrors, Id, PathErrors};
 use super::AppState;
 use crate::engine::live::LiveFrameStatus;
 use crate::engine::request::{LiveFrameRequest, ProjectorRequest};
@@ -60,6 +60,37 @@ pub async fn get_live_frame(
             (header::CACHE_CONTROL, HeaderValue::from_static("no-store")),
         ],
         frame.png.clone(),
+    )
+        .into_response())
+}
+
+#[utoipa::path(
+    get,
+    path = "/v1/scans/{id}/frame",
+    operation_id = "get_job_frame",
+    summary = "A running capture's latest recorded frame, drawn as the live view draws it (8-bit PNG, overlays on): the console's thumbnail.",
+    params(("id" = Id, Path, description = "Job id.")),
+    responses(
+        (status = 200, description = "PNG.", body = String, content_type = "image/png"),
+        (status = 204, description = "The job has no frame to show: none taken yet, or it has ended (a 204, not an error, so a page polling for it logs nothing when a capture ends)."),
+        PathErrors,
+        GuardedErrors
+    )
+)]
+pub async fn get_job_frame(
+    State(st): State<AppState>,
+    PathId(id): PathId,
+) -> Result<Response, ApiError> {
+    let Some(png) = st.service.job_frame_png(&id).await? else {
+        return Ok(StatusCode::NO_CONTENT.into_response());
+    };
+    Ok((
+        [
+            (header::CONTENT_TYPE, HeaderValue::from_static("image/png")),
+            // The next frame replaces it.
+            (header::CACHE_CONTROL, HeaderValue::from_static("no-store")),
+        ],
+        png,
     )
         .into_response())
 }

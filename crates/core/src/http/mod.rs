@@ -79,6 +79,7 @@ fn guarded_routes() -> OpenApiRouter<AppState> {
         .routes(routes!(get_metrics))
         .routes(routes!(live::post_live_frame))
         .routes(routes!(live::get_live_frame))
+        .routes(routes!(live::get_job_frame))
         .routes(routes!(live::post_projector))
         // axum's wildcard `{*name}` is no OpenAPI path template: this one
         // route is registered by hand and documented through `ApiDoc`.
