@@ -1,12 +1,13 @@
 //! `scatterscan scan --server URL ...`: start a capture on a running service
-//! and follow its event stream with a progress bar, reconnecting when the
-//! stream drops.
+//! and follow its event stream with a progress bar for the capture and,
+//! once the estimator runs, a second one below it for its iterations,
+//! reconnecting when the stream drops.
 
 use crate::cli::exit::{mark, Exit};
 use anyhow::{anyhow, bail, Context};
 use eventsource_stream::Eventsource;
 use futures::StreamExt;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
 use std::time::Duration;
 
@@ -128,7 +129,7 @@ async fn follow(
     base: &str,
     id: &str,
     token: &Option<String>,
-    bar: &ProgressBar,
+    bars: &mut Bars,
 ) -> anyhow::Result<Value> {
     let url = format!("{base}/v1/scans/{id}/events");
     let mut failures = 0;
@@ -152,7 +153,7 @@ async fn follow(
                     match events.next().await {
                         Some(Ok(ev)) => {
                             failures = 0;
-                            if let Some(end) = show_event(bar, &ev) {
+                            if let Some(end) = bars.show(&ev) {
                                 return Ok(end);
                             }
                         }
@@ -169,48 +170,131 @@ async fn follow(
                 Exit::Unreachable,
             ));
         }
-        bar.suspend(|| eprintln!("event stream of job {id} lost ({why}); reconnecting"));
+        bars.multi
+            .suspend(|| eprintln!("event stream of job {id} lost ({why}); reconnecting"));
         tokio::time::sleep(RECONNECT_WAIT).await;
     }
 }
 
-/// Show one event on the progress bar; the final status if it is `end`.
-fn show_event(bar: &ProgressBar, ev: &eventsource_stream::Event) -> Option<Value> {
-    let data: Value = serde_json::from_str(&ev.data).unwrap_or(Value::Null);
-    match ev.event.as_str() {
-        "status" => {
-            let p = &data["progress"];
-            bar.set_length(p["frames_total"].as_u64().unwrap_or(0));
-            bar.set_position(p["frames_done"].as_u64().unwrap_or(0));
-            bar.set_message(data["state"].as_str().unwrap_or("").to_string());
+/// The capture's progress bar and, once the estimator reports, the
+/// estimation's below it.
+struct Bars {
+    multi: MultiProgress,
+    capture: ProgressBar,
+    estimation: Option<ProgressBar>,
+    /// The estimator's latest iteration, for the line left after the bars.
+    last_estimation: Option<Value>,
+}
+
+impl Bars {
+    fn new() -> Bars {
+        let multi = MultiProgress::new();
+        let capture = multi.add(ProgressBar::new(0));
+        capture.set_style(style(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames  {msg}",
+        ));
+        Bars {
+            multi,
+            capture,
+            estimation: None,
+            last_estimation: None,
         }
-        "frame" => {
-            bar.set_length(data["frames_total"].as_u64().unwrap_or(0));
-            bar.set_position(data["frames_done"].as_u64().unwrap_or(0));
-            let eta = data["eta_s"]
-                .as_f64()
-                .map(|e| format!(", ETA {e:.0} s"))
-                .unwrap_or_default();
-            bar.set_message(format!(
-                "pattern {}/{} {} @ {} s{eta}",
-                data["pattern_index"],
-                data["patterns_total"],
-                data["pattern"].as_str().unwrap_or(""),
-                data["exposure_s"]
-            ));
-        }
-        "retry" => bar.println(format!(
-            "retrying {} @ {} s (attempt {}): {}",
-            data["pattern"].as_str().unwrap_or(""),
-            data["exposure_s"],
-            data["attempt"],
-            data["why"].as_str().unwrap_or("")
-        )),
-        "state" => bar.set_message(data["state"].as_str().unwrap_or("").to_string()),
-        "end" => return Some(data),
-        _ => {}
     }
-    None
+
+    /// Show one event; the final status if it is `end`.
+    fn show(&mut self, ev: &eventsource_stream::Event) -> Option<Value> {
+        let data: Value = serde_json::from_str(&ev.data).unwrap_or(Value::Null);
+        let bar = &self.capture;
+        match ev.event.as_str() {
+            "status" => {
+                let p = &data["progress"];
+                bar.set_length(p["frames_total"].as_u64().unwrap_or(0));
+                bar.set_position(p["frames_done"].as_u64().unwrap_or(0));
+                bar.set_message(data["state"].as_str().unwrap_or("").to_string());
+                if p["estimation"].is_object() {
+                    self.show_estimation(&p["estimation"]);
+                }
+            }
+            "frame" => {
+                bar.set_length(data["frames_total"].as_u64().unwrap_or(0));
+                bar.set_position(data["frames_done"].as_u64().unwrap_or(0));
+                let eta = data["eta_s"]
+                    .as_f64()
+                    .map(|e| format!(", ETA {e:.0} s"))
+                    .unwrap_or_default();
+                bar.set_message(format!(
+                    "pattern {}/{} {} @ {} s{eta}",
+                    data["pattern_index"],
+                    data["patterns_total"],
+                    data["pattern"].as_str().unwrap_or(""),
+                    data["exposure_s"]
+                ));
+            }
+            "retry" => bar.println(format!(
+                "retrying {} @ {} s (attempt {}): {}",
+                data["pattern"].as_str().unwrap_or(""),
+                data["exposure_s"],
+                data["attempt"],
+                data["why"].as_str().unwrap_or("")
+            )),
+            "state" => bar.set_message(data["state"].as_str().unwrap_or("").to_string()),
+            "estimation" => self.show_estimation(&data),
+            "end" => return Some(data),
+            _ => {}
+        }
+        None
+    }
+
+    fn show_estimation(&mut self, p: &Value) {
+        let bar = self.estimation.get_or_insert_with(|| {
+            let bar = self.multi.add(ProgressBar::new(0));
+            bar.set_style(style(
+                "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} iterations  {msg}",
+            ));
+            bar
+        });
+        bar.set_length(p["max_iterations"].as_u64().unwrap_or(0));
+        bar.set_position(p["iteration"].as_u64().unwrap_or(0));
+        bar.set_message(estimation_message(p));
+        self.last_estimation = Some(p.clone());
+    }
+
+    /// Clear the bars, leaving a line on where the estimator stopped.
+    fn finish(self) {
+        self.capture.finish_and_clear();
+        if let Some(bar) = self.estimation {
+            bar.finish_and_clear();
+        }
+        if let Some(p) = self.last_estimation {
+            eprintln!(
+                "estimation: iteration {} of at most {}, {}",
+                p["iteration"],
+                p["max_iterations"],
+                estimation_message(&p)
+            );
+        }
+    }
+}
+
+fn style(template: &str) -> ProgressStyle {
+    ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar())
+}
+
+/// An `estimation` event (`docs/http-api.md`) as a person reads it.
+fn estimation_message(p: &Value) -> String {
+    let stage = match p["stage"].as_str() {
+        Some("held_out") => "held-out fit",
+        Some("final") => "final fit",
+        _ => "fit",
+    };
+    format!(
+        "channel {} ({}/{}), {stage}: objective {:.4e}, residual {:.2} %",
+        p["channel"].as_str().unwrap_or("?"),
+        p["channel_index"],
+        p["channels"],
+        p["objective"].as_f64().unwrap_or(f64::NAN),
+        100.0 * p["rel_residual"].as_f64().unwrap_or(f64::NAN),
+    )
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -263,15 +347,9 @@ async fn run_async(mut args: Args) -> anyhow::Result<()> {
             id
         }
     };
-    let bar = ProgressBar::new(0);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames  {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let last = follow(&client, &base, &id, &args.token, &bar).await;
-    bar.finish_and_clear();
+    let mut bars = Bars::new();
+    let last = follow(&client, &base, &id, &args.token, &mut bars).await;
+    bars.finish();
     let status = last?;
     println!("{}", serde_json::to_string_pretty(&status)?);
     match status["state"].as_str() {
@@ -284,5 +362,21 @@ async fn run_async(mut args: Args) -> anyhow::Result<()> {
             Exit::Failed,
         )),
         None => bail!("job {id} ended without a state"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_estimation_event_reads_as_channel_fit_objective_and_residual() {
+        let p = json!({"type": "estimation", "channel": "G", "channel_index": 2, "channels": 3,
+                       "stage": "held_out", "iteration": 4, "max_iterations": 40,
+                       "objective": 1234.5, "rel_residual": 0.0213, "seconds": 3.0});
+        assert_eq!(
+            estimation_message(&p),
+            "channel G (2/3), held-out fit: objective 1.2345e3, residual 2.13 %"
+        );
     }
 }

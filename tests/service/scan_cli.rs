@@ -1,7 +1,7 @@
 //! `scatterscan scan` as an SSE client, against a small HTTP server in the
 //! test that sends its events in chosen pieces: a character split across
-//! two chunks arrives whole, and a stream that drops before `end` is
-//! reopened.
+//! two chunks arrives whole, a stream that drops before `end` is
+//! reopened, and the estimator's iterations are followed to the last.
 
 use crate::service_support::{run_cli, run_cli_code};
 use axum::body::{Body, Bytes};
@@ -26,7 +26,8 @@ type Opened = Arc<Mutex<HashMap<String, usize>>>;
 /// `GET /v1/scans/{id}/events`. Job `split`: a `status`, then an `end`
 /// whose label is cut inside `ü` and inside `材`, each piece its own chunk.
 /// Job `drop`: the first connection sends a `status` and breaks off; the
-/// next sends the `end`.
+/// next sends the `end`. Job `estimating`: two `estimation` events, then
+/// the `end`.
 async fn events(State(opened): State<Opened>, Path(id): Path<String>) -> Response {
     let n = {
         let mut opened = opened.lock().unwrap();
@@ -43,7 +44,16 @@ async fn events(State(opened): State<Opened>, Path(id): Path<String>) -> Respons
         &json!({"id": id, "state": "completed", "label": LABEL, "error": null}),
     );
     let mut chunks: Vec<Result<Bytes, std::io::Error>> = vec![Ok(status.into())];
-    if id == "drop" && n == 1 {
+    if id == "estimating" {
+        for (stage, iteration, objective) in [("held_out", 0, 2.5e3), ("final", 3, 1.25e2)] {
+            let p = json!({"type": "estimation", "channel": "Y", "channel_index": 1,
+                           "channels": 1, "stage": stage, "iteration": iteration,
+                           "max_iterations": 40, "objective": objective,
+                           "rel_residual": 0.0125, "seconds": 1.0});
+            chunks.push(Ok(event("estimation", &p).into()));
+        }
+        chunks.push(Ok(end.into()));
+    } else if id == "drop" && n == 1 {
         chunks.push(Err(std::io::Error::other("connection lost")));
     } else {
         let text = std::str::from_utf8(&end).unwrap();
@@ -107,6 +117,24 @@ async fn a_dropped_event_stream_is_reopened_to_its_end() {
     assert_eq!(end["label"], LABEL, "{stdout}");
     assert!(stderr.contains("reconnecting"), "{stderr}");
     assert_eq!(opened.lock().unwrap()["drop"], 2, "one reconnection");
+}
+
+/// The estimator's progress has its own bar while it runs, and the line
+/// left after the bars says where the estimator stopped: the last event's
+/// fit, iteration and objective.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_estimators_last_iteration_is_left_on_the_terminal() {
+    let _running = crate::beside_others();
+    let (base, _) = start_server().await;
+    let (ok, stdout, stderr) = follow(&base, "estimating").await;
+    assert!(ok, "{stdout}\n{stderr}");
+    assert!(
+        stderr.contains(
+            "estimation: iteration 3 of at most 40, channel Y (1/1), final fit: \
+             objective 1.2500e2, residual 1.25 %"
+        ),
+        "{stderr}"
+    );
 }
 
 /// A service that is not there: exit status 3, whether starting a scan or
