@@ -9,6 +9,8 @@
 //! cancel, and the browser log must stay free of errors. Screenshots land in `target/console-screenshots/` for a person
 //! to look at.
 
+mod scan;
+
 use crate::service_support::Server;
 use crate::skip_support;
 use fantoccini::elements::Element;

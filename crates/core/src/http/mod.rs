@@ -60,6 +60,7 @@ fn open_routes() -> OpenApiRouter<AppState> {
         .routes(routes!(post_logout))
         .routes(routes!(console::get_page))
         .routes(routes!(console::get_script))
+        .routes(routes!(console::get_scan_script))
         .routes(routes!(console::get_style))
         .routes(routes!(console::get_icon))
 }

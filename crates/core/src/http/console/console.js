@@ -1,6 +1,9 @@
-// The lab console: live view, camera and projector controls. It calls the
-// daemon's own API (docs/http-api.md) like any other client; the page's
-// Content-Security-Policy allows this file and nothing inline.
+// The lab console: live view, camera and projector controls; the scan
+// panel is its own module (scan.js). It calls the daemon's own API
+// (docs/http-api.md) like any other client; the page's
+// Content-Security-Policy allows these files and nothing inline.
+
+import { startScanPanel } from "./scan.js";
 
 /** How often the live view asks for a frame while nothing holds the camera. */
 const LIVE_PERIOD_MS = 250;
@@ -203,62 +206,6 @@ function wireProjectorControls() {
   }
 }
 
-// --- Captures ------------------------------------------------------------------
-
-/** The job the page follows, and its event stream. */
-const capture = { id: null, events: null };
-
-function showJob(job) {
-  const { progress } = job;
-  $("scan-progress").max = Math.max(1, progress.frames_total);
-  $("scan-progress").value = progress.frames_done;
-  const error = job.error ? `: ${job.error}` : "";
-  $("scan-status").textContent = `${job.kind} ${job.id}: ${job.state}, frame ${progress.frames_done} of ${progress.frames_total}${error}`;
-}
-
-function showFrameEvent(frame) {
-  $("scan-progress").max = frame.frames_total;
-  $("scan-progress").value = frame.frames_done;
-  const eta = frame.eta_s == null ? "" : ` · ${Math.ceil(frame.eta_s)} s left`;
-  $("scan-status").textContent = `${capture.id}: frame ${frame.frames_done} of ${frame.frames_total} · pattern ${frame.pattern} · ${milliseconds(frame.exposure_s)} ms${eta}`;
-}
-
-/** Follow job `id`'s events (docs/http-api.md) until its `end`. */
-function followJob(id) {
-  capture.events?.close();
-  capture.id = id;
-  $("cancel-scan").disabled = false;
-  const events = new EventSource(`/v1/scans/${encodeURIComponent(id)}/events`);
-  capture.events = events;
-  events.addEventListener("status", (e) => showJob(JSON.parse(e.data)));
-  events.addEventListener("frame", (e) => showFrameEvent(JSON.parse(e.data)));
-  events.addEventListener("state", (e) => {
-    $("scan-status").textContent = `${id}: ${JSON.parse(e.data).state}`;
-  });
-  events.addEventListener("end", (e) => {
-    events.close();
-    showJob(JSON.parse(e.data));
-    $("cancel-scan").disabled = true;
-  });
-}
-
-async function startCapture(path) {
-  const label = $("scan-label").value.trim();
-  const answer = await api("POST", path, label ? { label } : {});
-  if (answer.status === 202) followJob(answer.body.id);
-  else $("scan-status").textContent = `Not started: ${errorMessage(answer)}`;
-}
-
-function wireCaptureControls() {
-  $("start-reference").addEventListener("click", () => startCapture("/v1/references"));
-  $("start-scan").addEventListener("click", () => startCapture("/v1/scans"));
-  $("cancel-scan").addEventListener("click", async () => {
-    if (!capture.id) return;
-    const answer = await api("POST", `/v1/scans/${encodeURIComponent(capture.id)}/cancel`);
-    if (answer.status !== 202) $("scan-status").textContent = `Not cancelled: ${errorMessage(answer)}`;
-  });
-}
-
 // --- Start-up and login --------------------------------------------------------
 
 async function describeRig() {
@@ -279,11 +226,11 @@ async function loggedIn() {
   return answer.status !== 401;
 }
 
-/** The live view, and the capture already running, if one is. */
+/** The live view, and the scan panel (which follows a running capture). */
 async function startFollowing() {
-  const running = (await api("GET", "/healthz")).body?.capture;
-  if (running) followJob(running);
+  const health = (await api("GET", "/healthz")).body;
   scheduleLive(0);
+  await startScanPanel({ api, errorMessage, milliseconds }, health);
 }
 
 function askForLogin() {
@@ -306,7 +253,6 @@ function askForLogin() {
 async function start() {
   wireCameraControls();
   wireProjectorControls();
-  wireCaptureControls();
   setExposureMs(1000 * exposureSeconds(), "number");
   await describeRig();
   if (await loggedIn()) startFollowing();

@@ -1,0 +1,339 @@
+//! The console's scan panel in a real browser, on one daemon of the
+//! quickest simulated rig: the daemon's estimator defaults are shown; a
+//! reference captured from the page runs to completion; a material scan
+//! started with a setting changed is cancelled from the page (the job ends
+//! cancelled, the page says so); resumed from the page, the same session
+//! finishes, its capture's progress and latest frame shown, then its
+//! estimation, whose every iteration is plotted. Every control of the
+//! panel is reached by keyboard and the browser logs no error. Screenshots:
+//! `scan-cancelled.png`, `scan-running.png`, `scan-estimation.png`.
+
+use super::{installed, Browser, ENTER, TAB};
+use crate::service_support::{Server, QUICK_RIG};
+use crate::skip_support;
+use fantoccini::Locator;
+use serde_json::Value;
+use std::time::{Duration, Instant};
+
+/// What a whole capture and estimate on the quickest rig may take before
+/// the test gives up on it (they take seconds).
+const JOB: Duration = Duration::from_secs(120);
+
+/// The panel's controls, each of which a person must reach by keyboard.
+const CONTROLS: [&str; 12] = [
+    "scan-label",
+    "scan-reference",
+    "est-input",
+    "est-gaussians",
+    "est-heldout",
+    "est-iterations",
+    "est-target",
+    "scan-estimate",
+    "start-reference",
+    "start-scan",
+    "resume-session",
+    "resume-scan",
+];
+
+/// The estimator's iteration limit the page asks for instead of the
+/// default: a resumed scan must keep it.
+const ITERATIONS: &str = "7";
+
+impl Browser {
+    /// Wait until `#id`'s text contains `want`, for up to `limit`.
+    async fn wait_long(&self, id: &str, want: &str, limit: Duration) -> String {
+        let deadline = Instant::now() + limit;
+        loop {
+            let text = self.text(id).await;
+            if text.contains(want) {
+                return text;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "#{id} reads {text:?}, not {want:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// A number the page publishes in an element's attribute.
+    async fn number(&self, id: &str, key: &str) -> f64 {
+        self.data(id, key)
+            .await
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0.0)
+    }
+
+    /// A control's present value (the property, which typing changes).
+    async fn value(&self, id: &str) -> String {
+        self.by_id(id)
+            .await
+            .prop("value")
+            .await
+            .expect("value")
+            .unwrap_or_default()
+    }
+
+    /// The values of `select`'s options.
+    async fn options(&self, select: &str) -> Vec<String> {
+        let mut values = Vec::new();
+        for option in self
+            .client
+            .find_all(Locator::Css(&format!("#{select} option")))
+            .await
+            .expect("options")
+        {
+            values.push(option.attr("value").await.unwrap().unwrap_or_default());
+        }
+        values
+    }
+
+    async fn wait_for_option(&self, select: &str, value: &str) {
+        let deadline = Instant::now() + super::STEP;
+        while !self.options(select).await.iter().any(|v| v == value) {
+            assert!(
+                Instant::now() < deadline,
+                "#{select} does not offer {value}: {:?}",
+                self.options(select).await
+            );
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    async fn scroll_to(&self, id: &str) {
+        self.client
+            .execute(
+                "document.getElementById(arguments[0]).scrollIntoView({block: 'start'});",
+                vec![Value::from(id)],
+            )
+            .await
+            .expect("scroll");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation() {
+    let _running = crate::beside_others();
+    let (Some(chromium), Some(chromedriver)) = (
+        installed("CHROMIUM", "/usr/bin/chromium"),
+        installed("CHROMEDRIVER", "/usr/bin/chromedriver"),
+    ) else {
+        skip_support::skip(
+            "the console's scan panel in a real browser",
+            "chromium or chromedriver is not installed (Debian: chromium chromium-driver)",
+        );
+        return;
+    };
+    let started = Instant::now();
+    let server = Server::start(QUICK_RIG);
+    let browser = Browser::start(&chromium, &chromedriver).await;
+    browser
+        .client
+        .goto(&server.url("/"))
+        .await
+        .expect("open the console");
+
+    // The estimator's settings are filled with the daemon's defaults, the
+    // configuration's own.
+    let defaults = scatterscan::config::Config::default().estimator;
+    browser
+        .wait_long("scan-defaults", "Bracket 160 ms, 3000 ms", super::STEP)
+        .await;
+    for (id, default) in [
+        ("est-gaussians", defaults.gaussians.to_string()),
+        ("est-heldout", defaults.heldout.to_string()),
+        ("est-iterations", defaults.max_outer_iterations.to_string()),
+        ("est-input", defaults.input.to_string()),
+    ] {
+        assert_eq!(browser.value(id).await, default, "#{id}");
+    }
+
+    // Every control of the panel is reached with Tab alone.
+    browser.scroll_to("scan-title").await;
+    browser
+        .client
+        .execute("document.getElementById('scan-label').focus();", vec![])
+        .await
+        .unwrap();
+    let mut reached = vec!["scan-label".to_string()];
+    for _ in 0..CONTROLS.len() + 2 {
+        let active = browser.client.active_element().await.unwrap();
+        active.send_keys(TAB).await.unwrap();
+        let active = browser.client.active_element().await.unwrap();
+        reached.push(active.attr("id").await.unwrap().unwrap_or_default());
+    }
+    // The resume button is disabled (nothing to resume yet), so it is
+    // skipped; it is reached once enabled, below.
+    for control in CONTROLS.iter().filter(|c| **c != "resume-scan") {
+        assert!(
+            reached.iter().any(|id| id == control),
+            "#{control} is not reached by Tab: {reached:?}"
+        );
+    }
+
+    // A reference captured from the page (started from the keyboard) runs
+    // to completion and is offered for material scans.
+    let label = browser.by_id("scan-label").await;
+    label.send_keys("plate").await.unwrap();
+    browser
+        .by_id("start-reference")
+        .await
+        .send_keys(ENTER)
+        .await
+        .unwrap();
+    let done = browser
+        .wait_long("scan-status", "completed, frame", JOB)
+        .await;
+    let reference = job_id(&done, "ref-");
+    browser.wait_for_option("scan-reference", &reference).await;
+    browser
+        .wait_long("estimation-status", "None for a reference", super::STEP)
+        .await;
+
+    // A material scan against it, with fewer iterations than the default,
+    // cancelled from the page as soon as it shows a frame.
+    browser
+        .by_id("scan-reference")
+        .await
+        .select_by_value(&reference)
+        .await
+        .unwrap();
+    let iterations = browser.by_id("est-iterations").await;
+    iterations.clear().await.unwrap();
+    iterations.send_keys(ITERATIONS).await.unwrap();
+    label.clear().await.unwrap();
+    label.send_keys("cancelled, then resumed").await.unwrap();
+    browser.by_id("start-scan").await.click().await.unwrap();
+    let deadline = Instant::now() + super::STEP;
+    // A progress bar's value is a reflected attribute.
+    while browser.number("scan-progress", "value").await < 1.0 {
+        assert!(Instant::now() < deadline, "no frame of the scan shown");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    browser.by_id("cancel-scan").await.click().await.unwrap();
+    let cancelled = browser
+        .wait_long("scan-status", "cancelled, frame", JOB)
+        .await;
+    assert!(cancelled.contains("cancelled on request"), "{cancelled}");
+    let material = job_id(&cancelled, "mat-");
+    let (_, job) = server.get(&format!("/v1/scans/{material}")).await;
+    assert_eq!(job["state"], "cancelled", "{job}");
+    let frames_total = job["progress"]["frames_total"].as_u64().unwrap();
+    assert!(
+        job["progress"]["frames_done"].as_u64().unwrap() < frames_total,
+        "the scan ended before the cancel: {job}"
+    );
+    browser
+        .wait_long(
+            "estimation-status",
+            "None: the job ended cancelled",
+            super::STEP,
+        )
+        .await;
+    browser.scroll_to("scan-title").await;
+    browser.save_screenshot("scan-cancelled.png").await;
+
+    // Resumed from the page (the button, reached by keyboard now that it
+    // is enabled), the same session takes the frames it lacks, showing
+    // the capture's latest frame, then estimates with the setting it was
+    // started with, every iteration plotted.
+    browser.wait_for_option("resume-session", &material).await;
+    browser
+        .by_id("resume-session")
+        .await
+        .select_by_value(&material)
+        .await
+        .unwrap();
+    let select = browser.by_id("resume-session").await;
+    select.send_keys(TAB).await.unwrap();
+    let focused = browser.client.active_element().await.unwrap();
+    assert_eq!(
+        focused.attr("id").await.unwrap().as_deref(),
+        Some("resume-scan")
+    );
+    focused.send_keys(ENTER).await.unwrap();
+    let deadline = Instant::now() + JOB;
+    while browser.number("scan-thumbnail", "data-loaded").await < 1.0 {
+        assert!(
+            Instant::now() < deadline,
+            "no thumbnail of the capture's frames shown: {}",
+            browser.text("scan-status").await
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    browser.save_screenshot("scan-running.png").await;
+    let end = browser
+        .wait_long("scan-status", "completed, frame", JOB)
+        .await;
+    assert!(end.contains(&material), "{end}");
+    assert!(
+        end.contains(&format!("frame {frames_total} of {frames_total}")),
+        "{end}"
+    );
+    let status = browser
+        .wait_long("estimation-status", "Done", super::STEP)
+        .await;
+    assert!(status.contains("final residual"), "{status}");
+
+    // The plot holds a point for each of the estimator's trace points (its
+    // iterations of both fits, starting guesses included), as recorded in
+    // the session; its iterations were limited as asked.
+    let (code, timing) = server
+        .get(&format!(
+            "/v1/sessions/{material}/files/results/timing.json"
+        ))
+        .await;
+    assert_eq!(code, 200, "{timing}");
+    let trace_points: usize = timing["trace_seconds"]
+        .as_array()
+        .expect("one trace per channel")
+        .iter()
+        .map(|t| t.as_array().map_or(0, Vec::len))
+        .sum();
+    assert!(trace_points >= 4, "{timing}");
+    let plotted = browser.number("estimation-plot", "data-points").await;
+    assert_eq!(plotted as usize, trace_points);
+    // The job that ended holds no frame: its thumbnail is a 204, no error.
+    let (code, body) = server
+        .get_bytes(&format!("/v1/scans/{material}/frame"))
+        .await;
+    assert_eq!((code, body.len()), (204, 0));
+    let (_, job) = server.get(&format!("/v1/scans/{material}")).await;
+    let last = &job["progress"]["estimation"];
+    assert_eq!(last["stage"], "final", "{job}");
+    assert_eq!(last["max_iterations"].to_string(), ITERATIONS, "{job}");
+    browser.scroll_to("scan-title").await;
+    browser.save_screenshot("scan-estimation.png").await;
+
+    // The only errors Chromium logs are the live view's refusals as a
+    // capture took the camera, which the page handled; a thumbnail asked
+    // for as a capture ended is a 204, no failure.
+    for entry in browser.log().await {
+        let message = entry["message"].as_str().unwrap_or_default();
+        assert!(
+            entry["level"] != "SEVERE"
+                || (message.contains("/v1/live/frame") && message.contains("409")),
+            "the browser logged {entry}"
+        );
+    }
+    browser
+        .client
+        .clone()
+        .close()
+        .await
+        .expect("close the browser");
+    eprintln!(
+        "the scan panel's test took {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
+}
+
+/// The job id in a status line such as `material mat-...: cancelled, ...`.
+fn job_id(status: &str, prefix: &str) -> String {
+    status
+        .split_whitespace()
+        .find(|word| word.starts_with(prefix))
+        .unwrap_or_else(|| panic!("no {prefix} job in {status:?}"))
+        .trim_end_matches(':')
+        .to_string()
+}
