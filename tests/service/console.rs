@@ -9,7 +9,9 @@
 //! cancel, and the browser log must stay free of errors. Screenshots land in `target/console-screenshots/` for a person
 //! to look at.
 
-mod scan;
+// The scan panel's test, named to sort after this file's two short tests
+// (libtest starts tests in name order; see main.rs).
+mod workflow;
 
 use crate::service_support::Server;
 use crate::skip_support;

@@ -43,7 +43,8 @@ function showDefaults(defaults) {
   }
   const bracket = (defaults.exposures_s ?? []).map((s) => `${page.milliseconds(s)} ms`).join(", ");
   const settle = defaults.settle_s ? `${page.milliseconds(defaults.settle_s)} ms` : "none";
-  $("scan-defaults").textContent = `Bracket ${bracket}; settle time ${settle} (the daemon's configuration).`;
+  $("scan-defaults").textContent =
+    `Reference bracket ${bracket} (a material scan takes its reference's); settle time ${settle}: the daemon's configuration.`;
 }
 
 /** The estimator fields that differ from the defaults: what the request must name. */

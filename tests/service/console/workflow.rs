@@ -137,7 +137,11 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
     // configuration's own.
     let defaults = scatterscan::config::Config::default().estimator;
     browser
-        .wait_long("scan-defaults", "Bracket 160 ms, 3000 ms", super::STEP)
+        .wait_long(
+            "scan-defaults",
+            "Reference bracket 160 ms, 3000 ms",
+            super::STEP,
+        )
         .await;
     for (id, default) in [
         ("est-gaussians", defaults.gaussians.to_string()),
@@ -210,7 +214,13 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
         assert!(Instant::now() < deadline, "no frame of the scan shown");
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
-    browser.by_id("cancel-scan").await.click().await.unwrap();
+    // From the keyboard: WebDriver refuses keys to what is not keyboard-interactable.
+    browser
+        .by_id("cancel-scan")
+        .await
+        .send_keys(ENTER)
+        .await
+        .unwrap();
     let cancelled = browser
         .wait_long("scan-status", "cancelled, frame", JOB)
         .await;
