@@ -2,11 +2,12 @@
 //! the events it emits. Pure data and bookkeeping: the engine drives it, the
 //! HTTP layer serialises it.
 
+use crate::camera::RawFrame;
 use crate::session::{Manifest, SessionKind, Status};
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicU8, Ordering};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use tokio::sync::broadcast;
 
 /// Events kept for a subscriber that falls behind before it must resync from
@@ -130,6 +131,41 @@ pub struct Progress {
     pub frames_retried: usize,
     /// Estimated seconds of capture left, from the rig's timing so far.
     pub eta_s: Option<f64>,
+    /// The estimator's latest outer iteration, once it runs.
+    pub estimation: Option<EstimationProgress>,
+}
+
+/// Which of the estimator's two fits an iteration belongs to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum FitStage {
+    /// The fit without the held-out patterns (its check comes from them).
+    HeldOut,
+    /// The final fit on all patterns, started where the first ended.
+    Final,
+}
+
+/// Where the estimator is: one outer iteration (a weight phase and a width
+/// step, seconds on a real scan) of one fit of one colour channel.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct EstimationProgress {
+    /// The colour channel fitted: `Y`, or `R`, `G`, `B` one after the other.
+    pub channel: String,
+    /// 1-based, of `channels`.
+    pub channel_index: usize,
+    pub channels: usize,
+    pub stage: FitStage,
+    /// Outer iteration within this fit (0: the starting guess), of at most
+    /// `max_iterations`; a fit usually stops earlier, when it stalls or
+    /// reaches its target.
+    pub iteration: usize,
+    pub max_iterations: usize,
+    /// `½ Σ D²` in the fit's scaled units: comparable within one fit only.
+    pub objective: f64,
+    /// `sqrt(Σ D² / Σ I²)` over the fitted pixels.
+    pub rel_residual: f64,
+    /// Seconds since this fit started.
+    pub seconds: f64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
@@ -241,6 +277,8 @@ pub enum JobEvent {
         pattern: String,
         stage: String,
     },
+    /// The estimator finished an outer iteration.
+    Estimation(EstimationProgress),
     /// The last event of every job: its final status.
     End {
         status: Box<JobStatus>,
@@ -253,6 +291,9 @@ pub struct JobHandle {
     events: broadcast::Sender<JobEvent>,
     /// 0: run on; otherwise the [`StopReason`] asked for.
     stop: AtomicU8,
+    /// The capture's latest recorded frame, for the console's thumbnail;
+    /// dropped when the job ends, so finished jobs hold no pixels.
+    latest_frame: Mutex<Option<Arc<RawFrame>>>,
 }
 
 /// Why a job is asked to stop before it is done.
@@ -271,7 +312,23 @@ impl JobHandle {
             status: Mutex::new(status),
             events,
             stop: AtomicU8::new(0),
+            latest_frame: Mutex::new(None),
         }
+    }
+
+    /// Keep `frame` as the capture's latest, replacing the one before.
+    pub fn keep_frame(&self, frame: Arc<RawFrame>) {
+        *self.frame_slot() = Some(frame);
+    }
+
+    /// The capture's latest frame, while the job runs.
+    pub fn latest_frame(&self) -> Option<Arc<RawFrame>> {
+        self.frame_slot().clone()
+    }
+
+    fn frame_slot(&self) -> std::sync::MutexGuard<'_, Option<Arc<RawFrame>>> {
+        // A frame is replaced whole: a panic elsewhere leaves it usable.
+        self.latest_frame.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     pub fn id(&self) -> String {
@@ -314,6 +371,15 @@ impl JobHandle {
         );
     }
 
+    /// Record the estimator's latest iteration and tell subscribers.
+    pub fn estimation_progress(&self, p: EstimationProgress) {
+        let kept = p.clone();
+        self.update(
+            |s| s.progress.estimation = Some(kept),
+            Some(JobEvent::Estimation(p)),
+        );
+    }
+
     pub fn emit(&self, event: JobEvent) {
         let _ = self.events.send(event);
     }
@@ -331,6 +397,7 @@ impl JobHandle {
             s.progress.eta_s = None;
             s.clone()
         };
+        self.frame_slot().take();
         let _ = self.events.send(JobEvent::State {
             state,
             at: Utc::now(),
@@ -491,5 +558,30 @@ mod tests {
         let v = serde_json::to_value(&e).unwrap();
         assert_eq!(v["type"], "processed");
         assert_eq!(v["stage"], "hdr");
+    }
+
+    #[test]
+    fn an_estimation_iteration_is_an_event_and_the_status_keeps_the_latest() {
+        let job = JobHandle::new(status());
+        let (mut rx, _) = job.follow();
+        let p = EstimationProgress {
+            channel: "Y".into(),
+            channel_index: 1,
+            channels: 1,
+            stage: FitStage::HeldOut,
+            iteration: 2,
+            max_iterations: 40,
+            objective: 0.5,
+            rel_residual: 0.02,
+            seconds: 1.5,
+        };
+        job.estimation_progress(p.clone());
+        let event = rx.try_recv().unwrap();
+        let v = serde_json::to_value(&event).unwrap();
+        assert_eq!(v["type"], "estimation");
+        assert_eq!(v["stage"], "held_out");
+        assert_eq!(v["iteration"], 2);
+        assert_eq!(v["objective"], 0.5);
+        assert_eq!(job.snapshot().progress.estimation, Some(p));
     }
 }

@@ -277,6 +277,24 @@ impl Service {
             "rig": self.rig_summary,
             "capture": capture,
             "state_dir": self.state_dir.display().to_string(),
+            "defaults": self.request_defaults(),
+        })
+    }
+
+    /// What a capture request's absent fields become (`[capture]`,
+    /// `[estimator]`): the console shows them beside its fields.
+    fn request_defaults(&self) -> Value {
+        let e = &self.config.estimator;
+        json!({
+            "exposures_s": self.config.capture.exposures_s,
+            "settle_s": self.config.default_settle_s(),
+            "estimator": {
+                "input": e.input,
+                "gaussians": e.gaussians,
+                "heldout": e.heldout,
+                "max_outer_iterations": e.max_outer_iterations,
+                "target_rel_residual": e.target_rel_residual,
+            },
         })
     }
 
@@ -653,12 +671,15 @@ impl Service {
         // The capture's span, so a re-estimate logs under the same `SCAN=`
         // as the scan's own estimate.
         let span = tracing::info_span!("scan", scan = %material_id, kind = ?JobKind::Estimate);
+        let progress = job.clone();
         let outcome = span
             .in_scope(|| {
                 capture::spawn_blocking_in_span(move || {
                     let writer = session::SessionWriter::reopen(material.dir())?;
                     let started = std::time::Instant::now();
-                    let out = process::estimate_into(&reference, &writer, &params);
+                    let out = process::estimate_into(&reference, &writer, &params, &mut |p| {
+                        progress.estimation_progress(p)
+                    });
                     metrics.estimator_finished(started.elapsed().as_secs_f64());
                     out
                 })

@@ -60,6 +60,7 @@ fn open_routes() -> OpenApiRouter<AppState> {
         .routes(routes!(post_logout))
         .routes(routes!(console::get_page))
         .routes(routes!(console::get_script))
+        .routes(routes!(console::get_scan_script))
         .routes(routes!(console::get_style))
         .routes(routes!(console::get_icon))
 }
@@ -79,6 +80,7 @@ fn guarded_routes() -> OpenApiRouter<AppState> {
         .routes(routes!(get_metrics))
         .routes(routes!(live::post_live_frame))
         .routes(routes!(live::get_live_frame))
+        .routes(routes!(live::get_job_frame))
         .routes(routes!(live::post_projector))
         // axum's wildcard `{*name}` is no OpenAPI path template: this one
         // route is registered by hand and documented through `ApiDoc`.
@@ -333,7 +335,7 @@ async fn get_scan(
     get,
     path = "/v1/scans/{id}/events",
     operation_id = "follow_job",
-    summary = "The job's progress as Server-Sent Events: status, then state/frame/retry/processed events, then end.",
+    summary = "The job's progress as Server-Sent Events: status, then state/frame/retry/processed/estimation events, then end.",
     params(("id" = Id, Path, description = "Job id.")),
     responses(
         (status = 200, description = "Server-Sent Events; each event's data is one JSON object (docs/http-api.md).", body = sse::SseEvent, content_type = "text/event-stream"),
