@@ -53,7 +53,7 @@
 use crate::cli::exit::{Exit, ExitContext};
 use anyhow::{bail, Context};
 use scatterscan::engine::process::{self, StoredEstimate};
-use scatterscan::estimator::{relight_as, Appearance};
+use scatterscan::estimator::Appearance;
 use scatterscan::image::Plane;
 use scatterscan::light::{self, Light};
 use scatterscan::preview;
@@ -260,17 +260,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     let images = estimate
-        .models
-        .iter()
-        .zip(&estimate.channels)
-        .enumerate()
-        .map(|(i, (model, c))| {
-            let light = std::slice::from_ref(&lights[i % lights.len()]);
-            let mut image = relight_as(model, light, appearance)
-                .with_context(|| format!("relighting channel {c}"))?;
-            Ok(image.remove(0))
-        })
-        .collect::<anyhow::Result<Vec<_>>>()?;
+        .relight(&lights, appearance)
+        .with_context(|| format!("--light {:?}", args.light))?;
     let named: Vec<(&str, &Plane<f32>)> = estimate
         .channels
         .iter()

@@ -123,6 +123,7 @@ fn assert_previews(session: &scatterscan::session::Session, model: &ScatteringMo
         "albedo.png".to_string(),
         "rho.png".into(),
         "relit-uniform.png".into(),
+        "residual.png".into(),
     ];
     names.extend((0..gaussians).map(|g| format!("w{g}.png")));
     assert_eq!(scales.as_object().unwrap().len(), names.len(), "{scales}");

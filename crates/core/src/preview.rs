@@ -38,8 +38,13 @@ pub struct Preview {
 /// `R`, `G`, `B`): the total albedo `Σ W_h` and the surface reflectance
 /// `ρ` (where fitted) on a fixed scale of 1 so sessions compare, the
 /// subsurface image under uniform unit light (what a flood relights to),
-/// and each Gaussian's weight map on its own scale.
-pub fn estimate_previews(models: &[ScatteringModel]) -> Result<Vec<Preview>, PreviewError> {
+/// each Gaussian's weight map on its own scale, and the fit's residual
+/// map (`residuals`, one per channel, [`crate::estimator::Estimate::residual`])
+/// on its own scale.
+pub fn estimate_previews(
+    models: &[ScatteringModel],
+    residuals: &[Plane<f32>],
+) -> Result<Vec<Preview>, PreviewError> {
     let Some(first) = models.first() else {
         return Err(PreviewError::Shape("no colour channel".into()));
     };
@@ -99,6 +104,21 @@ pub fn estimate_previews(models: &[ScatteringModel]) -> Result<Vec<Preview>, Pre
         let quantity = format!("weight of Gaussian {g} (sigma {sigma:.3} px)");
         add(format!("w{g}.png"), weights, quantity, fraction, white)?;
     }
+    if residuals.len() != models.len() {
+        return Err(PreviewError::Shape(format!(
+            "{} residual maps for {} colour channels",
+            residuals.len(),
+            models.len()
+        )));
+    }
+    let white = white_point(residuals);
+    add(
+        "residual.png".into(),
+        residuals.to_vec(),
+        "fit residual per pixel: RMS over the patterns, relative to the RMS observation (invalid pixels black)".into(),
+        "fraction of the RMS observed light",
+        white,
+    )?;
     Ok(out)
 }
 
@@ -260,6 +280,57 @@ mod tests {
         };
         assert!(matches!(
             png(&[plane(1.0), plane(1.0), odd], 1.0),
+            Err(PreviewError::Shape(_))
+        ));
+    }
+
+    fn model(w: usize, h: usize) -> ScatteringModel {
+        ScatteringModel {
+            sigmas_px: vec![2.0, 0.5],
+            weights: vec![Plane::filled(w, h, 0.25), Plane::filled(w, h, 0.5)],
+            surface: None,
+        }
+    }
+
+    #[test]
+    fn an_estimate_previews_its_albedo_weights_and_residual_with_their_scales() {
+        let residual = Plane {
+            width: 4,
+            height: 2,
+            data: vec![0.0, 0.01, 0.02, 0.04, 0.0, 0.0, 0.04, f32::NAN],
+        };
+        let previews = estimate_previews(&[model(4, 2)], std::slice::from_ref(&residual)).unwrap();
+        let names: Vec<&str> = previews.iter().map(|p| p.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "albedo.png",
+                "relit-uniform.png",
+                "w0.png",
+                "w1.png",
+                "residual.png"
+            ]
+        );
+        let albedo = &previews[0];
+        assert_eq!(albedo.scale.white, 1.0);
+        // 0.25 + 0.5 of the incident light: sRGB(0.75) = 0.8808 → 225.
+        assert!(decode(&albedo.png).1.iter().all(|&v| v == 225));
+        let res = &previews[4];
+        assert_eq!(res.scale.unit, "fraction of the RMS observed light");
+        // The largest finite value is white; an invalid pixel is black.
+        assert_eq!(res.scale.white, 0.04);
+        let (info, px) = decode(&res.png);
+        assert_eq!((info.width, info.height), (4, 2));
+        assert_eq!(px[3], 255);
+        assert_eq!(px[7], 0);
+        assert!(px[1] > 0 && px[1] < px[2]);
+    }
+
+    #[test]
+    fn residual_maps_must_match_the_colour_channels() {
+        let res = Plane::filled(4, 2, 0.01f32);
+        assert!(matches!(
+            estimate_previews(&[model(4, 2)], &[res.clone(), res]),
             Err(PreviewError::Shape(_))
         ));
     }

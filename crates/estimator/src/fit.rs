@@ -67,8 +67,8 @@ pub fn estimate(
             Stage::HeldOut,
             &mut trace,
         );
-        let per = evaluate(data, &held, fit, roi_in_fit, &mask, &w, &sol.sigmas);
-        let fit_rel = evaluate(data, &used, fit, roi_in_fit, &mask, &w, &sol.sigmas);
+        let per = evaluate(data, &held, fit, roi_in_fit, &mask, &w, &sol.sigmas).energies;
+        let fit_rel = evaluate(data, &used, fit, roi_in_fit, &mask, &w, &sol.sigmas).energies;
         heldout = Some(HeldOutCheck {
             indices: held.clone(),
             rel_rmse: pooled(&per),
@@ -104,7 +104,8 @@ pub fn estimate(
         Stage::Final,
         &mut trace,
     );
-    let per = evaluate(data, &all, fit, roi_in_fit, &mask, &w, &sol.sigmas);
+    let final_fit = evaluate(data, &all, fit, roi_in_fit, &mask, &w, &sol.sigmas);
+    let per = &final_fit.energies;
     let n = fit.width * fit.height;
     let report = |h: usize| {
         let plane = &w[h * n..(h + 1) * n];
@@ -120,8 +121,9 @@ pub fn estimate(
         sigmas_px: sol.sigmas[..cfg.gaussians].to_vec(),
         weights,
         surface,
-        rel_residual: pooled(&per),
+        rel_residual: pooled(per),
         per_pattern_rel_residual: per.iter().map(|p| p.rel()).collect(),
+        residual: final_fit.residual_map(),
         heldout,
         trace,
         iterations: sol.iterations,
@@ -283,6 +285,37 @@ fn pooled(v: &[Energy]) -> f64 {
     (r / t.max(f64::MIN_POSITIVE)).sqrt()
 }
 
+/// How a fit predicts some patterns on the ROI's valid pixels.
+struct Evaluation {
+    /// Per pattern.
+    energies: Vec<Energy>,
+    /// Per ROI pixel (row-major), `Σ D²` over the patterns; `None` where
+    /// the pixel is invalid.
+    pixel_residual: Vec<Option<f64>>,
+    roi: Rect,
+}
+
+impl Evaluation {
+    /// [`Estimate::residual`]: each pixel's RMS residual over the RMS
+    /// observation (both over the patterns; the latter over the valid
+    /// pixels too).
+    fn residual_map(&self) -> Plane<f32> {
+        let target: f64 = self.energies.iter().map(|e| e.target).sum();
+        let valid = self.pixel_residual.iter().flatten().count();
+        let mean_target = (target / valid.max(1) as f64).max(f64::MIN_POSITIVE);
+        let data = self
+            .pixel_residual
+            .iter()
+            .map(|r| r.map_or(f32::NAN, |r| (r / mean_target).sqrt() as f32))
+            .collect();
+        Plane {
+            width: self.roi.width,
+            height: self.roi.height,
+            data,
+        }
+    }
+}
+
 /// Predicts the patterns `which` with weights `w` (camera units, fit
 /// region) and compares with the observations on the ROI.
 fn evaluate(
@@ -293,7 +326,7 @@ fn evaluate(
     mask: &[f64],
     w: &[f32],
     sigmas: &[f64],
-) -> Vec<Energy> {
+) -> Evaluation {
     let crop = |p: &Plane<f32>| -> Vec<f32> {
         let mut out = Vec::with_capacity(fit.width * fit.height);
         for y in fit.y..fit.y + fit.height {
@@ -303,7 +336,11 @@ fn evaluate(
     };
     let lights: Vec<Vec<f32>> = which.iter().map(|&l| crop(&data.irradiance[l])).collect();
     let pred = predict(w, fit.width, fit.height, sigmas, &lights);
-    which
+    let mut pixel_residual: Vec<Option<f64>> = (roi.y..roi.y + roi.height)
+        .flat_map(|y| (roi.x..roi.x + roi.width).map(move |x| (x, y)))
+        .map(|(x, y)| (mask[y * fit.width + x] > 0.0).then_some(0.0))
+        .collect();
+    let energies = which
         .iter()
         .zip(&pred)
         .map(|(&l, p)| {
@@ -315,14 +352,22 @@ fn evaluate(
             for y in roi.y..roi.y + roi.height {
                 for x in roi.x..roi.x + roi.width {
                     let i = y * fit.width + x;
-                    if mask[i] > 0.0 {
+                    let at = &mut pixel_residual[(y - roi.y) * roi.width + x - roi.x];
+                    if let Some(r) = at {
                         let o = f64::from(obs[i]);
-                        e.residual += (f64::from(p[i]) - o).powi(2);
+                        let d2 = (f64::from(p[i]) - o).powi(2);
+                        *r += d2;
+                        e.residual += d2;
                         e.target += o * o;
                     }
                 }
             }
             e
         })
-        .collect()
+        .collect();
+    Evaluation {
+        energies,
+        pixel_residual,
+        roi,
+    }
 }

@@ -240,6 +240,11 @@ pub struct Estimate {
     pub rel_residual: f64,
     /// The same per input pattern (index as given).
     pub per_pattern_rel_residual: Vec<f64>,
+    /// Where the final fit misses, ROI-sized: per pixel, the RMS over all
+    /// patterns of the residual `D`, relative to the RMS observation over
+    /// all patterns and the ROI's valid pixels, so the map's RMS over those
+    /// pixels is `rel_residual`. NaN where a pixel is invalid.
+    pub residual: Plane<f32>,
     pub heldout: Option<HeldOutCheck>,
     pub trace: Vec<TracePoint>,
     /// Outer iterations and weight steps of the final fit.

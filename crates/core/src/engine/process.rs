@@ -57,6 +57,13 @@ pub enum ProcessError {
     Preview(#[from] PreviewError),
     #[error("session {session}: {why}")]
     Input { session: String, why: String },
+    #[error("relighting channel {channel}: {source}")]
+    Relight {
+        channel: String,
+        source: estimator::relight::RelightError,
+    },
+    #[error("the light has {lights} colour planes; an estimate of channels {channels} takes one plane (every channel) or one per channel")]
+    LightChannels { lights: usize, channels: String },
 }
 
 /// The colour channels of a pixel format, as HDR and separated images name them.
@@ -688,6 +695,9 @@ pub fn separation_period_px(rig: &session::Rig) -> f64 {
 
 /// Channel-name prefix of the surface reflectance in [`WEIGHTS_FILE`].
 pub const SURFACE_PREFIX: &str = "rho.";
+/// Channel-name prefix of the fit's residual map in [`WEIGHTS_FILE`]
+/// ([`estimator::Estimate::residual`]).
+pub const RESIDUAL_PREFIX: &str = "residual.";
 
 /// The result of one estimation, before it is stored.
 pub struct EstimationOutput {
@@ -750,7 +760,7 @@ pub fn estimate(
         "patterns": input.patterns,
         "weights_file": WEIGHTS_FILE,
         "input": params.input,
-        "weights_channels": "w<h>.<C>: weight of Gaussian h (0 = widest) for colour channel C; rho.<C>: surface reflectance (total input)",
+        "weights_channels": "w<h>.<C>: weight of Gaussian h (0 = widest) for colour channel C; rho.<C>: surface reflectance (total input); residual.<C>: the fit's RMS residual per pixel over the RMS observation",
         "channels": channels,
     });
     Ok(EstimationOutput {
@@ -780,8 +790,10 @@ pub fn store_estimate(images: &ImageWriter, out: &EstimationOutput) -> Result<()
         if let Some(rho) = &e.surface {
             planes.push((format!("{SURFACE_PREFIX}{c}"), rho.clone()));
         }
+        planes.push((format!("{RESIDUAL_PREFIX}{c}"), e.residual.clone()));
     }
     let models: Vec<ScatteringModel> = out.estimates.iter().map(|e| e.model()).collect();
+    let residuals: Vec<Plane<f32>> = out.estimates.iter().map(|e| e.residual.clone()).collect();
     let sss = sss_bytes(&models)?;
     images.write_planes(WEIGHTS_FILE, &as_refs(&planes))?;
     images.write_file(SSS_FILE, &sss)?;
@@ -791,13 +803,17 @@ pub fn store_estimate(images: &ImageWriter, out: &EstimationOutput) -> Result<()
         "trace_seconds": out.estimates.iter().map(|e| e.trace.iter().map(|t| t.seconds).collect::<Vec<_>>()).collect::<Vec<_>>(),
     });
     images.write_json(TIMING_FILE, &timing)?;
-    store_previews(images, &models)
+    store_previews(images, &models, &residuals)
 }
 
 /// The estimate's previews as PNGs in [`PREVIEW_DIR`], with their scales
 /// in [`PREVIEW_SCALES_FILE`], so a file browser shows the result too.
-fn store_previews(images: &ImageWriter, models: &[ScatteringModel]) -> Result<(), ProcessError> {
-    let previews = preview::estimate_previews(models)?;
+fn store_previews(
+    images: &ImageWriter,
+    models: &[ScatteringModel],
+    residuals: &[Plane<f32>],
+) -> Result<(), ProcessError> {
+    let previews = preview::estimate_previews(models, residuals)?;
     let mut scales = serde_json::Map::new();
     for p in &previews {
         images.write_file(&format!("{PREVIEW_DIR}/{}", p.name), &p.png)?;
@@ -826,6 +842,39 @@ pub struct StoredEstimate {
     pub channels: Vec<String>,
     /// One model per channel, all the same size (the ROI).
     pub models: Vec<ScatteringModel>,
+}
+
+impl StoredEstimate {
+    /// What this estimate predicts under `lights` (one plane: every colour
+    /// channel; three: R, G, B of an RGB estimate), one image per colour
+    /// channel: `render`'s and the console's relit images.
+    pub fn relight(
+        &self,
+        lights: &[Plane<f32>],
+        appearance: estimator::Appearance,
+    ) -> Result<Vec<Plane<f32>>, ProcessError> {
+        if !(lights.len() == 1 || lights.len() == self.channels.len()) {
+            return Err(ProcessError::LightChannels {
+                lights: lights.len(),
+                channels: self.channels.join(", "),
+            });
+        }
+        self.models
+            .iter()
+            .zip(&self.channels)
+            .enumerate()
+            .map(|(i, (model, c))| {
+                let light = std::slice::from_ref(&lights[i % lights.len()]);
+                let mut image = estimator::relight_as(model, light, appearance).map_err(|e| {
+                    ProcessError::Relight {
+                        channel: c.clone(),
+                        source: e,
+                    }
+                })?;
+                Ok(image.remove(0))
+            })
+            .collect()
+    }
 }
 
 /// Reads the estimate stored in `session` (a material session or a

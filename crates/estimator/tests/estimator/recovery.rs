@@ -72,11 +72,54 @@ fn fit_whole(ds: &synthetic::Dataset, cfg: &EstimatorConfig) -> Outcome {
     for s in est.sigmas_px.windows(2) {
         assert!(s[0] > s[1], "widths not descending: {:?}", est.sigmas_px);
     }
+    check_residual_map(&est, &e, &i);
     Outcome {
         est,
         heldout,
         uniform,
     }
+}
+
+/// The estimate's residual map against one recomputed from its relit
+/// predictions of every pattern (the whole scene is the ROI, so there is no
+/// margin): each pixel's RMS miss over the RMS observation.
+fn check_residual_map(est: &Estimate, irradiance: &[Plane<f32>], observed: &[Plane<f32>]) {
+    let pred = estimator::relight_planes(&est.model(), irradiance).expect("relit");
+    let n = observed[0].data.len();
+    let target: f64 = observed
+        .iter()
+        .flat_map(|o| o.data.iter().map(|&v| f64::from(v).powi(2)))
+        .sum();
+    let mean_target = target / n as f64;
+    assert_eq!(
+        (est.residual.width, est.residual.height),
+        (observed[0].width, observed[0].height)
+    );
+    for (x, &got) in est.residual.data.iter().enumerate() {
+        let miss: f64 = pred
+            .iter()
+            .zip(observed)
+            .map(|(p, o)| (f64::from(p.data[x]) - f64::from(o.data[x])).powi(2))
+            .sum();
+        let want = (miss / mean_target).sqrt();
+        assert!(
+            (f64::from(got) - want).abs() <= 1e-4 * want.max(1e-3),
+            "residual map at pixel {x}: {got}, recomputed {want}"
+        );
+    }
+    let rms = (est
+        .residual
+        .data
+        .iter()
+        .map(|&v| f64::from(v).powi(2))
+        .sum::<f64>()
+        / n as f64)
+        .sqrt();
+    assert!(
+        (rms - est.rel_residual).abs() <= 1e-4 * est.rel_residual,
+        "the map's RMS {rms} is not rel_residual {}",
+        est.rel_residual
+    );
 }
 
 fn config(gaussians: usize) -> EstimatorConfig {
