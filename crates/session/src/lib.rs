@@ -12,9 +12,11 @@
 //! - `names`: names from outside that become paths, checked.
 //! - `store`: [`Session`] (read), [`SessionWriter`] (create, record, finish,
 //!   resume), [`ImageWriter`], listing.
+//! - `archive`: a whole session as one tar archive, written as it is read.
 //!
 //! This module does storage only: no image math, no async.
 
+pub mod archive;
 pub mod atomic;
 pub mod channels;
 pub mod error;

@@ -14,6 +14,8 @@
 //!   live pipeline and `replay` both call it, so they agree bit for bit.
 //! - `live`: the console's single frames and projector control between
 //!   captures, refused while one holds the rig.
+//! - `results`: a stored estimate relit under a chosen light, and a whole
+//!   session as one streamed archive, for the console.
 //! - [`Service`]: the jobs, the one-capture-at-a-time rule, references,
 //!   sessions; what the HTTP layer and the `demo` command drive. Its
 //!   methods that read sessions are async and do that reading on the
@@ -29,6 +31,7 @@ pub mod process;
 pub mod reference;
 pub mod replay;
 pub mod request;
+pub mod results;
 pub mod resume;
 pub mod settings;
 

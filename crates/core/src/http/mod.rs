@@ -11,6 +11,7 @@ pub mod extract;
 pub mod guard;
 pub mod live;
 pub mod openapi;
+pub mod results;
 pub mod sse;
 
 use crate::engine::job::JobStatus;
@@ -62,6 +63,7 @@ fn open_routes() -> OpenApiRouter<AppState> {
         .routes(routes!(console::get_script))
         .routes(routes!(console::get_style))
         .routes(routes!(console::get_icon))
+        .routes(routes!(console::get_results_script))
 }
 
 /// The routes behind the bearer token, when one is configured.
@@ -80,6 +82,8 @@ fn guarded_routes() -> OpenApiRouter<AppState> {
         .routes(routes!(live::post_live_frame))
         .routes(routes!(live::get_live_frame))
         .routes(routes!(live::post_projector))
+        .routes(routes!(results::get_relit))
+        .routes(routes!(results::get_archive))
         // axum's wildcard `{*name}` is no OpenAPI path template: this one
         // route is registered by hand and documented through `ApiDoc`.
         .route("/v1/sessions/{id}/files/{*name}", get(get_session_file))
