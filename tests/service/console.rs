@@ -28,11 +28,11 @@ clock = "virtual"
 "#;
 
 /// What a step of the page may take before the test gives up on it.
-const STEP: Duration = Duration::from_secs(10);
+pub(crate) const STEP: Duration = Duration::from_secs(10);
 
 /// WebDriver's code for the Tab key.
-const TAB: &str = "\u{E004}";
-const ENTER: &str = "\u{E007}";
+pub(crate) const TAB: &str = "\u{E004}";
+pub(crate) const ENTER: &str = "\u{E007}";
 
 /// Every control of the console a person must reach by keyboard.
 const CONTROLS: [&str; 12] = [
@@ -50,7 +50,7 @@ const CONTROLS: [&str; 12] = [
     "start-scan",
 ];
 
-fn installed(env: &str, default: &str) -> Option<PathBuf> {
+pub(crate) fn installed(env: &str, default: &str) -> Option<PathBuf> {
     let path = std::env::var_os(env)
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(default));
@@ -68,8 +68,8 @@ fn screenshot_dir() -> PathBuf {
 }
 
 /// chromedriver on a port of its own, and a headless Chromium session on it.
-struct Browser {
-    client: Client,
+pub(crate) struct Browser {
+    pub(crate) client: Client,
     driver: Child,
 }
 
@@ -82,7 +82,7 @@ impl Drop for Browser {
 }
 
 impl Browser {
-    async fn start(chromium: &Path, chromedriver: &Path) -> Browser {
+    pub(crate) async fn start(chromium: &Path, chromedriver: &Path) -> Browser {
         let port = {
             let probe = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
             probe.local_addr().unwrap().port()
@@ -125,7 +125,7 @@ impl Browser {
         Browser { client, driver }
     }
 
-    async fn by_id(&self, id: &str) -> Element {
+    pub(crate) async fn by_id(&self, id: &str) -> Element {
         self.client
             .find(Locator::Id(id))
             .await
@@ -136,7 +136,7 @@ impl Browser {
         self.by_id(id).await.attr(key).await.expect("attribute")
     }
 
-    async fn text(&self, id: &str) -> String {
+    pub(crate) async fn text(&self, id: &str) -> String {
         self.by_id(id).await.text().await.expect("text")
     }
 
@@ -180,7 +180,7 @@ impl Browser {
         seen
     }
 
-    async fn wait_for_text(&self, id: &str, want: &str) {
+    pub(crate) async fn wait_for_text(&self, id: &str, want: &str) {
         let deadline = Instant::now() + STEP;
         loop {
             let text = self.text(id).await;
@@ -202,7 +202,7 @@ impl Browser {
         input.send_keys(&format!("{ms}{TAB}")).await.expect("type");
     }
 
-    async fn save_screenshot(&self, name: &str) -> PathBuf {
+    pub(crate) async fn save_screenshot(&self, name: &str) -> PathBuf {
         // No focus ring on whatever the test typed into last.
         self.client
             .execute("document.activeElement.blur();", vec![])
@@ -216,7 +216,7 @@ impl Browser {
     }
 
     /// The browser's log since the last call (chromedriver's `se/log`).
-    async fn log(&self) -> Vec<Value> {
+    pub(crate) async fn log(&self) -> Vec<Value> {
         match self
             .client
             .issue_cmd(BrowserLog)

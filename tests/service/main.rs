@@ -37,6 +37,7 @@ mod skip_support;
 
 mod api_under_load;
 mod console;
+mod console_results;
 mod end_to_end;
 mod http_browser;
 mod http_contract;

@@ -1,4 +1,5 @@
-//! The lab console: a page, one ES module and one style sheet, plain files
+//! The lab console: a page, its ES modules (`console.js`, which imports
+//! the results view `results.js`) and one style sheet, plain files
 //! under `console/` built into the binary, so the daemon serves them on an
 //! isolated lab network with nothing to install and nothing to build (no
 //! CDN, no bundler). The page calls the same API as every other client.
@@ -32,6 +33,7 @@ macro_rules! asset {
 
 static PAGE: Asset = asset!("index.html", "text/html; charset=utf-8");
 static SCRIPT: Asset = asset!("console.js", "text/javascript; charset=utf-8");
+static RESULTS_SCRIPT: Asset = asset!("results.js", "text/javascript; charset=utf-8");
 static STYLE: Asset = asset!("console.css", "text/css; charset=utf-8");
 static ICON: Asset = asset!("console.svg", "image/svg+xml");
 
@@ -98,6 +100,21 @@ pub async fn get_page(headers: HeaderMap) -> Response {
 )]
 pub async fn get_script(headers: HeaderMap) -> Response {
     serve(&SCRIPT, &headers)
+}
+
+#[utoipa::path(
+    get,
+    path = "/results.js",
+    operation_id = "get_console_results_script",
+    summary = "The console's results view (an ES module `console.js` imports).",
+    security(()),
+    responses(
+        (status = 200, description = "JavaScript.", body = String, content_type = "text/javascript"),
+        (status = 304, description = "The browser's copy is current (`If-None-Match`)."),
+    )
+)]
+pub async fn get_results_script(headers: HeaderMap) -> Response {
+    serve(&RESULTS_SCRIPT, &headers)
 }
 
 #[utoipa::path(

@@ -7,6 +7,8 @@ const LIVE_PERIOD_MS = 250;
 /** How often it asks again while a scan holds the camera. */
 const BUSY_PERIOD_MS = 1000;
 
+import { startResults } from "/results.js";
+
 const $ = (id) => document.getElementById(id);
 
 /** An API answer: its status and its JSON body (null for none). */
@@ -239,6 +241,7 @@ function followJob(id) {
     events.close();
     showJob(JSON.parse(e.data));
     $("cancel-scan").disabled = true;
+    document.dispatchEvent(new CustomEvent("scatterscan:job-ended"));
   });
 }
 
@@ -284,6 +287,7 @@ async function startFollowing() {
   const running = (await api("GET", "/healthz")).body?.capture;
   if (running) followJob(running);
   scheduleLive(0);
+  startResults(api, errorMessage);
 }
 
 function askForLogin() {
