@@ -47,6 +47,7 @@ mod tests {
     use super::*;
     use crate::manifest::{CameraRecord, ProjectorRecord, ReplayFrom, Rig, SessionKind};
     use crate::store::{SessionStart, SessionWriter};
+    use scatterscan_types::frame::PixelFormat;
     use scatterscan_types::image::Rect;
 
     fn start() -> SessionStart {
@@ -58,7 +59,7 @@ mod tests {
                 backend: "sim".into(),
                 sensor_width: 64,
                 sensor_height: 64,
-                pixel_format: None,
+                pixel_format: Some(PixelFormat::Mono { bits: 12 }),
                 black_level: None,
             },
             projector: ProjectorRecord {
