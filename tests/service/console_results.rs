@@ -3,7 +3,8 @@
 //! rig, then shown by the page. Its pictures must load at the ROI's size
 //! with a scale bar stating each one's unit and white, its widths and fit
 //! figures must be the stored estimate's, a click (and the keyboard) must
-//! relight the estimate where asked, every download must be the session's
+//! relight the estimate where asked (and what cannot be relit is refused),
+//! every download must be the session's
 //! own bytes (the weights EXR opens, the archive holds every file), every
 //! control must be reached by Tab, and the browser log must stay clean. The
 //! screenshot `results.png` lands in `target/console-screenshots/`.
@@ -130,7 +131,6 @@ async fn the_results_view_shows_relights_and_downloads_an_estimate() {
     let started = Instant::now();
     let server = Server::start(QUICK_RIG);
     let id = estimated_session(&server).await;
-    let scanned = started.elapsed();
     let dir = server.state_dir().join(&id);
     let summary: Value =
         serde_json::from_slice(&std::fs::read(dir.join("results/estimate.json")).unwrap()).unwrap();
@@ -138,6 +138,7 @@ async fn the_results_view_shows_relights_and_downloads_an_estimate() {
         serde_json::from_slice(&std::fs::read(dir.join("results/preview/scales.json")).unwrap())
             .unwrap();
 
+    let mut phases = vec![("reference + scan + estimate", started.elapsed())];
     let browser = Browser::start(&chromium, &chromedriver).await;
     browser
         .client
@@ -261,6 +262,7 @@ async fn the_results_view_shows_relights_and_downloads_an_estimate() {
         );
     }
 
+    phases.push(("browser, pictures and figures", started.elapsed()));
     // Relit under uniform light the picture is lit all over; a click in
     // its middle lights a point there: bright where clicked, dark in the
     // corners, as the uniform picture is not.
@@ -329,6 +331,26 @@ async fn the_results_view_shows_relights_and_downloads_an_estimate() {
         .unwrap();
     browser.save_screenshot("results.png").await;
 
+    // What cannot be relit is refused, in the one error shape: a light off
+    // the ROI, an image light (it would read a file), a session with no
+    // estimate (the reference).
+    for (light, code) in [("point:x=32,y=0", 422), ("image:/etc/passwd", 422)] {
+        let (s, body) = server
+            .get(&format!("/v1/sessions/{id}/relight?light={light}"))
+            .await;
+        assert_eq!(s, code, "{light}: {body}");
+        assert_eq!(body["error"]["code"], "invalid_field", "{light}: {body}");
+    }
+    let reference = summary["reference"].as_str().unwrap();
+    let (s, body) = server
+        .get(&format!("/v1/sessions/{reference}/relight"))
+        .await;
+    assert_eq!(
+        (s, &body["error"]["code"]),
+        (409, &json!("not_finished")),
+        "{body}"
+    );
+    phases.push(("relit previews", started.elapsed()));
     // Each download is the session's own bytes.
     let links = browser
         .client
@@ -398,6 +420,7 @@ async fn the_results_view_shows_relights_and_downloads_an_estimate() {
     offered.sort();
     assert_eq!(downloaded, offered);
 
+    phases.push(("downloads", started.elapsed()));
     // Every control of the view is reached with Tab alone.
     browser
         .client
@@ -429,11 +452,13 @@ async fn the_results_view_shows_relights_and_downloads_an_estimate() {
         .filter(|e| e["level"] == "SEVERE")
         .collect();
     assert!(errors.is_empty(), "the browser logged errors: {errors:#?}");
-    eprintln!(
-        "results view: reference + scan + estimate {:.1} s, whole test {:.1} s",
-        scanned.as_secs_f64(),
-        started.elapsed().as_secs_f64()
-    );
+    phases.push(("keyboard and log", started.elapsed()));
+    // Where the test's time goes (reported, not asserted).
+    let mut last = Duration::ZERO;
+    for (phase, at) in &phases {
+        eprintln!("results view: {phase} {:.1} s", (*at - last).as_secs_f64());
+        last = *at;
+    }
     browser
         .client
         .clone()
