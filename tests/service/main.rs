@@ -21,8 +21,9 @@
 //! before it) instead of waiting, its thread idle, for a long test
 //! to end. `end_to_end` (the service's longest capture and fit, a
 //! reference and a scan on a 64-pixel ROI with three exposures) sorts
-//! soon after (only the console's browser tests, seconds long, come
-//! between), so the long tests start early and the short ones fill the threads
+//! soon after (only the console's browser tests come between: seconds
+//! long, and the results view's, with its own quick-rig scan, about half a
+//! minute), so the long tests start early and the short ones fill the threads
 //! at the end instead of one thread waiting for a long test that started
 //! last.
 
