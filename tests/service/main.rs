@@ -24,7 +24,9 @@
 //! soon after (only the console's browser tests come between: two of
 //! seconds, then `console::workflow`'s scan from the page, about 25 s,
 //! named to sort after them so that it is not the test that can take its
-//! read guard before `api_under_load`), so the long tests start early and the short ones fill the threads
+//! read guard before `api_under_load`, and `console_results`, the results
+//! view with its own quick-rig scan, about half a minute), so the long
+//! tests start early and the short ones fill the threads
 //! at the end instead of one thread waiting for a long test that started
 //! last.
 
@@ -39,6 +41,7 @@ mod skip_support;
 
 mod api_under_load;
 mod console;
+mod console_results;
 mod end_to_end;
 mod http_browser;
 mod http_contract;

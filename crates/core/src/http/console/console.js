@@ -1,9 +1,11 @@
 // The lab console: live view, camera and projector controls; the scan
-// panel is its own module (scan.js). It calls the daemon's own API
-// (docs/http-api.md) like any other client; the page's
-// Content-Security-Policy allows these files and nothing inline.
+// panel (scan.js) and the results view (results.js) are modules of their
+// own. It calls the daemon's own API (docs/http-api.md) like any other
+// client; the page's Content-Security-Policy allows these files and
+// nothing inline.
 
 import { startScanPanel } from "./scan.js";
+import { startResults } from "./results.js";
 
 /** How often the live view asks for a frame while nothing holds the camera. */
 const LIVE_PERIOD_MS = 250;
@@ -230,6 +232,7 @@ async function loggedIn() {
 async function startFollowing() {
   const health = (await api("GET", "/healthz")).body;
   scheduleLive(0);
+  startResults(api, errorMessage);
   await startScanPanel({ api, errorMessage, milliseconds }, health);
 }
 

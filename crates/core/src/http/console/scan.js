@@ -246,6 +246,8 @@ function followJob(id) {
     endEstimation(job);
     updateButtons();
     listSessions();
+    // The results view lists the sessions anew.
+    document.dispatchEvent(new CustomEvent("scatterscan:job-ended"));
   });
 }
 
