@@ -142,7 +142,7 @@ async fn the_results_view_shows_relights_and_downloads_an_estimate() {
     let browser = Browser::start(&chromium, &chromedriver).await;
     browser
         .client
-        .set_window_size(1500, 2200)
+        .set_window_size(1500, 3000)
         .await
         .expect("window size");
     browser
@@ -278,9 +278,18 @@ async fn the_results_view_shows_relights_and_downloads_an_estimate() {
         corner_grey(&uniform) > 0.3 * mean_grey(&uniform, centre),
         "the uniform picture is dark in its corners"
     );
-    browser.by_id("relit-canvas").await.click().await.unwrap();
-    // WebDriver clicks the element's middle, rounded to a CSS pixel: the
-    // ROI pixel there or its neighbour.
+    // WebDriver clicks the middle of the element's part in view, rounded
+    // to a CSS pixel: in view whole, the ROI pixel there or its neighbour.
+    let canvas = browser.by_id("relit-canvas").await;
+    browser
+        .client
+        .execute(
+            "arguments[0].scrollIntoView({ block: 'center' });",
+            vec![serde_json::to_value(&canvas).expect("element reference")],
+        )
+        .await
+        .expect("scroll the picture into view");
+    canvas.click().await.unwrap();
     let (spec, point) = relit_picture(&browser, "point:").await;
     let clicked: Vec<u64> = spec
         .trim_start_matches("point:")
@@ -426,12 +435,13 @@ async fn the_results_view_shows_relights_and_downloads_an_estimate() {
         .client
         .execute(
             "document.getElementById('results-title').scrollIntoView(); \
-             document.getElementById('scan-label').focus();",
+             document.getElementById('results-session').focus();",
             vec![],
         )
         .await
         .unwrap();
-    let mut reached = Vec::new();
+    // From the view's first control on.
+    let mut reached = vec!["results-session".to_string()];
     for _ in 0..20 {
         let active = browser.client.active_element().await.unwrap();
         active.send_keys(TAB).await.unwrap();

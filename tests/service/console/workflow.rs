@@ -11,8 +11,7 @@
 use super::{installed, Browser, ENTER, TAB};
 use crate::service_support::{Server, QUICK_RIG};
 use crate::skip_support;
-use fantoccini::Locator;
-use serde_json::Value;
+use serde_json::{json, Value};
 use std::time::{Duration, Instant};
 
 /// What a whole capture and estimate on the quickest rig may take before
@@ -74,18 +73,19 @@ impl Browser {
             .unwrap_or_default()
     }
 
-    /// The values of `select`'s options.
+    /// The values of `select`'s options, read in one script: the page
+    /// rebuilds its lists when a job ends, which would leave options found
+    /// one request earlier stale.
     async fn options(&self, select: &str) -> Vec<String> {
-        let mut values = Vec::new();
-        for option in self
+        let values = self
             .client
-            .find_all(Locator::Css(&format!("#{select} option")))
+            .execute(
+                "return [...document.querySelectorAll(arguments[0])].map((o) => o.value);",
+                vec![json!(format!("#{select} option"))],
+            )
             .await
-            .expect("options")
-        {
-            values.push(option.attr("value").await.unwrap().unwrap_or_default());
-        }
-        values
+            .expect("options");
+        serde_json::from_value(values).expect("option values")
     }
 
     async fn wait_for_option(&self, select: &str, value: &str) {
@@ -284,6 +284,12 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
         .wait_long("estimation-status", "Done", super::STEP)
         .await;
     assert!(status.contains("final residual"), "{status}");
+    // The results view shows the resumed scan's estimate, not the "no
+    // estimate" it read while the scan stood cancelled.
+    browser
+        .wait_for_text("results-status", "estimated from reference")
+        .await;
+    assert!(browser.text("results-status").await.contains(&material));
 
     // The plot holds a point for each of the estimator's trace points (its
     // iterations of both fits, starting guesses included), as recorded in

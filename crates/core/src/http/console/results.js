@@ -94,7 +94,9 @@ async function listSessions() {
   // The newest completed scan, unless the user picked one still listed.
   const completed = materials.find((s) => s.status.state === "completed") ?? materials[0];
   select.value = materials.some((s) => s.id === keep) ? keep : completed.id;
-  if (select.value !== results.session) await showSession(select.value);
+  // Shown again even when it is the one shown: a job that just ended may
+  // have resumed or estimated it.
+  await showSession(select.value);
 }
 
 // --- One session's results ---------------------------------------------------

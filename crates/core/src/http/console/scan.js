@@ -258,6 +258,8 @@ function endEstimation(job) {
   }
   const last = job.progress.estimation;
   if (job.state === "completed" && last) {
+    // The fit stops when it converges, often well before its limit.
+    $("estimation-progress").value = $("estimation-progress").max;
     const iterations = scan.series.reduce((sum, series) => sum + series.points.at(-1)[0], 0);
     const fits = scan.series.length;
     $("estimation-status").textContent =
