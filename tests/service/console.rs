@@ -54,11 +54,29 @@ const CONTROLS: [&str; 12] = [
     "start-scan",
 ];
 
-pub(crate) fn installed(env: &str, default: &str) -> Option<PathBuf> {
+fn installed(env: &str, default: &str) -> Option<PathBuf> {
     let path = std::env::var_os(env)
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(default));
     path.is_file().then_some(path)
+}
+
+/// Chromium and chromedriver (`CHROMIUM`, `CHROMEDRIVER` or Debian's
+/// paths), or `None` after skipping `what` (a failure under CI).
+pub(crate) fn browser_binaries(what: &str) -> Option<(PathBuf, PathBuf)> {
+    match (
+        installed("CHROMIUM", "/usr/bin/chromium"),
+        installed("CHROMEDRIVER", "/usr/bin/chromedriver"),
+    ) {
+        (Some(chromium), Some(chromedriver)) => Some((chromium, chromedriver)),
+        _ => {
+            skip_support::skip(
+                what,
+                "chromium or chromedriver is not installed (Debian: chromium chromium-driver)",
+            );
+            None
+        }
+    }
 }
 
 /// Where the screenshots go: beside the test build, kept after the run.
@@ -278,14 +296,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_console_aligns_focuses_and_exposes_in_a_real_browser() {
     let _running = crate::beside_others();
-    let (Some(chromium), Some(chromedriver)) = (
-        installed("CHROMIUM", "/usr/bin/chromium"),
-        installed("CHROMEDRIVER", "/usr/bin/chromedriver"),
-    ) else {
-        skip_support::skip(
-            "the console in a real browser",
-            "chromium or chromedriver is not installed (Debian: chromium chromium-driver)",
-        );
+    let Some((chromium, chromedriver)) = browser_binaries("the console in a real browser") else {
         return;
     };
     let server = Server::start(CONFIG);
@@ -479,14 +490,8 @@ async fn the_console_aligns_focuses_and_exposes_in_a_real_browser() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn with_a_token_the_console_logs_in_for_a_cookie() {
     let _running = crate::beside_others();
-    let (Some(chromium), Some(chromedriver)) = (
-        installed("CHROMIUM", "/usr/bin/chromium"),
-        installed("CHROMEDRIVER", "/usr/bin/chromedriver"),
-    ) else {
-        skip_support::skip(
-            "the console's login in a real browser",
-            "chromium or chromedriver is not installed (Debian: chromium chromium-driver)",
-        );
+    let Some((chromium, chromedriver)) = browser_binaries("the console's login in a real browser")
+    else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();

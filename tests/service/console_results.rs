@@ -9,9 +9,8 @@
 //! control must be reached by Tab, and the browser log must stay clean. The
 //! screenshot `results.png` lands in `target/console-screenshots/`.
 
-use crate::console::{installed, Browser, ENTER, STEP, TAB};
+use crate::console::{browser_binaries, Browser, ENTER, STEP, TAB};
 use crate::service_support::{final_status, read_exr, Server, QUICK_RIG};
-use crate::skip_support;
 use fantoccini::Locator;
 use serde_json::{json, Value};
 use std::io::Read;
@@ -118,14 +117,8 @@ fn numbers(text: &str) -> Vec<f64> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_results_view_shows_relights_and_downloads_an_estimate() {
     let _running = crate::beside_others();
-    let (Some(chromium), Some(chromedriver)) = (
-        installed("CHROMIUM", "/usr/bin/chromium"),
-        installed("CHROMEDRIVER", "/usr/bin/chromedriver"),
-    ) else {
-        skip_support::skip(
-            "the results view in a real browser",
-            "chromium or chromedriver is not installed (Debian: chromium chromium-driver)",
-        );
+    let Some((chromium, chromedriver)) = browser_binaries("the results view in a real browser")
+    else {
         return;
     };
     let started = Instant::now();

@@ -8,9 +8,8 @@
 //! panel is reached by keyboard and the browser logs no error. Screenshots:
 //! `scan-cancelled.png`, `scan-running.png`, `scan-estimation.png`.
 
-use super::{installed, Browser, ENTER, TAB};
+use super::{browser_binaries, Browser, ENTER, TAB};
 use crate::service_support::{Server, QUICK_RIG};
-use crate::skip_support;
 use serde_json::{json, Value};
 use std::time::{Duration, Instant};
 
@@ -114,14 +113,9 @@ impl Browser {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation() {
     let _running = crate::beside_others();
-    let (Some(chromium), Some(chromedriver)) = (
-        installed("CHROMIUM", "/usr/bin/chromium"),
-        installed("CHROMEDRIVER", "/usr/bin/chromedriver"),
-    ) else {
-        skip_support::skip(
-            "the console's scan panel in a real browser",
-            "chromium or chromedriver is not installed (Debian: chromium chromium-driver)",
-        );
+    let Some((chromium, chromedriver)) =
+        browser_binaries("the console's scan panel in a real browser")
+    else {
         return;
     };
     let started = Instant::now();

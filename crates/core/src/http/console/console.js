@@ -43,6 +43,8 @@ const percent = (f) => `${(100 * f).toFixed(f > 0 && f < 0.001 ? 3 : 1)} %`;
 
 const live = {
   running: true,
+  /** Whether a frame is being taken (see `takeLiveFrame`). */
+  taking: false,
   bestFocus: 0,
   timer: null,
 };
@@ -86,8 +88,22 @@ function scheduleLive(delayMs) {
   live.timer = setTimeout(takeLiveFrame, delayMs);
 }
 
+/**
+ * One live frame at a time: a second taker would replace the frame the
+ * first is about to fetch (a 404 the browser logs). A timer that fires
+ * while one is under way does nothing; that one schedules the next.
+ */
 async function takeLiveFrame() {
-  if (!live.running) return;
+  if (!live.running || live.taking) return;
+  live.taking = true;
+  try {
+    await takeOneLiveFrame();
+  } finally {
+    live.taking = false;
+  }
+}
+
+async function takeOneLiveFrame() {
   const started = performance.now();
   let answer;
   try {
