@@ -773,6 +773,8 @@ impl<'a, T: Real> Solver<'a, T> {
         // within `min_progress` of it, little is left to gain: on the demo's
         // data the phase after that one gained nothing, for 4 s.
         let mut unconstrained = None;
+        // The unconstrained phase's last relative gain.
+        let mut last_gain = None;
         let mut stop = StopReason::MaxIterations;
         let mut it = 0;
         while it < self.set.max_outer {
@@ -787,7 +789,9 @@ impl<'a, T: Real> Solver<'a, T> {
             record(&self, it);
             let after = self.objective();
             if !projected {
-                let stalled = before - after < self.set.min_progress * before;
+                let gain = (before - after) / before;
+                let stalled = unconstrained_stalled(gain, last_gain, self.set.min_progress);
+                last_gain = Some(gain);
                 if stalled
                     || self.rel_residual() <= self.set.target_rel_residual
                     || 2 * it >= self.set.max_outer
@@ -832,6 +836,18 @@ impl<'a, T: Real> Solver<'a, T> {
     }
 }
 
+/// Whether the unconstrained phase should end after an outer iteration
+/// that lowered the objective by the fraction `gain` (the one before it by
+/// `last`): when it gained under `min_progress`, or when the next one would,
+/// extrapolating the gains geometrically (`gain² / last`). The gains of
+/// these phases fall by a roughly constant factor (on the demo's data 38 %,
+/// 2.0 %, 0.33 %), so waiting for the small gain to happen costs a whole
+/// outer iteration that fits little but noise: a sixth of the demo's fit.
+fn unconstrained_stalled(gain: f64, last: Option<f64>, min_progress: f64) -> bool {
+    let next = last.map_or(f64::INFINITY, |l| gain * gain / l);
+    gain < min_progress || next < min_progress
+}
+
 fn axpy<T: Real>(y: &mut [T], a: T, x: &[T]) {
     y.par_iter_mut()
         .zip(x.par_iter())
@@ -863,6 +879,19 @@ fn bfgs_update(h: &mut [f64], s: &[f64], y: &[f64], n: usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_unconstrained_phase_ends_when_the_next_gain_would_be_small() {
+        // Too little gained now.
+        assert!(unconstrained_stalled(0.005, None, 0.01));
+        assert!(!unconstrained_stalled(0.3, None, 0.01));
+        // 2 % after 38 %: the next would be about 0.1 %.
+        assert!(unconstrained_stalled(0.02, Some(0.38), 0.01));
+        // 5 % after 10 %: about 2.5 % is still to come.
+        assert!(!unconstrained_stalled(0.05, Some(0.10), 0.01));
+        // Gains that grow never look stalled.
+        assert!(!unconstrained_stalled(0.2, Some(0.1), 0.01));
+    }
 
     #[test]
     fn projection_orders_and_bounds() {
