@@ -417,10 +417,11 @@ impl<T: Real> Conv2<T> {
         }
     }
 
-    /// The region image of spectrum `s` into `x`, unnormalised.
-    pub fn inverse(&self, s: &[Complex<T>], x: &mut [T], ws: &mut Workspace<T>) {
+    /// The region image of spectrum `s` into `x`, unnormalised; `s` is zero
+    /// beyond its first `ncols` columns (which are not read).
+    pub fn inverse(&self, s: &[Complex<T>], ncols: usize, x: &mut [T], ws: &mut Workspace<T>) {
         let py = self.py;
-        self.inverse_with(x, ws, self.nkx, |k, col| {
+        self.inverse_with(x, ws, ncols, |k, col| {
             col.copy_from_slice(&s[k * py..(k + 1) * py]);
         });
     }
@@ -500,7 +501,7 @@ mod tests {
             let mut ws = c.workspace();
             c.forward(&x, &mut s, &mut ws);
             let mut y = vec![0.0; w * h];
-            c.inverse(&s, &mut y, &mut ws);
+            c.inverse(&s, c.nkx, &mut y, &mut ws);
             let n = (c.px * c.py) as f64;
             for (a, b) in x.iter().zip(&y) {
                 assert!((a - b / n).abs() < 1e-12, "{w}x{h}: {a} vs {}", b / n);
@@ -523,7 +524,7 @@ mod tests {
         let mut ws = c.workspace();
         c.forward_mul_add(&x, &mut acc, &gx, &gy, &Band::full(c.nkx, c.py), &mut ws);
         let mut y = vec![0.0; w * h];
-        c.inverse(&acc, &mut y, &mut ws);
+        c.inverse(&acc, c.nkx, &mut y, &mut ws);
         let n = (c.px * c.py) as f64;
         let want = direct_conv(&x, w, h, &g);
         for (a, b) in want.iter().zip(&y) {

@@ -295,7 +295,11 @@ impl<T: Real> Problem<T> {
                 |s, (l, (o, oh))| {
                     let el = plane(&self.e, l, n);
                     let Scratch { ws, a, x, y, t } = &mut **s;
-                    a.fill(Complex::default());
+                    // The spectral kernels' sum is zero beyond their widest
+                    // band (the narrowest of them): neither cleared nor
+                    // transformed there.
+                    let cols = spectral_cols(k);
+                    a[..cols * self.conv.py].fill(Complex::default());
                     let spectral = |hh: usize| !k.is_impulse(hh) && k.direct[hh].is_none();
                     // x = W_h ⊙ Ê_l
                     let weighted = |x: &mut [T], hh: usize| {
@@ -308,8 +312,8 @@ impl<T: Real> Problem<T> {
                         self.conv
                             .forward_mul_add(x, a, &k.gx[hh], &k.gy[hh], &k.band[hh], ws);
                     }
-                    if (0..ng).any(spectral) {
-                        self.conv.inverse(a, o, ws);
+                    if cols > 0 {
+                        self.conv.inverse(a, cols, o, ws);
                     } else {
                         o.fill(T::zero());
                     }
@@ -479,6 +483,16 @@ pub(crate) struct Scratch<T: Real> {
     pub x: Vec<T>,
     pub y: Vec<T>,
     pub t: Vec<T>,
+}
+
+/// The spectrum columns that some kernel convolved by FFT reaches: the
+/// widest of their bands.
+fn spectral_cols<T>(k: &Kernels<T>) -> usize {
+    (0..k.sigmas.len())
+        .filter(|&h| !k.is_impulse(h) && k.direct[h].is_none())
+        .map(|h| k.band[h].cols)
+        .max()
+        .unwrap_or(0)
 }
 
 /// Widest one-sided support convolved in space: beyond it (σ above about

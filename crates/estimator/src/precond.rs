@@ -398,7 +398,7 @@ impl<T: Real> Precond<T> {
             .for_each_init(
                 || conv.workspace(),
                 |ws, (zp, hp)| {
-                    conv.inverse(hp, zp, ws);
+                    conv.inverse(hp, conv.nkx, zp, ws);
                     for (zv, &s) in zp.iter_mut().zip(&self.scale) {
                         *zv *= s * inv_np;
                     }
