@@ -9,7 +9,9 @@
 //! cancel, and the browser log must stay free of errors. Screenshots land in `target/console-screenshots/` for a person
 //! to look at.
 
-// The scan panel's test, named to sort after this file's two short tests
+// The live view's aids (gain, pattern region, focus plot), seconds long.
+mod live_aids;
+// The scan panel's test, named to sort after this file's short tests
 // (libtest starts tests in name order; see main.rs).
 mod workflow;
 
@@ -34,14 +36,20 @@ clock = "virtual"
 /// What a step of the page may take before the test gives up on it.
 pub(crate) const STEP: Duration = Duration::from_secs(10);
 
+/// How long the live view may take for the frames a test waits for before
+/// the test calls it stopped. Its rate is measured, not asserted: 4 frames
+/// a second on a quiet machine, about 1 beside other builds (load 14).
+const LIVE_STALL: Duration = Duration::from_secs(30);
+
 /// WebDriver's code for the Tab key.
 pub(crate) const TAB: &str = "\u{E004}";
 pub(crate) const ENTER: &str = "\u{E007}";
 
 /// Every control of the console a person must reach by keyboard.
-const CONTROLS: [&str; 12] = [
+const CONTROLS: [&str; 13] = [
     "exposure-ms",
     "exposure-slider",
+    "gain",
     "overlays",
     "show-roi",
     "live-toggle",
@@ -185,7 +193,7 @@ impl Browser {
         let mut seen = Vec::new();
         // The request in flight may predate the change the caller made.
         let mut last = self.live_seq().await + 1;
-        let deadline = Instant::now() + STEP;
+        let deadline = Instant::now() + LIVE_STALL;
         while seen.len() < frames {
             assert!(
                 Instant::now() < deadline,
@@ -237,8 +245,28 @@ impl Browser {
         path
     }
 
+    /// Assert that the browser logged no error since the last look at its
+    /// log, apart from those whose message `handled` accepts: refusals
+    /// the page expects and handles, which Chromium logs all the same.
+    pub(crate) async fn assert_no_errors_but(&self, handled: impl Fn(&str) -> bool) {
+        let errors: Vec<Value> = self
+            .log()
+            .await
+            .into_iter()
+            .filter(|e| {
+                e["level"] == "SEVERE" && !handled(e["message"].as_str().unwrap_or_default())
+            })
+            .collect();
+        assert!(errors.is_empty(), "the browser logged errors: {errors:#?}");
+    }
+
+    /// Assert that the browser logged no error since the last look.
+    pub(crate) async fn assert_no_errors(&self) {
+        self.assert_no_errors_but(|_| false).await;
+    }
+
     /// The browser's log since the last call (chromedriver's `se/log`).
-    pub(crate) async fn log(&self) -> Vec<Value> {
+    async fn log(&self) -> Vec<Value> {
         match self
             .client
             .issue_cmd(BrowserLog)
@@ -270,6 +298,12 @@ impl WebDriverCompatibleCommand for BrowserLog {
             Some(json!({ "type": "browser" }).to_string()),
         )
     }
+}
+
+/// Whether a browser log message is the live frame a capture refused
+/// (409) as it took the camera over: the page says so and waits.
+pub(crate) fn live_frame_refused_to_a_capture(message: &str) -> bool {
+    message.contains("/v1/live/frame") && message.contains("409")
 }
 
 /// The fraction of `png`'s pixels that are the saturation overlay's red.
@@ -426,13 +460,7 @@ async fn the_console_aligns_focuses_and_exposes_in_a_real_browser() {
         "red painted without saturation"
     );
 
-    let errors: Vec<Value> = browser
-        .log()
-        .await
-        .into_iter()
-        .filter(|e| e["level"] == "SEVERE")
-        .collect();
-    assert!(errors.is_empty(), "the browser logged errors: {errors:#?}");
+    browser.assert_no_errors().await;
 
     // A reference capture started from the page shows its progress from
     // the event stream and takes the camera over: the live view says
@@ -471,14 +499,9 @@ async fn the_console_aligns_focuses_and_exposes_in_a_real_browser() {
     assert_eq!(session["status"]["state"], "cancelled", "{sessions}");
     // The one error Chromium logs is the refusal the page handled: the
     // frame asked for as the capture took the camera.
-    for entry in browser.log().await {
-        let message = entry["message"].as_str().unwrap_or_default();
-        assert!(
-            entry["level"] != "SEVERE"
-                || (message.contains("/v1/live/frame") && message.contains("409")),
-            "the browser logged {entry}"
-        );
-    }
+    browser
+        .assert_no_errors_but(live_frame_refused_to_a_capture)
+        .await;
     browser
         .client
         .clone()
@@ -532,13 +555,9 @@ async fn with_a_token_the_console_logs_in_for_a_cookie() {
 
     // The refusals Chromium logs are the page's own probe before the login
     // and the wrong token, both answered 401.
-    for entry in browser.log().await {
-        let message = entry["message"].as_str().unwrap_or_default();
-        assert!(
-            entry["level"] != "SEVERE" || message.contains("401"),
-            "the browser logged {entry}"
-        );
-    }
+    browser
+        .assert_no_errors_but(|message| message.contains("401"))
+        .await;
     browser
         .client
         .clone()

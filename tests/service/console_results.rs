@@ -448,13 +448,7 @@ async fn the_results_view_shows_relights_and_downloads_an_estimate() {
         );
     }
 
-    let errors: Vec<Value> = browser
-        .log()
-        .await
-        .into_iter()
-        .filter(|e| e["level"] == "SEVERE")
-        .collect();
-    assert!(errors.is_empty(), "the browser logged errors: {errors:#?}");
+    browser.assert_no_errors().await;
     phases.push(("keyboard and log", started.elapsed()));
     // Where the test's time goes (reported, not asserted).
     let mut last = Duration::ZERO;

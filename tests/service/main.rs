@@ -21,7 +21,7 @@
 //! before it) instead of waiting, its thread idle, for a long test
 //! to end. `end_to_end` (the service's longest capture and fit, a
 //! reference and a scan on a 64-pixel ROI with three exposures) sorts
-//! soon after (only the console's browser tests come between: two of
+//! soon after (only the console's browser tests come between: three of
 //! seconds, then `console::workflow`'s scan from the page, about 25 s,
 //! named to sort after them so that it is not the test that can take its
 //! read guard before `api_under_load`, and `console_results`, the results

@@ -72,6 +72,12 @@ pub struct Rig {
     camera: Option<CameraWorker>,
     /// How to open a real camera again after it was lost.
     reopen: Option<CameraReopen>,
+    /// The camera settings the configuration asks for: what every capture
+    /// is taken with.
+    settings: CameraSettings,
+    /// The gain the camera applies now: the configured one, or the live
+    /// view's choice (NaN while a change failed half way: unknown).
+    gain: f64,
     projector: Arc<Mutex<Box<dyn Projector>>>,
     clock: Arc<dyn Clock>,
     template: session::Rig,
@@ -79,11 +85,10 @@ pub struct Rig {
     sim: Option<(hw_sim::Rig, SimScene)>,
 }
 
-/// A real camera's backend, id and settings, kept to reopen it.
+/// A real camera's backend and id, kept to reopen it.
 struct CameraReopen {
     backend: Box<dyn CameraBackend>,
     id: String,
-    settings: CameraSettings,
 }
 
 /// Open camera `id` on `backend` and apply `settings`.
@@ -252,6 +257,8 @@ pub struct RigParts {
     pub sim: Option<(hw_sim::Rig, SimScene)>,
     /// How to open a real camera again after it was lost.
     reopen: Option<CameraReopen>,
+    /// The settings the camera was configured with.
+    settings: CameraSettings,
 }
 
 /// What a session records of the rig, apart from what the config says.
@@ -474,6 +481,7 @@ impl RigParts {
             description,
             sim: Some((sim, config.sim.scene)),
             reopen: None,
+            settings,
         })
     }
 
@@ -545,8 +553,8 @@ impl RigParts {
             reopen: Some(CameraReopen {
                 backend,
                 id: info.id.clone(),
-                settings,
             }),
+            settings,
         })
     }
 }
@@ -586,6 +594,8 @@ impl Rig {
         Ok(Rig {
             camera: Some(CameraWorker::spawn(parts.camera)?),
             reopen: parts.reopen,
+            gain: parts.settings.gain,
+            settings: parts.settings,
             projector: Arc::new(Mutex::new(parts.projector)),
             clock: parts.clock,
             template: parts.template,
@@ -614,6 +624,9 @@ impl Rig {
             "captured_region": self.template.roi,
             "pattern_region": self.template.pattern_region,
             "exposure_range_s": self.exposure_range(),
+            "gain_range": self.gain_range(),
+            "pattern_region_in_frame": self.pattern_region_in_frame(),
+            "gain": self.configured_gain(),
         })
     }
 
@@ -638,6 +651,8 @@ impl Rig {
             };
             sim.set_target(target);
         }
+        // The live view may have left another gain set.
+        self.set_gain(self.settings.gain).await?;
         Ok(())
     }
 
@@ -694,14 +709,71 @@ impl Rig {
         (hi > 0.0 && hi >= lo).then_some((lo, hi))
     }
 
+    /// Where the pattern region lands in the captured frame: its corners
+    /// (top left, top right, bottom right, bottom left of the projector's
+    /// region) in frame pixels, where the rig knows how the projector maps
+    /// onto the camera. The simulated rig does (its aim, `docs/configuration.md`
+    /// "Margin"); a real rig has no calibration of it, the operator aims the
+    /// projector by eye (`docs/lab-setup.md`, step 6): `None`.
+    pub fn pattern_region_in_frame(&self) -> Option<[[f64; 2]; 4]> {
+        let (sim, _) = self.sim.as_ref()?;
+        let to_camera = sim.config().projector.camera_to_projector.inverse()?;
+        let r = self.template.pattern_region;
+        let (x0, y0) = (r.x as f64, r.y as f64);
+        let (x1, y1) = (x0 + r.width as f64, y0 + r.height as f64);
+        let captured = self.template.roi;
+        let mut corners = [[0.0; 2]; 4];
+        for (corner, (x, y)) in corners
+            .iter_mut()
+            .zip([(x0, y0), (x1, y0), (x1, y1), (x0, y1)])
+        {
+            let (cx, cy) = to_camera.apply(x, y)?;
+            *corner = [cx - captured.x as f64, cy - captured.y as f64];
+        }
+        Some(corners)
+    }
+
+    /// The camera's lowest and highest gain, where it says.
+    pub fn gain_range(&self) -> Option<(f64, f64)> {
+        let (lo, hi) = self.camera.as_ref()?.cached_info().gain_range;
+        (lo > 0.0 && hi >= lo).then_some((lo, hi))
+    }
+
+    /// The gain every capture is taken with (`camera.gain`).
+    pub fn configured_gain(&self) -> f64 {
+        self.settings.gain
+    }
+
+    /// Have the camera apply `gain` from its next frame on: the live
+    /// view's choice. A capture sets the configured gain again
+    /// ([`Rig::prepare`]), so no session records the live view's.
+    pub async fn set_gain(&mut self, gain: f64) -> Result<(), CameraError> {
+        if gain == self.gain {
+            return Ok(());
+        }
+        let settings = CameraSettings {
+            gain,
+            ..self.settings.clone()
+        };
+        let camera = self.camera.as_ref().ok_or_else(|| self.camera_lost())?;
+        self.gain = f64::NAN;
+        camera.configure(settings).await?;
+        self.gain = gain;
+        Ok(())
+    }
+
     /// One frame at `exposure_s`.
     pub async fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, CameraError> {
         match &self.camera {
             Some(c) => c.capture(exposure_s).await,
-            None => Err(CameraError::Disconnected {
-                camera: self.template.camera.serial.clone(),
-                why: "the camera was lost and could not be opened again".into(),
-            }),
+            None => Err(self.camera_lost()),
+        }
+    }
+
+    fn camera_lost(&self) -> CameraError {
+        CameraError::Disconnected {
+            camera: self.template.camera.serial.clone(),
+            why: "the camera was lost and could not be opened again".into(),
         }
     }
 
@@ -722,8 +794,9 @@ impl Rig {
             }
         }
         let id = reopen.id.clone();
+        let settings = self.settings.clone();
         let (reopen, opened) = tokio::task::spawn_blocking(move || {
-            let opened = open_configured(reopen.backend.as_ref(), &reopen.id, &reopen.settings);
+            let opened = open_configured(reopen.backend.as_ref(), &reopen.id, &settings);
             (reopen, opened)
         })
         .await
@@ -741,6 +814,7 @@ impl Rig {
             )));
         }
         self.camera = Some(CameraWorker::spawn(camera)?);
+        self.gain = self.settings.gain;
         tracing::info!(camera = %id, "camera opened again");
         Ok(())
     }

@@ -32,6 +32,7 @@ pub struct LiveFrameStatus {
     pub image: String,
     /// The exposure the camera reports, seconds.
     pub exposure_s: f64,
+    /// The gain the camera reports for this frame (linear, 1.0 = unity).
     pub gain: f64,
     pub stats: FrameStats,
     /// The reported ROI in the frame's pixels: inside it the results;
@@ -41,6 +42,12 @@ pub struct LiveFrameStatus {
     /// The captured region on the sensor, which the frame shows.
     #[schema(value_type = Object)]
     pub captured_region: Rect,
+    /// Where the projector's pattern region lands in the frame: its four
+    /// corners `[x, y]` (frame pixels; the region's top left, top right,
+    /// bottom right, bottom left), where the rig knows how projector maps
+    /// onto camera (the simulated rig); null on a real rig.
+    #[schema(value_type = Option<Vec<Vec<f64>>>)]
+    pub pattern_region_in_frame: Option<[[f64; 2]; 4]>,
 }
 
 /// Where live frame `seq` is served.
@@ -66,11 +73,17 @@ impl Service {
     /// Take one frame for the live view and keep its picture.
     pub async fn live_frame(&self, req: LiveFrameRequest) -> Result<LiveFrameStatus, ServiceError> {
         let exposure = req.exposure(&self.config, self.exposure_range)?;
-        let frame = {
+        let gain = req.gain(&self.config, self.gain_range)?;
+        let (frame, pattern_region_in_frame) = {
             let mut rig = self.idle_rig().await?;
-            rig.capture(exposure)
+            rig.set_gain(gain).await.map_err(|e| {
+                ServiceError::Internal(format!("live frame: setting gain {gain}: {e}"))
+            })?;
+            let frame = rig
+                .capture(exposure)
                 .await
-                .map_err(|e| ServiceError::Internal(format!("live frame: {e}")))?
+                .map_err(|e| ServiceError::Internal(format!("live frame: {e}")))?;
+            (frame, rig.pattern_region_in_frame())
         };
         let overlays = req.overlays.unwrap_or(true);
         let (frame, stats, png) = tokio::task::spawn_blocking(move || {
@@ -98,6 +111,7 @@ impl Service {
             stats,
             roi_in_frame,
             captured_region: captured,
+            pattern_region_in_frame,
         })
     }
 

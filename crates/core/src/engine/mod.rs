@@ -109,6 +109,8 @@ pub struct Service {
     template: session::Rig,
     /// The camera's exposure range, seconds, where it says.
     exposure_range: Option<(f64, f64)>,
+    /// The camera's gain range, where it says.
+    gain_range: Option<(f64, f64)>,
     clock: Arc<dyn crate::clock::Clock>,
     sim: Option<hw_sim::Rig>,
     table: Mutex<Table>,
@@ -165,6 +167,7 @@ impl Service {
         let rig_summary = rig.summary();
         let template = rig.template().clone();
         let exposure_range = rig.exposure_range();
+        let gain_range = rig.gain_range();
         let clock = rig.clock();
         let sim = rig.sim().cloned();
         tracing::info!(rig = %rig.description(), sessions = %state_dir.display(), "rig ready");
@@ -183,6 +186,7 @@ impl Service {
             rig_summary,
             template,
             exposure_range,
+            gain_range,
             clock,
             sim,
             table: Mutex::new(Table::default()),

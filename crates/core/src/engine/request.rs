@@ -113,6 +113,11 @@ pub struct LiveFrameRequest {
     /// Seconds. Default: the middle exposure of `capture.exposures_s`.
     #[schema(schema_with = schema::live_exposure_s)]
     pub exposure_s: Option<f64>,
+    /// Linear analog gain of the live frame (1.0 = unity), within the
+    /// camera's gain range. Default `camera.gain`, what every capture is
+    /// taken with: a capture never keeps the live view's gain.
+    #[schema(exclusive_minimum = 0)]
+    pub gain: Option<f64>,
     /// Paint saturated pixels red and under-exposed ones blue. Default true.
     pub overlays: Option<bool>,
 }
@@ -144,6 +149,23 @@ impl LiveFrameRequest {
                 format!("the camera exposes from {lo:?} to {hi:?} s"),
             )),
             _ => Ok(e),
+        }
+    }
+
+    /// The gain to take the frame at, checked against the camera's range
+    /// (`None` where the camera does not say).
+    pub fn gain(&self, config: &Config, range: Option<(f64, f64)>) -> Result<f64, ConfigError> {
+        let g = self.gain.unwrap_or(config.camera.gain);
+        if !(g.is_finite() && g > 0.0) {
+            return Err(invalid("gain", g, "must be a positive number"));
+        }
+        match range {
+            Some((lo, hi)) if g < lo || g > hi => Err(invalid(
+                "gain",
+                g,
+                format!("the camera's gain goes from {lo:?} to {hi:?}"),
+            )),
+            _ => Ok(g),
         }
     }
 }

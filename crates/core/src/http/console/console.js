@@ -11,6 +11,8 @@ import { startResults } from "./results.js";
 const LIVE_PERIOD_MS = 250;
 /** How often it asks again while a scan holds the camera. */
 const BUSY_PERIOD_MS = 1000;
+/** How far back the focus plot reaches: long enough to turn a focus ring through its peak. */
+const FOCUS_WINDOW_MS = 30000;
 
 const $ = (id) => document.getElementById(id);
 
@@ -46,6 +48,10 @@ const live = {
   /** Whether a frame is being taken (see `takeLiveFrame`). */
   taking: false,
   bestFocus: 0,
+  /** The focus figures of the last FOCUS_WINDOW_MS: { t (ms), seq, focus }. */
+  focusHistory: [],
+  /** Counts changes of exposure or gain: a frame asked for before the latest counts no focus. */
+  settings: 0,
   timer: null,
 };
 
@@ -54,15 +60,28 @@ function exposureSeconds() {
   return Number.isFinite(ms) && ms > 0 ? ms / 1000 : 0.01;
 }
 
+function gain() {
+  const g = Number($("gain").value);
+  return Number.isFinite(g) && g > 0 ? g : 1;
+}
+
+/** Focus figures are comparable at one exposure and gain only: start afresh. */
+function forgetFocus() {
+  live.bestFocus = 0;
+  live.focusHistory = [];
+  live.settings += 1;
+}
+
 function setExposureMs(ms, from) {
   if (from !== "number") $("exposure-ms").value = Number(ms.toPrecision(3));
   if (from !== "slider") $("exposure-slider").value = Math.log10(ms);
-  live.bestFocus = 0; // focus figures are comparable at one exposure only
+  forgetFocus();
 }
 
 function wireCameraControls() {
   $("exposure-ms").addEventListener("change", () => setExposureMs(Number($("exposure-ms").value), "number"));
   $("exposure-slider").addEventListener("input", () => setExposureMs(10 ** Number($("exposure-slider").value), "slider"));
+  $("gain").addEventListener("change", forgetFocus);
   $("show-roi").addEventListener("change", () => $("live-outline").classList.toggle("off", !$("show-roi").checked));
   $("live-toggle").addEventListener("click", () => {
     live.running = !live.running;
@@ -105,10 +124,12 @@ async function takeLiveFrame() {
 
 async function takeOneLiveFrame() {
   const started = performance.now();
+  const settings = live.settings;
   let answer;
   try {
     answer = await api("POST", "/v1/live/frame", {
       exposure_s: exposureSeconds(),
+      gain: gain(),
       overlays: $("overlays").checked,
     });
   } catch (e) {
@@ -134,7 +155,7 @@ async function takeOneLiveFrame() {
     return scheduleLive(0);
   }
   const latency = performance.now() - started;
-  showFrame(frame, latency);
+  showFrame(frame, latency, settings === live.settings);
   scheduleLive(Math.max(0, LIVE_PERIOD_MS - latency));
 }
 
@@ -152,7 +173,8 @@ async function waitForCamera() {
   }
 }
 
-function showFrame(frame, latencyMs) {
+/** Show `frame`; its focus figure counts where `current` (taken at the present settings). */
+function showFrame(frame, latencyMs, current) {
   const { stats } = frame;
   const image = $("live-image");
   image.width = stats.width;
@@ -161,6 +183,8 @@ function showFrame(frame, latencyMs) {
   image.dataset.seq = frame.seq;
   image.dataset.saturatedFraction = stats.saturated_fraction;
   image.dataset.mean = stats.mean;
+  image.dataset.gain = frame.gain;
+  image.dataset.focus = stats.focus;
   image.dataset.latencyMs = latencyMs.toFixed(1);
   showLiveStatus(`Live · frame ${frame.seq} · ${milliseconds(frame.exposure_s)} ms`, "");
 
@@ -169,16 +193,65 @@ function showFrame(frame, latencyMs) {
   outline.setAttribute("preserveAspectRatio", "none");
   const roi = $("outline-roi");
   for (const key of ["x", "y", "width", "height"]) roi.setAttribute(key, frame.roi_in_frame[key]);
+  showPatternRegion(frame.pattern_region_in_frame);
 
-  live.bestFocus = Math.max(live.bestFocus, stats.focus);
+  if (current) live.bestFocus = Math.max(live.bestFocus, stats.focus);
   $("stat-mean").textContent = percent(stats.mean);
   $("stat-saturated").textContent = percent(stats.saturated_fraction);
   $("stat-under").textContent = percent(stats.underexposed_fraction);
   $("stat-focus").textContent = stats.focus.toExponential(3);
   $("stat-focus-best").textContent = live.bestFocus.toExponential(3);
+  $("stat-gain").textContent = `${frame.gain}×`;
   $("stat-latency").textContent = `${latencyMs.toFixed(0)} ms`;
-  $("gain").textContent = `Gain: ${frame.gain} (set by camera.gain)`;
   drawHistogram(stats.histogram);
+  if (current) recordFocus(frame.seq, stats.focus);
+}
+
+/** The pattern region's outline, where the rig knows where it lands. */
+function showPatternRegion(corners) {
+  const outline = $("outline-pattern");
+  if (!corners) {
+    outline.removeAttribute("points");
+    $("pattern-legend").textContent = "pattern region: not known on this rig (no projector-to-camera calibration; show the region outline aid and look)";
+    return;
+  }
+  outline.setAttribute("points", corners.map(([x, y]) => `${x},${y}`).join(" "));
+  $("pattern-legend").textContent = "pattern region as the camera sees it";
+}
+
+function recordFocus(seq, focus) {
+  const now = performance.now();
+  live.focusHistory.push({ t: now, seq, focus });
+  while (live.focusHistory[0].t < now - FOCUS_WINDOW_MS) live.focusHistory.shift();
+  drawFocusPlot(now);
+}
+
+/** The focus figure against time, newest at the right, from zero to the window's peak. */
+function drawFocusPlot(now) {
+  const canvas = $("focus-plot");
+  const points = live.focusHistory;
+  // What is plotted, for the browser test and anyone inspecting the page.
+  canvas.dataset.points = JSON.stringify(points.map(({ seq, focus }) => [seq, focus]));
+  const ctx = canvas.getContext("2d");
+  const { width, height } = canvas;
+  ctx.clearRect(0, 0, width, height);
+  const peak = Math.max(...points.map((p) => p.focus));
+  if (!(peak > 0)) return;
+  const x = (t) => width - ((now - t) / FOCUS_WINDOW_MS) * width;
+  const y = (f) => height - 4 - (f / peak) * (height - 18);
+  ctx.strokeStyle = "#4fb3ff";
+  ctx.lineWidth = 2;
+  ctx.beginPath();
+  points.forEach((p, i) => (i === 0 ? ctx.moveTo(x(p.t), y(p.focus)) : ctx.lineTo(x(p.t), y(p.focus))));
+  ctx.stroke();
+  const best = points.reduce((a, b) => (b.focus > a.focus ? b : a));
+  ctx.fillStyle = "#ffd23f";
+  ctx.beginPath();
+  ctx.arc(x(best.t), y(best.focus), 4, 0, 2 * Math.PI);
+  ctx.fill();
+  ctx.fillStyle = "#a3aab3";
+  ctx.font = "12px system-ui, sans-serif";
+  ctx.fillText(`peak ${best.focus.toExponential(3)}`, 6, 12);
 }
 
 /** Bars on a square-root scale, so a few clipped pixels still show. */
@@ -236,6 +309,13 @@ async function describeRig() {
     $("exposure-ms").min = 1000 * range[0];
     $("exposure-ms").max = Math.min(2000, 1000 * range[1]);
   }
+  const gainRange = rig.gain_range;
+  if (gainRange) {
+    $("gain").min = gainRange[0];
+    $("gain").max = gainRange[1];
+  }
+  $("gain").value = rig.gain;
+  $("gain-note").textContent = `${gainRange ? `${gainRange[0]}–${gainRange[1]}; ` : ""}scans use camera.gain = ${rig.gain}`;
 }
 
 /** Whether the guarded API answers this page (a token may be configured). */
