@@ -7,9 +7,14 @@
 //! estimation, whose every iteration is plotted. Every control of the
 //! panel is reached by keyboard and the browser logs no error. Screenshots:
 //! `scan-cancelled.png`, `scan-running.png`, `scan-estimation.png`.
+//!
+//! And a scan interrupted by stopping the daemon mid-capture: the daemon
+//! started again on the same sessions, the page offers it for resuming,
+//! and resumed from the page it completes and estimates. Screenshot:
+//! `scan-interrupted.png`.
 
 use super::{browser_binaries, Browser, ENTER, TAB};
-use crate::service_support::{Server, QUICK_RIG};
+use crate::service_support::{final_status, Server, QUICK_RIG};
 use serde_json::{json, Value};
 use std::time::{Duration, Instant};
 
@@ -318,14 +323,9 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
     // The only errors Chromium logs are the live view's refusals as a
     // capture took the camera, which the page handled; a thumbnail asked
     // for as a capture ended is a 204, no failure.
-    for entry in browser.log().await {
-        let message = entry["message"].as_str().unwrap_or_default();
-        assert!(
-            entry["level"] != "SEVERE"
-                || (message.contains("/v1/live/frame") && message.contains("409")),
-            "the browser logged {entry}"
-        );
-    }
+    browser
+        .assert_no_errors_but(super::live_frame_refused_to_a_capture)
+        .await;
     browser
         .client
         .clone()
@@ -346,4 +346,129 @@ fn job_id(status: &str, prefix: &str) -> String {
         .unwrap_or_else(|| panic!("no {prefix} job in {status:?}"))
         .trim_end_matches(':')
         .to_string()
+}
+
+/// The quickest rig with a bracket short enough to run on the real-time
+/// clock for the seconds before the daemon is stopped, on `clock`.
+fn restart_rig(clock: &str) -> String {
+    format!(
+        r#"
+[capture]
+default_roi_size = 32
+margin_mm = 0.0
+exposures_s = [0.02, 0.4]
+settle_s = 0.0
+
+[estimator]
+gaussians = 2
+max_outer_iterations = 3
+
+[sim]
+clock = "{clock}"
+"#
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_interrupted_scan_resumes_from_the_page_after_the_daemon_restarts() {
+    let _running = crate::beside_others();
+    let Some((chromium, chromedriver)) =
+        browser_binaries("resuming from the console after a restart")
+    else {
+        return;
+    };
+    let root = tempfile::tempdir().unwrap();
+
+    // A reference, then a material scan on the real-time clock, stopped
+    // mid-capture by stopping the daemon (SIGTERM, as systemd does).
+    let server = Server::start_at(root.path(), "", &restart_rig("virtual"));
+    let (code, job) = server.post("/v1/references", "{}").await;
+    assert_eq!(code, 202, "{job}");
+    let reference = job["id"].as_str().unwrap().to_string();
+    let events = server.follow(&reference, |_, _| true).await;
+    assert_eq!(final_status(&events)["state"], "completed");
+    drop(server);
+    let mut server = Server::start_at(root.path(), "", &restart_rig("realtime"));
+    let (code, job) = server
+        .post("/v1/scans", r#"{"label": "stopped by a restart"}"#)
+        .await;
+    assert_eq!(code, 202, "{job}");
+    let material = job["id"].as_str().unwrap().to_string();
+    server
+        .follow(&material, |e, v| {
+            !(e == "frame" && v["frames_done"].as_u64() >= Some(4))
+        })
+        .await;
+    server.signal(libc::SIGTERM);
+    let status = server
+        .wait_exit(Duration::from_secs(10))
+        .expect("serve exits after SIGTERM");
+    assert!(status.success(), "{status:?}");
+    drop(server);
+
+    // The daemon started again on the same sessions: the page offers the
+    // interrupted scan for resuming; resumed from it, the scan takes the
+    // frames it lacks and estimates.
+    let server = Server::start_at(root.path(), "", &restart_rig("virtual"));
+    let (_, job) = server.get(&format!("/v1/sessions/{material}")).await;
+    assert_eq!(job["manifest"]["status"]["state"], "interrupted", "{job}");
+    let browser = Browser::start(&chromium, &chromedriver).await;
+    browser
+        .client
+        .goto(&server.url("/"))
+        .await
+        .expect("open the console");
+    browser.wait_for_option("resume-session", &material).await;
+    let offered = browser
+        .client
+        .execute(
+            "const s = document.getElementById('resume-session'); return s.options[s.selectedIndex].text;",
+            vec![],
+        )
+        .await
+        .expect("the offered session");
+    let offered = offered.as_str().unwrap_or_default().to_string();
+    assert!(
+        offered.starts_with("interrupted at ") && offered.contains("stopped by a restart"),
+        "{offered}"
+    );
+    browser
+        .by_id("resume-session")
+        .await
+        .select_by_value(&material)
+        .await
+        .unwrap();
+    browser.scroll_to("scan-title").await;
+    browser.save_screenshot("scan-interrupted.png").await;
+    browser.by_id("resume-scan").await.click().await.unwrap();
+    let end = browser
+        .wait_long("scan-status", "completed, frame", JOB)
+        .await;
+    assert!(end.contains(&material), "{end}");
+    let status = browser.wait_long("estimation-status", "Done", JOB).await;
+    assert!(status.contains("final residual"), "{status}");
+    browser
+        .wait_for_text("results-status", "estimated from reference")
+        .await;
+    assert!(browser.text("results-status").await.contains(&reference));
+    let (_, job) = server.get(&format!("/v1/scans/{material}")).await;
+    assert_eq!(job["state"], "completed", "{job}");
+    let progress = &job["progress"];
+    assert_eq!(progress["frames_done"], progress["frames_total"], "{job}");
+    let (code, _) = server
+        .get_bytes(&format!(
+            "/v1/sessions/{material}/files/results/weights.exr"
+        ))
+        .await;
+    assert_eq!(code, 200, "the resumed scan's estimate is stored");
+
+    browser
+        .assert_no_errors_but(super::live_frame_refused_to_a_capture)
+        .await;
+    browser
+        .client
+        .clone()
+        .close()
+        .await
+        .expect("close the browser");
 }
