@@ -82,6 +82,11 @@ for doc in lab-setup.md observability.md http-api.md configuration.md; do
   fi
 done
 install -m 0644 "$here/systemd/scatterscan.toml" "$DESTDIR$docdir/scatterscan.toml.example"
+# The console walkthrough's pictures, which lab-setup.md shows.
+if [[ -d "$here/docs/img/console" ]]; then
+  install -d "$DESTDIR$docdir/img/console"
+  install -m 0644 "$here"/docs/img/console/*.png "$DESTDIR$docdir/img/console/"
+fi
 
 live=0
 if [[ -z "$DESTDIR" && "$(id -u)" == 0 && -d /run/systemd/system ]]; then

@@ -202,6 +202,7 @@ fn lab_setup_walkthrough_on_the_simulated_rig() {
         "usr/local/lib/systemd/user/scatterscan.service",
         "usr/local/lib/sysusers.d/scatterscan.conf",
         "usr/local/share/doc/scatterscan/lab-setup.md",
+        "usr/local/share/doc/scatterscan/img/console/live-grid.png",
         "usr/local/share/doc/scatterscan/scatterscan.toml.example",
         "etc/scatterscan/scatterscan.toml",
     ] {

@@ -712,8 +712,9 @@ impl Rig {
     /// Where the pattern region lands in the captured frame: its corners
     /// (top left, top right, bottom right, bottom left of the projector's
     /// region) in frame pixels, where the rig knows how the projector maps
-    /// onto the camera. The simulated rig does (its aim, `docs/configuration.md`
-    /// "Margin"); a real rig has no calibration of it, the operator aims the
+    /// onto the camera. The simulated rig does (its aim: the region mapped
+    /// onto the captured region, turned by 0.4°, `docs/configuration.md`
+    /// "[sim]"); a real rig has no calibration of it, the operator aims the
     /// projector by eye (`docs/lab-setup.md`, step 6): `None`.
     pub fn pattern_region_in_frame(&self) -> Option<[[f64; 2]; 4]> {
         let (sim, _) = self.sim.as_ref()?;
