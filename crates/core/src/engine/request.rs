@@ -338,7 +338,7 @@ mod tests {
         let middle = c.capture.exposures_s[c.capture.exposures_s.len() / 2];
         let live = |e: Option<f64>| LiveFrameRequest {
             exposure_s: e,
-            overlays: None,
+            ..Default::default()
         };
         assert_eq!(live(None).exposure(&c, None).unwrap(), middle);
         assert_eq!(
@@ -351,6 +351,25 @@ mod tests {
         }
         let e = live(Some(0.5)).exposure(&c, Some((1e-5, 0.1))).unwrap_err();
         assert!(e.to_string().contains("the camera exposes"), "{e}");
+    }
+
+    #[test]
+    fn a_live_gain_defaults_to_the_configured_one_and_stays_in_the_cameras_range() {
+        let mut c = Config::default();
+        c.camera.gain = 2.0;
+        let live = |g: Option<f64>| LiveFrameRequest {
+            gain: g,
+            ..Default::default()
+        };
+        assert_eq!(live(None).gain(&c, Some((1.0, 16.0))).unwrap(), 2.0);
+        assert_eq!(live(Some(16.0)).gain(&c, Some((1.0, 16.0))).unwrap(), 16.0);
+        assert_eq!(live(Some(40.0)).gain(&c, None).unwrap(), 40.0);
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            let e = live(Some(bad)).gain(&c, None).unwrap_err();
+            assert!(e.to_string().contains("gain"), "{e}");
+        }
+        let e = live(Some(16.5)).gain(&c, Some((1.0, 16.0))).unwrap_err();
+        assert!(e.to_string().contains("from 1.0 to 16.0"), "{e}");
     }
 
     #[test]
