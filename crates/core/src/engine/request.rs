@@ -113,6 +113,11 @@ pub struct LiveFrameRequest {
     /// Seconds. Default: the middle exposure of `capture.exposures_s`.
     #[schema(schema_with = schema::live_exposure_s)]
     pub exposure_s: Option<f64>,
+    /// Linear analog gain of the live frame (1.0 = unity), within the
+    /// camera's gain range. Default `camera.gain`, what every capture is
+    /// taken with: a capture never keeps the live view's gain.
+    #[schema(exclusive_minimum = 0)]
+    pub gain: Option<f64>,
     /// Paint saturated pixels red and under-exposed ones blue. Default true.
     pub overlays: Option<bool>,
 }
@@ -144,6 +149,23 @@ impl LiveFrameRequest {
                 format!("the camera exposes from {lo:?} to {hi:?} s"),
             )),
             _ => Ok(e),
+        }
+    }
+
+    /// The gain to take the frame at, checked against the camera's range
+    /// (`None` where the camera does not say).
+    pub fn gain(&self, config: &Config, range: Option<(f64, f64)>) -> Result<f64, ConfigError> {
+        let g = self.gain.unwrap_or(config.camera.gain);
+        if !(g.is_finite() && g > 0.0) {
+            return Err(invalid("gain", g, "must be a positive number"));
+        }
+        match range {
+            Some((lo, hi)) if g < lo || g > hi => Err(invalid(
+                "gain",
+                g,
+                format!("the camera's gain goes from {lo:?} to {hi:?}"),
+            )),
+            _ => Ok(g),
         }
     }
 }
@@ -316,7 +338,7 @@ mod tests {
         let middle = c.capture.exposures_s[c.capture.exposures_s.len() / 2];
         let live = |e: Option<f64>| LiveFrameRequest {
             exposure_s: e,
-            overlays: None,
+            ..Default::default()
         };
         assert_eq!(live(None).exposure(&c, None).unwrap(), middle);
         assert_eq!(
@@ -329,6 +351,25 @@ mod tests {
         }
         let e = live(Some(0.5)).exposure(&c, Some((1e-5, 0.1))).unwrap_err();
         assert!(e.to_string().contains("the camera exposes"), "{e}");
+    }
+
+    #[test]
+    fn a_live_gain_defaults_to_the_configured_one_and_stays_in_the_cameras_range() {
+        let mut c = Config::default();
+        c.camera.gain = 2.0;
+        let live = |g: Option<f64>| LiveFrameRequest {
+            gain: g,
+            ..Default::default()
+        };
+        assert_eq!(live(None).gain(&c, Some((1.0, 16.0))).unwrap(), 2.0);
+        assert_eq!(live(Some(16.0)).gain(&c, Some((1.0, 16.0))).unwrap(), 16.0);
+        assert_eq!(live(Some(40.0)).gain(&c, None).unwrap(), 40.0);
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            let e = live(Some(bad)).gain(&c, None).unwrap_err();
+            assert!(e.to_string().contains("gain"), "{e}");
+        }
+        let e = live(Some(16.5)).gain(&c, Some((1.0, 16.0))).unwrap_err();
+        assert!(e.to_string().contains("from 1.0 to 16.0"), "{e}");
     }
 
     #[test]
