@@ -20,6 +20,7 @@ use scatterscan::projector::{Projector, ProjectorError, ProjectorImage};
 
 use x11rb::connection::Connection;
 use x11rb::protocol::xproto::{ConnectionExt as _, ImageFormat, ImageOrder};
+use x11rb::wrapper::ConnectionExt as _;
 
 const CHILD_TIMEOUT: Duration = Duration::from_secs(120);
 
@@ -404,7 +405,9 @@ fn window_lost_when_another_client_destroys_it() {
     let windows = projector_windows(&conn, root);
     assert_eq!(windows.len(), 1, "one projector window on the screen");
     conn.destroy_window(windows[0]).unwrap();
-    conn.flush().unwrap();
+    // A flush only sends the request; a round trip waits until the server
+    // has done it (see the xkill test below for what a flush alone races).
+    conn.sync().unwrap();
     child.send("go");
     let lost = child.expect("LOST", CHILD_TIMEOUT);
     eprintln!("show() after DestroyWindow: {lost}");
@@ -430,9 +433,14 @@ fn window_lost_when_its_client_is_killed_like_xkill() {
     let root = conn.setup().roots[screen].root;
     let windows = projector_windows(&conn, root);
     assert_eq!(windows.len(), 1, "one projector window on the screen");
-    // What xkill does: the server closes the connection owning the window.
+    // What xkill does: the server closes the connection owning the window,
+    // and xkill waits for that (XSync) before it exits. A flush alone only
+    // queues the request: under load the server could take the child's next
+    // show (its GetGeometry on a connection of its own) first and the kill
+    // in the middle of the frame, which Vulkan reports as the surface lost,
+    // before winit's event loop reads the broken connection.
     conn.kill_client(windows[0]).unwrap();
-    conn.flush().unwrap();
+    conn.sync().unwrap();
     child.send("go");
     let lost = child.expect("LOST", CHILD_TIMEOUT);
     eprintln!("show() after KillClient: {lost}");
