@@ -5,11 +5,14 @@
 //! the simulation's ground truth over the ROI.
 //!
 //! The last output line is one JSON object: `seconds`, `frames`,
-//! `relit_rel_rmse` (uniform light over the ROI), `session` (the material session's
-//! directory), and the other figures printed above it.
+//! `relit_rel_rmse` (uniform light over the ROI), `exposure_seconds_total`
+//! (the material scan's exposures, metering included), `hdr_rel_rmse` (its
+//! HDR images against hw-sim's radiance, median over patterns), `session`
+//! (the material session's directory), and the other figures printed above
+//! it. `--bracket fixed` scans the material with the paper's bracket.
 
 use anyhow::{bail, Context};
-use scatterscan::config::{ClockKind, Config, EstimatorInput};
+use scatterscan::config::{BracketMode, ClockKind, Config, EstimatorInput};
 use scatterscan::engine::job::{JobState, JobStatus};
 use scatterscan::engine::process;
 use scatterscan::engine::request::{EstimatorSettings, ReferenceRequest, ScanRequest};
@@ -40,6 +43,17 @@ pub struct Args {
     /// default: the config's).
     #[arg(long)]
     pub margin_mm: Option<f64>,
+    /// How the material scan chooses its exposures: `adaptive` (metered,
+    /// noise-optimal per pattern) or `fixed` (the paper's bracket for
+    /// every pattern).
+    #[arg(long, value_enum, default_value_t = Bracket::Adaptive)]
+    pub bracket: Bracket,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Bracket {
+    Adaptive,
+    Fixed,
 }
 
 async fn wait_ok(service: &Shared, status: JobStatus, what: &str) -> anyhow::Result<JobStatus> {
@@ -66,6 +80,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         config.capture.margin_mm = m;
     }
     config.estimator.gaussians = args.gaussians;
+    config.capture.bracket = match args.bracket {
+        Bracket::Adaptive => BracketMode::Adaptive,
+        Bracket::Fixed => BracketMode::Fixed,
+    };
     config.server.state_dir = args.out.clone();
     config.validate()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -110,6 +128,12 @@ async fn demo(config: Config) -> anyhow::Result<()> {
         tokio::task::spawn_blocking(move || truth::noise_rel_rmse(&material)).await??
     };
     println!("the material images' own noise (HDR model variance) over the ROI: {noise:.3e} of the signal");
+    let hdr_rel_rmse = {
+        let (material, sim) = (material.clone(), sim.clone());
+        tokio::task::spawn_blocking(move || truth::hdr_rel_rmse(&material, &sim)).await??
+    };
+    let exposure_s = material.planned_exposure_s();
+    println!("the material scan's exposures: {exposure_s:.1} s in all; its HDR images against hw-sim's radiance (median over patterns): {hdr_rel_rmse:.3e}");
     let (sep_out, sep_model) = separated_estimate(&service, &reference_session, &material).await?;
     let sep_relit = truth::relit_errors(&sep_model, &sim, roi)?;
     print_relit("separated input (the paper's)", &sep_relit);
@@ -119,6 +143,8 @@ async fn demo(config: Config) -> anyhow::Result<()> {
         input: config_input(&service),
         relit,
         noise,
+        hdr_rel_rmse,
+        exposure_s,
         sep_relit,
         sep_out: &sep_out,
         reference: &reference,
@@ -215,6 +241,8 @@ struct Figures<'a> {
     input: String,
     relit: RelitErrors,
     noise: f64,
+    hdr_rel_rmse: f64,
+    exposure_s: f64,
     sep_relit: RelitErrors,
     sep_out: &'a process::EstimationOutput,
     reference: &'a Timed,
@@ -241,6 +269,8 @@ impl Figures<'_> {
             "rel_residual": chan["rel_residual"],
             "heldout_rel_rmse": chan["heldout_rel_rmse"],
             "noise_rel_rmse": self.noise,
+            "hdr_rel_rmse": self.hdr_rel_rmse,
+            "exposure_seconds_total": self.exposure_s,
             "separated_relit_rel_rmse": sep_relit.uniform,
             "separated_relit_line_rel_rmse": sep_relit.line,
             "separated_relit_disc_rel_rmse": sep_relit.disc,

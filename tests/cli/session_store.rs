@@ -80,6 +80,7 @@ fn start(id: &str, kind: SessionKind, plan: &[String], rig: Rig) -> SessionStart
         created: t("2025-03-04T05:06:07.123456789Z"),
         rig,
         plan: plan.to_vec(),
+        plan_exposures: None,
         replay_from: ReplayFrom::Raw,
         label: None,
         capture: None,

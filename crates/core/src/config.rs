@@ -129,6 +129,94 @@ pub struct CaptureConfig {
     /// around it is explained instead of inflating the border weights
     /// (`docs/configuration.md`, "Margin").
     pub margin_mm: f64,
+    /// How a material scan chooses its exposures: `fixed`, every pattern at
+    /// `exposures_s` (the paper's), or `adaptive`, each pattern metered and
+    /// given the least exposure that reaches `adaptive`'s target
+    /// (`docs/configuration.md`, "Adaptive exposures").
+    pub bracket: BracketMode,
+    pub adaptive: AdaptiveConfig,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BracketMode {
+    Fixed,
+    Adaptive,
+}
+
+/// The adaptive bracket's knobs: the candidate ladder and the target.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdaptiveConfig {
+    /// Shortest candidate exposure, seconds; the metering frame's too.
+    pub shortest_s: f64,
+    /// Longest candidate exposure, seconds.
+    pub longest_s: f64,
+    /// Ratio of one candidate to the one before (> 1).
+    pub ratio: f64,
+    /// Signal-to-noise ratio of each pattern's merged radiance over the
+    /// captured region (RMS radiance over RMS noise).
+    pub snr: f64,
+    /// Fraction of the captured region's pixels that may be saturated at
+    /// every exposure a pattern takes.
+    pub saturated_fraction: f64,
+}
+
+impl Default for AdaptiveConfig {
+    fn default() -> Self {
+        AdaptiveConfig {
+            shortest_s: 0.02,
+            longest_s: 3.0,
+            ratio: std::f64::consts::SQRT_2,
+            snr: 120.0,
+            saturated_fraction: 0.01,
+        }
+    }
+}
+
+impl AdaptiveConfig {
+    /// The target the planner reaches.
+    pub fn target(&self) -> crate::exposure_plan::SnrTarget {
+        crate::exposure_plan::SnrTarget {
+            snr: self.snr,
+            saturated_fraction: self.saturated_fraction,
+        }
+    }
+
+    /// The candidate exposures, inside the camera's range where known.
+    pub fn ladder(&self, camera_s: Option<(f64, f64)>) -> Vec<f64> {
+        crate::exposure_plan::ladder(self.shortest_s, self.longest_s, self.ratio, camera_s)
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        let a = self;
+        if !(a.shortest_s.is_finite() && a.shortest_s > 0.0 && a.longest_s >= a.shortest_s) {
+            return Err(invalid(
+                "capture.adaptive.longest_s",
+                a.longest_s,
+                "at least capture.adaptive.shortest_s, which must be positive",
+            ));
+        }
+        let n = (a.longest_s / a.shortest_s).ln() / a.ratio.ln();
+        if !(a.ratio > 1.0 && n < crate::exposure_plan::MAX_CANDIDATES as f64) {
+            return Err(invalid(
+                "capture.adaptive.ratio",
+                a.ratio,
+                "above 1, and leaving at most 16 candidates between shortest_s and longest_s",
+            ));
+        }
+        if !(a.snr.is_finite() && a.snr > 0.0) {
+            return Err(invalid("capture.adaptive.snr", a.snr, "positive"));
+        }
+        if !(0.0..1.0).contains(&a.saturated_fraction) {
+            return Err(invalid(
+                "capture.adaptive.saturated_fraction",
+                a.saturated_fraction,
+                "in [0, 1)",
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// The default [`CaptureConfig::margin_mm`]: 2 mm, 40 camera pixels at the
@@ -188,6 +276,8 @@ impl Default for CaptureConfig {
             default_roi_size: 256,
             pixel_pitch_mm: 0.05,
             margin_mm: DEFAULT_MARGIN_MM,
+            bracket: BracketMode::Fixed,
+            adaptive: AdaptiveConfig::default(),
         }
     }
 }
@@ -416,6 +506,7 @@ impl Config {
     pub fn validate(&self) -> Result<(), ConfigError> {
         validate_bracket("capture.exposures_s", &self.capture.exposures_s)?;
         validate_settle("capture.settle_s", self.capture.settle_s)?;
+        self.capture.adaptive.validate()?;
         let c = &self.capture;
         if c.frame_retries > 100 {
             return Err(invalid(

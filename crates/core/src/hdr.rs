@@ -235,10 +235,20 @@ impl SensorModel {
     /// Variance (DN²) of one sample whose light rate is `rate` DN/s at unit
     /// gain, exposed `t` s at gain `g`: shot + read noise, amplified by the
     /// gain, plus uniform quantisation (1/12 DN²).
-    fn sample_variance(&self, rate: f64, t: f64, g: f64) -> f64 {
+    pub fn sample_variance(&self, rate: f64, t: f64, g: f64) -> f64 {
         let k = self.conversion_gain_e_per_dn;
         let electrons = rate.max(0.0) * t * k;
         (electrons + self.read_noise_e * self.read_noise_e) * (g / k) * (g / k) + 1.0 / 12.0
+    }
+
+    /// Whether a sample of light rate `rate` (DN/s at unit gain, dark
+    /// included), exposed `t` s at gain `g`, is predicted within
+    /// [`SATURATION_MARGIN_SIGMAS`] of saturation: the merge gives it no
+    /// weight, and an exposure plan must not count on it.
+    pub fn near_saturation(&self, rate: f64, t: f64, g: f64) -> bool {
+        let mean = self.black_level_dn + rate * t * g;
+        mean + SATURATION_MARGIN_SIGMAS * self.sample_variance(rate, t, g).sqrt()
+            >= self.saturation_dn
     }
 }
 
@@ -577,8 +587,7 @@ fn merge_pixel(
         usable.clear();
         usable.extend(candidates.iter().copied().filter(|&j| {
             let Shot { t, g } = shots[j];
-            let mean = sensor.black_level_dn + gross * t * g;
-            mean + SATURATION_MARGIN_SIGMAS * sensor.sample_variance(gross, t, g).sqrt() < sat
+            !sensor.near_saturation(gross, t, g)
         }));
         if usable.is_empty() {
             // Even the shortest unclipped exposure is near saturation: it is

@@ -9,6 +9,7 @@ pub mod camera;
 pub mod clock;
 pub mod config;
 pub mod engine;
+pub mod exposure_plan;
 pub mod hdr;
 pub mod http;
 pub mod light;

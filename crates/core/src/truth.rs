@@ -165,6 +165,69 @@ pub fn noise_rel_rmse(material: &Session) -> Result<f64, TruthError> {
     Ok((variance / signal.max(f64::MIN_POSITIVE)).sqrt())
 }
 
+/// The material's HDR radiance against hw-sim's own radiance under each
+/// of its lit patterns, over the reported ROI: per pattern the relative
+/// RMSE of the HDR image against the truth (direct plus subsurface, less
+/// the truth under the black pattern, which the dark bracket takes away,
+/// in DN/s at unit gain through hw-sim's sensor factor `κ·V(x)/K`), and
+/// the median over the patterns. This is the HDR noise an exposure plan
+/// buys, measured against what the simulator computes itself.
+pub fn hdr_rel_rmse(material: &Session, sim: &hw_sim::Rig) -> Result<f64, TruthError> {
+    let rig = material.rig();
+    let sensor: crate::hdr::SensorModel =
+        rig.sensor_model_as(&material.dir().join(crate::session::MANIFEST_FILE))?;
+    let sc = &sim.config().sensor;
+    let raster = |id: &patterns::PatternId| -> Result<hw_sim::GreyRaster, TruthError> {
+        let img = patterns::render(
+            id,
+            rig.projector.width,
+            rig.projector.height,
+            rig.pattern_region,
+        )
+        .map_err(|e| TruthError::Images(e.to_string()))?;
+        Ok(hw_sim::GreyRaster {
+            width: img.width,
+            height: img.height,
+            data: img.data,
+        })
+    };
+    let total = |id: &patterns::PatternId| -> Result<hw_sim::SceneTruth, TruthError> {
+        sim.truth_for_raster(&raster(id)?)
+            .map_err(|e| TruthError::Images(e.to_string()))
+    };
+    let black = total(&patterns::PatternId::Black)?;
+    let mut per_pattern = Vec::new();
+    for id in patterns::material_sequence() {
+        let truth = total(&id)?;
+        let hdr = material.read_hdr(&id.to_string())?;
+        let y = hdr
+            .get("Y")
+            .ok_or_else(|| TruthError::Images(format!("hdr/{id}.exr lacks Y")))?;
+        let (roi, _) =
+            process::reported_in_image(rig, y.width, y.height).map_err(TruthError::Images)?;
+        let (mut got, mut want) = (Vec::new(), Vec::new());
+        for py in roi.y..roi.y + roi.height {
+            for px in roi.x..roi.x + roi.width {
+                // Sensor coordinates, then the truth's own index.
+                let (sx, sy) = (rig.roi.x + px, rig.roi.y + py);
+                let i = (sy - truth.roi.y) * truth.roi.width + (sx - truth.roi.x);
+                let radiance =
+                    |t: &hw_sim::SceneTruth| f64::from(t.direct[0][i] + t.subsurface[0][i]);
+                let factor = sc.electrons_per_s_per_radiance * sc.vignette(sx, sy)
+                    / sensor.conversion_gain_e_per_dn;
+                got.push(y.get(px, py));
+                want.push((factor * (radiance(&truth) - radiance(&black))) as f32);
+            }
+        }
+        per_pattern.push(rel_rmse(&got, &want));
+    }
+    per_pattern.sort_by(f64::total_cmp);
+    Ok(per_pattern
+        .get(per_pattern.len() / 2)
+        .copied()
+        .unwrap_or(f64::NAN))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

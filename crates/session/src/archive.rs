@@ -86,6 +86,7 @@ mod tests {
             created: chrono::Utc::now(),
             rig,
             plan: vec!["white".into()],
+            plan_exposures: None,
             replay_from: ReplayFrom::Raw,
             label: None,
             capture: None,

@@ -15,9 +15,13 @@ use serde::{Deserialize, Serialize};
 use std::collections::HashSet;
 use std::path::Path;
 
-/// The manifest format this build writes. It reads this one and
-/// [`FORMAT_VERSION_1`], which it migrates on read ([`migrate_from_1`]).
-pub const FORMAT_VERSION: u32 = 2;
+/// The manifest format this build writes. It reads this one,
+/// [`FORMAT_VERSION_2`] (the same but for `plan_exposures`, which it
+/// lacks) and [`FORMAT_VERSION_1`], which it migrates on read
+/// ([`migrate_from_1`]).
+pub const FORMAT_VERSION: u32 = 3;
+/// Every pattern took the whole bracket (no `plan_exposures`).
+pub const FORMAT_VERSION_2: u32 = 2;
 /// The first format: what a capture was started with lay in `extra`.
 pub const FORMAT_VERSION_1: u32 = 1;
 pub const MANIFEST_FILE: &str = "manifest.json";
@@ -237,6 +241,10 @@ pub struct CaptureRecord {
     /// format-1 session recorded none.
     #[serde(default)]
     pub estimate: bool,
+    /// Exposure of the metering frames an adaptive plan was chosen from,
+    /// seconds in all (they are not kept); absent for a fixed bracket.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub metering_exposure_s: Option<f64>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -259,8 +267,14 @@ pub struct Manifest {
     pub replay_from: ReplayFrom,
     pub rig: Rig,
     /// Pattern ids in capture order; each is taken at every exposure of the
-    /// bracket.
+    /// bracket, or at those `plan_exposures` names.
     pub plan: Vec<String>,
+    /// The exposures each pattern of `plan` takes (an adaptive plan): one
+    /// list per entry, indices into `rig.exposure_bracket_s`, increasing.
+    /// `None`: every pattern takes the whole bracket (the fixed bracket,
+    /// and every session before format 3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plan_exposures: Option<Vec<Vec<usize>>>,
     /// Free text the session was started with (the request's `label`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub label: Option<String>,
@@ -536,7 +550,50 @@ impl Manifest {
                 || format!("pattern {id:?} is planned twice"),
             )?;
         }
+        self.validate_plan_exposures(path)
+    }
+
+    fn validate_plan_exposures(&self, path: &Path) -> Result<()> {
+        let Some(lists) = &self.plan_exposures else {
+            return Ok(());
+        };
+        check(
+            path,
+            "plan_exposures",
+            lists.len() == self.plan.len(),
+            || {
+                format!(
+                    "has {} lists for the {} patterns of plan",
+                    lists.len(),
+                    self.plan.len()
+                )
+            },
+        )?;
+        let bracket = self.rig.exposure_bracket_s.len();
+        for (i, list) in lists.iter().enumerate() {
+            check(
+                path,
+                &format!("plan_exposures[{i}]"),
+                !list.is_empty()
+                    && list.windows(2).all(|w| w[0] < w[1])
+                    && list.iter().all(|&k| k < bracket),
+                || {
+                    format!(
+                        "{list:?} must be increasing indices into the {bracket} exposures of \
+                         rig.exposure_bracket_s, at least one"
+                    )
+                },
+            )?;
+        }
         Ok(())
+    }
+
+    /// The exposure indices plan entry `plan_index` takes.
+    pub fn exposures_of(&self, plan_index: usize) -> Vec<usize> {
+        match &self.plan_exposures {
+            Some(lists) => lists.get(plan_index).cloned().unwrap_or_default(),
+            None => (0..self.rig.exposure_bracket_s.len()).collect(),
+        }
     }
 
     /// The typed record of how the session was started: values JSON cannot
@@ -624,7 +681,8 @@ pub(crate) fn parse_manifest(path: &Path, bytes: &[u8]) -> Result<Manifest> {
             SessionError::field(path, field_path("", e.path()), e.inner().to_string())
         });
     }
-    if version != Some(u64::from(FORMAT_VERSION)) {
+    let known = [FORMAT_VERSION, FORMAT_VERSION_2].map(u64::from);
+    if !version.is_some_and(|v| known.contains(&v)) {
         return Err(SessionError::UnsupportedVersion {
             path: path.to_path_buf(),
             found: obj["format_version"].to_string(),
@@ -632,13 +690,17 @@ pub(crate) fn parse_manifest(path: &Path, bytes: &[u8]) -> Result<Manifest> {
         });
     }
     let mut de = serde_json::Deserializer::from_slice(bytes);
-    serde_path_to_error::deserialize(&mut de).map_err(|e| {
+    let mut manifest: Manifest = serde_path_to_error::deserialize(&mut de).map_err(|e| {
         let field = e.path().to_string();
         json_error(path, e.inner(), Some(field))
-    })
+    })?;
+    // Format 2 is format 3 with every pattern at the whole bracket, which
+    // an absent `plan_exposures` already says.
+    manifest.format_version = FORMAT_VERSION;
+    Ok(manifest)
 }
 
-/// A format-1 manifest as format 2. Format 1 kept what the service
+/// A format-1 manifest as the current format. Format 1 kept what the service
 /// started a capture with in `extra`: `label`, `settle_s`, `estimate` (the
 /// resolved settings, `null` for no estimate, absent in sessions from
 /// before it was recorded, which estimate with the config's settings) and a
@@ -838,6 +900,42 @@ mod tests {
         );
         assert_eq!(replay.capture, plate.capture);
         assert!(replay.extra.is_empty(), "{:?}", replay.extra);
+    }
+
+    #[test]
+    fn a_format_2_manifest_reads_as_every_pattern_at_the_whole_bracket() {
+        let mut m = format_1("sessions/mat-20261223T135854Z-b5304c01/manifest.json");
+        let path = Path::new("manifest.json");
+        let mut v = serde_json::to_value(&m).unwrap();
+        v["format_version"] = FORMAT_VERSION_2.into();
+        let two = parse_manifest(path, &serde_json::to_vec(&v).unwrap()).unwrap();
+        two.validate(path, None).unwrap();
+        assert_eq!(two.format_version, FORMAT_VERSION);
+        assert_eq!(two.plan_exposures, None);
+        let bracket = m.rig.exposure_bracket_s.len();
+        assert_eq!(two.exposures_of(3), (0..bracket).collect::<Vec<_>>());
+
+        // Format 3 records each pattern's exposures, checked against the
+        // plan and the bracket.
+        let mut lists = vec![vec![0]; m.plan.len()];
+        lists[1] = vec![bracket - 1];
+        m.plan_exposures = Some(lists.clone());
+        m.validate(path, None).unwrap();
+        assert_eq!(m.exposures_of(1), vec![bracket - 1]);
+        for (bad, why) in [
+            (vec![bracket], "an index past the bracket"),
+            (vec![], "no exposure"),
+        ] {
+            let mut b = m.clone();
+            let mut l = lists.clone();
+            l[2] = bad;
+            b.plan_exposures = Some(l);
+            let e = b.validate(path, None).unwrap_err().to_string();
+            assert!(e.contains("plan_exposures[2]"), "{why}: {e}");
+        }
+        m.plan_exposures = Some(vec![vec![0]]);
+        let e = m.validate(path, None).unwrap_err().to_string();
+        assert!(e.contains("plan_exposures"), "{e}");
     }
 
     /// `extra` of a format-1 material manifest, migrated.

@@ -72,6 +72,8 @@ pub struct SessionStart {
     pub created: DateTime<Utc>,
     pub rig: Rig,
     pub plan: Vec<String>,
+    /// See [`Manifest::plan_exposures`].
+    pub plan_exposures: Option<Vec<Vec<usize>>>,
     pub replay_from: ReplayFrom,
     pub label: Option<String>,
     pub capture: Option<CaptureRecord>,
@@ -374,19 +376,33 @@ impl Session {
     }
 
     /// Every frame the plan calls for, in capture order: each pattern of the
-    /// plan at each exposure of the bracket.
+    /// plan at each of its exposures.
     pub fn planned_frames(&self) -> Vec<PlannedFrame> {
-        let n = self.manifest.rig.exposure_bracket_s.len();
-        self.manifest
-            .plan
+        let m = &self.manifest;
+        m.plan
             .iter()
-            .flat_map(|p| {
-                (0..n).map(move |k| PlannedFrame {
+            .enumerate()
+            .flat_map(|(i, p)| {
+                m.exposures_of(i).into_iter().map(move |k| PlannedFrame {
                     pattern: p.clone(),
                     exposure_index: k,
                 })
             })
             .collect()
+    }
+
+    /// Seconds of exposure the capture's plan takes, the metering frames
+    /// an adaptive plan was chosen from included
+    /// (`capture.metering_exposure_s`).
+    pub fn planned_exposure_s(&self) -> f64 {
+        let m = &self.manifest;
+        let frames: f64 = self
+            .planned_frames()
+            .iter()
+            .filter_map(|f| m.rig.exposure_bracket_s.get(f.exposure_index))
+            .sum();
+        let metering = m.capture.as_ref().and_then(|c| c.metering_exposure_s);
+        frames + metering.unwrap_or(0.0)
     }
 
     /// Planned frames with no record yet, in capture order: what a resume
@@ -714,6 +730,7 @@ impl SessionWriter {
             replay_from: start.replay_from,
             rig: start.rig,
             plan: start.plan,
+            plan_exposures: start.plan_exposures,
             label: start.label,
             capture: start.capture,
             estimator: start.estimator,

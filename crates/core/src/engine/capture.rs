@@ -21,7 +21,7 @@
 //! capture sees the service only through a [`CaptureContext`].
 
 use super::job::{JobEvent, JobHandle, JobState, StopReason};
-use super::plan::{Plan, Step};
+use super::plan::{Bracketing, Plan, Step};
 use super::process::{self, ProcessError, Processor};
 use super::request::EstimatorParams;
 use crate::camera::{CameraError, RawFrame};
@@ -48,7 +48,9 @@ pub struct CaptureSpec {
     pub kind: SessionKind,
     pub session_id: String,
     pub reference: Option<String>,
+    /// The bracket, or the candidate ladder of an adaptive capture.
     pub exposures_s: Vec<f64>,
+    pub bracketing: Bracketing,
     pub settle_s: f64,
     /// `None`: the rig's own plate albedo.
     pub plate_albedo: Option<f64>,
@@ -141,7 +143,16 @@ async fn run_inner(
     spec: CaptureSpec,
 ) -> Result<JobState, EngineError> {
     let plan = Plan::for_capture(spec.kind, spec.exposures_s.clone(), spec.settle_s)?;
-    let writer = open_run(ctx, &spec, &plan, rig.template()).await?;
+    let (plan, metering_s) = match &spec.bracketing {
+        Bracketing::Fixed => (plan, None),
+        Bracketing::Recorded(brackets) => (plan.with_brackets(brackets.clone())?, None),
+        Bracketing::Adaptive(target) => {
+            rig.prepare(spec.kind).await?;
+            let metered = super::meter::adaptive_plan(ctx, rig, job, plan, target).await?;
+            (metered.plan, Some(metered.exposure_s))
+        }
+    };
+    let writer = open_run(ctx, &spec, &plan, metering_s, rig.template()).await?;
     let dir = writer.session().dir().to_path_buf();
     let outcome = capture_and_estimate(ctx, rig, job, spec, &plan, writer).await;
     if let Err(e) = &outcome {
@@ -152,9 +163,14 @@ async fn run_inner(
 
 /// The session's start record: the rig as this capture uses it, the plan,
 /// and how the capture was started (what a resume reads back).
-fn session_start(spec: &CaptureSpec, plan: &Plan, template: &session::Rig) -> SessionStart {
+fn session_start(
+    spec: &CaptureSpec,
+    plan: &Plan,
+    metering_s: Option<f64>,
+    template: &session::Rig,
+) -> SessionStart {
     let mut rig = template.clone();
-    rig.exposure_bracket_s = spec.exposures_s.clone();
+    rig.exposure_bracket_s = plan.exposures_s.clone();
     if let Some(a) = spec.plate_albedo {
         rig.plate_albedo = a;
     }
@@ -165,11 +181,13 @@ fn session_start(spec: &CaptureSpec, plan: &Plan, template: &session::Rig) -> Se
         created: Utc::now(),
         rig,
         plan: plan.all_patterns().map(PatternId::to_string).collect(),
+        plan_exposures: plan.recorded_brackets(),
         replay_from: ReplayFrom::Raw,
         label: spec.label.clone(),
         capture: Some(CaptureRecord {
             settle_s: spec.settle_s,
             estimate: spec.estimate.is_some(),
+            metering_exposure_s: metering_s,
         }),
         estimator: spec.estimate.clone(),
         replayed_from: None,
@@ -182,6 +200,7 @@ async fn open_run(
     ctx: &CaptureContext,
     spec: &CaptureSpec,
     plan: &Plan,
+    metering_s: Option<f64>,
     template: &session::Rig,
 ) -> Result<SessionWriter, EngineError> {
     let root = ctx.state_dir.clone();
@@ -194,7 +213,7 @@ async fn open_run(
         })
         .await??);
     }
-    let start = session_start(spec, plan, template);
+    let start = session_start(spec, plan, metering_s, template);
     Ok(blocking(move || SessionWriter::create(&root, start)).await??)
 }
 
@@ -349,7 +368,7 @@ pub async fn execute(
     steps: Vec<Step>,
     writer: SessionWriter,
 ) -> Result<(SessionWriter, StageResult), EngineError> {
-    let exposures = plan.exposures_s.len();
+    let exposures = plan.longest_bracket();
     let already = plan.frame_count() - steps.len();
     job.update(
         |s| {
@@ -369,7 +388,7 @@ pub async fn execute(
         writer,
         job: job.clone(),
         metrics: ctx.metrics.clone(),
-        exposures,
+        plan: plan.clone(),
         patterns_total: plan.pattern_count(),
         frames_total: plan.frame_count(),
         pending: HashMap::new(),
@@ -431,7 +450,7 @@ struct Recorder {
     writer: SessionWriter,
     job: Arc<JobHandle>,
     metrics: Arc<Metrics>,
-    exposures: usize,
+    plan: Plan,
     patterns_total: usize,
     frames_total: usize,
     /// Exposures recorded in this run of patterns whose bracket is not
@@ -484,6 +503,13 @@ impl Recorder {
 
     fn announce(&self, t: &Taken) {
         let step = &t.step;
+        // Which of its pattern's exposures this is (the adaptive plan
+        // takes a subset of the bracket).
+        let bracket = self.plan.bracket_of(&step.pattern);
+        let position = bracket
+            .iter()
+            .position(|&k| k == step.exposure_index)
+            .unwrap_or(step.exposure_index);
         self.job.keep_frame(Arc::new(t.frame.clone()));
         self.job.update(
             |s| {
@@ -499,8 +525,8 @@ impl Recorder {
                 pattern: step.pattern.to_string(),
                 pattern_index: step.pattern_index + 1,
                 patterns_total: self.patterns_total,
-                exposure_index: step.exposure_index + 1,
-                exposures: self.exposures,
+                exposure_index: position + 1,
+                exposures: bracket.len(),
                 exposure_s: step.exposure_s,
                 frames_done: t.frames_done,
                 frames_total: self.frames_total,
@@ -514,8 +540,10 @@ impl Recorder {
     fn bracket(&mut self, pattern: &PatternId) -> Result<Vec<RawFrame>, EngineError> {
         let mut got = self.pending.remove(pattern).unwrap_or_default();
         let name = pattern.to_string();
-        (0..self.exposures)
-            .map(|k| match got.iter().position(|(e, _)| *e == k) {
+        self.plan
+            .bracket_of(pattern)
+            .iter()
+            .map(|&k| match got.iter().position(|(e, _)| *e == k) {
                 Some(i) => Ok(got.swap_remove(i).1),
                 None => Ok(self.writer.session().read_raw(&name, k)?),
             })
@@ -646,7 +674,7 @@ async fn capture_pattern(
     Ok(None)
 }
 
-async fn take_frame(
+pub(super) async fn take_frame(
     ctx: &CaptureContext,
     rig: &mut Rig,
     job: &Arc<JobHandle>,

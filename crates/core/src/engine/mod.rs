@@ -26,6 +26,7 @@ pub mod capture;
 mod fixtures;
 pub mod job;
 pub mod live;
+mod meter;
 pub mod plan;
 pub mod process;
 pub mod reference;
@@ -391,12 +392,35 @@ impl Service {
             session_id: id,
             reference: None,
             exposures_s: bracket,
+            bracketing: plan::Bracketing::Fixed,
             settle_s: settle,
             plate_albedo: req.plate_albedo,
             label: req.label,
             estimate: None,
             resume: false,
         }))
+    }
+
+    /// A material scan's bracket and how its patterns take it: the
+    /// reference's bracket for each (`capture.bracket = "fixed"`, or a
+    /// request that names its bracket), or the adaptive ladder, inside the
+    /// camera's range, to choose from.
+    fn material_bracket(
+        &self,
+        reference: &session::Manifest,
+        bracket_requested: bool,
+    ) -> (Vec<f64>, plan::Bracketing) {
+        let c = &self.config.capture;
+        match c.bracket {
+            crate::config::BracketMode::Adaptive if !bracket_requested => (
+                c.adaptive.ladder(self.exposure_range),
+                plan::Bracketing::Adaptive(c.adaptive.target()),
+            ),
+            _ => (
+                reference.rig.exposure_bracket_s.clone(),
+                plan::Bracketing::Fixed,
+            ),
+        }
     }
 
     /// Start a material scan against a compatible reference.
@@ -420,7 +444,7 @@ impl Service {
                 req.exposures_s.as_deref(),
                 estimate.as_ref().map(|p| p.input),
             )?;
-            let bracket = reference.rig.exposure_bracket_s.clone();
+            let (bracket, bracketing) = s.material_bracket(&reference, req.exposures_s.is_some());
             request::check_bracket_fits(&bracket, s.exposure_range)?;
             let id = session::new_session_id(SessionKind::Material, Utc::now());
             s.claim_rig(&id)?;
@@ -429,6 +453,7 @@ impl Service {
                 session_id: id,
                 reference: Some(reference.id),
                 exposures_s: bracket,
+                bracketing,
                 settle_s: settle,
                 plate_albedo: Some(reference.rig.plate_albedo),
                 label: req.label,

@@ -17,8 +17,13 @@ pub struct SeparationGroup {
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Plan {
-    /// Exposure bracket, seconds, shortest first.
+    /// Exposure bracket, seconds, shortest first: every exposure a pattern
+    /// may take; exposure index k is entry k.
     pub exposures_s: Vec<f64>,
+    /// The exposure indices each pattern takes, dark first
+    /// ([`Plan::all_patterns`] order), increasing: the whole bracket for
+    /// each (the fixed bracket) unless [`Plan::with_brackets`] chose.
+    pub brackets: Vec<Vec<usize>>,
     /// Wait after each pattern change, seconds.
     pub settle_s: f64,
     /// The all-black pattern captured first (the dark bracket).
@@ -27,6 +32,22 @@ pub struct Plan {
     pub patterns: Vec<PatternId>,
     /// How the lit patterns group for separation (material scans only).
     pub separation: Vec<SeparationGroup>,
+}
+
+/// How a capture's patterns get their exposures.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Bracketing {
+    /// Every pattern at every exposure of the bracket (the paper's).
+    Fixed,
+    /// Each lit pattern metered with one frame at the bracket's shortest
+    /// exposure, then given the subset of the bracket (the candidate
+    /// ladder) that reaches the target in the least time
+    /// ([`crate::exposure_plan::choose`]); chosen before the session is
+    /// created, so it is recorded before the first frame.
+    Adaptive(crate::exposure_plan::SnrTarget),
+    /// The per-pattern exposures a session recorded, in
+    /// [`Plan::all_patterns`] order (a resume of an adaptive capture).
+    Recorded(Vec<Vec<usize>>),
 }
 
 /// One frame to take.
@@ -52,6 +73,14 @@ pub enum PlanError {
     NotAPattern(#[from] patterns::PatternIdError),
     #[error("a plan needs at least one exposure")]
     NoExposure,
+    #[error("the exposures of pattern {pattern}, {exposures:?}, {why}")]
+    Bracket {
+        pattern: String,
+        exposures: Vec<usize>,
+        why: String,
+    },
+    #[error("{got} exposure lists for the {expected} patterns of the plan")]
+    BracketCount { expected: usize, got: usize },
 }
 
 impl Plan {
@@ -81,7 +110,9 @@ impl Plan {
                 }
             }
         }
+        let whole: Vec<usize> = (0..exposures_s.len()).collect();
         Ok(Plan {
+            brackets: vec![whole; 1 + patterns.len()],
             exposures_s,
             settle_s,
             dark,
@@ -118,6 +149,83 @@ impl Plan {
         }
     }
 
+    /// This plan with each pattern (dark first) taking the exposure
+    /// indices `brackets` names: increasing, inside the bracket, and the
+    /// dark pattern's covering every lit pattern's (each merge subtracts
+    /// the dark frame of the same exposure).
+    pub fn with_brackets(mut self, brackets: Vec<Vec<usize>>) -> Result<Plan, PlanError> {
+        if brackets.len() != self.pattern_count() {
+            return Err(PlanError::BracketCount {
+                expected: self.pattern_count(),
+                got: brackets.len(),
+            });
+        }
+        let n = self.exposures_s.len();
+        for (pattern, b) in self.all_patterns().zip(&brackets) {
+            let bad = |why: &str| PlanError::Bracket {
+                pattern: pattern.to_string(),
+                exposures: b.clone(),
+                why: why.into(),
+            };
+            if b.is_empty() || !b.windows(2).all(|w| w[0] < w[1]) || b.iter().any(|&k| k >= n) {
+                return Err(bad(&format!(
+                    "must be increasing indices into the {n} exposures, at least one"
+                )));
+            }
+            if b.iter().any(|k| !brackets[0].contains(k)) {
+                return Err(bad("include one the dark pattern does not take"));
+            }
+        }
+        self.brackets = brackets;
+        Ok(self)
+    }
+
+    /// This plan with the exposures a session recorded (`plan_exposures`,
+    /// one list per entry of its pattern list `names`); unchanged where it
+    /// recorded none (the fixed bracket).
+    pub fn with_recorded(
+        self,
+        names: &[String],
+        recorded: Option<&Vec<Vec<usize>>>,
+    ) -> Result<Plan, PlanError> {
+        let Some(lists) = recorded else {
+            return Ok(self);
+        };
+        let brackets = self
+            .all_patterns()
+            .map(|p| {
+                let name = p.to_string();
+                names
+                    .iter()
+                    .position(|n| *n == name)
+                    .and_then(|i| lists.get(i).cloned())
+                    .unwrap_or_default()
+            })
+            .collect();
+        self.with_brackets(brackets)
+    }
+
+    /// The per-pattern exposures as a session records them
+    /// (`plan_exposures`): `None` for the fixed bracket.
+    pub fn recorded_brackets(&self) -> Option<Vec<Vec<usize>>> {
+        let whole: Vec<usize> = (0..self.exposures_s.len()).collect();
+        (!self.brackets.iter().all(|b| *b == whole)).then(|| self.brackets.clone())
+    }
+
+    /// The exposure indices `pattern` takes (none for a pattern the plan
+    /// does not hold).
+    pub fn bracket_of(&self, pattern: &PatternId) -> &[usize] {
+        self.all_patterns()
+            .position(|p| p == pattern)
+            .and_then(|i| self.brackets.get(i))
+            .map_or(&[], Vec::as_slice)
+    }
+
+    /// Most exposures any pattern takes.
+    pub fn longest_bracket(&self) -> usize {
+        self.brackets.iter().map(Vec::len).max().unwrap_or(0)
+    }
+
     /// Dark first, then the lit patterns.
     pub fn all_patterns(&self) -> impl Iterator<Item = &PatternId> {
         std::iter::once(&self.dark).chain(&self.patterns)
@@ -128,24 +236,22 @@ impl Plan {
     }
 
     pub fn frame_count(&self) -> usize {
-        self.pattern_count() * self.exposures_s.len()
+        self.brackets.iter().map(Vec::len).sum()
     }
 
     /// Every step, pattern-major (all exposures of a pattern are taken
     /// while it is on screen).
     pub fn steps(&self) -> Vec<Step> {
         self.all_patterns()
+            .zip(&self.brackets)
             .enumerate()
-            .flat_map(|(pi, p)| {
-                self.exposures_s
-                    .iter()
-                    .enumerate()
-                    .map(move |(ei, &e)| Step {
-                        pattern_index: pi,
-                        pattern: *p,
-                        exposure_index: ei,
-                        exposure_s: e,
-                    })
+            .flat_map(|(pi, (p, bracket))| {
+                bracket.iter().map(move |&ei| Step {
+                    pattern_index: pi,
+                    pattern: *p,
+                    exposure_index: ei,
+                    exposure_s: self.exposures_s[ei],
+                })
             })
             .collect()
     }
@@ -285,6 +391,37 @@ mod tests {
             let estimation = g.estimation.estimation();
             assert!(g.shifts.iter().all(|s| s.estimation() == estimation));
         }
+    }
+
+    #[test]
+    fn per_pattern_brackets_take_only_their_exposures() {
+        let p = plan();
+        let mut b = vec![vec![0, 1, 2]; p.pattern_count()];
+        b[1] = vec![2];
+        b[2] = vec![0, 1];
+        let q = p.clone().with_brackets(b.clone()).unwrap();
+        let steps = q.steps();
+        assert_eq!(q.frame_count(), 27 - 2 - 1);
+        assert_eq!(steps.len(), q.frame_count());
+        assert_eq!(
+            (steps[3].pattern, steps[3].exposure_index),
+            (p.patterns[0], 2)
+        );
+        assert_eq!(steps[3].exposure_s, 2.0);
+        assert_eq!(q.bracket_of(&p.patterns[1]), &[0, 1]);
+        assert_eq!(q.recorded_brackets(), Some(b.clone()));
+        assert_eq!(p.recorded_brackets(), None);
+        // The dark pattern covers what the others take.
+        b[0] = vec![0, 1];
+        let e = p.clone().with_brackets(b.clone()).unwrap_err();
+        assert!(e.to_string().contains("dark"), "{e}");
+        b[0] = vec![0, 1, 2];
+        b[3] = vec![1, 0];
+        assert!(p.clone().with_brackets(b).is_err());
+        assert!(matches!(
+            p.with_brackets(vec![vec![0]]),
+            Err(PlanError::BracketCount { got: 1, .. })
+        ));
     }
 
     fn group_count(p: &Plan) -> usize {

@@ -233,14 +233,31 @@ impl Processor {
 
     /// The dark bracket: taken in this run (given to [`Processor::add`]
     /// first, as the plan starts with it), else recorded by an earlier one.
+    /// Its frames come in the order of the dark pattern's exposures.
     fn dark(&mut self) -> Result<&[RawFrame], ProcessError> {
         if self.dark.is_none() {
-            let frames = (0..self.plan.exposures_s.len())
-                .map(|k| self.session.read_raw(&self.plan.dark.to_string(), k))
+            let frames = self
+                .plan
+                .bracket_of(&self.plan.dark)
+                .iter()
+                .map(|&k| self.session.read_raw(&self.plan.dark.to_string(), k))
                 .collect::<Result<Vec<_>, _>>()?;
             self.dark = Some(frames);
         }
         Ok(self.dark.as_deref().unwrap_or(&[]))
+    }
+
+    /// The dark frames of the exposures `pattern` takes, in its order.
+    fn dark_for(&mut self, pattern: &PatternId) -> Result<Vec<RawFrame>, ProcessError> {
+        let plan = self.plan.clone();
+        let dark_exposures = plan.bracket_of(&plan.dark);
+        let dark = self.dark()?;
+        Ok(plan
+            .bracket_of(pattern)
+            .iter()
+            .filter_map(|k| dark_exposures.iter().position(|d| d == k))
+            .filter_map(|i| dark.get(i).cloned())
+            .collect())
     }
 
     /// Merge the full bracket of `pattern` (and separate its group when it
@@ -263,7 +280,7 @@ impl Processor {
                 ),
             });
         };
-        let dark = self.dark()?.to_vec();
+        let dark = self.dark_for(pattern)?;
         let img =
             hdr::merge(&frames, Some(&dark), &sensor).map_err(|source| ProcessError::Hdr {
                 pattern: pattern.to_string(),
@@ -311,7 +328,7 @@ impl Processor {
                 Some(img) => four.push(img),
                 None => four.push(hdr_from_planes(
                     &self.session.read_hdr(&s.to_string())?,
-                    self.plan.exposures_s.len(),
+                    self.plan.bracket_of(s).len(),
                 )),
             }
         }
@@ -336,20 +353,27 @@ impl Processor {
     /// four HDR images exist without the separated one. Returns what was
     /// stored, like [`Processor::add`].
     pub fn catch_up(&mut self) -> Result<Vec<(String, &'static str)>, ProcessError> {
-        let exposures = self.plan.exposures_s.len();
+        let plan = self.plan.clone();
         let session = self.session.clone();
-        let recorded = |p: &str| (0..exposures).all(|k| session.frame(p, k).is_some());
-        if !recorded(&self.plan.dark.to_string()) {
+        let recorded = |p: &PatternId| {
+            let name = p.to_string();
+            plan.bracket_of(p)
+                .iter()
+                .all(|&k| session.frame(&name, k).is_some())
+        };
+        if !recorded(&plan.dark) {
             return Ok(Vec::new());
         }
         let mut done = Vec::new();
-        for id in self.plan.patterns.clone() {
+        for id in plan.patterns.clone() {
             let p = id.to_string();
-            if session.has_hdr(&p) || !recorded(&p) {
+            if session.has_hdr(&p) || !recorded(&id) {
                 continue;
             }
-            let frames = (0..exposures)
-                .map(|k| session.read_raw(&p, k))
+            let frames = plan
+                .bracket_of(&id)
+                .iter()
+                .map(|&k| session.read_raw(&p, k))
                 .collect::<Result<Vec<_>, _>>()?;
             done.extend(self.add(&id, frames)?);
         }
@@ -364,7 +388,10 @@ impl Processor {
             {
                 continue;
             }
-            let img = hdr_from_planes(&session.read_hdr(&last.to_string())?, exposures);
+            let img = hdr_from_planes(
+                &session.read_hdr(&last.to_string())?,
+                plan.bracket_of(last).len(),
+            );
             done.extend(self.add_hdr(last, img, false)?);
         }
         Ok(done)

@@ -192,7 +192,8 @@ pub fn plan_of(session: &Session) -> Result<Plan, PlanError> {
         dark,
         patterns,
         groups,
-    )
+    )?
+    .with_recorded(&m.plan, m.plan_exposures.as_ref())
 }
 
 /// Bitwise equality of two planes (NaN equal to the same NaN).
@@ -253,6 +254,7 @@ fn start_for(
         created: m.created,
         rig: m.rig.clone(),
         plan: m.plan.clone(),
+        plan_exposures: m.plan_exposures.clone(),
         replay_from,
         label: m.label.clone(),
         capture: m.capture.clone(),
@@ -358,13 +360,14 @@ fn replay_into(
 ) -> Result<(), StepError> {
     let mut processor =
         Processor::with_sensor(plan.clone(), writer.images(), writer.session(), sensor);
-    let bracket_len = plan.exposures_s.len();
     match src.manifest().replay_from {
         ReplayFrom::Raw => {
             for pattern in plan.all_patterns() {
                 let name = pattern.to_string();
-                let frames = (0..bracket_len)
-                    .map(|k| src.read_raw(&name, k))
+                let frames = plan
+                    .bracket_of(pattern)
+                    .iter()
+                    .map(|&k| src.read_raw(&name, k))
                     .collect::<Result<Vec<_>, _>>()
                     .map_err(|source| StepError::RawBracket {
                         pattern: name.clone(),
@@ -380,7 +383,11 @@ fn replay_into(
                     pattern: name.clone(),
                     source: Box::new(source),
                 })?;
-                processor.add_hdr(pattern, hdr_from_planes(&planes, bracket_len), true)?;
+                processor.add_hdr(
+                    pattern,
+                    hdr_from_planes(&planes, plan.bracket_of(pattern).len()),
+                    true,
+                )?;
             }
         }
         ReplayFrom::Separated => copy_separated(src, writer)?,

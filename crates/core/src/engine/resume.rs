@@ -7,7 +7,7 @@
 //! with, so it ends like an uninterrupted capture.
 
 use super::capture::CaptureSpec;
-use super::plan::Plan;
+use super::plan::{Bracketing, Plan};
 use super::reference::{self, Candidate};
 use super::request::{EstimatorParams, EstimatorSettings, ResumeRequest};
 use crate::config::{Config, ConfigError};
@@ -87,6 +87,10 @@ pub fn resume_spec(
         session_id: m.id.clone(),
         reference,
         exposures_s: bracket,
+        bracketing: match &m.plan_exposures {
+            Some(recorded) => Bracketing::Recorded(recorded.clone()),
+            None => Bracketing::Fixed,
+        },
         settle_s,
         plate_albedo: Some(m.rig.plate_albedo),
         label: m.label.clone(),
@@ -150,7 +154,13 @@ fn checked_reference(
     };
     let use_ = reference::Use {
         rig: template,
-        bracket: Some(&facts.manifest.rig.exposure_bracket_s),
+        // A fixed bracket is the reference's; an adaptive one its own
+        // ladder, which no reference needs to share.
+        bracket: facts
+            .manifest
+            .plan_exposures
+            .is_none()
+            .then_some(facts.manifest.rig.exposure_bracket_s.as_slice()),
         input: estimate.as_ref().map(|p| p.input),
     };
     reference::check(candidate, &use_).map_err(|why| Refusal::Incompatible {

@@ -1,0 +1,82 @@
+//! The metering pass of an adaptive capture: each lit pattern shown and
+//! taken once at the bracket's shortest exposure, its light rates handed to
+//! the planner (`exposure_plan`), the chosen exposures put in the plan.
+//! It runs before the session exists, so the session records the plan
+//! before its first frame and a resume or a replay reads it back as it was
+//! chosen. The metering frames are not kept; their total exposure is.
+
+use super::capture::{take_frame, CaptureContext, EngineError};
+use super::job::JobHandle;
+use super::plan::{Plan, Step};
+use crate::exposure_plan::{self, SnrTarget};
+use crate::hdr::SensorModel;
+use crate::rig::Rig;
+use std::path::Path;
+use std::sync::Arc;
+
+/// An adaptive plan and what metering it cost.
+pub struct Metered {
+    pub plan: Plan,
+    /// Exposure of the metering frames, seconds in all.
+    pub exposure_s: f64,
+}
+
+/// `plan` (a fixed plan over the candidate ladder) with each lit pattern's
+/// exposures chosen from a metering frame, and the dark pattern's the union
+/// of theirs.
+pub async fn adaptive_plan(
+    ctx: &CaptureContext,
+    rig: &mut Rig,
+    job: &Arc<JobHandle>,
+    plan: Plan,
+    target: &SnrTarget,
+) -> Result<Metered, EngineError> {
+    let template = rig.template().clone();
+    let sensor: SensorModel = template
+        .sensor_model_as(Path::new("rig.sensor_model"))
+        .map_err(EngineError::Session)?;
+    let gain = template.gain;
+    let meter_s = plan.exposures_s[0];
+    let mut lit = Vec::with_capacity(plan.patterns.len());
+    for (i, pattern) in plan.patterns.iter().enumerate() {
+        rig.show(*pattern, plan.settle_s)
+            .await
+            .map_err(|why| EngineError::Projector {
+                pattern: pattern.to_string(),
+                why,
+            })?;
+        let step = Step {
+            pattern_index: i + 1,
+            pattern: *pattern,
+            exposure_index: 0,
+            exposure_s: meter_s,
+        };
+        let frame = take_frame(ctx, rig, job, &step).await?;
+        let (t, g) = (frame.meta.exposure_s, frame.meta.gain);
+        let rates: Vec<f32> = frame
+            .pixels
+            .iter()
+            .map(|&raw| exposure_plan::metered_rate(&sensor, raw, t, g))
+            .collect();
+        let choice = exposure_plan::choose(&sensor, gain, &plan.exposures_s, &rates, target)
+            .map_err(|e| EngineError::Internal(format!("planning {pattern}'s exposures: {e}")))?;
+        if !choice.reached {
+            tracing::warn!(%pattern, snr = target.snr, "no exposures reach the SNR target; taking every candidate");
+        }
+        lit.push(choice.exposures);
+    }
+    let mut dark: Vec<usize> = lit.iter().flatten().copied().collect();
+    dark.sort_unstable();
+    dark.dedup();
+    let mut brackets = vec![dark];
+    brackets.extend(lit);
+    let exposure_s = meter_s * plan.patterns.len() as f64;
+    let plan = plan.with_brackets(brackets)?;
+    tracing::info!(
+        frames = plan.frame_count(),
+        exposure_s = plan.steps().iter().map(|s| s.exposure_s).sum::<f64>(),
+        metering_s = exposure_s,
+        "adaptive exposures chosen"
+    );
+    Ok(Metered { plan, exposure_s })
+}

@@ -1,0 +1,406 @@
+//! Noise-optimal exposures for one pattern (Hasinoff, Durand and Freeman,
+//! "Noise-optimal capture for high dynamic range photography", CVPR 2010):
+//! from what a pixel's light rate is predicted to be (a metering frame),
+//! choose the subset of a ladder of candidate exposures with the least
+//! total exposure time whose HDR merge reaches a target signal-to-noise
+//! ratio over the region (RMS radiance over RMS noise), leaving no more
+//! than a given fraction of its pixels without a usable sample.
+//!
+//! Pure: radiances in, exposure indices out. The noise model and the
+//! saturation rule are the merge's own (`hdr::SensorModel`), so a plan
+//! counts on exactly the samples the merge will weigh. Docs:
+//! `docs/hdr-and-separation.md`, "Adaptive exposures".
+
+use crate::hdr::SensorModel;
+use serde::{Deserialize, Serialize};
+
+/// What a plan must reach.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SnrTarget {
+    /// Signal-to-noise ratio of the merged radiance over the region:
+    /// `sqrt(Σ R² / Σ Var R)` over its pixels, the inverse of the relative
+    /// RMSE the HDR image will have.
+    pub snr: f64,
+    /// Fraction of the region's pixels that may be left with no usable
+    /// sample (saturated at every chosen exposure), in [0, 1); they are
+    /// left out of the SNR.
+    pub saturated_fraction: f64,
+}
+
+/// The exposures chosen for one pattern.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Choice {
+    /// Indices into the candidates, shortest first.
+    pub exposures: Vec<usize>,
+    /// Whether the target is reached; when no subset reaches it this is
+    /// `false` and `exposures` is every candidate (the most SNR there is).
+    pub reached: bool,
+}
+
+/// Radiance quantiles a plan is evaluated at: the region's distribution at
+/// 1/64 resolution, so the search costs the same for any region size.
+const QUANTILES: usize = 65;
+
+/// Most candidates: the search is over subsets (2^n of them).
+pub const MAX_CANDIDATES: usize = 16;
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ExposurePlanError {
+    #[error("an exposure ladder needs 1 to {MAX_CANDIDATES} exposures, got {0}")]
+    CandidateCount(usize),
+    #[error("the exposure candidates must be finite, positive and increasing: {0:?}")]
+    Candidates(Vec<f64>),
+    #[error("the SNR target needs snr > 0 and saturated_fraction in [0, 1), got {snr} and {saturated_fraction}")]
+    Target { snr: f64, saturated_fraction: f64 },
+    #[error("no radiance to plan for: the metered region is empty")]
+    NoPixels,
+}
+
+/// The geometric ladder of candidate exposures from `shortest_s` to at
+/// most `longest_s`, each `ratio` times the one before, kept inside the
+/// camera's exposure range `camera_s` (where it reports one).
+pub fn ladder(
+    shortest_s: f64,
+    longest_s: f64,
+    ratio: f64,
+    camera_s: Option<(f64, f64)>,
+) -> Vec<f64> {
+    let (lo, hi) = camera_s.unwrap_or((0.0, f64::INFINITY));
+    let (first, last) = (shortest_s.max(lo), longest_s.min(hi));
+    if !(first.is_finite() && first > 0.0 && ratio > 1.0 && first <= last) {
+        return Vec::new();
+    }
+    let mut out = Vec::new();
+    let mut t = first;
+    // A hair of tolerance keeps `longest_s` itself when the ratio lands on it.
+    while t <= last * (1.0 + 1e-9) && out.len() < MAX_CANDIDATES {
+        out.push(t.min(last));
+        t *= ratio;
+    }
+    out
+}
+
+/// The exposures (indices into `candidates_s`, increasing) with the least
+/// total time whose merge of pixels of light rates `radiance` (DN/s at
+/// unit gain, the HDR images' unit) reaches `target.snr` over the region,
+/// with at most `target.saturated_fraction` of the pixels left without a
+/// usable sample; frames at gain `gain`, a dark frame subtracted from
+/// each. A sample predicted near saturation counts for nothing, as in the
+/// merge. Ties in time go to fewer frames, then to the earlier subset.
+pub fn choose(
+    sensor: &SensorModel,
+    gain: f64,
+    candidates_s: &[f64],
+    radiance: &[f32],
+    target: &SnrTarget,
+) -> Result<Choice, ExposurePlanError> {
+    check(candidates_s, radiance, target)?;
+    let rates = quantiles(radiance);
+    let n = candidates_s.len();
+    // Inverse variance of each candidate's estimate at each quantile; zero
+    // where the sample would be near saturation.
+    let info: Vec<Vec<f64>> = candidates_s
+        .iter()
+        .map(|&t| {
+            rates
+                .iter()
+                .map(|&r| {
+                    if sensor.near_saturation(r, t, gain) {
+                        return 0.0;
+                    }
+                    let var_dn =
+                        sensor.sample_variance(r, t, gain) + sensor.sample_variance(0.0, t, gain);
+                    (t * gain) * (t * gain) / var_dn
+                })
+                .collect()
+        })
+        .collect();
+    // Each subset's inverse variances, built from the subset without its
+    // lowest exposure: one addition per quantile and subset.
+    let q = rates.len();
+    let mut weight = vec![0.0f64; (1usize << n) * q];
+    for subset in 1usize..1 << n {
+        let low = subset.trailing_zeros() as usize;
+        let rest = subset & (subset - 1);
+        for i in 0..q {
+            weight[subset * q + i] = weight[rest * q + i] + info[low][i];
+        }
+    }
+    let allowed = ((target.saturated_fraction * q as f64).floor() as usize).min(q);
+    let reaches = |subset: usize| {
+        let w = &weight[subset * q..(subset + 1) * q];
+        let dead = w.iter().filter(|&&w| w <= 0.0).count();
+        let (signal, noise) = rates
+            .iter()
+            .zip(w)
+            .filter(|(_, &w)| w > 0.0)
+            .fold((0.0, 0.0), |(s, v), (&r, &w)| (s + r * r, v + 1.0 / w));
+        dead <= allowed && signal >= target.snr * target.snr * noise
+    };
+    let mut subsets: Vec<(f64, u32, usize)> = (1usize..1 << n)
+        .map(|s| {
+            let time: f64 = bits(s as u32).map(|j| candidates_s[j]).sum();
+            (time, s.count_ones(), s)
+        })
+        .collect();
+    subsets.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+    let found = subsets.iter().find(|(_, _, s)| reaches(*s));
+    Ok(match found {
+        Some(&(_, _, s)) => Choice {
+            exposures: bits(s as u32).collect(),
+            reached: true,
+        },
+        None => Choice {
+            exposures: (0..n).collect(),
+            reached: false,
+        },
+    })
+}
+
+fn check(
+    candidates_s: &[f64],
+    radiance: &[f32],
+    target: &SnrTarget,
+) -> Result<(), ExposurePlanError> {
+    if candidates_s.is_empty() || candidates_s.len() > MAX_CANDIDATES {
+        return Err(ExposurePlanError::CandidateCount(candidates_s.len()));
+    }
+    let increasing = candidates_s.windows(2).all(|w| w[0] < w[1]);
+    if !increasing || !candidates_s.iter().all(|t| t.is_finite() && *t > 0.0) {
+        return Err(ExposurePlanError::Candidates(candidates_s.to_vec()));
+    }
+    if !(target.snr > 0.0
+        && target.snr.is_finite()
+        && (0.0..1.0).contains(&target.saturated_fraction))
+    {
+        return Err(ExposurePlanError::Target {
+            snr: target.snr,
+            saturated_fraction: target.saturated_fraction,
+        });
+    }
+    if radiance.is_empty() {
+        return Err(ExposurePlanError::NoPixels);
+    }
+    Ok(())
+}
+
+/// The indices of the set bits of `subset`, lowest first.
+fn bits(subset: u32) -> impl Iterator<Item = usize> {
+    let mut rest = subset;
+    std::iter::from_fn(move || {
+        (rest != 0).then(|| {
+            let j = rest.trailing_zeros() as usize;
+            rest &= rest - 1;
+            j
+        })
+    })
+}
+
+/// [`QUANTILES`] evenly spaced order statistics of `radiance` (its values
+/// themselves when there are fewer); a non-finite value counts as the
+/// brightest, so it stays unreachable rather than vanishing.
+fn quantiles(radiance: &[f32]) -> Vec<f64> {
+    let mut sorted: Vec<f64> = radiance
+        .iter()
+        .map(|&r| {
+            if r.is_nan() {
+                f64::INFINITY
+            } else {
+                f64::from(r)
+            }
+        })
+        .collect();
+    sorted.sort_by(f64::total_cmp);
+    if sorted.len() <= QUANTILES {
+        return sorted;
+    }
+    let last = sorted.len() - 1;
+    (0..QUANTILES)
+        .map(|q| sorted[q * last / (QUANTILES - 1)])
+        .collect()
+}
+
+/// A pixel's light rate (DN/s at unit gain) from one metering frame's
+/// sample `raw`, exposed `t` s at gain `g`, its black level subtracted;
+/// a sample at saturation counts as brighter than any candidate can hold.
+pub fn metered_rate(sensor: &SensorModel, raw: u16, t: f64, g: f64) -> f32 {
+    if f64::from(raw) >= sensor.saturation_dn {
+        return f32::INFINITY;
+    }
+    ((f64::from(raw) - sensor.black_level_dn).max(0.0) / (t * g)) as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Shot noise only (no read noise, no quantisation to speak of): the
+    /// SNR² of a pixel is the electrons it collected in its usable frames,
+    /// which makes the right answers easy to derive by hand.
+    fn shot_only() -> SensorModel {
+        SensorModel {
+            black_level_dn: 0.0,
+            saturation_dn: 1e12,
+            conversion_gain_e_per_dn: 1.0,
+            read_noise_e: 0.0,
+        }
+    }
+
+    fn target(snr: f64) -> SnrTarget {
+        SnrTarget {
+            snr,
+            saturated_fraction: 0.0,
+        }
+    }
+
+    /// With every pixel alike the region's SNR is a pixel's: SNR² = R·Σt
+    /// (electrons, K = 1) less a hair for the quantisation (1/12 DN² per
+    /// sample and per dark), so the targets sit just below the round
+    /// figures (29.9 for 30) and the hair does not decide.
+    #[test]
+    fn the_least_total_time_that_reaches_the_target_is_chosen() {
+        let candidates = [1.0, 2.0, 4.0, 8.0];
+        // 100 DN/s: SNR 30 needs Σt >= 9 s: {1, 8} (9 s) beats {2, 8}
+        // (10 s) and {1, 2, 8} (11 s); no subset of less time reaches 9 s
+        // ({4, 2, 1} is 7 s, {8} 8 s).
+        let c = choose(&shot_only(), 1.0, &candidates, &[100.0; 4], &target(29.9)).unwrap();
+        assert_eq!(c.exposures, vec![0, 3]);
+        assert!(c.reached);
+        // SNR 20 needs Σt >= 4 s: the single 4 s frame; {1, 2} has 3 s.
+        let c = choose(&shot_only(), 1.0, &candidates, &[100.0; 4], &target(19.9)).unwrap();
+        assert_eq!(c.exposures, vec![2]);
+    }
+
+    #[test]
+    fn darker_patterns_get_longer_exposures() {
+        let candidates = [0.25, 0.5, 1.0, 2.0, 4.0];
+        let time = |rate: f32| -> f64 {
+            let c = choose(&shot_only(), 1.0, &candidates, &[rate; 16], &target(19.9)).unwrap();
+            assert!(c.reached);
+            c.exposures.iter().map(|&j| candidates[j]).sum()
+        };
+        // SNR 20 needs 400 electrons: 400 DN/s in 1 s, 100 DN/s in 4 s.
+        assert_eq!(time(400.0), 1.0);
+        assert_eq!(time(200.0), 2.0);
+        assert_eq!(time(100.0), 4.0);
+    }
+
+    #[test]
+    fn gain_scales_the_light_rate_at_the_sensor() {
+        // At gain 2, 100 DN/s at unit gain is 200 DN/s read out, but
+        // still 100 electrons per second: the same plan in time.
+        let candidates = [1.0, 2.0, 4.0];
+        let c1 = choose(&shot_only(), 1.0, &candidates, &[100.0], &target(19.9)).unwrap();
+        let c2 = choose(&shot_only(), 2.0, &candidates, &[100.0], &target(19.9)).unwrap();
+        assert_eq!(c1.exposures, vec![2]);
+        assert_eq!(c1.exposures, c2.exposures);
+    }
+
+    #[test]
+    fn exposures_near_saturation_are_not_counted() {
+        // Saturation at 950 DN, K = 1, 100 DN/s; SNR 30 needs 9 s of
+        // usable exposure (894 electrons at 29.9). A 9 s frame holds 900 DN
+        // and its 3σ (90) reach past 950: it would be the cheapest (9 s)
+        // but counts for nothing, so 4.5 + 4.6 s (460 + 64 DN, 9.1 s) it
+        // is.
+        let sensor = SensorModel {
+            saturation_dn: 950.0,
+            ..shot_only()
+        };
+        let c = choose(&sensor, 1.0, &[4.5, 4.6, 9.0], &[100.0], &target(29.9)).unwrap();
+        assert_eq!((c.exposures, c.reached), (vec![0, 1], true));
+        // Without saturation the 9 s frame alone.
+        let c = choose(&shot_only(), 1.0, &[4.5, 4.6, 9.0], &[100.0], &target(29.9)).unwrap();
+        assert_eq!(c.exposures, vec![2]);
+    }
+
+    #[test]
+    fn the_region_snr_weighs_pixels_by_their_signal() {
+        // A bright pixel (300 DN/s) and a dark one (10 DN/s), target 24:
+        // SNR² = (300² + 10²) / (300/T_b + 10/T_d) must reach 576, so the
+        // noise may add up to 156.4 (DN/s)². {1 s}: 310, short; {2 s}: 155,
+        // enough, where the dark pixel alone would need 58 s.
+        let c = choose(
+            &shot_only(),
+            1.0,
+            &[1.0, 2.0, 4.0],
+            &[300.0, 10.0],
+            &target(24.0),
+        )
+        .unwrap();
+        assert_eq!(c.exposures, vec![1]);
+    }
+
+    #[test]
+    fn pixels_saturated_at_every_candidate_count_against_their_allowance() {
+        // Nine pixels of 100 DN/s and one far beyond saturation (1000 DN
+        // at 0.01 s): allowed one such pixel in ten, the others decide
+        // (SNR 20: the 4 s frame).
+        let sensor = SensorModel {
+            saturation_dn: 1000.0,
+            ..shot_only()
+        };
+        let mut radiance = vec![100.0f32; 9];
+        radiance.push(1e5);
+        let candidates = [1.0, 2.0, 4.0];
+        let tenth = SnrTarget {
+            snr: 19.9,
+            saturated_fraction: 0.1,
+        };
+        let c = choose(&sensor, 1.0, &candidates, &radiance, &tenth).unwrap();
+        assert_eq!((c.exposures.clone(), c.reached), (vec![2], true));
+        // Allowed none: out of reach, so every candidate, marked as such.
+        let c = choose(&sensor, 1.0, &candidates, &radiance, &target(19.9)).unwrap();
+        assert_eq!((c.exposures, c.reached), (vec![0, 1, 2], false));
+    }
+
+    #[test]
+    fn the_ladder_stays_inside_the_camera_range() {
+        let l = ladder(0.01, 1.0, 2.0, None);
+        assert_eq!(l, vec![0.01, 0.02, 0.04, 0.08, 0.16, 0.32, 0.64]);
+        let l = ladder(0.01, 1.0, 2.0, Some((0.03, 0.5)));
+        assert_eq!(l, vec![0.03, 0.06, 0.12, 0.24, 0.48]);
+        // The longest is kept when the ratio lands on it.
+        assert_eq!(ladder(0.5, 2.0, 2.0, None), vec![0.5, 1.0, 2.0]);
+        assert!(ladder(2.0, 1.0, 2.0, None).is_empty());
+        assert!(ladder(0.1, 1.0, 2.0, Some((2.0, 3.0))).is_empty());
+    }
+
+    #[test]
+    fn metering_reads_the_rate_and_flags_saturation() {
+        let sensor = SensorModel {
+            black_level_dn: 64.0,
+            saturation_dn: 4095.0,
+            ..shot_only()
+        };
+        assert_eq!(metered_rate(&sensor, 164, 0.5, 2.0), 100.0);
+        assert_eq!(metered_rate(&sensor, 10, 0.5, 1.0), 0.0);
+        assert_eq!(metered_rate(&sensor, 4095, 0.5, 1.0), f32::INFINITY);
+    }
+
+    #[test]
+    fn bad_inputs_are_errors() {
+        let s = shot_only();
+        let t = target(10.0);
+        assert_eq!(
+            choose(&s, 1.0, &[], &[1.0], &t),
+            Err(ExposurePlanError::CandidateCount(0))
+        );
+        assert!(matches!(
+            choose(&s, 1.0, &[2.0, 1.0], &[1.0], &t),
+            Err(ExposurePlanError::Candidates(_))
+        ));
+        let all_saturated = SnrTarget {
+            snr: 10.0,
+            saturated_fraction: 1.0,
+        };
+        assert!(matches!(
+            choose(&s, 1.0, &[1.0], &[1.0], &all_saturated),
+            Err(ExposurePlanError::Target { .. })
+        ));
+        assert_eq!(
+            choose(&s, 1.0, &[1.0], &[], &t),
+            Err(ExposurePlanError::NoPixels)
+        );
+    }
+}
