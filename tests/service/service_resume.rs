@@ -249,6 +249,96 @@ async fn camera_lost_mid_scan_fails_clearly_and_resume_completes_it_identically(
     assert_eq!(s, 404);
 }
 
+/// `config`'s quick rig with the material scan metered and given its
+/// exposures from the default ladder (`capture.bracket = "adaptive"`); the
+/// reference keeps its 2-exposure bracket.
+fn adaptive_config(extra: &str) -> String {
+    config("virtual", VIRTUAL, extra).replace(
+        "settle_s = 0.0\n",
+        "settle_s = 0.0\nbracket = \"adaptive\"\n",
+    )
+}
+
+/// Lit patterns a material scan meters, one frame each.
+const METERING_FRAMES: u64 = 128;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_adaptive_scan_records_its_plan_first_resumes_to_the_same_result_and_replays() {
+    let _running = crate::beside_others();
+    // Never interrupted, on its own rig with the same seed.
+    let (whole, whole_plan) = {
+        let server = Server::start(&adaptive_config(""));
+        completed(&server, "/v1/references", "{}").await;
+        let a = completed(&server, "/v1/scans", "{}").await;
+        let s = Session::open(&server.state_dir().join(&a)).unwrap();
+        (Results::of(&s), s.manifest().plan_exposures.clone())
+    };
+    let whole_plan = whole_plan.expect("an adaptive scan records its exposures");
+    let ladder = scatterscan::config::AdaptiveConfig::default()
+        .ladder(None)
+        .len();
+    assert!(
+        whole_plan.iter().skip(1).any(|b| b.len() < ladder),
+        "the products take subsets of the ladder: {whole_plan:?}"
+    );
+
+    // The camera drops off after the metering pass and 60 frames.
+    const TAKEN: u64 = 60;
+    let faults = format!(
+        "[sim.faults]\nseed = 1\ndisconnect_after = {}\ndisconnect_detect_s = 1.0\nslow_delay_s = 0.5\n",
+        REFERENCE_FRAMES + METERING_FRAMES + TAKEN
+    );
+    let server = Server::start(&adaptive_config(&faults));
+    completed(&server, "/v1/references", "{}").await;
+    let (s, job) = server.post("/v1/scans", "{}").await;
+    assert_eq!(s, 202, "{job}");
+    let b = job["id"].as_str().unwrap().to_string();
+    let end = final_status(&server.follow(&b, |_, _| true).await).clone();
+    assert_eq!(end["state"], "failed", "{end}");
+    assert_eq!(end["progress"]["frames_done"], TAKEN);
+    let dir = server.state_dir().join(&b);
+    let session = assert_consistent(&dir);
+    // The plan was in the manifest before the first frame: what the
+    // interrupted run recorded is what the uninterrupted one took.
+    assert_eq!(
+        session.manifest().plan_exposures.as_ref(),
+        Some(&whole_plan)
+    );
+    assert_eq!(session.journal().len() as u64, TAKEN);
+
+    let end = final_status(&resume(&server, &b).await).clone();
+    assert_eq!(end["state"], "completed", "{end}");
+    let resumed = assert_consistent(&dir);
+    let planned: usize = whole_plan.iter().map(Vec::len).sum();
+    assert_eq!(resumed.journal().len(), planned);
+    for r in resumed.journal() {
+        let i = resumed
+            .manifest()
+            .plan
+            .iter()
+            .position(|p| *p == r.pattern)
+            .unwrap();
+        assert!(
+            whole_plan[i].contains(&r.exposure_index),
+            "{} at exposure {} was not planned",
+            r.pattern,
+            r.exposure_index
+        );
+    }
+    assert_same_results(&whole, &resumed);
+
+    // A replay merges what the plan took and reproduces it bit for bit.
+    let out = tempfile::tempdir().unwrap();
+    let config = scatterscan::config::Config::default();
+    let replay = scatterscan::engine::replay::Replay::prepare(&dir, out.path(), None, &config, &[])
+        .expect("the adaptive session replays");
+    // The service runs in its own process: blocking this thread holds up
+    // nothing it needs.
+    let report = replay.run().expect("replay");
+    assert!(report.identical(), "{:?}", report.compared);
+    assert!(report.compared.len() >= 128 + 32, "{:?}", report.compared);
+}
+
 /// A tiny deterministic generator for the kill delays.
 fn next(state: &mut u64) -> u64 {
     *state = state
@@ -591,9 +681,9 @@ fn copy_tree(from: &Path, to: &Path) {
 
 /// A session from format 1 lists with its label, resumes with the settle
 /// time and estimator settings it was started with, and is rewritten as
-/// format 2 with them in their typed fields.
+/// the current format (3) with them in their typed fields.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_format_1_session_resumes_as_it_was_started_and_is_rewritten_as_format_2() {
+async fn a_format_1_session_resumes_as_it_was_started_and_is_rewritten_as_the_current_format() {
     let _running = crate::beside_others();
     let root = tempfile::tempdir().unwrap();
     let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/format-1/sessions");
@@ -617,7 +707,7 @@ async fn a_format_1_session_resumes_as_it_was_started_and_is_rewritten_as_format
     let session = Session::open(&dir).unwrap();
     assert_eq!(session.journal().len(), 129);
     let m = session.manifest();
-    assert_eq!(m.format_version, 2);
+    assert_eq!(m.format_version, scatterscan::session::FORMAT_VERSION);
     assert_eq!(m.label.as_deref(), Some("jade, format 1"));
     assert_eq!(m.capture.as_ref().map(|c| c.settle_s), Some(0.02));
     let recorded = m
@@ -628,7 +718,10 @@ async fn a_format_1_session_resumes_as_it_was_started_and_is_rewritten_as_format
     assert!(m.extra.is_empty(), "{:?}", m.extra);
     let on_disk: Value =
         serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
-    assert_eq!(on_disk["format_version"], 2);
+    assert_eq!(
+        on_disk["format_version"],
+        scatterscan::session::FORMAT_VERSION
+    );
     assert!(on_disk.get("extra").is_none(), "{on_disk}");
     // The estimate ran with them, not with the config's (8 Gaussians, 60 iterations).
     let summary: Value = session.read_json(process::SUMMARY_FILE).unwrap();
