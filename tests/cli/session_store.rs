@@ -391,9 +391,9 @@ fn manifest_errors_name_file_and_field() {
     }
     restore();
 
-    edit_manifest(&dir, |v| v["format_version"] = serde_json::json!(3));
+    edit_manifest(&dir, |v| v["format_version"] = serde_json::json!(4));
     assert!(matches!(
-        expect(&["manifest.json", "format_version 3", "reads 1 and 2"]),
+        expect(&["manifest.json", "format_version 4", "reads 1, 2 and 3"]),
         SessionError::UnsupportedVersion { .. }
     ));
     restore();

@@ -1,7 +1,8 @@
 //! The measurement chain against hw-sim's ground truth, one binary: the
-//! real `demo` end to end, direct/global separation, and the fit margin,
-//! each a full reference and material scan on the simulated rig (virtual
-//! clock) followed by the estimator.
+//! real `demo` end to end, direct/global separation, the fit margin, and
+//! the adaptive exposures' HDR noise, each a full reference and material
+//! scan on the simulated rig (virtual clock), all but the last followed by
+//! the estimator.
 //!
 //! These are the suite's heaviest tests (a minute or more each in a test
 //! build). They share this process and run in parallel threads, each on its
@@ -12,6 +13,7 @@
 #[path = "../engine_support/mod.rs"]
 mod engine_support;
 
+mod exposure_truth;
 mod margin_capture;
 mod pipeline_truth;
 mod separation_truth;

@@ -39,7 +39,7 @@ pub enum SessionError {
         message: String,
     },
 
-    #[error("{path}: format_version {found} is not supported (this build reads 1 and {supported}, and writes {supported})")]
+    #[error("{path}: format_version {found} is not supported (this build reads 1, 2 and {supported}, and writes {supported})")]
     UnsupportedVersion {
         path: PathBuf,
         found: String,
