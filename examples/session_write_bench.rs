@@ -163,6 +163,7 @@ fn main() {
             created: Utc::now(),
             rig: rig.clone(),
             plan: plan.clone(),
+            plan_exposures: None,
             replay_from: ReplayFrom::Raw,
             label: None,
             capture: None,
