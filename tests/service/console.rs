@@ -260,6 +260,15 @@ impl Browser {
         assert!(errors.is_empty(), "the browser logged errors: {errors:#?}");
     }
 
+    /// End the browser session (chromedriver then ends Chromium).
+    pub(crate) async fn close(&self) {
+        self.client
+            .clone()
+            .close()
+            .await
+            .expect("close the browser");
+    }
+
     /// Assert that the browser logged no error since the last look.
     pub(crate) async fn assert_no_errors(&self) {
         self.assert_no_errors_but(|_| false).await;
@@ -502,12 +511,7 @@ async fn the_console_aligns_focuses_and_exposes_in_a_real_browser() {
     browser
         .assert_no_errors_but(live_frame_refused_to_a_capture)
         .await;
-    browser
-        .client
-        .clone()
-        .close()
-        .await
-        .expect("close the browser");
+    browser.close().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -558,10 +562,5 @@ async fn with_a_token_the_console_logs_in_for_a_cookie() {
     browser
         .assert_no_errors_but(|message| message.contains("401"))
         .await;
-    browser
-        .client
-        .clone()
-        .close()
-        .await
-        .expect("close the browser");
+    browser.close().await;
 }

@@ -456,10 +456,5 @@ async fn the_results_view_shows_relights_and_downloads_an_estimate() {
         eprintln!("results view: {phase} {:.1} s", (*at - last).as_secs_f64());
         last = *at;
     }
-    browser
-        .client
-        .clone()
-        .close()
-        .await
-        .expect("close the browser");
+    browser.close().await;
 }

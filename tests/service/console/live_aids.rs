@@ -254,10 +254,5 @@ async fn the_live_view_sets_gain_outlines_the_pattern_region_and_plots_focus() {
     browser
         .assert_no_errors_but(super::live_frame_refused_to_a_capture)
         .await;
-    browser
-        .client
-        .clone()
-        .close()
-        .await
-        .expect("close the browser");
+    browser.close().await;
 }

@@ -326,12 +326,7 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
     browser
         .assert_no_errors_but(super::live_frame_refused_to_a_capture)
         .await;
-    browser
-        .client
-        .clone()
-        .close()
-        .await
-        .expect("close the browser");
+    browser.close().await;
     eprintln!(
         "the scan panel's test took {:.1} s",
         started.elapsed().as_secs_f64()
@@ -465,10 +460,5 @@ async fn an_interrupted_scan_resumes_from_the_page_after_the_daemon_restarts() {
     browser
         .assert_no_errors_but(super::live_frame_refused_to_a_capture)
         .await;
-    browser
-        .client
-        .clone()
-        .close()
-        .await
-        .expect("close the browser");
+    browser.close().await;
 }
