@@ -21,6 +21,8 @@ it asserts nothing.
 
     cargo build --features aravis,v4l
     scripts/measure-console-cost.py [target/debug/scatterscan] [ROUNDS] [PAGE_LOADS]
+
+ROUNDS 0 measures the page load alone.
 """
 
 import datetime
@@ -157,10 +159,11 @@ def main():
                     loads.append(os.getloadavg()[0])
                     print(json.dumps({"case": case, "seconds": seconds, "frames": frames,
                                       "load": loads[-1]}), flush=True)
-            mean = {case: sum(v) / len(v) for case, v in runs.items()}
+            # ROUNDS 0: the page load alone.
+            mean = {case: sum(v) / len(v) for case, v in runs.items() if v}
             print(json.dumps({
                 "mean_seconds": mean,
-                "cost": mean["with console"] / mean["without"] - 1,
+                "cost": mean["with console"] / mean["without"] - 1 if mean else None,
                 "page_load_ms_median": page[len(page) // 2],
                 "page_load_ms_range": [page[0], page[-1]],
                 "load_min": min(loads), "load_max": max(loads),
