@@ -260,6 +260,11 @@ impl Browser {
         assert!(errors.is_empty(), "the browser logged errors: {errors:#?}");
     }
 
+    /// Navigate to `url`.
+    pub(crate) async fn goto(&self, url: &str) {
+        self.client.goto(url).await.expect("open the page");
+    }
+
     /// End the browser session (chromedriver then ends Chromium).
     pub(crate) async fn close(&self) {
         self.client
@@ -345,11 +350,7 @@ async fn the_console_aligns_focuses_and_exposes_in_a_real_browser() {
     let server = Server::start(CONFIG);
     let browser = Browser::start(&chromium, &chromedriver).await;
 
-    browser
-        .client
-        .goto(&server.url("/"))
-        .await
-        .expect("open the console");
+    browser.goto(&server.url("/")).await;
     let title = browser.client.title().await.expect("title");
     assert_eq!(title, "scatterscan console");
     let load_ms = browser
@@ -532,11 +533,7 @@ async fn with_a_token_the_console_logs_in_for_a_cookie() {
         crate::service_support::QUICK_RIG,
     );
     let browser = Browser::start(&chromium, &chromedriver).await;
-    browser
-        .client
-        .goto(&server.url("/"))
-        .await
-        .expect("open the console");
+    browser.goto(&server.url("/")).await;
 
     // The page asks for the token, refuses a wrong one, and with the right
     // one gets a cookie: the live view runs, with no token in any URL.

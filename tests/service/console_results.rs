@@ -138,11 +138,7 @@ async fn the_results_view_shows_relights_and_downloads_an_estimate() {
         .set_window_size(1500, 3000)
         .await
         .expect("window size");
-    browser
-        .client
-        .goto(&server.url("/"))
-        .await
-        .expect("open the console");
+    browser.goto(&server.url("/")).await;
 
     // Every stored preview is shown, decoded at the ROI's size, with its
     // scale: the unit stated and the white value as the last tick.

@@ -106,11 +106,7 @@ async fn the_live_view_sets_gain_outlines_the_pattern_region_and_plots_focus() {
     };
     let server = Server::start(CONFIG);
     let browser = Browser::start(&chromium, &chromedriver).await;
-    browser
-        .client
-        .goto(&server.url("/"))
-        .await
-        .expect("open the console");
+    browser.goto(&server.url("/")).await;
     let pattern = browser.by_id("pattern-id").await;
     pattern.clear().await.unwrap();
     pattern.send_keys(&format!("white{ENTER}")).await.unwrap();

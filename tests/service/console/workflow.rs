@@ -126,11 +126,7 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
     let started = Instant::now();
     let server = Server::start(QUICK_RIG);
     let browser = Browser::start(&chromium, &chromedriver).await;
-    browser
-        .client
-        .goto(&server.url("/"))
-        .await
-        .expect("open the console");
+    browser.goto(&server.url("/")).await;
 
     // The estimator's settings are filled with the daemon's defaults, the
     // configuration's own.
@@ -408,11 +404,7 @@ async fn an_interrupted_scan_resumes_from_the_page_after_the_daemon_restarts() {
     let (_, job) = server.get(&format!("/v1/sessions/{material}")).await;
     assert_eq!(job["manifest"]["status"]["state"], "interrupted", "{job}");
     let browser = Browser::start(&chromium, &chromedriver).await;
-    browser
-        .client
-        .goto(&server.url("/"))
-        .await
-        .expect("open the console");
+    browser.goto(&server.url("/")).await;
     browser.wait_for_option("resume-session", &material).await;
     let offered = browser
         .client

@@ -9,7 +9,7 @@ use crate::engine::live::LiveFrameStatus;
 use crate::engine::request::{LiveFrameRequest, ProjectorRequest};
 use axum::extract::rejection::PathRejection;
 use axum::extract::{Path, State};
-use axum::http::{header, HeaderValue, StatusCode};
+use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 
@@ -52,16 +52,7 @@ pub async fn get_live_frame(
 ) -> Result<Response, ApiError> {
     let Path(seq) = seq.map_err(|e| ApiError::bad_request("invalid_path", e.body_text()))?;
     let frame = st.service.live_png(seq)?;
-    Ok((
-        [
-            (header::CONTENT_TYPE, HeaderValue::from_static("image/png")),
-            // A frame's picture never changes, but it is kept only until
-            // the next one: nothing is gained by storing it.
-            (header::CACHE_CONTROL, HeaderValue::from_static("no-store")),
-        ],
-        frame.png.clone(),
-    )
-        .into_response())
+    Ok((super::UNCACHED_PNG, frame.png.clone()).into_response())
 }
 
 #[utoipa::path(
@@ -84,15 +75,7 @@ pub async fn get_job_frame(
     let Some(png) = st.service.job_frame_png(&id).await? else {
         return Ok(StatusCode::NO_CONTENT.into_response());
     };
-    Ok((
-        [
-            (header::CONTENT_TYPE, HeaderValue::from_static("image/png")),
-            // The next frame replaces it.
-            (header::CACHE_CONTROL, HeaderValue::from_static("no-store")),
-        ],
-        png,
-    )
-        .into_response())
+    Ok((super::UNCACHED_PNG, png).into_response())
 }
 
 #[utoipa::path(

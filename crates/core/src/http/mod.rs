@@ -36,6 +36,14 @@ use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+/// Headers of a PNG drawn for one response (a live frame, a capture's
+/// thumbnail, a relit preview): the next frame or request replaces it, so
+/// nothing is gained by storing it.
+const UNCACHED_PNG: [(header::HeaderName, HeaderValue); 2] = [
+    (header::CONTENT_TYPE, HeaderValue::from_static("image/png")),
+    (header::CACHE_CONTROL, HeaderValue::from_static("no-store")),
+];
+
 #[derive(Clone)]
 pub struct AppState {
     pub service: Arc<Service>,

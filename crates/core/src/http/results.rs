@@ -57,11 +57,7 @@ pub async fn get_relit(
         ApiError::internal(format!("white {} is no header value: {e}", relit.white))
     })?;
     Ok((
-        [
-            (header::CONTENT_TYPE, HeaderValue::from_static("image/png")),
-            // Computed per request; an estimate done again relights anew.
-            (header::CACHE_CONTROL, HeaderValue::from_static("no-store")),
-        ],
+        super::UNCACHED_PNG,
         [(PREVIEW_WHITE_HEADER, white)],
         relit.png,
     )
