@@ -42,12 +42,123 @@ pub fn estimate_observed(
     observe: &mut dyn FnMut(&TracePoint),
 ) -> Result<Estimate, EstimateError> {
     validate(data, roi, cfg)?;
-    let (fw, fh) = (data.irradiance[0].width, data.irradiance[0].height);
-    let fit = fit_rect(roi, cfg.margin_px, fw, fh);
-    let _span = tracing::info_span!("estimate", roi = ?roi, fit = ?fit, gaussians = cfg.gaussians)
-        .entered();
+    let _span = estimate_span(data, roi, cfg).entered();
     let nl = data.irradiance.len();
     let held = cfg.heldout.indices(nl);
+    let first = (!held.is_empty()).then(|| {
+        let used: Vec<usize> = (0..nl).filter(|i| !held.contains(i)).collect();
+        held_out_fit(data, &used, nl, roi, cfg, observe)
+    });
+    Ok(final_fit(data, roi, cfg, first, observe))
+}
+
+/// The first of an estimate's two fits, the one without the held-out
+/// patterns ([`EstimatorConfig::heldout`]), made before those patterns
+/// exist: a scan that captures them last fits the rest while it captures
+/// them, and [`finish_estimate`] then does what is left once they arrive.
+/// `fit_held_out` and then `finish_estimate` give what [`estimate_observed`]
+/// gives on the same data, bit for bit.
+pub struct HeldOutFit {
+    /// The whole pattern list's length, held-out patterns included.
+    patterns: usize,
+    roi: Rect,
+    cfg: EstimatorConfig,
+    bound: WidthBound,
+    end: Start,
+    trace: Vec<TracePoint>,
+}
+
+/// The fit without the held-out patterns, from `used`: the patterns of a
+/// list of `patterns` that [`EstimatorConfig::heldout`] keeps in the fit,
+/// in list order. The validity mask is `used.valid` (the held-out images'
+/// validity is not known yet).
+pub fn fit_held_out(
+    used: &ChannelData,
+    patterns: usize,
+    roi: Rect,
+    cfg: &EstimatorConfig,
+    observe: &mut dyn FnMut(&TracePoint),
+) -> Result<HeldOutFit, EstimateError> {
+    let held = cfg.heldout.indices(patterns);
+    if let Some(&index) = held.iter().find(|&&i| i >= patterns) {
+        return Err(EstimateError::HeldOutIndex {
+            index,
+            count: patterns,
+        });
+    }
+    if held.is_empty() {
+        return Err(EstimateError::Config {
+            field: "heldout",
+            value: format!("{:?}", cfg.heldout),
+            reason: "a held-out fit needs held-out patterns",
+        });
+    }
+    let expected = patterns - held.len();
+    if used.irradiance.len() != expected {
+        return Err(EstimateError::Count {
+            what: "irradiance (patterns not held out)",
+            got: used.irradiance.len(),
+            expected,
+        });
+    }
+    let without_check = EstimatorConfig {
+        heldout: super::HeldOut::None,
+        ..cfg.clone()
+    };
+    validate(used, roi, &without_check)?;
+    let _span = estimate_span(used, roi, cfg).entered();
+    let all: Vec<usize> = (0..expected).collect();
+    Ok(held_out_fit(used, &all, patterns, roi, cfg, observe))
+}
+
+/// The rest of the estimate `first` began: the held-out check and the
+/// final fit on all of `data`'s patterns, which must be the list `first`
+/// was made for (the held-out patterns now included), with the same `roi`
+/// and settings.
+pub fn finish_estimate(
+    first: HeldOutFit,
+    data: &ChannelData,
+    roi: Rect,
+    cfg: &EstimatorConfig,
+    observe: &mut dyn FnMut(&TracePoint),
+) -> Result<Estimate, EstimateError> {
+    validate(data, roi, cfg)?;
+    let nl = data.irradiance.len();
+    let mismatch = if first.patterns != nl {
+        Some("pattern count")
+    } else if first.roi != roi {
+        Some("ROI")
+    } else if first.cfg != *cfg {
+        Some("settings")
+    } else {
+        None
+    };
+    if let Some(what) = mismatch {
+        return Err(EstimateError::HeldOutFitMismatch { what });
+    }
+    let _span = estimate_span(data, roi, cfg).entered();
+    Ok(final_fit(data, roi, cfg, Some(first), observe))
+}
+
+fn estimate_span(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> tracing::Span {
+    let (fw, fh) = (data.irradiance[0].width, data.irradiance[0].height);
+    let fit = fit_rect(roi, cfg.margin_px, fw, fh);
+    tracing::info_span!("estimate", roi = ?roi, fit = ?fit, gaussians = cfg.gaussians)
+}
+
+impl std::fmt::Debug for HeldOutFit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HeldOutFit")
+            .field("patterns", &self.patterns)
+            .field("roi", &self.roi)
+            .field("sigmas", &self.end.sigmas)
+            .field("trace_points", &self.trace.len())
+            .finish_non_exhaustive()
+    }
+}
+
+/// The widths a fit starts from, the surface reflection's zero last.
+fn initial_widths(cfg: &EstimatorConfig, roi: Rect) -> Vec<f64> {
     let mut sigma0 = cfg
         .sigma_init_px
         .clone()
@@ -56,56 +167,100 @@ pub fn estimate_observed(
         // The surface reflection is the last kernel, of width zero.
         sigma0.push(0.0);
     }
+    sigma0
+}
+
+/// The fit on the patterns `used` of `data`, which holds `patterns` of the
+/// whole list or only those `used` names (validated).
+fn held_out_fit(
+    data: &ChannelData,
+    used: &[usize],
+    patterns: usize,
+    roi: Rect,
+    cfg: &EstimatorConfig,
+    observe: &mut dyn FnMut(&TracePoint),
+) -> HeldOutFit {
+    let (fw, fh) = (data.irradiance[0].width, data.irradiance[0].height);
+    let fit = fit_rect(roi, cfg.margin_px, fw, fh);
+    let sigma0 = initial_widths(cfg, roi);
     let full = WidthBound::full(cfg.sigma_max_px, fit.width, fit.height);
     let mut bound = WidthBound::first(sigma0[0], full, fit.width, fit.height);
-    let mask = mask_of(data, fit);
-    let roi_in_fit = Rect::new(roi.x - fit.x, roi.y - fit.y, roi.width, roi.height);
     let mut trace = Vec::new();
-    let mut warm = None;
-    let mut heldout = None;
-    if !held.is_empty() {
-        let used: Vec<usize> = (0..nl).filter(|i| !held.contains(i)).collect();
-        let _s = tracing::info_span!("heldout_fit", patterns = used.len()).entered();
-        let (w, sol, _) = run_fit_bounded(
-            data,
-            &used,
-            fit,
-            (&mut bound, full),
-            cfg,
-            Start {
-                sigmas: sigma0.clone(),
-                w: None,
-                precond: None,
-            },
-            Stage::HeldOut,
-            (&mut trace, &mut *observe),
-        );
-        let per = evaluate(data, &held, fit, roi_in_fit, &mask, &w, &sol.sigmas).energies;
-        let fit_rel = evaluate(data, &used, fit, roi_in_fit, &mask, &w, &sol.sigmas).energies;
-        heldout = Some(HeldOutCheck {
-            indices: held.clone(),
-            rel_rmse: pooled(&per),
-            per_pattern: per.iter().map(|p| p.rel()).collect(),
-            fit_rel_residual: pooled(&fit_rel),
-        });
-        tracing::info!(
-            rel_rmse = heldout.as_ref().map(|h| h.rel_rmse),
-            "held-out check"
-        );
+    let _s = tracing::info_span!("heldout_fit", patterns = used.len()).entered();
+    let (w, sol, _) = run_fit_bounded(
+        data,
+        used,
+        fit,
+        (&mut bound, full),
+        cfg,
+        Start {
+            sigmas: sigma0,
+            w: None,
+            precond: None,
+        },
+        Stage::HeldOut,
+        (&mut trace, observe),
+    );
+    HeldOutFit {
+        patterns,
+        roi,
+        cfg: cfg.clone(),
+        bound,
         // The final fit starts where this one ended, with its
         // preconditioner.
-        warm = Some(Start {
+        end: Start {
             sigmas: sol.sigmas,
             w: Some(w),
             precond: Some(sol.precond),
-        });
+        },
+        trace,
     }
+}
+
+/// The held-out check of `first` (if any) and the final fit on all of
+/// `data` (validated), from where `first` ended.
+fn final_fit(
+    data: &ChannelData,
+    roi: Rect,
+    cfg: &EstimatorConfig,
+    first: Option<HeldOutFit>,
+    observe: &mut dyn FnMut(&TracePoint),
+) -> Estimate {
+    let nl = data.irradiance.len();
+    let (fw, fh) = (data.irradiance[0].width, data.irradiance[0].height);
+    let fit = fit_rect(roi, cfg.margin_px, fw, fh);
+    let full = WidthBound::full(cfg.sigma_max_px, fit.width, fit.height);
+    let mask = mask_of(data, fit);
+    let roi_in_fit = Rect::new(roi.x - fit.x, roi.y - fit.y, roi.width, roi.height);
     let all: Vec<usize> = (0..nl).collect();
-    let start = warm.unwrap_or(Start {
-        sigmas: sigma0,
-        w: None,
-        precond: None,
-    });
+    let (mut bound, start, mut trace, heldout) = match first {
+        Some(first) => {
+            let held = cfg.heldout.indices(nl);
+            let used: Vec<usize> = (0..nl).filter(|i| !held.contains(i)).collect();
+            let w = first.end.w.as_deref().unwrap_or(&[]);
+            let sigmas = &first.end.sigmas;
+            let per = evaluate(data, &held, fit, roi_in_fit, &mask, w, sigmas).energies;
+            let fit_rel = evaluate(data, &used, fit, roi_in_fit, &mask, w, sigmas).energies;
+            let check = HeldOutCheck {
+                indices: held,
+                rel_rmse: pooled(&per),
+                per_pattern: per.iter().map(|p| p.rel()).collect(),
+                fit_rel_residual: pooled(&fit_rel),
+            };
+            tracing::info!(rel_rmse = check.rel_rmse, "held-out check");
+            (first.bound, first.end, first.trace, Some(check))
+        }
+        None => {
+            let sigmas = initial_widths(cfg, roi);
+            let bound = WidthBound::first(sigmas[0], full, fit.width, fit.height);
+            let cold = Start {
+                sigmas,
+                w: None,
+                precond: None,
+            };
+            (bound, cold, Vec::new(), None)
+        }
+    };
     let _s = tracing::info_span!("final_fit", patterns = nl).entered();
     let (w, sol, rank) = run_fit_bounded(
         data,
@@ -128,7 +283,7 @@ pub fn estimate_observed(
     };
     let weights = (0..cfg.gaussians).map(report).collect();
     let surface = cfg.surface_reflection.then(|| report(cfg.gaussians));
-    Ok(Estimate {
+    Estimate {
         roi,
         fit_rect: fit,
         sigmas_px: sol.sigmas[..cfg.gaussians].to_vec(),
@@ -143,7 +298,7 @@ pub fn estimate_observed(
         weight_steps: sol.weight_steps,
         stop: sol.stop,
         pattern_rank: rank,
-    })
+    }
 }
 
 /// Estimates every channel independently (its own weights and widths),
@@ -155,16 +310,58 @@ pub fn estimate_channels(
     cfg: &EstimatorConfig,
     observe: &mut dyn FnMut(usize, &TracePoint),
 ) -> Result<Vec<Estimate>, EstimateError> {
-    channels
-        .iter()
+    per_channel(channels.iter(), |channel, data| {
+        estimate_observed(data, roi, cfg, &mut |p| observe(channel, p))
+    })
+}
+
+/// [`fit_held_out`] for every channel, `used[c]` holding channel `c`'s
+/// patterns not held out.
+pub fn fit_held_out_channels(
+    used: &[ChannelData],
+    patterns: usize,
+    roi: Rect,
+    cfg: &EstimatorConfig,
+    observe: &mut dyn FnMut(usize, &TracePoint),
+) -> Result<Vec<HeldOutFit>, EstimateError> {
+    per_channel(used.iter(), |channel, data| {
+        fit_held_out(data, patterns, roi, cfg, &mut |p| observe(channel, p))
+    })
+}
+
+/// [`finish_estimate`] for every channel of [`fit_held_out_channels`].
+pub fn finish_channels(
+    first: Vec<HeldOutFit>,
+    channels: &[ChannelData],
+    roi: Rect,
+    cfg: &EstimatorConfig,
+    observe: &mut dyn FnMut(usize, &TracePoint),
+) -> Result<Vec<Estimate>, EstimateError> {
+    if first.len() != channels.len() {
+        return Err(EstimateError::Count {
+            what: "held-out fits (one per channel)",
+            got: first.len(),
+            expected: channels.len(),
+        });
+    }
+    per_channel(first.into_iter().zip(channels), |channel, (f, data)| {
+        finish_estimate(f, data, roi, cfg, &mut |p| observe(channel, p))
+    })
+}
+
+/// `run` on each item in turn, in its channel's span, naming the channel
+/// in an error.
+fn per_channel<I: Iterator, T>(
+    items: I,
+    mut run: impl FnMut(usize, I::Item) -> Result<T, EstimateError>,
+) -> Result<Vec<T>, EstimateError> {
+    items
         .enumerate()
-        .map(|(channel, data)| {
+        .map(|(channel, item)| {
             let _s = tracing::info_span!("channel", channel).entered();
-            estimate_observed(data, roi, cfg, &mut |p| observe(channel, p)).map_err(|e| {
-                EstimateError::Channel {
-                    channel,
-                    source: Box::new(e),
-                }
+            run(channel, item).map_err(|e| EstimateError::Channel {
+                channel,
+                source: Box::new(e),
             })
         })
         .collect()

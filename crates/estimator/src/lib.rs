@@ -10,6 +10,9 @@
 //! - [`estimate`] / [`estimate_channels`]: the whole fit, with held-out
 //!   check, margin and validity mask; [`estimate_observed`] and
 //!   `estimate_channels` tell an observer each trace point as it is reached.
+//! - [`fit_held_out`] then [`finish_estimate`] (and their `_channels`
+//!   forms): the same estimate in two halves, the first before the
+//!   held-out patterns exist (a scan fits while it captures them).
 //! - [`relight`]: predict the subsurface image under any light; [`relight_as`]
 //!   the total appearance too (surface reflection included).
 //! - [`sss`]: LinSSS `.sss` export and import.
@@ -31,7 +34,10 @@ pub mod real;
 pub mod relight;
 pub mod sss;
 
-pub use fit::{estimate, estimate_channels, estimate_observed};
+pub use fit::{
+    estimate, estimate_channels, estimate_observed, finish_channels, finish_estimate, fit_held_out,
+    fit_held_out_channels, HeldOutFit,
+};
 pub use optimise::StopReason;
 pub use relight::{relight, relight_as, relight_planes, Appearance, ScatteringModel};
 
@@ -320,6 +326,8 @@ pub enum EstimateError {
         value: String,
         reason: &'static str,
     },
+    #[error("the held-out fit was made for another {what} than the estimate it is to finish")]
+    HeldOutFitMismatch { what: &'static str },
     #[error("channel {channel}: {source}")]
     Channel {
         channel: usize,

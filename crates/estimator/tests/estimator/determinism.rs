@@ -120,3 +120,77 @@ fn an_observer_sees_the_trace_as_it_forms_and_changes_nothing() {
         "watching changed the weights"
     );
 }
+
+/// Every bit of an estimate that a caller keeps. The residual map is NaN
+/// at invalid pixels, so planes compare as bits.
+fn fingerprint(e: &Estimate) -> Vec<u64> {
+    let plane = |p: &Plane<f32>| {
+        p.data
+            .iter()
+            .map(|v| u64::from(v.to_bits()))
+            .collect::<Vec<_>>()
+    };
+    let mut out: Vec<u64> = e.weights.iter().flat_map(plane).collect();
+    out.extend(e.surface.iter().flat_map(plane));
+    out.extend(plane(&e.residual));
+    out.extend(e.sigmas_px.iter().map(|v| v.to_bits()));
+    out.extend(e.per_pattern_rel_residual.iter().map(|v| v.to_bits()));
+    out.extend(e.trace.iter().map(|t| t.objective.to_bits()));
+    let h = e.heldout.as_ref().expect("a held-out check");
+    out.extend(h.per_pattern.iter().map(|v| v.to_bits()));
+    out.extend([h.rel_rmse.to_bits(), h.fit_rel_residual.to_bits()]);
+    out.extend([
+        e.rel_residual.to_bits(),
+        e.iterations as u64,
+        e.weight_steps as u64,
+    ]);
+    out
+}
+
+/// The estimate in two halves (the held-out fit from the patterns it
+/// uses alone, as a scan has them before it captures the held-out ones,
+/// then the rest once they are there) is the whole estimate, bit for bit.
+#[test]
+fn a_held_out_fit_finished_later_is_the_whole_estimate() {
+    let (e, i, valid) = scene();
+    let cfg = config();
+    let roi = Rect::new(0, 0, 64, 48);
+    let data = ChannelData {
+        irradiance: &e,
+        observed: &i,
+        valid: Some(&valid),
+    };
+    let whole = estimator::estimate(&data, roi, &cfg).expect("valid input");
+
+    let held = cfg.heldout.indices(e.len());
+    assert_eq!(held.len(), 2);
+    let keep = |v: &[Plane<f32>]| -> Vec<Plane<f32>> {
+        (0..v.len())
+            .filter(|k| !held.contains(k))
+            .map(|k| v[k].clone())
+            .collect()
+    };
+    let (e_used, i_used) = (keep(&e), keep(&i));
+    let used = ChannelData {
+        irradiance: &e_used,
+        observed: &i_used,
+        valid: Some(&valid),
+    };
+    let mut first_points = Vec::new();
+    let first = estimator::fit_held_out(&used, e.len(), roi, &cfg, &mut |p| {
+        first_points.push(p.stage)
+    })
+    .expect("valid input");
+    assert!(!first_points.is_empty());
+    assert!(first_points.iter().all(|s| *s == estimator::Stage::HeldOut));
+    let mut rest_points = Vec::new();
+    let split =
+        estimator::finish_estimate(first, &data, roi, &cfg, &mut |p| rest_points.push(p.stage))
+            .expect("valid input");
+    assert!(rest_points.iter().all(|s| *s == estimator::Stage::Final));
+    assert!(
+        fingerprint(&split) == fingerprint(&whole),
+        "the estimate in two halves differs from the whole one"
+    );
+    assert_eq!(split.heldout, whole.heldout);
+}

@@ -387,3 +387,57 @@ fn relighting_checks_its_input() {
     };
     assert!(relight(&bad, &Plane::filled(8, 6, 1.0)).is_err());
 }
+
+/// A held-out fit made for one problem does not finish another: the
+/// pattern count, the ROI and the settings must be those it was made for,
+/// and it needs held-out patterns and exactly the patterns not held out.
+#[test]
+fn a_held_out_fit_checks_what_it_is_given_and_finishes() {
+    let (e, i) = stacks();
+    let nl = e.len();
+    let mut c = cfg(2);
+    c.heldout = HeldOut::Indices(vec![1]);
+    c.max_outer_iterations = 1;
+    let used_e: Vec<Plane<f32>> = e.iter().skip(1).cloned().collect();
+    let used_i: Vec<Plane<f32>> = i.iter().skip(1).cloned().collect();
+    let used = ChannelData {
+        irradiance: &used_e,
+        observed: &used_i,
+        valid: None,
+    };
+    let all = ChannelData {
+        irradiance: &e,
+        observed: &i,
+        valid: None,
+    };
+    let first = || estimator::fit_held_out(&used, nl, roi(), &c, &mut |_| ()).expect("valid");
+
+    let err = estimator::fit_held_out(&all, nl, roi(), &c, &mut |_| ()).unwrap_err();
+    assert!(
+        err.to_string().contains("patterns not held out")
+            && err.to_string().contains(&format!("expected {}", nl - 1)),
+        "{err}"
+    );
+    let mut none = c.clone();
+    none.heldout = HeldOut::None;
+    let err = estimator::fit_held_out(&used, nl, roi(), &none, &mut |_| ()).unwrap_err();
+    assert!(err.to_string().contains("heldout"), "{err}");
+
+    let mut other = c.clone();
+    other.gaussians = 3;
+    let err = estimator::finish_estimate(first(), &all, roi(), &other, &mut |_| ()).unwrap_err();
+    assert_eq!(err, EstimateError::HeldOutFitMismatch { what: "settings" });
+    let smaller = Rect::new(roi().x, roi().y, roi().width - 2, roi().height);
+    let err = estimator::finish_estimate(first(), &all, smaller, &c, &mut |_| ()).unwrap_err();
+    assert_eq!(err, EstimateError::HeldOutFitMismatch { what: "ROI" });
+    let err = estimator::finish_estimate(first(), &used, roi(), &c, &mut |_| ()).unwrap_err();
+    assert_eq!(
+        err,
+        EstimateError::HeldOutFitMismatch {
+            what: "pattern count"
+        }
+    );
+
+    let est = estimator::finish_estimate(first(), &all, roi(), &c, &mut |_| ()).expect("valid");
+    assert_eq!(est.heldout.map(|h| h.indices), Some(vec![1]));
+}
