@@ -8,8 +8,10 @@
 //! `relit_rel_rmse` (uniform light over the ROI), `exposure_seconds_total`
 //! (the material scan's exposures, metering included), `hdr_rel_rmse` (its
 //! HDR images against hw-sim's radiance, median over patterns), `session`
-//! (the material session's directory), and the other figures printed above
-//! it. `--bracket fixed` scans the material with the paper's bracket.
+//! (the material session's directory), `estimator_seconds` (both fits of
+//! the estimate), `estimate_seconds_after_last_frame` (the material's last
+//! frame to its stored estimate: the fit without the held-out patterns
+//! runs while they are captured), and the other figures printed above it. `--bracket fixed` scans the material with the paper's bracket.
 
 use anyhow::{bail, Context};
 use scatterscan::config::{BracketMode, ClockKind, Config, EstimatorInput};
@@ -281,6 +283,8 @@ impl Figures<'_> {
             "reference_seconds": self.reference.seconds,
             "scan_seconds": self.scan.seconds,
             "estimator_seconds": self.scan.estimator_seconds(),
+            "estimate_seconds_after_last_frame": result["seconds_after_last_frame"],
+            "held_out_fit_began_at_frame": result["held_out_fit_began_at_frame"],
             "session": self.material.dir(),
             "reference": self.reference_session.dir(),
         })

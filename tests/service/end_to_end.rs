@@ -187,6 +187,41 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
     assert!(chan["rel_residual"].as_f64().unwrap().is_finite());
     assert!(chan["heldout_rel_rmse"].as_f64().unwrap().is_finite());
 
+    // The held-out check's patterns are captured last, and the fit without
+    // them begins as soon as every other image is stored: after the first
+    // 113 patterns' 339 frames (dark included), before the last frame (the
+    // queues between the stages hold a few patterns, not 16).
+    let held: Vec<String> = serde_json::from_value(chan["heldout_patterns"].clone()).unwrap();
+    assert_eq!(held.len(), 16, "4 estimation patterns x 4 shifts");
+    let material_manifest: Manifest = serde_json::from_slice(
+        &std::fs::read(server.state_dir().join(&mat_id).join("manifest.json")).unwrap(),
+    )
+    .unwrap();
+    let mut last: Vec<String> = material_manifest.plan[129 - 16..].to_vec();
+    last.sort();
+    let mut expected = held.clone();
+    expected.sort();
+    assert_eq!(last, expected, "the held-out patterns are the plan's last");
+    let captured_last: Vec<&str> = events
+        .iter()
+        .filter(|(e, _)| e == "frame")
+        .map(|(_, v)| v["pattern"].as_str().unwrap())
+        .skip(387 - 48)
+        .collect();
+    assert!(captured_last.iter().all(|p| held.iter().any(|h| h == p)));
+    let began = end["result"]["held_out_fit_began_at_frame"]
+        .as_u64()
+        .unwrap_or_else(|| panic!("the fit began during the capture: {}", end["result"]));
+    assert!((339..387).contains(&began), "began at frame {began}");
+    let stages: Vec<&str> = events
+        .iter()
+        .filter(|(e, _)| e == "estimation")
+        .map(|(_, v)| v["stage"].as_str().unwrap())
+        .collect();
+    assert!(stages.first() == Some(&"held_out") && stages.last() == Some(&"final"));
+    let after = end["result"]["seconds_after_last_frame"].as_f64().unwrap();
+    assert!(after > 0.0 && after.is_finite(), "{after}");
+
     // Status and listing agree.
     let (s, st) = server.get(&format!("/v1/scans/{mat_id}")).await;
     assert_eq!((s, st["state"].as_str()), (200, Some("completed")));
@@ -293,7 +328,9 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
     assert!(y.data.iter().all(|v| v.is_finite()) && y.get(32, 32) > 0.0);
     assert!(server.root().join("relit.png").is_file());
 
-    // Replay offline: identical HDR, separated images and results.
+    // Replay offline: identical HDR, separated images and results. The
+    // replay estimates after the fact, so its identical results are the
+    // proof that the estimate begun during the capture lost nothing.
     let out = server.root().join("replay");
     let (ok, stdout, stderr) = run_cli(
         &[

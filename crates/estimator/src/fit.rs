@@ -66,6 +66,9 @@ pub struct HeldOutFit {
     bound: WidthBound,
     end: Start,
     trace: Vec<TracePoint>,
+    /// [`HeldOutCheck::fit_rel_residual`], computed with the patterns it
+    /// is of (after the last frame only the held-out ones are predicted).
+    fit_rel_residual: f64,
 }
 
 /// The fit without the held-out patterns, from `used`: the patterns of a
@@ -201,10 +204,14 @@ fn held_out_fit(
         Stage::HeldOut,
         (&mut trace, observe),
     );
+    let mask = mask_of(data, fit);
+    let roi_in_fit = Rect::new(roi.x - fit.x, roi.y - fit.y, roi.width, roi.height);
+    let fitted = evaluate(data, used, fit, roi_in_fit, &mask, &w, &sol.sigmas);
     HeldOutFit {
         patterns,
         roi,
         cfg: cfg.clone(),
+        fit_rel_residual: pooled(&fitted.energies),
         bound,
         // The final fit starts where this one ended, with its
         // preconditioner.
@@ -236,16 +243,14 @@ fn final_fit(
     let (mut bound, start, mut trace, heldout) = match first {
         Some(first) => {
             let held = cfg.heldout.indices(nl);
-            let used: Vec<usize> = (0..nl).filter(|i| !held.contains(i)).collect();
             let w = first.end.w.as_deref().unwrap_or(&[]);
             let sigmas = &first.end.sigmas;
             let per = evaluate(data, &held, fit, roi_in_fit, &mask, w, sigmas).energies;
-            let fit_rel = evaluate(data, &used, fit, roi_in_fit, &mask, w, sigmas).energies;
             let check = HeldOutCheck {
                 indices: held,
                 rel_rmse: pooled(&per),
                 per_pattern: per.iter().map(|p| p.rel()).collect(),
-                fit_rel_residual: pooled(&fit_rel),
+                fit_rel_residual: first.fit_rel_residual,
             };
             tracing::info!(rel_rmse = check.rel_rmse, "held-out check");
             (first.bound, first.end, first.trace, Some(check))

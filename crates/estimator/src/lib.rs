@@ -225,7 +225,8 @@ pub struct HeldOutCheck {
     pub rel_rmse: f64,
     /// The same per held-out pattern.
     pub per_pattern: Vec<f64>,
-    /// The fit's own relative residual on the patterns it used.
+    /// The fit's own relative residual on the patterns it used (over its
+    /// own validity mask where it was made without the held-out images).
     pub fit_rel_residual: f64,
 }
 

@@ -21,6 +21,7 @@
 //! capture sees the service only through a [`CaptureContext`].
 
 use super::job::{JobEvent, JobHandle, JobState, StopReason};
+use super::overlap;
 use super::plan::{Bracketing, Plan, Step};
 use super::process::{self, ProcessError, Processor};
 use super::request::EstimatorParams;
@@ -38,7 +39,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 use tracing::Instrument;
 
@@ -57,6 +58,10 @@ pub struct CaptureSpec {
     pub label: Option<String>,
     /// Estimate after a material scan with these settings.
     pub estimate: Option<EstimatorParams>,
+    /// The patterns in the order the session recorded (a resume). `None`:
+    /// the protocol's order, a material scan that estimates taking the
+    /// held-out check's separation groups last (`engine::overlap`).
+    pub recorded_order: Option<Vec<String>>,
     /// Resume the existing session `session_id` (take only its missing
     /// frames) instead of creating one.
     pub resume: bool,
@@ -143,6 +148,10 @@ async fn run_inner(
     spec: CaptureSpec,
 ) -> Result<JobState, EngineError> {
     let plan = Plan::for_capture(spec.kind, spec.exposures_s.clone(), spec.settle_s)?;
+    let plan = match &spec.recorded_order {
+        Some(names) => plan.in_recorded_order(names)?,
+        None => plan.taking_last(&overlap::captured_last(&spec)),
+    };
     let (plan, metering_s) = match &spec.bracketing {
         Bracketing::Fixed => (plan, None),
         Bracketing::Recorded(brackets) => (plan.with_brackets(brackets.clone())?, None),
@@ -257,46 +266,78 @@ async fn capture_and_estimate(
     } else {
         plan.steps()
     };
-    let (mut writer, result) = execute(ctx, rig, job, plan, steps, writer).await?;
-    let (status, state) = capture_ending(&result);
+    let (ready, first_fit) =
+        overlap::begin(ctx.state_dir.clone(), job, &spec, writer.session()).unzip();
+    let captured = execute(ctx, rig, job, plan, steps, writer, ready).await?;
+    let (status, state) = capture_ending(&captured.result);
+    let mut writer = captured.writer;
     let writer = blocking(move || {
         writer.finish(status, Utc::now())?;
         Ok::<_, SessionError>(writer)
     })
     .await??;
-    result?;
+    captured.result?;
     tracing::info!(state = ?state, "capture ended");
     if let (JobState::Completed, Some(params), Some(reference)) =
         (state, spec.estimate, spec.reference)
     {
-        estimate_after_capture(ctx, job, reference, writer, params).await?;
+        let after = AfterCapture {
+            reference_id: reference,
+            params,
+            first_fit,
+            last_frame: captured.last_frame,
+        };
+        estimate_after_capture(ctx, job, writer, after).await?;
     }
     Ok(state)
 }
 
-/// Estimate the material `writer` has just captured against `reference_id`
-/// and store the results in it.
+/// What the estimate after a capture starts from.
+struct AfterCapture {
+    reference_id: String,
+    params: EstimatorParams,
+    /// The fit without the held-out patterns, begun during the capture.
+    first_fit: Option<overlap::PendingFit>,
+    last_frame: Instant,
+}
+
+/// Estimate the material `writer` has just captured and store the results
+/// in it, finishing the fit begun during the capture where there is one.
 async fn estimate_after_capture(
     ctx: &CaptureContext,
     job: &Arc<JobHandle>,
-    reference_id: String,
     writer: SessionWriter,
-    params: EstimatorParams,
+    after: AfterCapture,
 ) -> Result<(), EngineError> {
     job.set_state(JobState::Estimating);
+    let begun = match after.first_fit {
+        Some(task) => task.await.map_err(|e| {
+            EngineError::Internal(format!("the held-out fit stopped abnormally: {e}"))
+        })?,
+        None => None,
+    };
     let root = ctx.state_dir.clone();
     let metrics = ctx.metrics.clone();
     let progress = job.clone();
-    let summary = blocking(move || {
+    let (params, reference_id) = (after.params, after.reference_id);
+    let began_at_frame = begun.as_ref().map(|b| b.at_frame);
+    let mut summary = blocking(move || {
         let reference = Session::open_in(&root, &reference_id)?;
-        let started = std::time::Instant::now();
-        let out = process::estimate_into(&reference, &writer, &params, &mut |p| {
-            progress.estimation_progress(p)
-        });
-        metrics.estimator_finished(started.elapsed().as_secs_f64());
-        out.map_err(EngineError::from)
+        let mut observe = |p| progress.estimation_progress(p);
+        let first = match begun {
+            Some(begun) => begun.fit?,
+            None => process::fit_held_out(&reference, writer.session(), &params, &mut observe)?,
+        };
+        let out =
+            process::estimate_from(first, &reference, writer.session(), &params, &mut observe)?;
+        metrics.estimator_finished(out.seconds);
+        process::store_output(&writer, &out).map_err(EngineError::from)
     })
     .await??;
+    summary["seconds_after_last_frame"] =
+        serde_json::json!(after.last_frame.elapsed().as_secs_f64());
+    // `null`: no fit began during the capture (no held-out check).
+    summary["held_out_fit_began_at_frame"] = serde_json::json!(began_at_frame);
     job.update(|s| s.result = Some(summary), None);
     Ok(())
 }
@@ -357,9 +398,17 @@ type StageResult = Result<Option<StopReason>, EngineError>;
 /// A pattern's whole bracket, on its way from the recorder to processing.
 type Bracket = (PatternId, Vec<RawFrame>);
 
-/// Take `steps` (a subset of `plan`, in plan order) into `writer`'s session.
-/// Returns the writer (so the caller records how the run ended) and how the
-/// capture went.
+/// How [`execute`] went: the writer (so the caller records how the run
+/// ended), the stages' outcome, and when the capture stage took its last
+/// frame.
+pub struct Captured {
+    pub writer: SessionWriter,
+    pub result: StageResult,
+    pub last_frame: Instant,
+}
+
+/// Take `steps` (a subset of `plan`, in plan order) into `writer`'s
+/// session, telling `ready` (where given) what processing stores.
 pub async fn execute(
     ctx: &CaptureContext,
     rig: &mut Rig,
@@ -367,7 +416,8 @@ pub async fn execute(
     plan: &Plan,
     steps: Vec<Step>,
     writer: SessionWriter,
-) -> Result<(SessionWriter, StageResult), EngineError> {
+    ready: Option<overlap::Readiness>,
+) -> Result<Captured, EngineError> {
     let exposures = plan.longest_bracket();
     let already = plan.frame_count() - steps.len();
     job.update(
@@ -382,7 +432,12 @@ pub async fn execute(
 
     let processor = Processor::new(plan.clone(), writer.images(), writer.session())?;
     let (bracket_tx, bracket_rx) = mpsc::channel::<Bracket>(ctx.queue_depth);
-    let process_task = spawn_processing(processor, bracket_rx, job.clone(), ctx.metrics.clone());
+    let process_task = spawn_processing(
+        processor,
+        bracket_rx,
+        (job.clone(), ctx.metrics.clone()),
+        ready,
+    );
     let (frame_tx, frame_rx) = mpsc::channel::<Taken>(ctx.queue_depth * exposures.max(1));
     let recorder = Recorder {
         writer,
@@ -396,6 +451,7 @@ pub async fn execute(
     let record_task = spawn_blocking_in_span(move || recorder.run(frame_rx, bracket_tx));
 
     let capture_result = capture_steps(ctx, rig, job, plan, &steps, frame_tx).await;
+    let last_frame = Instant::now();
     let (writer, record_result) = record_task
         .await
         .map_err(|e| EngineError::Internal(format!("recording thread stopped: {e}")))?;
@@ -414,21 +470,28 @@ pub async fn execute(
         (Ok(_), Err(e), _) => Err(e),
         (Ok(stop), Ok(()), Ok(())) => Ok(stop),
     };
-    Ok((writer, result))
+    Ok(Captured {
+        writer,
+        result,
+        last_frame,
+    })
 }
 
 /// The processing stage: its own thread, owning `processor`, first
 /// processing what an earlier run recorded but did not get to, then each
-/// bracket as the recorder hands it on. An error stops it; the recorder
-/// then finds the queue closed.
+/// bracket as the recorder hands it on, telling `ready` what it stored.
+/// An error stops it; the recorder then finds the queue closed.
 fn spawn_processing(
     mut processor: Processor,
     mut brackets: mpsc::Receiver<Bracket>,
-    job: Arc<JobHandle>,
-    metrics: Arc<Metrics>,
+    (job, metrics): (Arc<JobHandle>, Arc<Metrics>),
+    mut ready: Option<overlap::Readiness>,
 ) -> tokio::task::JoinHandle<Result<(), EngineError>> {
     spawn_blocking_in_span(move || {
-        let emit = |done: Vec<(String, &'static str)>| {
+        let mut stored = |done: Vec<(String, &'static str)>| {
+            if let Some(r) = ready.as_mut() {
+                r.stored(&done);
+            }
             for (pattern, stage) in done {
                 job.emit(JobEvent::Processed {
                     pattern,
@@ -436,10 +499,10 @@ fn spawn_processing(
                 });
             }
         };
-        emit(processor.catch_up()?);
+        stored(processor.catch_up()?);
         while let Some((pattern, frames)) = brackets.blocking_recv() {
             metrics.queue_leave();
-            emit(processor.add(&pattern, frames)?);
+            stored(processor.add(&pattern, frames)?);
         }
         Ok(())
     })

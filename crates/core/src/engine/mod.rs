@@ -27,6 +27,7 @@ mod fixtures;
 pub mod job;
 pub mod live;
 mod meter;
+mod overlap;
 pub mod plan;
 pub mod process;
 pub mod reference;
@@ -401,6 +402,7 @@ impl Service {
             plate_albedo: req.plate_albedo,
             label: req.label,
             estimate: None,
+            recorded_order: None,
             resume: false,
         }))
     }
@@ -462,6 +464,7 @@ impl Service {
                 plate_albedo: Some(reference.rig.plate_albedo),
                 label: req.label,
                 estimate,
+                recorded_order: None,
                 resume: false,
             }))
         })

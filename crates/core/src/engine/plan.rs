@@ -81,6 +81,8 @@ pub enum PlanError {
     },
     #[error("{got} exposure lists for the {expected} patterns of the plan")]
     BracketCount { expected: usize, got: usize },
+    #[error("the recorded pattern list is not this plan's patterns in another order: {why}")]
+    NotAReordering { why: String },
 }
 
 impl Plan {
@@ -147,6 +149,62 @@ impl Plan {
                 Plan::new(exposures_s, settle_s, dark, lit, Vec::new())
             }
         }
+    }
+
+    /// This plan with the lit patterns `last` names moved to the end, each
+    /// part keeping its order: a material scan takes the held-out check's
+    /// separation groups last, so the fit without them can run while they
+    /// are captured (`engine::overlap`).
+    pub fn taking_last(self, last: &[PatternId]) -> Plan {
+        let (late, early): (Vec<usize>, Vec<usize>) =
+            (0..self.patterns.len()).partition(|&i| last.contains(&self.patterns[i]));
+        let order: Vec<usize> = early.into_iter().chain(late).collect();
+        self.reordered(&order)
+    }
+
+    /// This plan in the order a session recorded (its `plan`: the dark
+    /// pattern, then the lit ones), which must hold exactly this plan's
+    /// patterns: a resume captures in the order its session began with,
+    /// whichever order this version would choose.
+    pub fn in_recorded_order(self, names: &[String]) -> Result<Plan, PlanError> {
+        let refuse = |why: String| PlanError::NotAReordering { why };
+        if names.len() != self.pattern_count() {
+            return Err(refuse(format!(
+                "{} patterns recorded, {} planned",
+                names.len(),
+                self.pattern_count()
+            )));
+        }
+        if names[0] != self.dark.to_string() {
+            return Err(refuse(format!(
+                "it starts with {}, not the dark pattern {}",
+                names[0], self.dark
+            )));
+        }
+        let position: std::collections::HashMap<String, usize> = self
+            .patterns
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (p.to_string(), i))
+            .collect();
+        let mut order = Vec::with_capacity(self.patterns.len());
+        for name in &names[1..] {
+            match position.get(name) {
+                Some(&i) if !order.contains(&i) => order.push(i),
+                Some(_) => return Err(refuse(format!("{name} is recorded twice"))),
+                None => return Err(refuse(format!("{name} is not a pattern of this plan"))),
+            }
+        }
+        Ok(self.reordered(&order))
+    }
+
+    /// The lit patterns (and their brackets) in the order of `order`, a
+    /// permutation of their indices.
+    fn reordered(mut self, order: &[usize]) -> Plan {
+        self.patterns = order.iter().map(|&i| self.patterns[i]).collect();
+        let lit = self.brackets.split_off(1);
+        self.brackets.extend(order.iter().map(|&i| lit[i].clone()));
+        self
     }
 
     /// This plan with each pattern (dark first) taking the exposure
@@ -422,6 +480,47 @@ mod tests {
             p.with_brackets(vec![vec![0]]),
             Err(PlanError::BracketCount { got: 1, .. })
         ));
+    }
+
+    #[test]
+    fn patterns_move_last_and_a_recorded_order_comes_back() {
+        let p = plan();
+        let mut b = vec![vec![0, 1, 2]; p.pattern_count()];
+        b[1] = vec![2];
+        let p = p.with_brackets(b).unwrap();
+        let second_group = p.separation[1].shifts;
+        let first_group = p.separation[0].shifts;
+        let q = p.clone().taking_last(&first_group);
+        assert_eq!(q.patterns[..4], second_group);
+        assert_eq!(q.patterns[4..], first_group);
+        // Each pattern keeps its own exposures.
+        assert_eq!(q.bracket_of(&first_group[0]), &[2]);
+        assert_eq!(q.brackets[5], vec![2]);
+        assert_eq!(q.dark, PatternId::Black);
+        assert_eq!(q.frame_count(), p.frame_count());
+
+        let names: Vec<String> = q.all_patterns().map(PatternId::to_string).collect();
+        let back = p.clone().in_recorded_order(&names).unwrap();
+        assert_eq!(back, q);
+        let original: Vec<String> = p.all_patterns().map(PatternId::to_string).collect();
+        assert_eq!(q.clone().in_recorded_order(&original).unwrap(), p);
+
+        let mut twice = names.clone();
+        twice[2] = twice[1].clone();
+        let e = p.clone().in_recorded_order(&twice).unwrap_err();
+        assert!(e.to_string().contains("recorded twice"), "{e}");
+        let mut foreign = names.clone();
+        foreign[3] = "white".into();
+        let e = p.clone().in_recorded_order(&foreign).unwrap_err();
+        assert!(e.to_string().contains("white is not a pattern"), "{e}");
+        let e = p.clone().in_recorded_order(&names[1..]).unwrap_err();
+        assert!(
+            e.to_string().contains("8 patterns recorded, 9 planned"),
+            "{e}"
+        );
+        let mut dark_later = names.clone();
+        dark_later.swap(0, 1);
+        assert!(p.in_recorded_order(&dark_later).is_err());
     }
 
     fn group_count(p: &Plan) -> usize {

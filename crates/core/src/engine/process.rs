@@ -183,6 +183,12 @@ pub fn sensor_model(session: &Session) -> Result<SensorModel, ProcessError> {
         .sensor_model_as::<SensorModel>(&session.dir().join(session::MANIFEST_FILE))?)
 }
 
+/// What [`Processor`] reports it stored: a pattern's HDR image.
+pub const STORED_HDR: &str = "hdr";
+/// What [`Processor`] reports it stored: an estimation pattern's separated
+/// image.
+pub const STORED_SEPARATED: &str = "separation";
+
 /// Turns brackets into HDR images and, group by group, separated images,
 /// storing each as it is made. Holds the dark bracket and the HDR images of
 /// separation groups that are not complete yet.
@@ -261,8 +267,8 @@ impl Processor {
     }
 
     /// Merge the full bracket of `pattern` (and separate its group when it
-    /// completes one). Returns what was stored: `(pattern, "hdr")`,
-    /// `(estimation pattern, "separation")`.
+    /// completes one). Returns what was stored: `(pattern, STORED_HDR)`,
+    /// `(estimation pattern, STORED_SEPARATED)`.
     pub fn add(
         &mut self,
         pattern: &PatternId,
@@ -302,7 +308,7 @@ impl Processor {
             let planes = hdr_planes(&img);
             self.images
                 .write_hdr(&pattern.to_string(), &as_refs(&planes))?;
-            done.push((pattern.to_string(), "hdr"));
+            done.push((pattern.to_string(), STORED_HDR));
         }
         let Some(group) = self.plan.group_of(pattern).cloned() else {
             return Ok(done);
@@ -343,7 +349,7 @@ impl Processor {
         let estimation = group.estimation.to_string();
         self.images
             .write_separated(&estimation, &as_refs(&planes))?;
-        done.push((estimation, "separation"));
+        done.push((estimation, STORED_SEPARATED));
         Ok(done)
     }
 
@@ -537,18 +543,108 @@ pub struct EstimationInput {
     pub valid: Plane<bool>,
 }
 
+/// One pattern's irradiance and observed images, one per colour channel.
+type PatternPlanes = (Vec<Plane<f32>>, Vec<Plane<f32>>);
+
+impl EstimationInput {
+    /// One view per colour channel, as the estimator takes it.
+    fn channel_data(&self) -> Vec<ChannelData<'_>> {
+        (0..self.channels.len())
+            .map(|c| ChannelData {
+                irradiance: &self.irradiance[c],
+                observed: &self.observed[c],
+                valid: Some(&self.valid),
+            })
+            .collect()
+    }
+
+    /// The images of `a` and `b` together in the order of `order` (every
+    /// pattern of either, each once), valid where both are.
+    fn merged(
+        a: EstimationInput,
+        b: EstimationInput,
+        order: &[String],
+    ) -> Result<EstimationInput, String> {
+        if a.channels != b.channels {
+            return Err(format!(
+                "the held-out images have channels {:?}, the others {:?}",
+                b.channels, a.channels
+            ));
+        }
+        if (a.valid.width, a.valid.height) != (b.valid.width, b.valid.height) {
+            return Err(format!(
+                "the held-out images are {}x{}, the others {}x{}",
+                b.valid.width, b.valid.height, a.valid.width, a.valid.height
+            ));
+        }
+        let mut by_name: HashMap<String, PatternPlanes> = HashMap::new();
+        let mut valid = a.valid;
+        for (i, &f) in valid.data.iter_mut().zip(&b.valid.data) {
+            *i &= f;
+        }
+        for input in [
+            (a.patterns, a.irradiance, a.observed),
+            (b.patterns, b.irradiance, b.observed),
+        ] {
+            let (names, irradiance, observed) = input;
+            let mut irradiance: Vec<_> = irradiance.into_iter().map(Vec::into_iter).collect();
+            let mut observed: Vec<_> = observed.into_iter().map(Vec::into_iter).collect();
+            for name in names {
+                let e = irradiance.iter_mut().filter_map(Iterator::next).collect();
+                let i = observed.iter_mut().filter_map(Iterator::next).collect();
+                by_name.insert(name, (e, i));
+            }
+        }
+        let channels = a.channels;
+        let mut irradiance = vec![Vec::with_capacity(order.len()); channels.len()];
+        let mut observed = vec![Vec::with_capacity(order.len()); channels.len()];
+        for name in order {
+            let (e, i) = by_name
+                .remove(name)
+                .ok_or_else(|| format!("no image of pattern {name} was read"))?;
+            for (c, (e, i)) in e.into_iter().zip(i).enumerate() {
+                irradiance[c].push(e);
+                observed[c].push(i);
+            }
+        }
+        Ok(EstimationInput {
+            patterns: order.to_vec(),
+            channels,
+            irradiance,
+            observed,
+            valid,
+        })
+    }
+}
+
 pub fn load_input(
     reference: &Session,
     material: &Session,
     input: EstimatorInput,
 ) -> Result<EstimationInput, ProcessError> {
-    let patterns: Vec<String> = match input {
+    load_patterns(reference, material, input, fitted_patterns(input))
+}
+
+/// The patterns an estimate of `input` fits, in the estimator's order.
+pub fn fitted_patterns(input: EstimatorInput) -> Vec<String> {
+    fitted_ids(input).iter().map(|p| p.to_string()).collect()
+}
+
+fn fitted_ids(input: EstimatorInput) -> Vec<PatternId> {
+    match input {
         EstimatorInput::Total => patterns::material_sequence(),
         EstimatorInput::Separated => patterns::estimation_sequence(),
     }
-    .iter()
-    .map(|p| p.to_string())
-    .collect();
+}
+
+/// [`load_input`] for the fitted patterns `patterns` only, validity over
+/// them alone.
+fn load_patterns(
+    reference: &Session,
+    material: &Session,
+    input: EstimatorInput,
+    patterns: Vec<String>,
+) -> Result<EstimationInput, ProcessError> {
     let albedo = reference.rig().plate_albedo as f32;
     let mut channels: Option<Vec<String>> = None;
     let mut irradiance: Vec<Vec<Plane<f32>>> = Vec::new();
@@ -737,56 +833,143 @@ pub struct EstimationOutput {
 }
 
 /// Estimate from `reference` and `material` with `params` (pure apart from
-/// reading the two sessions), telling `observe` each outer iteration.
+/// reading the two sessions), telling `observe` each outer iteration:
+/// [`fit_held_out`], then [`estimate_from`] what it began, so an estimate
+/// begun during a scan ([`super::overlap`]) and one made afterwards are the
+/// same, bit for bit.
 pub fn estimate(
     reference: &Session,
     material: &Session,
     params: &EstimatorParams,
     observe: &mut dyn FnMut(EstimationProgress),
 ) -> Result<EstimationOutput, ProcessError> {
-    check_pair(reference, material, params.input).map_err(|why| ProcessError::Input {
-        session: material.id().to_string(),
-        why,
-    })?;
-    let input = load_input(reference, material, params.input)?;
-    let rig = material.rig();
-    let (w, h) = (input.valid.width, input.valid.height);
-    // Weights are fitted over the whole captured region (the reported ROI
-    // and its margin) and reported over the ROI only.
-    let (roi, margin_px) = reported_in_image(rig, w, h).map_err(|why| ProcessError::Input {
-        session: material.id().to_string(),
-        why,
-    })?;
-    let cfg = estimator::EstimatorConfig {
-        margin_px,
-        ..estimator_config(params, separation_period_px(rig))
+    let first = fit_held_out(reference, material, params, observe)?;
+    estimate_from(first, reference, material, params, observe)
+}
+
+/// The first half of an estimate with a held-out check: the fit without
+/// the held-out patterns, from their images alone (validity over them
+/// alone), with the images it was made from.
+pub struct HeldOutStage {
+    input: EstimationInput,
+    fits: Vec<estimator::HeldOutFit>,
+    seconds: f64,
+}
+
+/// The held-out patterns of an estimate with `params`: positions in
+/// [`fitted_patterns`].
+fn held_out_positions(params: &EstimatorParams) -> Vec<usize> {
+    estimator_config(params, 1.0)
+        .heldout
+        .indices(fitted_patterns(params.input).len())
+}
+
+/// The captured patterns the held-out check leaves out of the first fit:
+/// the held-out products (total input), or the separation groups of the
+/// held-out estimation patterns (separated input).
+pub fn held_out_captures(params: &EstimatorParams) -> Vec<PatternId> {
+    let fitted = fitted_ids(params.input);
+    held_out_positions(params)
+        .into_iter()
+        .flat_map(|i| match fitted[i] {
+            PatternId::Estimation(e) => patterns::separation_group(e).to_vec(),
+            product => vec![product],
+        })
+        .collect()
+}
+
+/// What [`fit_held_out`] reads of the material: the names and processing
+/// stage ([`STORED_HDR`], [`STORED_SEPARATED`]) of every fitted image but
+/// the held-out ones'. Empty without a held-out check.
+pub fn held_out_fit_needs(params: &EstimatorParams) -> Vec<(String, &'static str)> {
+    let held = held_out_positions(params);
+    if held.is_empty() {
+        return Vec::new();
+    }
+    let stage = match params.input {
+        EstimatorInput::Total => STORED_HDR,
+        EstimatorInput::Separated => STORED_SEPARATED,
     };
-    let data: Vec<ChannelData> = (0..input.channels.len())
-        .map(|c| ChannelData {
-            irradiance: &input.irradiance[c],
-            observed: &input.observed[c],
-            valid: Some(&input.valid),
-        })
-        .collect();
+    fitted_patterns(params.input)
+        .into_iter()
+        .enumerate()
+        .filter(|(i, _)| !held.contains(i))
+        .map(|(_, name)| (name, stage))
+        .collect()
+}
+
+/// The fit without the held-out patterns, from the material's images of
+/// every other fitted pattern (the held-out ones need not exist yet);
+/// `None` where `params` ask for no held-out check.
+pub fn fit_held_out(
+    reference: &Session,
+    material: &Session,
+    params: &EstimatorParams,
+    observe: &mut dyn FnMut(EstimationProgress),
+) -> Result<Option<HeldOutStage>, ProcessError> {
+    check_pair(reference, material, params.input).map_err(|why| input_error(material, why))?;
+    let needs = held_out_fit_needs(params);
+    if needs.is_empty() {
+        return Ok(None);
+    }
+    let all = fitted_patterns(params.input).len();
+    let used = needs.into_iter().map(|(name, _)| name).collect();
+    let input = load_patterns(reference, material, params.input, used)?;
+    let (roi, cfg) = fit_settings(material, params, &input)?;
     let started = std::time::Instant::now();
-    let channel_count = input.channels.len();
-    let estimates = estimator::estimate_channels(&data, roi, &cfg, &mut |c, point| {
-        observe(EstimationProgress {
-            channel: input.channels[c].clone(),
-            channel_index: c + 1,
-            channels: channel_count,
-            stage: match point.stage {
-                estimator::Stage::HeldOut => FitStage::HeldOut,
-                estimator::Stage::Final => FitStage::Final,
-            },
-            iteration: point.iteration,
-            max_iterations: cfg.max_outer_iterations,
-            objective: point.objective,
-            rel_residual: point.rel_residual,
-            seconds: point.seconds,
-        })
-    })?;
-    let seconds = started.elapsed().as_secs_f64();
+    let fits = estimator::fit_held_out_channels(
+        &input.channel_data(),
+        all,
+        roi,
+        &cfg,
+        &mut progress(&input.channels, &cfg, observe),
+    )?;
+    Ok(Some(HeldOutStage {
+        input,
+        fits,
+        seconds: started.elapsed().as_secs_f64(),
+    }))
+}
+
+/// The estimate `first` began (or, without a held-out check, the whole
+/// of it): the held-out images read, the check and the final fit on every
+/// fitted pattern.
+pub fn estimate_from(
+    first: Option<HeldOutStage>,
+    reference: &Session,
+    material: &Session,
+    params: &EstimatorParams,
+    observe: &mut dyn FnMut(EstimationProgress),
+) -> Result<EstimationOutput, ProcessError> {
+    check_pair(reference, material, params.input).map_err(|why| input_error(material, why))?;
+    let started = std::time::Instant::now();
+    let (input, first) = match first {
+        Some(first) => {
+            let held = held_out_positions(params);
+            let names = fitted_patterns(params.input);
+            let rest = held.iter().map(|&i| names[i].clone()).collect();
+            let rest = load_patterns(reference, material, params.input, rest)?;
+            let input = EstimationInput::merged(first.input, rest, &names)
+                .map_err(|why| input_error(material, why))?;
+            (input, Some((first.fits, first.seconds)))
+        }
+        None => (load_input(reference, material, params.input)?, None),
+    };
+    let (roi, cfg) = fit_settings(material, params, &input)?;
+    let data = input.channel_data();
+    let mut observe = progress(&input.channels, &cfg, observe);
+    let (estimates, earlier_s) = match first {
+        Some((fits, seconds)) => (
+            estimator::finish_channels(fits, &data, roi, &cfg, &mut observe)?,
+            seconds,
+        ),
+        None => (
+            estimator::estimate_channels(&data, roi, &cfg, &mut observe)?,
+            0.0,
+        ),
+    };
+    let seconds = earlier_s + started.elapsed().as_secs_f64();
+    let rig = material.rig();
     let pitch = rig.pixel_pitch_mm;
     let channels: Vec<ChannelSummary> = estimates
         .iter()
@@ -814,6 +997,50 @@ pub fn estimate(
         estimates,
         seconds,
     })
+}
+
+/// The ROI in the material's images and the estimator's settings for
+/// them: weights are fitted over the whole captured region (the reported
+/// ROI and its margin) and reported over the ROI only.
+fn fit_settings(
+    material: &Session,
+    params: &EstimatorParams,
+    input: &EstimationInput,
+) -> Result<(Rect, estimator::EstimatorConfig), ProcessError> {
+    let rig = material.rig();
+    let (w, h) = (input.valid.width, input.valid.height);
+    let (roi, margin_px) =
+        reported_in_image(rig, w, h).map_err(|why| input_error(material, why))?;
+    let cfg = estimator::EstimatorConfig {
+        margin_px,
+        ..estimator_config(params, separation_period_px(rig))
+    };
+    Ok((roi, cfg))
+}
+
+/// The estimator's observer for `channels`: each trace point as the
+/// progress a job reports.
+fn progress<'a>(
+    channels: &'a [String],
+    cfg: &'a estimator::EstimatorConfig,
+    observe: &'a mut dyn FnMut(EstimationProgress),
+) -> impl FnMut(usize, &estimator::TracePoint) + 'a {
+    move |c, point| {
+        observe(EstimationProgress {
+            channel: channels[c].clone(),
+            channel_index: c + 1,
+            channels: channels.len(),
+            stage: match point.stage {
+                estimator::Stage::HeldOut => FitStage::HeldOut,
+                estimator::Stage::Final => FitStage::Final,
+            },
+            iteration: point.iteration,
+            max_iterations: cfg.max_outer_iterations,
+            objective: point.objective,
+            rel_residual: point.rel_residual,
+            seconds: point.seconds,
+        })
+    }
 }
 
 /// `models` (one: mono, or three: R, G, B) as the bytes of a LinSSS `.sss`
@@ -979,7 +1206,16 @@ pub fn estimate_into(
     observe: &mut dyn FnMut(EstimationProgress),
 ) -> Result<Value, ProcessError> {
     let out = estimate(reference, material.session(), params, observe)?;
-    store_estimate(&material.images(), &out)?;
+    store_output(material, &out)
+}
+
+/// Store `out` in the material session; returns the summary with the fit's
+/// time added (what a job reports).
+pub fn store_output(
+    material: &SessionWriter,
+    out: &EstimationOutput,
+) -> Result<Value, ProcessError> {
+    store_estimate(&material.images(), out)?;
     let mut summary = out.summary.clone();
     summary["estimator_seconds"] = json!(out.seconds);
     Ok(summary)

@@ -11,7 +11,6 @@ use super::plan::{Bracketing, Plan};
 use super::reference::{self, Candidate};
 use super::request::{EstimatorParams, EstimatorSettings, ResumeRequest};
 use crate::config::{Config, ConfigError};
-use crate::patterns::PatternId;
 use crate::session::{self, CaptureRecord, Manifest, ReplayFrom, SessionKind, Status};
 
 /// What the service knows of the session to resume.
@@ -63,17 +62,14 @@ pub fn resume_spec(
     };
     let settle_s = capture.settle_s;
     let bracket = m.rig.exposure_bracket_s.clone();
-    let plan = Plan::for_capture(m.kind, bracket.clone(), settle_s)
-        .map_err(|e| refuse(format!("its plan cannot be rebuilt: {e}")))?;
-    if !plan
-        .all_patterns()
-        .map(PatternId::to_string)
-        .eq(m.plan.iter().cloned())
-    {
-        return Err(refuse(
-            "its plan differs from the plan this version captures".into(),
-        ));
-    }
+    // Any order of this version's patterns resumes, in the order recorded.
+    Plan::for_capture(m.kind, bracket.clone(), settle_s)
+        .and_then(|plan| plan.in_recorded_order(&m.plan))
+        .map_err(|e| {
+            refuse(format!(
+                "its plan differs from the plan this version captures: {e}"
+            ))
+        })?;
     let estimate = match m.kind {
         SessionKind::Material => recorded_estimate(m, capture, req, config)?,
         SessionKind::Reference => None,
@@ -95,6 +91,7 @@ pub fn resume_spec(
         plate_albedo: Some(m.rig.plate_albedo),
         label: m.label.clone(),
         estimate,
+        recorded_order: Some(m.plan.clone()),
         resume: true,
     })
 }

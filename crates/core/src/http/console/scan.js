@@ -236,7 +236,11 @@ function followJob(id) {
   events.addEventListener("state", (e) => {
     const { state } = JSON.parse(e.data);
     $("scan-status").textContent = `${id}: ${state}`;
-    if (state === "estimating") $("estimation-status").textContent = "Estimating: preparing the fit…";
+    // A scan's held-out fit may have begun during the capture: its points
+    // stay on show.
+    if (state === "estimating" && scan.series.length === 0) {
+      $("estimation-status").textContent = "Estimating: preparing the fit…";
+    }
   });
   events.addEventListener("end", (e) => {
     events.close();
