@@ -9,7 +9,9 @@
 //! (the material scan's exposures, metering included), `hdr_rel_rmse` (its
 //! HDR images against hw-sim's radiance, median over patterns), `session`
 //! (the material session's directory), and the other figures printed above
-//! it. `--bracket fixed` scans the material with the paper's bracket.
+//! it, among them `reference_exposure_seconds_total` and
+//! `reference_hdr_rel_rmse`, the same two figures for the reference plate.
+//! `--bracket fixed` captures both with the paper's bracket.
 
 use anyhow::{bail, Context};
 use scatterscan::config::{BracketMode, ClockKind, Config, EstimatorInput};
@@ -43,8 +45,9 @@ pub struct Args {
     /// default: the config's).
     #[arg(long)]
     pub margin_mm: Option<f64>,
-    /// How the material scan chooses its exposures: `adaptive` (metered,
-    /// noise-optimal per pattern) or `fixed` (the paper's bracket for
+    /// How the reference and the material scan choose their exposures:
+    /// `adaptive` (metered, noise-optimal per pattern; the reference's no
+    /// noisier than the fixed bracket) or `fixed` (the paper's bracket for
     /// every pattern).
     #[arg(long, value_enum, default_value_t = Bracket::Adaptive)]
     pub bracket: Bracket,
@@ -112,11 +115,18 @@ async fn demo(config: Config) -> anyhow::Result<()> {
             .as_str()
             .unwrap_or("?")
     );
+    let sim = service.sim_rig().context("the demo rig is not simulated")?;
     let reference = capture_reference(&service).await?;
+    let reference_session = Session::open_in(service.state_dir(), &reference.job.session)?;
+    // Against the plate's truth: the rig is still on the plate.
+    let reference_hdr_rel_rmse = {
+        let (plate, sim) = (reference_session.clone(), sim.clone());
+        tokio::task::spawn_blocking(move || truth::hdr_rel_rmse(&plate, &sim)).await??
+    };
+    let reference_exposure_s = reference_session.planned_exposure_s();
+    println!("the reference's exposures: {reference_exposure_s:.1} s in all; its HDR images against hw-sim's radiance (median over patterns): {reference_hdr_rel_rmse:.3e}");
     let scan = scan_material(&service).await?;
     let material = Session::open_in(service.state_dir(), &scan.job.session)?;
-    let reference_session = Session::open_in(service.state_dir(), &reference.job.session)?;
-    let sim = service.sim_rig().context("the demo rig is not simulated")?;
     // The estimate covers the reported ROI; hw-sim's truth the captured
     // region around it.
     let roi = material.rig().reported();
@@ -145,6 +155,8 @@ async fn demo(config: Config) -> anyhow::Result<()> {
         noise,
         hdr_rel_rmse,
         exposure_s,
+        reference_hdr_rel_rmse,
+        reference_exposure_s,
         sep_relit,
         sep_out: &sep_out,
         reference: &reference,
@@ -243,6 +255,8 @@ struct Figures<'a> {
     noise: f64,
     hdr_rel_rmse: f64,
     exposure_s: f64,
+    reference_hdr_rel_rmse: f64,
+    reference_exposure_s: f64,
     sep_relit: RelitErrors,
     sep_out: &'a process::EstimationOutput,
     reference: &'a Timed,
@@ -271,6 +285,8 @@ impl Figures<'_> {
             "noise_rel_rmse": self.noise,
             "hdr_rel_rmse": self.hdr_rel_rmse,
             "exposure_seconds_total": self.exposure_s,
+            "reference_hdr_rel_rmse": self.reference_hdr_rel_rmse,
+            "reference_exposure_seconds_total": self.reference_exposure_s,
             "separated_relit_rel_rmse": sep_relit.uniform,
             "separated_relit_line_rel_rmse": sep_relit.line,
             "separated_relit_disc_rel_rmse": sep_relit.disc,

@@ -32,6 +32,12 @@ pub struct Args {
     /// Settle time after each pattern change, seconds.
     #[arg(long)]
     pub settle: Option<f64>,
+    /// How the capture chooses its exposures: `adaptive` (each pattern
+    /// metered, then given the least exposure that reaches the noise
+    /// target) or `fixed` (every pattern at the bracket). Default: the
+    /// service's `capture.bracket`.
+    #[arg(long, value_enum)]
+    pub bracket: Option<Bracket>,
     /// Skip estimation after a material scan.
     #[arg(long)]
     pub no_estimate: bool,
@@ -46,10 +52,29 @@ pub struct Args {
     pub follow: Option<String>,
 }
 
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Bracket {
+    Adaptive,
+    Fixed,
+}
+
+impl Bracket {
+    /// As the request names it.
+    fn name(self) -> &'static str {
+        match self {
+            Bracket::Adaptive => "adaptive",
+            Bracket::Fixed => "fixed",
+        }
+    }
+}
+
 fn body(args: &Args) -> Value {
     let mut b = json!({});
     if let Some(e) = &args.exposures {
         b["exposures_s"] = json!(e);
+    }
+    if let Some(m) = args.bracket {
+        b["bracket"] = json!(m.name());
     }
     if let Some(s) = args.settle {
         b["settle_s"] = json!(s);
@@ -208,8 +233,15 @@ impl Bars {
         match ev.event.as_str() {
             "status" => {
                 let p = &data["progress"];
-                bar.set_length(p["frames_total"].as_u64().unwrap_or(0));
-                bar.set_position(p["frames_done"].as_u64().unwrap_or(0));
+                let (done, total) = match data["state"].as_str() {
+                    Some("metering") => (
+                        &p["metering"]["patterns_done"],
+                        &p["metering"]["patterns_total"],
+                    ),
+                    _ => (&p["frames_done"], &p["frames_total"]),
+                };
+                bar.set_length(total.as_u64().unwrap_or(0));
+                bar.set_position(done.as_u64().unwrap_or(0));
                 bar.set_message(data["state"].as_str().unwrap_or("").to_string());
                 if p["estimation"].is_object() {
                     self.show_estimation(&p["estimation"]);
@@ -229,6 +261,13 @@ impl Bars {
                     data["pattern"].as_str().unwrap_or(""),
                     data["exposure_s"]
                 ));
+            }
+            "metering" => {
+                // The frame bar waits for the plan: meanwhile it counts
+                // the metered patterns.
+                bar.set_length(data["patterns_total"].as_u64().unwrap_or(0));
+                bar.set_position(data["pattern_index"].as_u64().unwrap_or(0));
+                bar.set_message(metering_message(&data));
             }
             "retry" => bar.println(format!(
                 "retrying {} @ {} s (attempt {}): {}",
@@ -278,6 +317,17 @@ impl Bars {
 
 fn style(template: &str) -> ProgressStyle {
     ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar())
+}
+
+/// A `metering` event (`docs/http-api.md`) as a person reads it.
+fn metering_message(p: &Value) -> String {
+    format!(
+        "metering pattern {}/{} {} @ {} s",
+        p["pattern_index"],
+        p["patterns_total"],
+        p["pattern"].as_str().unwrap_or(""),
+        p["exposure_s"]
+    )
 }
 
 /// An `estimation` event (`docs/http-api.md`) as a person reads it.
@@ -368,6 +418,31 @@ async fn run_async(mut args: Args) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_metering_event_reads_as_the_pattern_metered_of_how_many() {
+        let p = json!({"type": "metering", "pattern": "est-x-c4-p0", "pattern_index": 3,
+                       "patterns_total": 32, "exposure_s": 0.02, "chosen_s": [0.08]});
+        assert_eq!(
+            metering_message(&p),
+            "metering pattern 3/32 est-x-c4-p0 @ 0.02 s"
+        );
+    }
+
+    #[test]
+    fn the_bracket_is_asked_for_only_when_named() {
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: Args,
+        }
+        let args = |extra: &[&str]| Cli::parse_from(["scan"].iter().chain(extra)).args;
+        assert_eq!(body(&args(&[])).get("bracket"), None);
+        assert_eq!(body(&args(&["--bracket", "fixed"]))["bracket"], "fixed");
+        let reference = body(&args(&["--reference-capture", "--bracket", "adaptive"]));
+        assert_eq!(reference["bracket"], "adaptive");
+    }
 
     #[test]
     fn an_estimation_event_reads_as_channel_fit_objective_and_residual() {

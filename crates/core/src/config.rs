@@ -129,20 +129,18 @@ pub struct CaptureConfig {
     /// around it is explained instead of inflating the border weights
     /// (`docs/configuration.md`, "Margin").
     pub margin_mm: f64,
-    /// How a material scan chooses its exposures: `fixed`, every pattern at
+    /// How a capture (reference or material; a request's `bracket` may
+    /// say otherwise) chooses its exposures: `fixed`, every pattern at
     /// `exposures_s` (the paper's), or `adaptive`, each pattern metered and
-    /// given the least exposure that reaches `adaptive`'s target
+    /// given the least exposure that reaches `adaptive`'s target, a
+    /// reference's no noisier than `exposures_s` would be
     /// (`docs/configuration.md`, "Adaptive exposures").
     pub bracket: BracketMode,
     pub adaptive: AdaptiveConfig,
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum BracketMode {
-    Fixed,
-    Adaptive,
-}
+/// Recorded in every captured session (`capture.bracket` of its manifest).
+pub use crate::session::BracketMode;
 
 /// The adaptive bracket's knobs: the candidate ladder and the target.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -180,6 +178,17 @@ impl AdaptiveConfig {
         crate::exposure_plan::SnrTarget {
             snr: self.snr,
             saturated_fraction: self.saturated_fraction,
+            no_noisier_than_s: Vec::new(),
+        }
+    }
+
+    /// A reference capture's target: also no noisier, pattern by pattern,
+    /// than the fixed bracket `fixed_s` would be, since the plate's noise
+    /// enters every estimate made with it as measured irradiance.
+    pub fn reference_target(&self, fixed_s: &[f64]) -> crate::exposure_plan::SnrTarget {
+        crate::exposure_plan::SnrTarget {
+            no_noisier_than_s: fixed_s.to_vec(),
+            ..self.target()
         }
     }
 
@@ -276,7 +285,7 @@ impl Default for CaptureConfig {
             default_roi_size: 256,
             pixel_pitch_mm: 0.05,
             margin_mm: DEFAULT_MARGIN_MM,
-            bracket: BracketMode::Fixed,
+            bracket: BracketMode::Adaptive,
             adaptive: AdaptiveConfig::default(),
         }
     }

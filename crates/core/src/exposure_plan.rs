@@ -25,6 +25,13 @@ pub struct SnrTarget {
     /// sample (saturated at every chosen exposure), in [0, 1); they are
     /// left out of the SNR.
     pub saturated_fraction: f64,
+    /// A fixed bracket, seconds, that each plan must also be no noisier
+    /// than: where not empty, a pattern's target is the higher of `snr`
+    /// and the SNR this bracket's merge would reach on it ([`snr_of`]).
+    /// A reference capture's: the plate's noise enters every estimate as
+    /// measured irradiance, so its plan keeps the fixed bracket's.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub no_noisier_than_s: Vec<f64>,
 }
 
 /// The exposures chosen for one pattern.
@@ -96,25 +103,16 @@ pub fn choose(
 ) -> Result<Choice, ExposurePlanError> {
     check(candidates_s, radiance, target)?;
     let rates = quantiles(radiance);
+    let snr = if target.no_noisier_than_s.is_empty() {
+        target.snr
+    } else {
+        check_exposures(&target.no_noisier_than_s)?;
+        target
+            .snr
+            .max(snr_at(sensor, gain, &target.no_noisier_than_s, &rates))
+    };
     let n = candidates_s.len();
-    // Inverse variance of each candidate's estimate at each quantile; zero
-    // where the sample would be near saturation.
-    let info: Vec<Vec<f64>> = candidates_s
-        .iter()
-        .map(|&t| {
-            rates
-                .iter()
-                .map(|&r| {
-                    if sensor.near_saturation(r, t, gain) {
-                        return 0.0;
-                    }
-                    let var_dn =
-                        sensor.sample_variance(r, t, gain) + sensor.sample_variance(0.0, t, gain);
-                    (t * gain) * (t * gain) / var_dn
-                })
-                .collect()
-        })
-        .collect();
+    let info = information(sensor, gain, candidates_s, &rates);
     // Each subset's inverse variances, built from the subset without its
     // lowest exposure: one addition per quantile and subset.
     let q = rates.len();
@@ -130,12 +128,8 @@ pub fn choose(
     let reaches = |subset: usize| {
         let w = &weight[subset * q..(subset + 1) * q];
         let dead = w.iter().filter(|&&w| w <= 0.0).count();
-        let (signal, noise) = rates
-            .iter()
-            .zip(w)
-            .filter(|(_, &w)| w > 0.0)
-            .fold((0.0, 0.0), |(s, v), (&r, &w)| (s + r * r, v + 1.0 / w));
-        dead <= allowed && signal >= target.snr * target.snr * noise
+        let (signal, noise) = signal_and_noise(&rates, w);
+        dead <= allowed && signal >= snr * snr * noise
     };
     let mut subsets: Vec<(f64, u32, usize)> = (1usize..1 << n)
         .map(|s| {
@@ -157,18 +151,78 @@ pub fn choose(
     })
 }
 
+/// The SNR over the region (`sqrt(Σ R² / Σ Var R)`, pixels with no usable
+/// sample left out) that the merge of the exposures `exposures_s` would
+/// reach on pixels of light rates `radiance`, by the model [`choose`]
+/// plans with.
+pub fn snr_of(
+    sensor: &SensorModel,
+    gain: f64,
+    exposures_s: &[f64],
+    radiance: &[f32],
+) -> Result<f64, ExposurePlanError> {
+    check_exposures(exposures_s)?;
+    if radiance.is_empty() {
+        return Err(ExposurePlanError::NoPixels);
+    }
+    Ok(snr_at(sensor, gain, exposures_s, &quantiles(radiance)))
+}
+
+fn snr_at(sensor: &SensorModel, gain: f64, exposures_s: &[f64], rates: &[f64]) -> f64 {
+    let info = information(sensor, gain, exposures_s, rates);
+    let weight: Vec<f64> = (0..rates.len())
+        .map(|i| info.iter().map(|e| e[i]).sum())
+        .collect();
+    let (signal, noise) = signal_and_noise(rates, &weight);
+    if noise > 0.0 {
+        (signal / noise).sqrt()
+    } else {
+        0.0
+    }
+}
+
+/// Inverse variance of each exposure's estimate of each rate; zero where
+/// the sample would be near saturation.
+fn information(
+    sensor: &SensorModel,
+    gain: f64,
+    exposures_s: &[f64],
+    rates: &[f64],
+) -> Vec<Vec<f64>> {
+    exposures_s
+        .iter()
+        .map(|&t| {
+            rates
+                .iter()
+                .map(|&r| {
+                    if sensor.near_saturation(r, t, gain) {
+                        return 0.0;
+                    }
+                    let var_dn =
+                        sensor.sample_variance(r, t, gain) + sensor.sample_variance(0.0, t, gain);
+                    (t * gain) * (t * gain) / var_dn
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// `(Σ R², Σ Var R)` over the rates with a usable sample (inverse
+/// variance `weight` above zero).
+fn signal_and_noise(rates: &[f64], weight: &[f64]) -> (f64, f64) {
+    rates
+        .iter()
+        .zip(weight)
+        .filter(|(_, &w)| w > 0.0)
+        .fold((0.0, 0.0), |(s, v), (&r, &w)| (s + r * r, v + 1.0 / w))
+}
+
 fn check(
     candidates_s: &[f64],
     radiance: &[f32],
     target: &SnrTarget,
 ) -> Result<(), ExposurePlanError> {
-    if candidates_s.is_empty() || candidates_s.len() > MAX_CANDIDATES {
-        return Err(ExposurePlanError::CandidateCount(candidates_s.len()));
-    }
-    let increasing = candidates_s.windows(2).all(|w| w[0] < w[1]);
-    if !increasing || !candidates_s.iter().all(|t| t.is_finite() && *t > 0.0) {
-        return Err(ExposurePlanError::Candidates(candidates_s.to_vec()));
-    }
+    check_exposures(candidates_s)?;
     if !(target.snr > 0.0
         && target.snr.is_finite()
         && (0.0..1.0).contains(&target.saturated_fraction))
@@ -180,6 +234,17 @@ fn check(
     }
     if radiance.is_empty() {
         return Err(ExposurePlanError::NoPixels);
+    }
+    Ok(())
+}
+
+fn check_exposures(exposures_s: &[f64]) -> Result<(), ExposurePlanError> {
+    if exposures_s.is_empty() || exposures_s.len() > MAX_CANDIDATES {
+        return Err(ExposurePlanError::CandidateCount(exposures_s.len()));
+    }
+    let increasing = exposures_s.windows(2).all(|w| w[0] < w[1]);
+    if !increasing || !exposures_s.iter().all(|t| t.is_finite() && *t > 0.0) {
+        return Err(ExposurePlanError::Candidates(exposures_s.to_vec()));
     }
     Ok(())
 }
@@ -250,6 +315,7 @@ mod tests {
         SnrTarget {
             snr,
             saturated_fraction: 0.0,
+            no_noisier_than_s: Vec::new(),
         }
     }
 
@@ -344,14 +410,43 @@ mod tests {
         radiance.push(1e5);
         let candidates = [1.0, 2.0, 4.0];
         let tenth = SnrTarget {
-            snr: 19.9,
             saturated_fraction: 0.1,
+            ..target(19.9)
         };
         let c = choose(&sensor, 1.0, &candidates, &radiance, &tenth).unwrap();
         assert_eq!((c.exposures.clone(), c.reached), (vec![2], true));
         // Allowed none: out of reach, so every candidate, marked as such.
         let c = choose(&sensor, 1.0, &candidates, &radiance, &target(19.9)).unwrap();
         assert_eq!((c.exposures, c.reached), (vec![0, 1, 2], false));
+    }
+
+    #[test]
+    fn a_plan_no_noisier_than_a_fixed_bracket_reaches_its_snr() {
+        // 100 DN/s, K = 1: a bracket's SNR² is the electrons of its usable
+        // frames, R·Σt, so {1 s, 2 s, 4.5 s} reaches sqrt(750) = 27.39,
+        // less the quantisation's hair (27.38).
+        let fixed = [1.0, 2.0, 4.5];
+        let snr = snr_of(&shot_only(), 1.0, &fixed, &[100.0; 4]).unwrap();
+        assert!((snr - 750f64.sqrt()).abs() < 0.02, "{snr}");
+        // Asked for SNR 10 (1 s would do) but no noisier than that
+        // bracket: at least 7.5 s from the ladder, where {1, 2, 4} has 7 s:
+        // {8 s}.
+        let candidates = [1.0, 2.0, 4.0, 8.0];
+        let floor = SnrTarget {
+            no_noisier_than_s: fixed.to_vec(),
+            ..target(10.0)
+        };
+        let c = choose(&shot_only(), 1.0, &candidates, &[100.0; 4], &floor).unwrap();
+        assert_eq!((c.exposures, c.reached), (vec![3], true));
+        let c = choose(&shot_only(), 1.0, &candidates, &[100.0; 4], &target(10.0)).unwrap();
+        assert_eq!(c.exposures, vec![0]);
+        // A bracket whose frames all saturate reaches nothing: the floor
+        // is then the target's own.
+        let sensor = SensorModel {
+            saturation_dn: 50.0,
+            ..shot_only()
+        };
+        assert_eq!(snr_of(&sensor, 1.0, &fixed, &[100.0]).unwrap(), 0.0);
     }
 
     #[test]
@@ -391,8 +486,8 @@ mod tests {
             Err(ExposurePlanError::Candidates(_))
         ));
         let all_saturated = SnrTarget {
-            snr: 10.0,
             saturated_fraction: 1.0,
+            ..target(10.0)
         };
         assert!(matches!(
             choose(&s, 1.0, &[1.0], &[1.0], &all_saturated),

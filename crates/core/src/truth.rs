@@ -165,17 +165,18 @@ pub fn noise_rel_rmse(material: &Session) -> Result<f64, TruthError> {
     Ok((variance / signal.max(f64::MIN_POSITIVE)).sqrt())
 }
 
-/// The material's HDR radiance against hw-sim's own radiance under each
-/// of its lit patterns, over the reported ROI: per pattern the relative
+/// A session's HDR radiance (a material's, or a reference's with the rig
+/// still on the plate) against hw-sim's own radiance under each of its lit
+/// patterns, over the reported ROI: per pattern the relative
 /// RMSE of the HDR image against the truth (direct plus subsurface, less
 /// the truth under the black pattern, which the dark bracket takes away,
 /// in DN/s at unit gain through hw-sim's sensor factor `κ·V(x)/K`), and
 /// the median over the patterns. This is the HDR noise an exposure plan
 /// buys, measured against what the simulator computes itself.
-pub fn hdr_rel_rmse(material: &Session, sim: &hw_sim::Rig) -> Result<f64, TruthError> {
-    let rig = material.rig();
+pub fn hdr_rel_rmse(session: &Session, sim: &hw_sim::Rig) -> Result<f64, TruthError> {
+    let rig = session.rig();
     let sensor: crate::hdr::SensorModel =
-        rig.sensor_model_as(&material.dir().join(crate::session::MANIFEST_FILE))?;
+        rig.sensor_model_as(&session.dir().join(crate::session::MANIFEST_FILE))?;
     let sc = &sim.config().sensor;
     let raster = |id: &patterns::PatternId| -> Result<hw_sim::GreyRaster, TruthError> {
         let img = patterns::render(
@@ -197,9 +198,13 @@ pub fn hdr_rel_rmse(material: &Session, sim: &hw_sim::Rig) -> Result<f64, TruthE
     };
     let black = total(&patterns::PatternId::Black)?;
     let mut per_pattern = Vec::new();
-    for id in patterns::material_sequence() {
+    // The plan's lit patterns: all but the dark one, first.
+    for name in session.manifest().plan.iter().skip(1) {
+        let id: patterns::PatternId = name
+            .parse()
+            .map_err(|e| TruthError::Images(format!("{name}: {e}")))?;
         let truth = total(&id)?;
-        let hdr = material.read_hdr(&id.to_string())?;
+        let hdr = session.read_hdr(&id.to_string())?;
         let y = hdr
             .get("Y")
             .ok_or_else(|| TruthError::Images(format!("hdr/{id}.exr lacks Y")))?;

@@ -30,8 +30,8 @@ pub use error::SessionError;
 pub use exr_io::{read_planes_file, write_planes_file, Planes, RawCompression, EXR_MAGIC};
 pub use journal::{FrameRecord, TornTail, JOURNAL_FILE};
 pub use manifest::{
-    CameraRecord, CaptureRecord, Manifest, ProjectorRecord, ReplayFrom, Rig, Run, SessionKind,
-    Status, FORMAT_VERSION, FORMAT_VERSION_1, FORMAT_VERSION_2, MANIFEST_FILE,
+    BracketMode, CameraRecord, CaptureRecord, Manifest, ProjectorRecord, ReplayFrom, Rig, Run,
+    SessionKind, Status, FORMAT_VERSION, FORMAT_VERSION_1, FORMAT_VERSION_2, MANIFEST_FILE,
 };
 pub use names::{validate_component, validate_relative_path};
 pub use store::{

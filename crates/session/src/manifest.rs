@@ -245,6 +245,23 @@ pub struct CaptureRecord {
     /// seconds in all (they are not kept); absent for a fixed bracket.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub metering_exposure_s: Option<f64>,
+    /// How the capture chose its exposures; absent in sessions recorded
+    /// before it was (their `plan_exposures` tells).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bracket: Option<BracketMode>,
+}
+
+/// How a capture chooses its exposures.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BracketMode {
+    /// Every pattern at every exposure of `rig.exposure_bracket_s` (the
+    /// paper's).
+    Fixed,
+    /// Each lit pattern metered and given the subset of the candidate
+    /// ladder (`rig.exposure_bracket_s`) that reaches a noise target in the
+    /// least time, recorded in `plan_exposures` before the first frame.
+    Adaptive,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -443,6 +460,16 @@ impl Rig {
 }
 
 impl Manifest {
+    /// Whether the capture chose its exposures per pattern (an adaptive
+    /// plan), as recorded; a session from before the record says so by
+    /// its `plan_exposures`.
+    pub fn adaptive_exposures(&self) -> bool {
+        match self.capture.as_ref().and_then(|c| c.bracket) {
+            Some(mode) => mode == BracketMode::Adaptive,
+            None => self.plan_exposures.is_some(),
+        }
+    }
+
     /// Checks every value that serde cannot: ranges, names, consistency.
     /// `dir_name` is the session directory's name, which must equal `id`.
     pub fn validate(&self, path: &Path, dir_name: Option<&str>) -> Result<()> {

@@ -188,6 +188,7 @@ fn session_start(
             settle_s: spec.settle_s,
             estimate: spec.estimate.is_some(),
             metering_exposure_s: metering_s,
+            bracket: Some(spec.bracketing.mode()),
         }),
         estimator: spec.estimate.clone(),
         replayed_from: None,

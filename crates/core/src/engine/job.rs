@@ -55,6 +55,9 @@ impl From<SessionKind> for JobKind {
 #[serde(rename_all = "snake_case")]
 pub enum JobState {
     Queued,
+    /// An adaptive capture's metering pass: one short frame per lit
+    /// pattern, before its plan (and its session) exists.
+    Metering,
     Capturing,
     /// Capture is over; the last HDR merges and separations are finishing.
     Processing,
@@ -79,6 +82,7 @@ impl JobState {
     pub fn name(self) -> &'static str {
         match self {
             JobState::Queued => "queued",
+            JobState::Metering => "metering",
             JobState::Capturing => "capturing",
             JobState::Processing => "processing",
             JobState::Estimating => "estimating",
@@ -133,6 +137,15 @@ pub struct Progress {
     pub eta_s: Option<f64>,
     /// The estimator's latest outer iteration, once it runs.
     pub estimation: Option<EstimationProgress>,
+    /// How far an adaptive capture's metering pass got.
+    pub metering: Option<MeteringProgress>,
+}
+
+/// The metering pass of an adaptive capture: lit patterns metered so far.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct MeteringProgress {
+    pub patterns_done: usize,
+    pub patterns_total: usize,
 }
 
 /// Which of the estimator's two fits an iteration belongs to.
@@ -263,6 +276,17 @@ pub enum JobEvent {
         frames_done: usize,
         frames_total: usize,
         eta_s: Option<f64>,
+    },
+    /// A metering frame of an adaptive capture was taken (not kept) and
+    /// its pattern's exposures chosen.
+    Metering {
+        pattern: String,
+        /// 1-based, of `patterns_total` (the lit patterns).
+        pattern_index: usize,
+        patterns_total: usize,
+        exposure_s: f64,
+        /// Exposures chosen for the pattern, seconds.
+        chosen_s: Vec<f64>,
     },
     /// A frame failed and is taken again.
     Retry {

@@ -3,10 +3,11 @@
 //! the planner (`exposure_plan`), the chosen exposures put in the plan.
 //! It runs before the session exists, so the session records the plan
 //! before its first frame and a resume or a replay reads it back as it was
-//! chosen. The metering frames are not kept; their total exposure is.
+//! chosen. The metering frames are not kept; their total exposure is. The
+//! job says it is metering, and how far, while it does.
 
 use super::capture::{take_frame, CaptureContext, EngineError};
-use super::job::JobHandle;
+use super::job::{JobEvent, JobHandle, JobState, MeteringProgress};
 use super::plan::{Plan, Step};
 use crate::exposure_plan::{self, SnrTarget};
 use crate::hdr::SensorModel;
@@ -37,7 +38,10 @@ pub async fn adaptive_plan(
         .map_err(EngineError::Session)?;
     let gain = template.gain;
     let meter_s = plan.exposures_s[0];
-    let mut lit = Vec::with_capacity(plan.patterns.len());
+    let total = plan.patterns.len();
+    metered(job, 0, total, None);
+    job.set_state(JobState::Metering);
+    let mut lit = Vec::with_capacity(total);
     for (i, pattern) in plan.patterns.iter().enumerate() {
         rig.show(*pattern, plan.settle_s)
             .await
@@ -63,6 +67,18 @@ pub async fn adaptive_plan(
         if !choice.reached {
             tracing::warn!(%pattern, snr = target.snr, "no exposures reach the SNR target; taking every candidate");
         }
+        let event = JobEvent::Metering {
+            pattern: pattern.to_string(),
+            pattern_index: i + 1,
+            patterns_total: total,
+            exposure_s: meter_s,
+            chosen_s: choice
+                .exposures
+                .iter()
+                .map(|&k| plan.exposures_s[k])
+                .collect(),
+        };
+        metered(job, i + 1, total, Some(event));
         lit.push(choice.exposures);
     }
     let mut dark: Vec<usize> = lit.iter().flatten().copied().collect();
@@ -79,4 +95,18 @@ pub async fn adaptive_plan(
         "adaptive exposures chosen"
     );
     Ok(Metered { plan, exposure_s })
+}
+
+/// Record that `done` of `total` lit patterns are metered, telling
+/// subscribers with `event`.
+fn metered(job: &JobHandle, done: usize, total: usize, event: Option<JobEvent>) {
+    job.update(
+        |s| {
+            s.progress.metering = Some(MeteringProgress {
+                patterns_done: done,
+                patterns_total: total,
+            })
+        },
+        event,
+    );
 }

@@ -36,7 +36,7 @@ pub mod results;
 pub mod resume;
 pub mod settings;
 
-use crate::config::{Config, ConfigError, EstimatorInput};
+use crate::config::{BracketMode, Config, ConfigError, EstimatorInput};
 use crate::metrics::Metrics;
 use crate::notify::{Notifier, Watchdog};
 use crate::rig::{Rig, RigError};
@@ -224,7 +224,10 @@ impl Service {
                     t.capture.as_ref().and_then(|id| t.jobs.get(id)).cloned()
                 };
                 let taking_frames = job.is_some_and(|j| {
-                    matches!(j.snapshot().state, JobState::Queued | JobState::Capturing)
+                    matches!(
+                        j.snapshot().state,
+                        JobState::Queued | JobState::Metering | JobState::Capturing
+                    )
                 });
                 if taking_frames {
                     s.watchdog.pulse();
@@ -295,6 +298,7 @@ impl Service {
         let e = &self.config.estimator;
         json!({
             "exposures_s": self.config.capture.exposures_s,
+            "bracket": self.config.capture.bracket,
             "settle_s": self.config.default_settle_s(),
             "estimator": {
                 "input": e.input,
@@ -383,8 +387,19 @@ impl Service {
         req: ReferenceRequest,
     ) -> Result<JobStatus, ServiceError> {
         request::check_label(&req.label)?;
-        let (bracket, settle) =
+        let mode = request::resolve_bracket_mode(req.bracket, &req.exposures_s, &self.config)?;
+        let (fixed, settle) =
             request::resolve_timing(&req.exposures_s, req.settle_s, &self.config)?;
+        let (bracket, bracketing) = match mode {
+            BracketMode::Fixed => (fixed, plan::Bracketing::Fixed),
+            BracketMode::Adaptive => {
+                let adaptive = &self.config.capture.adaptive;
+                (
+                    adaptive.ladder(self.exposure_range),
+                    plan::Bracketing::Adaptive(adaptive.reference_target(&fixed)),
+                )
+            }
+        };
         request::check_bracket_fits(&bracket, self.exposure_range)?;
         if let Some(a) = req.plate_albedo {
             crate::config::validate_albedo("plate_albedo", a)?;
@@ -396,7 +411,7 @@ impl Service {
             session_id: id,
             reference: None,
             exposures_s: bracket,
-            bracketing: plan::Bracketing::Fixed,
+            bracketing,
             settle_s: settle,
             plate_albedo: req.plate_albedo,
             label: req.label,
@@ -405,25 +420,30 @@ impl Service {
         }))
     }
 
-    /// A material scan's bracket and how its patterns take it: the
-    /// reference's bracket for each (`capture.bracket = "fixed"`, or a
-    /// request that names its bracket), or the adaptive ladder, inside the
+    /// A material scan's bracket and how its patterns take it: a fixed
+    /// bracket (the one requested, else a fixed reference's, else
+    /// `capture.exposures_s`) for each, or the adaptive ladder, inside the
     /// camera's range, to choose from.
     fn material_bracket(
         &self,
         reference: &session::Manifest,
-        bracket_requested: bool,
+        mode: BracketMode,
+        requested: Option<&[f64]>,
     ) -> (Vec<f64>, plan::Bracketing) {
         let c = &self.config.capture;
-        match c.bracket {
-            crate::config::BracketMode::Adaptive if !bracket_requested => (
+        match mode {
+            BracketMode::Adaptive => (
                 c.adaptive.ladder(self.exposure_range),
                 plan::Bracketing::Adaptive(c.adaptive.target()),
             ),
-            _ => (
-                reference.rig.exposure_bracket_s.clone(),
-                plan::Bracketing::Fixed,
-            ),
+            BracketMode::Fixed => {
+                let bracket = match requested {
+                    Some(b) => b.to_vec(),
+                    None if reference.adaptive_exposures() => c.exposures_s.clone(),
+                    None => reference.rig.exposure_bracket_s.clone(),
+                };
+                (bracket, plan::Bracketing::Fixed)
+            }
         }
     }
 
@@ -436,6 +456,7 @@ impl Service {
         if let Some(e) = &req.exposures_s {
             crate::config::validate_bracket("exposures_s", e)?;
         }
+        let mode = request::resolve_bracket_mode(req.bracket, &req.exposures_s, &self.config)?;
         let (_, settle) = request::resolve_timing(&req.exposures_s, req.settle_s, &self.config)?;
         let params = req.estimator.resolve(&self.config)?;
         // A running capture is the first thing to report: the reference it
@@ -448,7 +469,8 @@ impl Service {
                 req.exposures_s.as_deref(),
                 estimate.as_ref().map(|p| p.input),
             )?;
-            let (bracket, bracketing) = s.material_bracket(&reference, req.exposures_s.is_some());
+            let (bracket, bracketing) =
+                s.material_bracket(&reference, mode, req.exposures_s.as_deref());
             request::check_bracket_fits(&bracket, s.exposure_range)?;
             let id = session::new_session_id(SessionKind::Material, Utc::now());
             s.claim_rig(&id)?;

@@ -50,6 +50,18 @@ pub enum Bracketing {
     Recorded(Vec<Vec<usize>>),
 }
 
+impl Bracketing {
+    /// How the session records it: a recorded plan was an adaptive one.
+    pub fn mode(&self) -> crate::session::BracketMode {
+        match self {
+            Bracketing::Fixed => crate::session::BracketMode::Fixed,
+            Bracketing::Adaptive(_) | Bracketing::Recorded(_) => {
+                crate::session::BracketMode::Adaptive
+            }
+        }
+    }
+}
+
 /// One frame to take.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Step {

@@ -22,7 +22,9 @@ pub struct Use<'a> {
     /// The rig the material is (or will be) captured on: the service's rig
     /// for a scan, the material session's record for a re-estimate.
     pub rig: &'a session::Rig,
-    /// The bracket a scan request names (a scan takes the reference's).
+    /// The fixed bracket a scan takes, where it must be the reference's: a
+    /// fixed reference serves only scans of its own bracket; an adaptive
+    /// one (its exposures chosen per pattern) serves any.
     pub bracket: Option<&'a [f64]>,
     /// The estimator input the material will be fitted with; `None`: no
     /// estimate (the scan still needs the estimation patterns' images).
@@ -51,7 +53,7 @@ pub fn check(reference: &Candidate, use_: &Use) -> Result<(), String> {
         ));
     }
     check_rig(&m.rig, use_.rig)?;
-    if let Some(b) = use_.bracket {
+    if let Some(b) = use_.bracket.filter(|_| !m.adaptive_exposures()) {
         if b != m.rig.exposure_bracket_s.as_slice() {
             return Err(format!(
                 "its exposure bracket {:?} differs from the requested {:?}",
@@ -276,6 +278,20 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.contains("[0.02]"), "{e}");
+        // An adaptive reference (its ladder recorded as its bracket, its
+        // exposures chosen per pattern) serves a scan of any bracket.
+        let mut adaptive = other.clone();
+        adaptive.capture.as_mut().unwrap().bracket = Some(session::BracketMode::Adaptive);
+        assert_eq!(
+            check(
+                &Candidate {
+                    manifest: &adaptive,
+                    has_hdr: &all,
+                },
+                &named,
+            ),
+            Ok(())
+        );
     }
 
     #[test]

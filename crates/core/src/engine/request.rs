@@ -4,7 +4,7 @@
 //! starts, with messages that name the field.
 
 use crate::alignment::AlignmentAid;
-use crate::config::{self, invalid, Config, ConfigError, EstimatorInput};
+use crate::config::{self, invalid, BracketMode, Config, ConfigError, EstimatorInput};
 use crate::patterns::PatternId;
 use serde::{Deserialize, Serialize};
 
@@ -19,6 +19,11 @@ pub struct ReferenceRequest {
     /// Exposure bracket, seconds, strictly increasing. Default `capture.exposures_s`.
     #[schema(schema_with = schema::exposures_s)]
     pub exposures_s: Option<Vec<f64>>,
+    /// `fixed` or `adaptive` (no noisier than the fixed bracket, pattern
+    /// by pattern). Default `capture.bracket`, or `fixed` where
+    /// `exposures_s` is given.
+    #[schema(schema_with = schema::bracket)]
+    pub bracket: Option<BracketMode>,
     /// Default `capture.settle_s`.
     #[schema(schema_with = schema::settle_s)]
     pub settle_s: Option<f64>,
@@ -54,9 +59,14 @@ pub struct ScanRequest {
     /// compatible with this scan.
     #[schema(schema_with = schema::reference)]
     pub reference: Option<String>,
-    /// Default: the reference's bracket (a different one is refused).
+    /// Default: the reference's bracket (a different one is refused), or
+    /// `capture.exposures_s` after an adaptive reference.
     #[schema(schema_with = schema::exposures_s)]
     pub exposures_s: Option<Vec<f64>>,
+    /// `fixed` or `adaptive`. Default `capture.bracket`, or `fixed` where
+    /// `exposures_s` is given.
+    #[schema(schema_with = schema::bracket)]
+    pub bracket: Option<BracketMode>,
     /// Default `capture.settle_s`.
     #[schema(schema_with = schema::settle_s)]
     pub settle_s: Option<f64>,
@@ -275,6 +285,27 @@ pub fn resolve_timing(
     Ok((bracket, settle))
 }
 
+/// How a capture chooses its exposures: as asked, else fixed where the
+/// request names its bracket, else the config's. An adaptive capture
+/// chooses from `capture.adaptive`'s ladder, so it names no bracket.
+pub fn resolve_bracket_mode(
+    bracket: Option<BracketMode>,
+    exposures_s: &Option<Vec<f64>>,
+    config: &Config,
+) -> Result<BracketMode, ConfigError> {
+    match (bracket, exposures_s) {
+        (Some(BracketMode::Adaptive), Some(_)) => Err(invalid(
+            "bracket",
+            "\"adaptive\" with exposures_s",
+            "an adaptive capture chooses from capture.adaptive's ladder: name exposures_s \
+             only with bracket \"fixed\"",
+        )),
+        (Some(mode), _) => Ok(mode),
+        (None, Some(_)) => Ok(BracketMode::Fixed),
+        (None, None) => Ok(config.capture.bracket),
+    }
+}
+
 /// Refuse a bracket the camera cannot expose, before any frame is taken:
 /// `range` is the camera's shortest and longest exposure, seconds (`None`
 /// where the camera does not say).
@@ -330,6 +361,29 @@ mod tests {
             .to_string()
             .contains("estimator.gaussians"));
         assert!(check_label(&Some("a\nb".into())).is_err());
+    }
+
+    #[test]
+    fn a_bracket_mode_is_asked_for_or_follows_the_bracket_or_the_config() {
+        let mut c = Config::default();
+        let named = Some(vec![0.1, 0.2]);
+        for config in [BracketMode::Fixed, BracketMode::Adaptive] {
+            c.capture.bracket = config;
+            assert_eq!(resolve_bracket_mode(None, &None, &c).unwrap(), config);
+            assert_eq!(
+                resolve_bracket_mode(None, &named, &c).unwrap(),
+                BracketMode::Fixed
+            );
+            for asked in [BracketMode::Fixed, BracketMode::Adaptive] {
+                assert_eq!(resolve_bracket_mode(Some(asked), &None, &c).unwrap(), asked);
+            }
+        }
+        let e = resolve_bracket_mode(Some(BracketMode::Adaptive), &named, &c).unwrap_err();
+        assert!(e.to_string().contains("bracket"), "{e}");
+        let r: ScanRequest = serde_json::from_str(r#"{"bracket": "fixed"}"#).unwrap();
+        assert_eq!(r.bracket, Some(BracketMode::Fixed));
+        assert!(serde_json::from_str::<ScanRequest>(r#"{"bracket": "auto"}"#).is_err());
+        assert!(serde_json::from_str::<ReferenceRequest>(r#"{"bracket": 1}"#).is_err());
     }
 
     #[test]

@@ -156,10 +156,7 @@ fn checked_reference(
         rig: template,
         // A fixed bracket is the reference's; an adaptive one its own
         // ladder, which no reference needs to share.
-        bracket: facts
-            .manifest
-            .plan_exposures
-            .is_none()
+        bracket: (!facts.manifest.adaptive_exposures())
             .then_some(facts.manifest.rig.exposure_bracket_s.as_slice()),
         input: estimate.as_ref().map(|p| p.input),
     };

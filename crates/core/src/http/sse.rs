@@ -20,6 +20,7 @@ use tokio::sync::broadcast::error::RecvError;
 pub enum EventName {
     Status,
     State,
+    Metering,
     Frame,
     Retry,
     Processed,
@@ -32,6 +33,7 @@ impl EventName {
         match self {
             EventName::Status => "status",
             EventName::State => "state",
+            EventName::Metering => "metering",
             EventName::Frame => "frame",
             EventName::Retry => "retry",
             EventName::Processed => "processed",
@@ -61,6 +63,7 @@ fn status_event(name: EventName, status: &JobStatus) -> Event {
 fn job_event(e: &JobEvent) -> Event {
     let name = match e {
         JobEvent::State { .. } => EventName::State,
+        JobEvent::Metering { .. } => EventName::Metering,
         JobEvent::Frame { .. } => EventName::Frame,
         JobEvent::Retry { .. } => EventName::Retry,
         JobEvent::Processed { .. } => EventName::Processed,

@@ -97,3 +97,19 @@ pub fn max_outer_iterations() -> Object {
         MAX_OUTER_ITERATIONS,
     )
 }
+
+pub fn bracket() -> Object {
+    ObjectBuilder::new()
+        .schema_type(or_null(Type::String))
+        .description(Some(
+            "How the capture chooses its exposures: `fixed` (every pattern at the bracket) \
+             or `adaptive` (each pattern metered, then given the least exposure that reaches \
+             the noise target). Default `capture.bracket`.",
+        ))
+        .enum_values(Some([
+            serde_json::json!("fixed"),
+            serde_json::json!("adaptive"),
+            serde_json::Value::Null,
+        ]))
+        .build()
+}

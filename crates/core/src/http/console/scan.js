@@ -27,6 +27,8 @@ const scan = {
   thumbnailLoading: false,
   /** The daemon's defaults for the estimator's fields (`GET /healthz`). */
   defaults: {},
+  /** The daemon's default bracket mode, `fixed` or `adaptive`. */
+  bracket: null,
 };
 
 // --- Starting ------------------------------------------------------------------
@@ -41,10 +43,24 @@ function showDefaults(defaults) {
     field.value = String(value);
     document.querySelector(`[data-default-of="${field.dataset.setting}"]`).textContent = `default ${value}`;
   }
+  if (defaults.bracket) {
+    scan.bracket = defaults.bracket;
+    $("scan-bracket").value = defaults.bracket;
+    document.querySelector('[data-default-of="bracket"]').textContent = `default ${defaults.bracket}`;
+  }
   const bracket = (defaults.exposures_s ?? []).map((s) => `${page.milliseconds(s)} ms`).join(", ");
   const settle = defaults.settle_s ? `${page.milliseconds(defaults.settle_s)} ms` : "none";
   $("scan-defaults").textContent =
-    `Reference bracket ${bracket} (a material scan takes its reference's); settle time ${settle}: the daemon's configuration.`;
+    `Fixed bracket ${bracket} (a material scan takes its fixed reference's); settle time ${settle}: the daemon's configuration.`;
+}
+
+/** The capture fields every capture request shares, where they differ from the defaults. */
+function captureRequest() {
+  const body = {};
+  const label = $("scan-label").value.trim();
+  if (label) body.label = label;
+  if ($("scan-bracket").value !== scan.bracket) body.bracket = $("scan-bracket").value;
+  return body;
 }
 
 /** The estimator fields that differ from the defaults: what the request must name. */
@@ -102,14 +118,11 @@ async function start(path, body) {
 }
 
 function startReference() {
-  const label = $("scan-label").value.trim();
-  start("/v1/references", label ? { label } : {});
+  start("/v1/references", captureRequest());
 }
 
 function startMaterial() {
-  const body = {};
-  const label = $("scan-label").value.trim();
-  if (label) body.label = label;
+  const body = captureRequest();
   if ($("scan-reference").value) body.reference = $("scan-reference").value;
   if (!$("scan-estimate").checked) body.estimate = false;
   const estimator = estimatorRequest();
@@ -132,6 +145,10 @@ async function cancel() {
 
 function showJob(job) {
   const { progress } = job;
+  if (job.state === "metering" && progress.metering) {
+    showMetering(progress.metering.patterns_done, progress.metering.patterns_total);
+    return;
+  }
   $("scan-progress").max = Math.max(1, progress.frames_total);
   $("scan-progress").value = progress.frames_done;
   const error = job.error ? `: ${job.error}` : "";
@@ -153,6 +170,16 @@ function showFrame(frame) {
   $("scan-exposure").textContent = `${page.milliseconds(frame.exposure_s)} ms (${frame.exposure_index} of ${frame.exposures})`;
   $("scan-eta").textContent = frame.eta_s == null ? "–" : `${Math.ceil(frame.eta_s)} s`;
   refreshThumbnail();
+}
+
+/** The metering pass of an adaptive capture: no frame is kept, no plan is made yet. */
+function showMetering(done, total, metering) {
+  $("scan-progress").max = Math.max(1, total);
+  $("scan-progress").value = done;
+  const last = metering ? ` · pattern ${metering.pattern} at ${page.milliseconds(metering.exposure_s)} ms` : "";
+  $("scan-status").textContent = `${scan.id}: metering, pattern ${done} of ${total}${last}`;
+  $("scan-status").className = "";
+  if (metering) $("scan-pattern").textContent = `${metering.pattern} (metering ${done} of ${total})`;
 }
 
 /**
@@ -232,6 +259,10 @@ function followJob(id) {
   updateButtons();
   events.addEventListener("status", (e) => showJob(JSON.parse(e.data)));
   events.addEventListener("frame", (e) => showFrame(JSON.parse(e.data)));
+  events.addEventListener("metering", (e) => {
+    const metering = JSON.parse(e.data);
+    showMetering(metering.pattern_index, metering.patterns_total, metering);
+  });
   events.addEventListener("estimation", (e) => showEstimation(JSON.parse(e.data)));
   events.addEventListener("state", (e) => {
     const { state } = JSON.parse(e.data);
