@@ -615,6 +615,8 @@ default_roi_size = 64
 margin_mm = 0.0
 exposures_s = [0.001, 0.002]
 settle_s = 0.0
+# The camera protocol is tested, not the exposures: the fixed bracket.
+bracket = "fixed"
 
 [camera]
 backend = "aravis"

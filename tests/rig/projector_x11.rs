@@ -862,6 +862,8 @@ default_roi_size = 64
 margin_mm = 0.0
 exposures_s = [0.1]
 settle_s = 0.0
+# One exposure a pattern, not a metered plan: the window path is tested.
+bracket = "fixed"
 
 [estimator]
 gaussians = 2

@@ -22,6 +22,9 @@ default_roi_size = 32
 margin_mm = 0.0
 exposures_s = [0.05, 0.1]
 settle_s = 0.0
+# Frame counts below are the fixed bracket's (the adaptive default is
+# tests/service/exposures.rs's and the console's).
+bracket = "fixed"
 
 [sim]
 clock = "realtime"

@@ -19,6 +19,9 @@ const CONFIG: &str = r#"
 default_roi_size = 64
 exposures_s = [0.16, 0.69, 3.0]
 settle_s = 0.05
+# Frame counts below are the fixed bracket's (the adaptive default is
+# tests/service/exposures.rs's and the console's).
+bracket = "fixed"
 
 [estimator]
 gaussians = 4

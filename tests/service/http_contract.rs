@@ -237,6 +237,21 @@ async fn the_documented_bounds_are_the_bounds_the_service_enforces() {
         }
     }
 
+    // The bracket modes the document lists are the ones a scan accepts.
+    let modes = scan["bracket"]["enum"].as_array().expect("bracket's enum");
+    assert_eq!(modes, &[json!("fixed"), json!("adaptive"), Value::Null]);
+    for mode in modes {
+        let body = json!({ "bracket": mode }).to_string();
+        let r = server.post("/v1/scans", &body).await;
+        accepted(body, r);
+    }
+    let (s, v) = server.post("/v1/scans", r#"{"bracket": "auto"}"#).await;
+    assert_eq!(
+        (s, v["error"]["code"].as_str()),
+        (422, Some("invalid_field")),
+        "{v}"
+    );
+
     let exposures = &scan["exposures_s"];
     let item = &exposures["items"];
     let (lo, hi) = (

@@ -160,6 +160,7 @@ fn quick_first_look(example: &str) -> String {
         let line = match line.split('=').next().map(str::trim) {
             Some("default_roi_size") => "default_roi_size = 64",
             Some("exposures_s") => "exposures_s = [0.16, 3.0]",
+            Some("bracket") => "bracket = \"fixed\"",
             Some("gaussians") => "gaussians = 4",
             Some("max_outer_iterations") => "max_outer_iterations = 10",
             _ => line,
@@ -170,6 +171,7 @@ fn quick_first_look(example: &str) -> String {
     for setting in [
         "default_roi_size = 64",
         "exposures_s = [0.16, 3.0]",
+        "bracket = \"fixed\"",
         "gaussians = 4",
         "max_outer_iterations = 10",
     ] {

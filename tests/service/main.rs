@@ -43,6 +43,7 @@ mod api_under_load;
 mod console;
 mod console_results;
 mod end_to_end;
+mod exposures;
 mod http_browser;
 mod http_contract;
 mod http_fuzz;

@@ -315,7 +315,7 @@ fn exposures_longer_than_the_watchdog_keep_it_fed() {
     let socket_path = dir.path().join("notify.sock");
     let sock = UnixDatagram::bind(&socket_path).expect("bind the notify socket");
     let config = format!(
-        "[capture]\ndefault_roi_size = 32\nmargin_mm = 0.0\nexposures_s = [{EXPOSURE_S}]\nsettle_s = 0.0\n\n[sim]\nclock = \"realtime\"\n"
+        "[capture]\ndefault_roi_size = 32\nmargin_mm = 0.0\nexposures_s = [{EXPOSURE_S}]\nsettle_s = 0.0\nbracket = \"fixed\"\n\n[sim]\nclock = \"realtime\"\n"
     );
     let server = start_server(dir.path(), &socket_path, Some(&config));
     collect(&sock, Instant::now() + Duration::from_secs(60), |got| {

@@ -14,6 +14,9 @@ default_roi_size = 32
 # The ROI alone (no margin): the quickest rig, frames of 32x32.
 margin_mm = 0.0
 exposures_s = [0.5]
+# Frame counts below are the fixed bracket's (the adaptive default is
+# tests/service/exposures.rs's and the console's).
+bracket = "fixed"
 
 [sim]
 clock = "virtual"
@@ -78,6 +81,20 @@ async fn bad_input_is_a_4xx_json_error_naming_the_problem() {
             422,
             "invalid_field",
             "increasing",
+        ),
+        (
+            "/v1/references",
+            r#"{"bracket": "auto"}"#,
+            422,
+            "invalid_field",
+            "unknown variant",
+        ),
+        (
+            "/v1/scans",
+            r#"{"bracket": "adaptive", "exposures_s": [0.5]}"#,
+            422,
+            "invalid_field",
+            "bracket",
         ),
         (
             "/v1/references",

@@ -27,6 +27,9 @@ default_roi_size = 32
 margin_mm = 0.0
 exposures_s = {exposures}
 settle_s = 0.0
+# Frame counts below are the fixed bracket's (the adaptive default is
+# tests/service/exposures.rs's and the console's).
+bracket = "fixed"
 
 [estimator]
 gaussians = 2
@@ -249,15 +252,15 @@ async fn camera_lost_mid_scan_fails_clearly_and_resume_completes_it_identically(
     assert_eq!(s, 404);
 }
 
-/// `config`'s quick rig with the material scan metered and given its
-/// exposures from the default ladder (`capture.bracket = "adaptive"`); the
-/// reference keeps its 2-exposure bracket.
+/// `config`'s quick rig with captures metered and given their exposures
+/// from the default ladder (`capture.bracket = "adaptive"`); the reference
+/// is asked for with its 2-exposure bracket ([`FIXED`]).
 fn adaptive_config(extra: &str) -> String {
-    config("virtual", VIRTUAL, extra).replace(
-        "settle_s = 0.0\n",
-        "settle_s = 0.0\nbracket = \"adaptive\"\n",
-    )
+    config("virtual", VIRTUAL, extra).replace("bracket = \"fixed\"", "bracket = \"adaptive\"")
 }
+
+/// A reference request with the fixed bracket, its frames counted above.
+const FIXED: &str = r#"{"bracket": "fixed"}"#;
 
 /// Lit patterns a material scan meters, one frame each.
 const METERING_FRAMES: u64 = 128;
@@ -268,7 +271,7 @@ async fn an_adaptive_scan_records_its_plan_first_resumes_to_the_same_result_and_
     // Never interrupted, on its own rig with the same seed.
     let (whole, whole_plan) = {
         let server = Server::start(&adaptive_config(""));
-        completed(&server, "/v1/references", "{}").await;
+        completed(&server, "/v1/references", FIXED).await;
         let a = completed(&server, "/v1/scans", "{}").await;
         let s = Session::open(&server.state_dir().join(&a)).unwrap();
         (Results::of(&s), s.manifest().plan_exposures.clone())
@@ -289,7 +292,7 @@ async fn an_adaptive_scan_records_its_plan_first_resumes_to_the_same_result_and_
         REFERENCE_FRAMES + METERING_FRAMES + TAKEN
     );
     let server = Server::start(&adaptive_config(&faults));
-    completed(&server, "/v1/references", "{}").await;
+    completed(&server, "/v1/references", FIXED).await;
     let (s, job) = server.post("/v1/scans", "{}").await;
     assert_eq!(s, 202, "{job}");
     let b = job["id"].as_str().unwrap().to_string();

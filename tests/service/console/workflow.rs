@@ -23,9 +23,10 @@ use std::time::{Duration, Instant};
 const JOB: Duration = Duration::from_secs(120);
 
 /// The panel's controls, each of which a person must reach by keyboard.
-const CONTROLS: [&str; 12] = [
+const CONTROLS: [&str; 13] = [
     "scan-label",
     "scan-reference",
+    "scan-bracket",
     "est-input",
     "est-gaussians",
     "est-heldout",
@@ -57,6 +58,19 @@ impl Browser {
             );
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
+    }
+
+    /// The default the page shows beside the control of `setting`.
+    async fn text_of_default(&self, setting: &str) -> String {
+        let text = self
+            .client
+            .execute(
+                "return document.querySelector(`[data-default-of=\"${arguments[0]}\"]`).textContent;",
+                vec![Value::from(setting)],
+            )
+            .await
+            .expect("default");
+        text.as_str().unwrap_or_default().to_string()
     }
 
     /// A number the page publishes in an element's attribute.
@@ -128,16 +142,24 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
     let browser = Browser::start(&chromium, &chromedriver).await;
     browser.goto(&server.url("/")).await;
 
-    // The estimator's settings are filled with the daemon's defaults, the
-    // configuration's own.
-    let defaults = scatterscan::config::Config::default().estimator;
+    // The estimator's settings and the bracket mode are filled with the
+    // daemon's defaults, the configuration's own.
+    let config = scatterscan::config::Config::default();
+    let defaults = config.estimator;
     browser
         .wait_long(
             "scan-defaults",
-            "Reference bracket 160 ms, 3000 ms",
+            "Fixed bracket 160 ms, 3000 ms",
             super::STEP,
         )
         .await;
+    let bracket = serde_json::to_value(config.capture.bracket).unwrap();
+    let bracket = bracket.as_str().unwrap();
+    assert_eq!(browser.value("scan-bracket").await, bracket);
+    assert_eq!(
+        browser.text_of_default("bracket").await,
+        format!("default {bracket}")
+    );
     for (id, default) in [
         ("est-gaussians", defaults.gaussians.to_string()),
         ("est-heldout", defaults.heldout.to_string()),
@@ -170,10 +192,17 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
         );
     }
 
-    // A reference captured from the page (started from the keyboard) runs
-    // to completion and is offered for material scans.
+    // A reference captured from the page (started from the keyboard) with
+    // the fixed bracket chosen instead of the default runs to completion
+    // and is offered for material scans.
     let label = browser.by_id("scan-label").await;
     label.send_keys("plate").await.unwrap();
+    browser
+        .by_id("scan-bracket")
+        .await
+        .select_by_value("fixed")
+        .await
+        .unwrap();
     browser
         .by_id("start-reference")
         .await
@@ -184,6 +213,7 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
         .wait_long("scan-status", "completed, frame", JOB)
         .await;
     let reference = job_id(&done, "ref-");
+    assert_eq!(recorded_bracket(&server, &reference), "fixed");
     browser.wait_for_option("scan-reference", &reference).await;
     browser
         .wait_long("estimation-status", "None for a reference", super::STEP)
@@ -195,6 +225,13 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
         .by_id("scan-reference")
         .await
         .select_by_value(&reference)
+        .await
+        .unwrap();
+    // The scan goes back to the default bracket.
+    browser
+        .by_id("scan-bracket")
+        .await
+        .select_by_value(bracket)
         .await
         .unwrap();
     let iterations = browser.by_id("est-iterations").await;
@@ -221,6 +258,7 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
         .await;
     assert!(cancelled.contains("cancelled on request"), "{cancelled}");
     let material = job_id(&cancelled, "mat-");
+    assert_eq!(recorded_bracket(&server, &material), bracket);
     let (_, job) = server.get(&format!("/v1/scans/{material}")).await;
     assert_eq!(job["state"], "cancelled", "{job}");
     let frames_total = job["progress"]["frames_total"].as_u64().unwrap();
@@ -329,6 +367,16 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
     );
 }
 
+/// How session `id`'s capture chose its exposures, as its manifest records.
+fn recorded_bracket(server: &Server, id: &str) -> String {
+    let text = std::fs::read_to_string(server.state_dir().join(id).join("manifest.json")).unwrap();
+    let manifest: Value = serde_json::from_str(&text).unwrap();
+    manifest["capture"]["bracket"]
+        .as_str()
+        .unwrap_or_default()
+        .to_string()
+}
+
 /// The job id in a status line such as `material mat-...: cancelled, ...`.
 fn job_id(status: &str, prefix: &str) -> String {
     status
@@ -349,6 +397,9 @@ default_roi_size = 32
 margin_mm = 0.0
 exposures_s = [0.02, 0.4]
 settle_s = 0.0
+# The interruption is what is tested: the fixed bracket's few short frames
+# reach it soonest (the adaptive default is the other test's).
+bracket = "fixed"
 
 [estimator]
 gaussians = 2
