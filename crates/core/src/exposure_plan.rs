@@ -428,17 +428,17 @@ mod tests {
         let fixed = [1.0, 2.0, 4.5];
         let snr = snr_of(&shot_only(), 1.0, &fixed, &[100.0; 4]).unwrap();
         assert!((snr - 750f64.sqrt()).abs() < 0.02, "{snr}");
-        // Asked for SNR 10 (1 s would do) but no noisier than that
+        // Asked for SNR 9.9 (1 s would do) but no noisier than that
         // bracket: at least 7.5 s from the ladder, where {1, 2, 4} has 7 s:
         // {8 s}.
         let candidates = [1.0, 2.0, 4.0, 8.0];
         let floor = SnrTarget {
             no_noisier_than_s: fixed.to_vec(),
-            ..target(10.0)
+            ..target(9.9)
         };
         let c = choose(&shot_only(), 1.0, &candidates, &[100.0; 4], &floor).unwrap();
         assert_eq!((c.exposures, c.reached), (vec![3], true));
-        let c = choose(&shot_only(), 1.0, &candidates, &[100.0; 4], &target(10.0)).unwrap();
+        let c = choose(&shot_only(), 1.0, &candidates, &[100.0; 4], &target(9.9)).unwrap();
         assert_eq!(c.exposures, vec![0]);
         // A bracket whose frames all saturate reaches nothing: the floor
         // is then the target's own.

@@ -148,8 +148,10 @@ async fn run_inner(
         Bracketing::Recorded(brackets) => (plan.with_brackets(brackets.clone())?, None),
         Bracketing::Adaptive(target) => {
             rig.prepare(spec.kind).await?;
-            let metered = super::meter::adaptive_plan(ctx, rig, job, plan, target).await?;
-            (metered.plan, Some(metered.exposure_s))
+            match super::meter::adaptive_plan(ctx, rig, job, plan, target).await? {
+                Some(metered) => (metered.plan, Some(metered.exposure_s)),
+                None => return Ok(stopped_before_the_session(job)),
+            }
         }
     };
     let writer = open_run(ctx, &spec, &plan, metering_s, rig.template()).await?;
@@ -159,6 +161,14 @@ async fn run_inner(
         fail_unfinished_run(dir, e.to_string()).await;
     }
     outcome
+}
+
+/// How a capture asked to stop before it had a session ends.
+fn stopped_before_the_session(job: &JobHandle) -> JobState {
+    match job.stop_requested() {
+        Some(StopReason::Shutdown) => JobState::Interrupted,
+        _ => JobState::Cancelled,
+    }
 }
 
 /// The session's start record: the rig as this capture uses it, the plan,

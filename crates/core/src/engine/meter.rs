@@ -24,14 +24,15 @@ pub struct Metered {
 
 /// `plan` (a fixed plan over the candidate ladder) with each lit pattern's
 /// exposures chosen from a metering frame, and the dark pattern's the union
-/// of theirs.
+/// of theirs; `None` where the job was asked to stop first (between two
+/// metering frames: there is no plan, so no session, to keep).
 pub async fn adaptive_plan(
     ctx: &CaptureContext,
     rig: &mut Rig,
     job: &Arc<JobHandle>,
     plan: Plan,
     target: &SnrTarget,
-) -> Result<Metered, EngineError> {
+) -> Result<Option<Metered>, EngineError> {
     let template = rig.template().clone();
     let sensor: SensorModel = template
         .sensor_model_as(Path::new("rig.sensor_model"))
@@ -43,6 +44,9 @@ pub async fn adaptive_plan(
     job.set_state(JobState::Metering);
     let mut lit = Vec::with_capacity(total);
     for (i, pattern) in plan.patterns.iter().enumerate() {
+        if job.stop_requested().is_some() {
+            return Ok(None);
+        }
         rig.show(*pattern, plan.settle_s)
             .await
             .map_err(|why| EngineError::Projector {
@@ -94,7 +98,7 @@ pub async fn adaptive_plan(
         metering_s = exposure_s,
         "adaptive exposures chosen"
     );
-    Ok(Metered { plan, exposure_s })
+    Ok(Some(Metered { plan, exposure_s }))
 }
 
 /// Record that `done` of `total` lit patterns are metered, telling
