@@ -29,6 +29,11 @@ use std::time::{Duration, Instant};
 /// clock: exposures take no wall time, so latency is the daemon's and the
 /// browser's own.
 const CONFIG: &str = r#"
+[capture]
+# A capture cancelled once it shows a frame leaves a session (an adaptive
+# one cancelled while it meters leaves none: tests/service/exposures.rs).
+bracket = "fixed"
+
 [sim]
 clock = "virtual"
 "#;

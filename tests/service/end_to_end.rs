@@ -340,15 +340,19 @@ async fn a_frame_is_announced_only_once_the_journal_holds_it() {
             if event == "frame" {
                 announced += 1;
                 let pattern = v["pattern"].as_str().unwrap();
-                // 1-based in events, 0-based in the journal.
-                let k = v["exposure_index"].as_u64().unwrap() - 1;
+                // By the exposure asked for: the event's index counts the
+                // pattern's own exposures (an adaptive plan's subset), the
+                // journal's the bracket's.
+                let exposure = &v["exposure_s"];
                 let text = std::fs::read_to_string(&journal).unwrap_or_default();
                 let recorded = text
                     .lines()
                     .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-                    .any(|r| r["pattern"] == pattern && r["exposure_index"] == k);
+                    .any(|r| {
+                        r["pattern"] == pattern && r["meta"]["exposure_requested_s"] == *exposure
+                    });
                 if !recorded {
-                    unrecorded.push(format!("{pattern} exposure {k}"));
+                    unrecorded.push(format!("{pattern} at {exposure} s"));
                 }
             }
             true

@@ -1,7 +1,8 @@
 //! How a capture chooses its exposures, through the service's HTTP API: a
 //! request's `bracket`, an adaptive capture's metering pass on the event
 //! stream (the job says it meters, pattern by pattern, before its first
-//! frame), and an adaptive reference serving scans of any bracket.
+//! frame; a cancel stops it there), and an adaptive reference serving scans
+//! of any bracket.
 
 use crate::service_support::{final_status, Server, QUICK_RIG};
 use serde_json::Value;
@@ -26,10 +27,7 @@ async fn an_adaptive_capture_reports_its_metering_before_its_first_frame() {
     let _running = crate::beside_others();
     // The real-time clock, so the metering pass (160 frames of 20 ms)
     // lasts past the moment the stream is opened.
-    let server = Server::start(&QUICK_RIG.replace(
-        "clock = \"virtual\"",
-        "clock = \"realtime\"\n\n[capture.adaptive]\nlongest_s = 0.16",
-    ));
+    let server = Server::start(&QUICK_RIG.replace("clock = \"virtual\"", "clock = \"realtime\""));
     let (s, job) = server
         .post(
             "/v1/references",
@@ -55,9 +53,11 @@ async fn an_adaptive_capture_reports_its_metering_before_its_first_frame() {
             .iter()
             .position(|(e, v)| e == "state" && v["state"] == state)
     };
+    // An event sent between the stream's subscription and its status may
+    // come twice, in both.
     let metering: Vec<&Value> = events
         .iter()
-        .filter(|(e, _)| e == "metering")
+        .filter(|(e, v)| e == "metering" && v["pattern_index"].as_u64() > Some(already))
         .map(|(_, v)| v)
         .collect();
     // The metering events, one per lit pattern not yet metered when the
@@ -92,18 +92,55 @@ async fn an_adaptive_capture_reports_its_metering_before_its_first_frame() {
     let m = manifest(&server, &id);
     assert_eq!(m["capture"]["bracket"], "adaptive", "{m}");
     let ladder: Vec<f64> = serde_json::from_value(m["rig"]["exposure_bracket_s"].clone()).unwrap();
-    let plan = m["plan_exposures"].as_array().expect("the recorded plan");
+    // Absent where every pattern took the whole ladder.
+    let plan = m["plan_exposures"].as_array();
     for e in &metering {
         let pattern = e["pattern_index"].as_u64().unwrap() as usize;
-        let chosen: Vec<f64> = plan[pattern]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|k| ladder[k.as_u64().unwrap() as usize])
-            .collect();
+        let chosen: Vec<f64> = match plan {
+            Some(plan) => plan[pattern]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|k| ladder[k.as_u64().unwrap() as usize])
+                .collect(),
+            None => ladder.clone(),
+        };
         assert_eq!(e["chosen_s"], serde_json::json!(chosen), "{e}");
         assert_eq!(m["plan"][pattern], e["pattern"], "{e}");
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_capture_cancelled_while_it_meters_stops_before_its_session_exists() {
+    let _running = crate::beside_others();
+    let server = Server::start(&QUICK_RIG.replace("clock = \"virtual\"", "clock = \"realtime\""));
+    let (s, job) = server
+        .post(
+            "/v1/references",
+            r#"{"bracket": "adaptive", "settle_s": 0}"#,
+        )
+        .await;
+    assert_eq!(s, 202, "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    server.follow(&id, |e, _| e != "metering").await;
+    let (s, _) = server.post(&format!("/v1/scans/{id}/cancel"), "").await;
+    assert_eq!(s, 202);
+    let events = server.follow(&id, |_, _| true).await;
+    let end = final_status(&events);
+    assert_eq!(end["state"], "cancelled", "{end}");
+    // Stopped within the metering pass (160 frames of 20 ms, seconds on
+    // this clock), not after it.
+    let metered = end["progress"]["metering"]["patterns_done"]
+        .as_u64()
+        .unwrap();
+    assert!(metered < REFERENCE_LIT, "{end}");
+    assert!(events.iter().all(|(e, _)| e != "frame"), "{events:?}");
+    assert!(
+        !server.state_dir().join(&id).exists(),
+        "no plan, no session"
+    );
+    let (_, sessions) = server.get("/v1/sessions").await;
+    assert_eq!(sessions["sessions"], serde_json::json!([]), "{sessions}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -225,12 +225,12 @@ fn serve_logs_scan_pattern_and_frame_as_journal_fields() {
         return;
     }
     // Trigger 7 (a frame of the third pattern, after the 2-exposure dark
-    // bracket) arrives incomplete once; the camera takes it again and says
+    // bracket: the fixed one, no metering frames first) arrives incomplete once; the camera takes it again and says
     // so. The quickest rig: what is checked is where the warning is
     // logged, not the images (the default rig, 336x336 frames and 5
     // exposures, took 147 s here for the same entries).
     let mut service = Journaled::start(
-        "[capture]\ndefault_roi_size = 32\nmargin_mm = 0.0\nexposures_s = [0.16, 3.0]\n\n\
+        "[capture]\ndefault_roi_size = 32\nmargin_mm = 0.0\nexposures_s = [0.16, 3.0]\nbracket = \"fixed\"\n\n\
          [sim]\nclock = \"virtual\"\n\
          faults = { seed = 1, disconnect_detect_s = 1.0, slow_delay_s = 0.0, corrupt = { triggers = [7] } }\n",
         "info",
