@@ -418,7 +418,13 @@ async fn every_202_carries_a_location_that_gets_the_job() {
     let ev = server.follow(&id, |_, _| true).await;
     assert_eq!(service_support::final_status(&ev)["state"], "completed");
 
-    let (location, job) = post("/v1/scans".into(), r#"{"estimate": false}"#).await;
+    // Fixed: cancelled at once, an adaptive scan would still be metering
+    // and leave no session to resume.
+    let (location, job) = post(
+        "/v1/scans".into(),
+        r#"{"estimate": false, "bracket": "fixed"}"#,
+    )
+    .await;
     let id = job["id"].as_str().unwrap().to_string();
     assert_eq!(get_job(location.clone()).await["id"], id.as_str());
     let (cancel_location, job) = post(format!("/v1/scans/{id}/cancel"), "").await;

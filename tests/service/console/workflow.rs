@@ -240,9 +240,10 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
     label.clear().await.unwrap();
     label.send_keys("cancelled, then resumed").await.unwrap();
     browser.by_id("start-scan").await.click().await.unwrap();
-    let deadline = Instant::now() + super::STEP;
-    // A progress bar's value is a reflected attribute.
-    while browser.number("scan-progress", "value").await < 1.0 {
+    // Its first frame, after the metering pass of an adaptive scan (whose
+    // cancel would leave no session to resume).
+    let deadline = Instant::now() + JOB;
+    while !browser.text("scan-status").await.contains(": frame ") {
         assert!(Instant::now() < deadline, "no frame of the scan shown");
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
