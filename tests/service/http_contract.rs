@@ -237,6 +237,21 @@ async fn the_documented_bounds_are_the_bounds_the_service_enforces() {
         }
     }
 
+    // The bracket modes the document lists are the ones a scan accepts.
+    let modes = scan["bracket"]["enum"].as_array().expect("bracket's enum");
+    assert_eq!(modes, &[json!("fixed"), json!("adaptive"), Value::Null]);
+    for mode in modes {
+        let body = json!({ "bracket": mode }).to_string();
+        let r = server.post("/v1/scans", &body).await;
+        accepted(body, r);
+    }
+    let (s, v) = server.post("/v1/scans", r#"{"bracket": "auto"}"#).await;
+    assert_eq!(
+        (s, v["error"]["code"].as_str()),
+        (422, Some("invalid_field")),
+        "{v}"
+    );
+
     let exposures = &scan["exposures_s"];
     let item = &exposures["items"];
     let (lo, hi) = (
@@ -403,7 +418,13 @@ async fn every_202_carries_a_location_that_gets_the_job() {
     let ev = server.follow(&id, |_, _| true).await;
     assert_eq!(service_support::final_status(&ev)["state"], "completed");
 
-    let (location, job) = post("/v1/scans".into(), r#"{"estimate": false}"#).await;
+    // Fixed: cancelled at once, an adaptive scan would still be metering
+    // and leave no session to resume.
+    let (location, job) = post(
+        "/v1/scans".into(),
+        r#"{"estimate": false, "bracket": "fixed"}"#,
+    )
+    .await;
     let id = job["id"].as_str().unwrap().to_string();
     assert_eq!(get_job(location.clone()).await["id"], id.as_str());
     let (cancel_location, job) = post(format!("/v1/scans/{id}/cancel"), "").await;
