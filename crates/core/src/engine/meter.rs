@@ -14,6 +14,7 @@ use crate::hdr::SensorModel;
 use crate::rig::Rig;
 use std::path::Path;
 use std::sync::Arc;
+use tracing::Instrument;
 
 /// An adaptive plan and what metering it cost.
 pub struct Metered {
@@ -59,7 +60,20 @@ pub async fn adaptive_plan(
             exposure_index: 0,
             exposure_s: meter_s,
         };
-        let frame = take_frame(ctx, rig, job, &step).await?;
+        // The capture's own spans, so a metering frame's log lines (a retry,
+        // a camera error) name its pattern like any frame's.
+        let span = tracing::info_span!(
+            "pattern",
+            pattern = %pattern,
+            index = step.pattern_index + 1,
+            of = plan.pattern_count(),
+            metering = true
+        );
+        let frame_span =
+            tracing::info_span!(parent: &span, "frame", exposure = 0, exposure_s = meter_s);
+        let frame = take_frame(ctx, rig, job, &step)
+            .instrument(frame_span)
+            .await?;
         let (t, g) = (frame.meta.exposure_s, frame.meta.gain);
         let rates: Vec<f32> = frame
             .pixels
