@@ -22,11 +22,10 @@ fn manifest(server: &Server, id: &str) -> Value {
     serde_json::from_str(&text).expect("manifest JSON")
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn an_adaptive_capture_reports_its_metering_before_its_first_frame() {
-    let _running = crate::beside_others();
-    // The real-time clock, so the metering pass (160 frames of 20 ms)
-    // lasts past the moment the stream is opened.
+/// A server on the real-time clock, so the metering pass (160 frames of
+/// 20 ms) lasts past the moment a stream is opened, and the id of the
+/// adaptive reference it was just asked for.
+async fn metering_reference() -> (Server, String) {
     let server = Server::start(&QUICK_RIG.replace("clock = \"virtual\"", "clock = \"realtime\""));
     let (s, job) = server
         .post(
@@ -36,6 +35,13 @@ async fn an_adaptive_capture_reports_its_metering_before_its_first_frame() {
         .await;
     assert_eq!(s, 202, "{job}");
     let id = job["id"].as_str().unwrap().to_string();
+    (server, id)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_adaptive_capture_reports_its_metering_before_its_first_frame() {
+    let _running = crate::beside_others();
+    let (server, id) = metering_reference().await;
     // Up to the first frame of the plan, then cancelled: what follows is
     // an ordinary capture.
     let events = server.follow(&id, |e, _| e != "frame").await;
@@ -113,15 +119,7 @@ async fn an_adaptive_capture_reports_its_metering_before_its_first_frame() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_capture_cancelled_while_it_meters_stops_before_its_session_exists() {
     let _running = crate::beside_others();
-    let server = Server::start(&QUICK_RIG.replace("clock = \"virtual\"", "clock = \"realtime\""));
-    let (s, job) = server
-        .post(
-            "/v1/references",
-            r#"{"bracket": "adaptive", "settle_s": 0}"#,
-        )
-        .await;
-    assert_eq!(s, 202, "{job}");
-    let id = job["id"].as_str().unwrap().to_string();
+    let (server, id) = metering_reference().await;
     server.follow(&id, |e, _| e != "metering").await;
     let (s, _) = server.post(&format!("/v1/scans/{id}/cancel"), "").await;
     assert_eq!(s, 202);
