@@ -38,7 +38,6 @@ pub async fn adaptive_plan(
     let sensor: SensorModel = template
         .sensor_model_as(Path::new("rig.sensor_model"))
         .map_err(EngineError::Session)?;
-    let gain = template.gain;
     let meter_s = plan.exposures_s[0];
     let total = plan.patterns.len();
     metered(job, 0, total, None);
@@ -48,43 +47,7 @@ pub async fn adaptive_plan(
         if job.stop_requested().is_some() {
             return Ok(None);
         }
-        rig.show(*pattern, plan.settle_s)
-            .await
-            .map_err(|why| EngineError::Projector {
-                pattern: pattern.to_string(),
-                why,
-            })?;
-        let step = Step {
-            pattern_index: i + 1,
-            pattern: *pattern,
-            exposure_index: 0,
-            exposure_s: meter_s,
-        };
-        // The capture's own spans, so a metering frame's log lines (a retry,
-        // a camera error) name its pattern like any frame's.
-        let span = tracing::info_span!(
-            "pattern",
-            pattern = %pattern,
-            index = step.pattern_index + 1,
-            of = plan.pattern_count(),
-            metering = true
-        );
-        let frame_span =
-            tracing::info_span!(parent: &span, "frame", exposure = 0, exposure_s = meter_s);
-        let frame = take_frame(ctx, rig, job, &step)
-            .instrument(frame_span)
-            .await?;
-        let (t, g) = (frame.meta.exposure_s, frame.meta.gain);
-        let rates: Vec<f32> = frame
-            .pixels
-            .iter()
-            .map(|&raw| exposure_plan::metered_rate(&sensor, raw, t, g))
-            .collect();
-        let choice = exposure_plan::choose(&sensor, gain, &plan.exposures_s, &rates, target)
-            .map_err(|e| EngineError::Internal(format!("planning {pattern}'s exposures: {e}")))?;
-        if !choice.reached {
-            tracing::warn!(%pattern, snr = target.snr, "no exposures reach the SNR target; taking every candidate");
-        }
+        let choice = meter_pattern(ctx, rig, job, &plan, i, &sensor, target).await?;
         let event = JobEvent::Metering {
             pattern: pattern.to_string(),
             pattern_index: i + 1,
@@ -113,6 +76,61 @@ pub async fn adaptive_plan(
         "adaptive exposures chosen"
     );
     Ok(Some(Metered { plan, exposure_s }))
+}
+
+/// The exposures chosen for the `i`-th lit pattern of `plan`: the pattern
+/// shown, one frame taken at the ladder's shortest exposure, its light
+/// rates handed to the planner.
+async fn meter_pattern(
+    ctx: &CaptureContext,
+    rig: &mut Rig,
+    job: &Arc<JobHandle>,
+    plan: &Plan,
+    i: usize,
+    sensor: &SensorModel,
+    target: &SnrTarget,
+) -> Result<exposure_plan::Choice, EngineError> {
+    let pattern = plan.patterns[i];
+    let meter_s = plan.exposures_s[0];
+    rig.show(pattern, plan.settle_s)
+        .await
+        .map_err(|why| EngineError::Projector {
+            pattern: pattern.to_string(),
+            why,
+        })?;
+    let step = Step {
+        pattern_index: i + 1,
+        pattern,
+        exposure_index: 0,
+        exposure_s: meter_s,
+    };
+    // The capture's own spans, so a metering frame's log lines (a retry,
+    // a camera error) name its pattern like any frame's.
+    let span = tracing::info_span!(
+        "pattern",
+        pattern = %pattern,
+        index = step.pattern_index + 1,
+        of = plan.pattern_count(),
+        metering = true
+    );
+    let frame_span =
+        tracing::info_span!(parent: &span, "frame", exposure = 0, exposure_s = meter_s);
+    let frame = take_frame(ctx, rig, job, &step)
+        .instrument(frame_span)
+        .await?;
+    let (t, g) = (frame.meta.exposure_s, frame.meta.gain);
+    let rates: Vec<f32> = frame
+        .pixels
+        .iter()
+        .map(|&raw| exposure_plan::metered_rate(sensor, raw, t, g))
+        .collect();
+    let gain = rig.template().gain;
+    let choice = exposure_plan::choose(sensor, gain, &plan.exposures_s, &rates, target)
+        .map_err(|e| EngineError::Internal(format!("planning {pattern}'s exposures: {e}")))?;
+    if !choice.reached {
+        tracing::warn!(%pattern, snr = target.snr, "no exposures reach the SNR target; taking every candidate");
+    }
+    Ok(choice)
 }
 
 /// Record that `done` of `total` lit patterns are metered, telling

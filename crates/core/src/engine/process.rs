@@ -498,22 +498,9 @@ pub const SIGMA_MIN_PER_SEPARATION_PERIOD: f64 = 1.0 / 8.0;
 pub fn estimator_config(params: &EstimatorParams, period_px: f64) -> estimator::EstimatorConfig {
     let lib = estimator::EstimatorConfig::default();
     let total = params.input == EstimatorInput::Total;
-    let heldout = match (params.heldout, total) {
-        (0, _) => HeldOut::None,
-        (n, false) => HeldOut::Spread(n),
-        // Whole separation groups: a held-out estimation pattern is then
-        // unseen under every shift.
-        (n, true) => HeldOut::Indices(
-            HeldOut::Spread(n)
-                .indices(patterns::estimation_patterns().len())
-                .into_iter()
-                .flat_map(|e| 4 * e..4 * e + 4)
-                .collect(),
-        ),
-    };
     estimator::EstimatorConfig {
         gaussians: params.gaussians,
-        heldout,
+        heldout: held_out_rule(params),
         target_rel_residual: params.target_rel_residual,
         min_progress: params.min_progress,
         max_outer_iterations: params.max_outer_iterations,
@@ -525,6 +512,24 @@ pub fn estimator_config(params: &EstimatorParams, period_px: f64) -> estimator::
             lib.sigma_min_px
         },
         ..lib
+    }
+}
+
+/// Which of the [`fitted_patterns`] the held-out check of `params` leaves
+/// out of its first fit.
+fn held_out_rule(params: &EstimatorParams) -> HeldOut {
+    match (params.heldout, params.input) {
+        (0, _) => HeldOut::None,
+        (n, EstimatorInput::Separated) => HeldOut::Spread(n),
+        // Whole separation groups: a held-out estimation pattern is then
+        // unseen under every shift.
+        (n, EstimatorInput::Total) => HeldOut::Indices(
+            HeldOut::Spread(n)
+                .indices(patterns::estimation_patterns().len())
+                .into_iter()
+                .flat_map(|e| 4 * e..4 * e + 4)
+                .collect(),
+        ),
     }
 }
 
@@ -859,9 +864,7 @@ pub struct HeldOutStage {
 /// The held-out patterns of an estimate with `params`: positions in
 /// [`fitted_patterns`].
 fn held_out_positions(params: &EstimatorParams) -> Vec<usize> {
-    estimator_config(params, 1.0)
-        .heldout
-        .indices(fitted_patterns(params.input).len())
+    held_out_rule(params).indices(fitted_patterns(params.input).len())
 }
 
 /// The captured patterns the held-out check leaves out of the first fit:
