@@ -702,12 +702,7 @@ async fn capture_pattern(
     let pattern = group[0].pattern;
     ctx.watchdog
         .alive_for(Duration::from_secs_f64(plan.settle_s));
-    rig.show(pattern, plan.settle_s)
-        .await
-        .map_err(|why| EngineError::Projector {
-            pattern: pattern.to_string(),
-            why,
-        })?;
+    show_pattern(rig, pattern, plan.settle_s).await?;
     pace.nominal_done_s += plan.settle_s;
     job.update(
         |s| s.progress.current_pattern = Some(pattern.to_string()),
@@ -746,6 +741,21 @@ async fn capture_pattern(
         plan.pattern_count()
     ));
     Ok(None)
+}
+
+/// Shows `pattern` and waits `settle_s`; a projector failure names the
+/// pattern.
+pub(super) async fn show_pattern(
+    rig: &mut Rig,
+    pattern: PatternId,
+    settle_s: f64,
+) -> Result<(), EngineError> {
+    rig.show(pattern, settle_s)
+        .await
+        .map_err(|why| EngineError::Projector {
+            pattern: pattern.to_string(),
+            why,
+        })
 }
 
 pub(super) async fn take_frame(

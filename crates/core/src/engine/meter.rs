@@ -6,7 +6,7 @@
 //! chosen. The metering frames are not kept; their total exposure is. The
 //! job says it is metering, and how far, while it does.
 
-use super::capture::{take_frame, CaptureContext, EngineError};
+use super::capture::{show_pattern, take_frame, CaptureContext, EngineError};
 use super::job::{JobEvent, JobHandle, JobState, MeteringProgress};
 use super::plan::{Plan, Step};
 use crate::exposure_plan::{self, SnrTarget};
@@ -92,12 +92,7 @@ async fn meter_pattern(
 ) -> Result<exposure_plan::Choice, EngineError> {
     let pattern = plan.patterns[i];
     let meter_s = plan.exposures_s[0];
-    rig.show(pattern, plan.settle_s)
-        .await
-        .map_err(|why| EngineError::Projector {
-            pattern: pattern.to_string(),
-            why,
-        })?;
+    show_pattern(rig, pattern, plan.settle_s).await?;
     let step = Step {
         pattern_index: i + 1,
         pattern,
