@@ -2,6 +2,7 @@
 //! final fit on all patterns (warm-started), evaluation on the ROI.
 
 use super::gaussian::WidthBound;
+use super::memory::{pattern_space_peak_bytes, peak_bytes, FitShape};
 use super::optimise::{Settings, Solution, Solver};
 use super::precond::Precond;
 use super::prepare::{mask_of, prepare};
@@ -49,7 +50,7 @@ pub fn estimate_observed(
         let used: Vec<usize> = (0..nl).filter(|i| !held.contains(i)).collect();
         held_out_fit(data, &used, nl, roi, cfg, observe)
     });
-    Ok(final_fit(data, roi, cfg, first, observe))
+    final_fit(data, roi, cfg, first.transpose()?, observe)
 }
 
 /// The first of an estimate's two fits, the one without the held-out
@@ -111,7 +112,7 @@ pub fn fit_held_out(
     validate(used, roi, &without_check)?;
     let _span = estimate_span(used, roi, cfg).entered();
     let all: Vec<usize> = (0..expected).collect();
-    Ok(held_out_fit(used, &all, patterns, roi, cfg, observe))
+    held_out_fit(used, &all, patterns, roi, cfg, observe)
 }
 
 /// The rest of the estimate `first` began: the held-out check and the
@@ -140,7 +141,7 @@ pub fn finish_estimate(
         return Err(EstimateError::HeldOutFitMismatch { what });
     }
     let _span = estimate_span(data, roi, cfg).entered();
-    Ok(final_fit(data, roi, cfg, Some(first), observe))
+    final_fit(data, roi, cfg, Some(first), observe)
 }
 
 fn estimate_span(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> tracing::Span {
@@ -173,6 +174,14 @@ fn initial_widths(cfg: &EstimatorConfig, roi: Rect) -> Vec<f64> {
     sigma0
 }
 
+/// The width bound the first fit of an estimate of `roi` on `fit` works
+/// under: the smallest grid that holds its starting widths.
+pub(crate) fn first_bound(cfg: &EstimatorConfig, roi: Rect, fit: Rect) -> WidthBound {
+    let full = WidthBound::full(cfg.sigma_max_px, fit.width, fit.height);
+    let sigma0 = initial_widths(cfg, roi);
+    WidthBound::first(sigma0[0], full, fit.width, fit.height)
+}
+
 /// The fit on the patterns `used` of `data`, which holds `patterns` of the
 /// whole list or only those `used` names (validated).
 fn held_out_fit(
@@ -182,17 +191,17 @@ fn held_out_fit(
     roi: Rect,
     cfg: &EstimatorConfig,
     observe: &mut dyn FnMut(&TracePoint),
-) -> HeldOutFit {
+) -> Result<HeldOutFit, EstimateError> {
     let (fw, fh) = (data.irradiance[0].width, data.irradiance[0].height);
     let fit = fit_rect(roi, cfg.margin_px, fw, fh);
     let sigma0 = initial_widths(cfg, roi);
     let full = WidthBound::full(cfg.sigma_max_px, fit.width, fit.height);
-    let mut bound = WidthBound::first(sigma0[0], full, fit.width, fit.height);
+    let mut bound = first_bound(cfg, roi, fit);
     let mut trace = Vec::new();
     let _s = tracing::info_span!("heldout_fit", patterns = used.len()).entered();
     let (w, sol, _) = run_fit_bounded(
         data,
-        used,
+        (used, patterns),
         fit,
         (&mut bound, full),
         cfg,
@@ -203,11 +212,11 @@ fn held_out_fit(
         },
         Stage::HeldOut,
         (&mut trace, observe),
-    );
+    )?;
     let mask = mask_of(data, fit);
     let roi_in_fit = Rect::new(roi.x - fit.x, roi.y - fit.y, roi.width, roi.height);
     let fitted = evaluate(data, used, fit, roi_in_fit, &mask, &w, &sol.sigmas);
-    HeldOutFit {
+    Ok(HeldOutFit {
         patterns,
         roi,
         cfg: cfg.clone(),
@@ -221,7 +230,7 @@ fn held_out_fit(
             precond: Some(sol.precond),
         },
         trace,
-    }
+    })
 }
 
 /// The held-out check of `first` (if any) and the final fit on all of
@@ -232,7 +241,7 @@ fn final_fit(
     cfg: &EstimatorConfig,
     first: Option<HeldOutFit>,
     observe: &mut dyn FnMut(&TracePoint),
-) -> Estimate {
+) -> Result<Estimate, EstimateError> {
     let nl = data.irradiance.len();
     let (fw, fh) = (data.irradiance[0].width, data.irradiance[0].height);
     let fit = fit_rect(roi, cfg.margin_px, fw, fh);
@@ -257,7 +266,7 @@ fn final_fit(
         }
         None => {
             let sigmas = initial_widths(cfg, roi);
-            let bound = WidthBound::first(sigmas[0], full, fit.width, fit.height);
+            let bound = first_bound(cfg, roi, fit);
             let cold = Start {
                 sigmas,
                 w: None,
@@ -269,14 +278,14 @@ fn final_fit(
     let _s = tracing::info_span!("final_fit", patterns = nl).entered();
     let (w, sol, rank) = run_fit_bounded(
         data,
-        &all,
+        (&all, nl),
         fit,
         (&mut bound, full),
         cfg,
         start,
         Stage::Final,
         (&mut trace, observe),
-    );
+    )?;
     let final_fit = evaluate(data, &all, fit, roi_in_fit, &mask, &w, &sol.sigmas);
     let per = &final_fit.energies;
     let n = fit.width * fit.height;
@@ -288,7 +297,7 @@ fn final_fit(
     };
     let weights = (0..cfg.gaussians).map(report).collect();
     let surface = cfg.surface_reflection.then(|| report(cfg.gaussians));
-    Estimate {
+    Ok(Estimate {
         roi,
         fit_rect: fit,
         sigmas_px: sol.sigmas[..cfg.gaussians].to_vec(),
@@ -303,7 +312,7 @@ fn final_fit(
         weight_steps: sol.weight_steps,
         stop: sol.stop,
         pattern_rank: rank,
-    }
+    })
 }
 
 /// Estimates every channel independently (its own weights and widths),
@@ -393,14 +402,14 @@ struct Start {
 #[allow(clippy::too_many_arguments)]
 fn run_fit_bounded(
     data: &ChannelData,
-    used: &[usize],
+    used: (&[usize], usize),
     fit: Rect,
     (bound, full): (&mut WidthBound, WidthBound),
     cfg: &EstimatorConfig,
     from: Start,
     stage: Stage,
     trace: Trace<'_>,
-) -> (Vec<f32>, Solution<f32>, usize) {
+) -> Result<(Vec<f32>, Solution<f32>, usize), EstimateError> {
     let (trace, observe) = trace;
     if *bound == full {
         return run_fit(data, used, fit, full, cfg, from, stage, (trace, observe));
@@ -419,9 +428,9 @@ fn run_fit_bounded(
         from,
         stage,
         (trace, &mut *observe),
-    );
+    )?;
     if !bound.presses(sol.sigmas[0]) {
-        return (w, sol, rank);
+        return Ok((w, sol, rank));
     }
     tracing::info!(
         bound_px = bound.sigma_max,
@@ -429,26 +438,60 @@ fn run_fit_bounded(
     );
     *bound = full;
     let (w, mut full_fit, rank) =
-        run_fit(data, used, fit, full, cfg, again, stage, (trace, observe));
+        run_fit(data, used, fit, full, cfg, again, stage, (trace, observe))?;
     full_fit.iterations += sol.iterations;
     full_fit.weight_steps += sol.weight_steps;
-    (w, full_fit, rank)
+    Ok((w, full_fit, rank))
 }
 
-/// One fit on the patterns `used`; returns weights in camera units (fit
-/// region, `NG` planes), the solver's solution and the pattern rank.
+/// Fails with [`EstimateError::Memory`] where an estimate with `cfg` on
+/// `fit` with `patterns` under `bound` would need more than
+/// `cfg.memory_limit_bytes`: before the compression (`rank` unknown) its
+/// pattern-space analysis, after it the whole estimate's peak.
+fn afford(
+    cfg: &EstimatorConfig,
+    (fit, bound): (Rect, WidthBound),
+    patterns: usize,
+    rank: Option<usize>,
+) -> Result<(), EstimateError> {
+    let Some(limit) = cfg.memory_limit_bytes else {
+        return Ok(());
+    };
+    let shape = FitShape::under(cfg, bound, fit, patterns, rank.unwrap_or(patterns));
+    let needed = match rank {
+        Some(_) => peak_bytes(&shape),
+        None => pattern_space_peak_bytes(&shape),
+    };
+    if needed > limit {
+        return Err(EstimateError::Memory {
+            fit,
+            patterns,
+            directions: rank,
+            needed_bytes: needed,
+            limit_bytes: limit,
+        });
+    }
+    Ok(())
+}
+
+/// One fit on the patterns `used.0` of an estimate of `used.1` patterns;
+/// returns weights in camera units (fit region, `NG` planes), the solver's
+/// solution and the pattern rank.
 #[allow(clippy::too_many_arguments)]
 fn run_fit(
     data: &ChannelData,
-    used: &[usize],
+    (used, patterns): (&[usize], usize),
     fit: Rect,
     bound: WidthBound,
     cfg: &EstimatorConfig,
     from: Start,
     stage: Stage,
     (trace, observe): Trace<'_>,
-) -> (Vec<f32>, Solution<f32>, usize) {
+) -> Result<(Vec<f32>, Solution<f32>, usize), EstimateError> {
     let start = Instant::now();
+    // The whole estimate's need, from the first fit on: a refusal after a
+    // held-out fit of minutes would waste them.
+    afford(cfg, (fit, bound), patterns, None)?;
     let prep = prepare::<f32>(
         data,
         used,
@@ -457,7 +500,8 @@ fn run_fit(
         bound,
         cfg.rank_tolerance,
         cfg.noise_floor_factor,
-    );
+        |rank| afford(cfg, (fit, bound), patterns, Some(rank)),
+    )?;
     let settings = Settings {
         sigma_min: cfg.sigma_min_px,
         sigma_max: bound.sigma_max,
@@ -500,7 +544,7 @@ fn run_fit(
         trace.push(point);
     });
     let w = sol.w.iter().map(|&v| v * scale).collect();
-    (w, sol, prep.rank)
+    Ok((w, sol, prep.rank))
 }
 
 /// Residual and target energy of one pattern over the ROI's valid pixels.

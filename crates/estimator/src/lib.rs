@@ -24,6 +24,7 @@ mod direct;
 mod fit;
 pub mod gaussian;
 mod linalg;
+pub mod memory;
 mod model;
 pub mod objective;
 mod optimise;
@@ -39,6 +40,7 @@ pub use fit::{
     fit_held_out_channels, HeldOutFit,
 };
 pub use optimise::StopReason;
+pub use prepare::pattern_rank;
 pub use relight::{relight, relight_as, relight_planes, Appearance, ScatteringModel};
 
 use scatterscan_types::image::{Plane, Rect};
@@ -166,6 +168,12 @@ pub struct EstimatorConfig {
     /// images"). Keep `sigma_min_px` well above zero then, or the
     /// narrowest Gaussian and `ρ` cannot be told apart.
     pub surface_reflection: bool,
+    /// The most heap bytes one channel's estimate may allocate: an
+    /// estimate whose predicted peak ([`memory::peak_bytes`]) is higher
+    /// fails with [`EstimateError::Memory`] before its big buffers are
+    /// allocated, instead of running the process out of memory. `None`: no
+    /// limit.
+    pub memory_limit_bytes: Option<u64>,
 }
 
 impl Default for EstimatorConfig {
@@ -185,6 +193,7 @@ impl Default for EstimatorConfig {
             noise_floor_factor: 12.0,
             priors: Priors::default(),
             surface_reflection: false,
+            memory_limit_bytes: None,
         }
     }
 }
@@ -329,12 +338,41 @@ pub enum EstimateError {
     },
     #[error("the held-out fit was made for another {what} than the estimate it is to finish")]
     HeldOutFitMismatch { what: &'static str },
+    #[error(
+        "the fit of region {fit:?} ({}) needs about {} of memory, over the limit of {}; \
+         fit a smaller region",
+        directions_phrase(*patterns, *directions),
+        gib(*needed_bytes),
+        gib(*limit_bytes)
+    )]
+    Memory {
+        /// The fit region (ROI plus margin).
+        fit: Rect,
+        patterns: usize,
+        /// Pattern directions kept; `None` before the compression (the
+        /// bytes are then those it needs to find them).
+        directions: Option<usize>,
+        needed_bytes: u64,
+        limit_bytes: u64,
+    },
     #[error("channel {channel}: {source}")]
     Channel {
         channel: usize,
         #[source]
         source: Box<EstimateError>,
     },
+}
+
+/// Bytes in GiB, for messages.
+fn gib(bytes: u64) -> String {
+    format!("{:.2} GiB", bytes as f64 / f64::from(1u32 << 30))
+}
+
+fn directions_phrase(patterns: usize, directions: Option<usize>) -> String {
+    match directions {
+        Some(d) => format!("{patterns} patterns, {d} pattern directions kept"),
+        None => format!("{patterns} patterns, before their compression"),
+    }
 }
 
 /// Validated view of a channel's input.

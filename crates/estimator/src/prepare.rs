@@ -26,9 +26,9 @@ use super::gaussian::WidthBound;
 use super::linalg::symmetric_eigen;
 use super::model::Problem;
 use super::real::Real;
-use super::ChannelData;
+use super::{ChannelData, EstimateError, EstimatorConfig};
 use rayon::prelude::*;
-use scatterscan_types::image::Rect;
+use scatterscan_types::image::{Plane, Rect};
 
 pub struct Prepared<T: Real> {
     pub problem: Problem<T>,
@@ -53,14 +53,81 @@ fn noise_floor(lambda: &[f64]) -> f64 {
     tail[tail.len() / 2].max(0.0)
 }
 
-/// Crops the fit region of plane `p` into f64.
-fn crop64(p: &scatterscan_types::image::Plane<f32>, rect: Rect) -> Vec<f64> {
-    let mut out = Vec::with_capacity(rect.width * rect.height);
-    for y in rect.y..rect.y + rect.height {
+/// Crops the fit region of plane `p` into f64, every `stride`-th pixel of
+/// every `stride`-th row (1: all of them).
+fn crop64(p: &Plane<f32>, rect: Rect, stride: usize) -> Vec<f64> {
+    let stride = stride.max(1);
+    let mut out = Vec::with_capacity(rect.width.div_ceil(stride) * rect.height.div_ceil(stride));
+    for y in (rect.y..rect.y + rect.height).step_by(stride) {
         let row = &p.data[y * p.width + rect.x..y * p.width + rect.x + rect.width];
-        out.extend(row.iter().map(|&v| f64::from(v)));
+        out.extend(row.iter().step_by(stride).map(|&v| f64::from(v)));
     }
     out
+}
+
+/// The irradiance's pattern space: the Gram matrix's eigenvalues
+/// (descending) and eigenvectors (columns, row-major `NL x NL`), and how
+/// many directions the compression keeps.
+struct PatternSpace {
+    lambda: Vec<f64>,
+    vecs: Vec<f64>,
+    rank: usize,
+}
+
+/// The pattern space of the irradiance crops `e` (`n` pixels each): the
+/// directions whose eigenvalue stands above `rank_tolerance²` of the
+/// largest and above `noise_floor_factor²` times the noise floor are kept
+/// (at least one).
+fn pattern_space(
+    e: &[Vec<f64>],
+    n: usize,
+    rank_tolerance: f64,
+    noise_floor_factor: f64,
+) -> PatternSpace {
+    let gram = gram(e, n);
+    let (lambda, vecs) = symmetric_eigen(&gram, e.len());
+    let top = lambda
+        .first()
+        .copied()
+        .unwrap_or(0.0)
+        .max(f64::MIN_POSITIVE);
+    let floor = noise_floor_factor * noise_floor_factor * noise_floor(&lambda);
+    let keep = (rank_tolerance * rank_tolerance * top).max(floor);
+    let rank = lambda.iter().take_while(|&&l| l > keep).count().max(1);
+    PatternSpace { lambda, vecs, rank }
+}
+
+/// How many pattern directions an estimate with `cfg` would keep for the
+/// irradiance planes `irradiance` on `rect` (frame coordinates): the same
+/// compression [`prepare`] applies, on every `stride`-th pixel of every
+/// `stride`-th row. The spectrum's shape, not its scale, decides the rank,
+/// so a stride that still samples the patterns' finest period a few times
+/// gives the full region's rank at `1/stride²` of the cost.
+pub fn pattern_rank(
+    irradiance: &[Plane<f32>],
+    rect: Rect,
+    stride: usize,
+    cfg: &EstimatorConfig,
+) -> Result<usize, EstimateError> {
+    if let Some(p) = irradiance
+        .iter()
+        .find(|p| !rect.fits_in(p.width, p.height) || p.data.len() != p.width * p.height)
+    {
+        return Err(EstimateError::RoiOutside {
+            roi: rect,
+            width: p.width,
+            height: p.height,
+        });
+    }
+    if irradiance.is_empty() || rect.width == 0 || rect.height == 0 {
+        return Ok(0);
+    }
+    let e: Vec<Vec<f64>> = irradiance
+        .par_iter()
+        .map(|p| crop64(p, rect, stride))
+        .collect();
+    let n = e[0].len();
+    Ok(pattern_space(&e, n, cfg.rank_tolerance, cfg.noise_floor_factor).rank)
 }
 
 /// The validity mask of the fit region as 0/1.
@@ -185,7 +252,10 @@ fn combine(stack: &[Vec<f64>], vecs: &[f64], rank: usize, scale: f64, n: usize) 
     Blocked { blocks }
 }
 
-/// Builds the problem for the patterns `use_patterns` of `data` on `rect`.
+/// Builds the problem for the patterns `use_patterns` of `data` on `rect`,
+/// once `afford(rank)` agrees to the rank the compression keeps (it is
+/// asked before the virtual patterns and the problem are allocated).
+#[allow(clippy::too_many_arguments)]
 pub fn prepare<T: Real>(
     data: &ChannelData,
     use_patterns: &[usize],
@@ -194,18 +264,19 @@ pub fn prepare<T: Real>(
     bound: WidthBound,
     rank_tolerance: f64,
     noise_floor_factor: f64,
-) -> Prepared<T> {
+    afford: impl FnOnce(usize) -> Result<(), EstimateError>,
+) -> Result<Prepared<T>, EstimateError> {
     let n = rect.width * rect.height;
     let nl = use_patterns.len();
     let e: Vec<Vec<f64>> = use_patterns
         .par_iter()
-        .map(|&l| crop64(&data.irradiance[l], rect))
+        .map(|&l| crop64(&data.irradiance[l], rect, 1))
         .collect();
     let mask = mask_of(data, rect);
     let obs: Vec<Vec<f64>> = use_patterns
         .par_iter()
         .map(|&l| {
-            let mut v = crop64(&data.observed[l], rect);
+            let mut v = crop64(&data.observed[l], rect, 1);
             for (x, &m) in v.iter_mut().zip(&mask) {
                 // Invalid pixels may hold anything, NaN included.
                 if m == 0.0 {
@@ -217,16 +288,9 @@ pub fn prepare<T: Real>(
         .collect();
     // Gram matrix of the irradiance over the whole fit region (it enters
     // the model everywhere, masked or not).
-    let gram = gram(&e, n);
-    let (lambda, vecs) = symmetric_eigen(&gram, nl);
-    let top = lambda
-        .first()
-        .copied()
-        .unwrap_or(0.0)
-        .max(f64::MIN_POSITIVE);
-    let floor = noise_floor_factor * noise_floor_factor * noise_floor(&lambda);
-    let keep = (rank_tolerance * rank_tolerance * top).max(floor);
-    let rank = lambda.iter().take_while(|&&l| l > keep).count().max(1);
+    let PatternSpace { lambda, vecs, rank } =
+        pattern_space(&e, n, rank_tolerance, noise_floor_factor);
+    afford(rank)?;
     let s_e = (lambda.iter().map(|l| l.max(0.0)).sum::<f64>() / (n * nl) as f64)
         .sqrt()
         .max(f64::MIN_POSITIVE);
@@ -254,20 +318,18 @@ pub fn prepare<T: Real>(
         virt_i.planes(rank, n),
         mask.iter().map(|&m| T::of(m)).collect(),
     );
-    Prepared {
+    Ok(Prepared {
         problem,
         weight_scale: s_i / s_e,
         target_energy,
         dropped_energy,
         rank,
-    }
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::EstimatorConfig;
-    use scatterscan_types::image::Plane;
 
     #[test]
     fn directions_within_the_factor_of_the_noise_floor_are_dropped() {
@@ -291,7 +353,16 @@ mod tests {
         let all: Vec<usize> = (0..amplitudes.len()).collect();
         let bound = WidthBound::full(0.2, w, h);
         let rank = |factor: f64| {
-            prepare::<f64>(&data, &all, Rect::new(0, 0, w, h), 1, bound, 1e-5, factor).rank
+            let rect = Rect::new(0, 0, w, h);
+            let prepared = prepare::<f64>(&data, &all, rect, 1, bound, 1e-5, factor, |_| Ok(()));
+            let rank = prepared.map(|p| p.rank);
+            // The engine's estimate of the rank, on every pixel.
+            let cfg = EstimatorConfig {
+                noise_floor_factor: factor,
+                ..EstimatorConfig::default()
+            };
+            assert_eq!(rank, pattern_rank(&irradiance, rect, 1, &cfg));
+            rank.unwrap_or(0)
         };
         let above = |factor: f32| amplitudes.iter().filter(|&&a| a > factor).count();
         for factor in [3.0, 12.0, 50.0] {

@@ -441,3 +441,44 @@ fn a_held_out_fit_checks_what_it_is_given_and_finishes() {
     let est = estimator::finish_estimate(first(), &all, roi(), &c, &mut |_| ()).expect("valid");
     assert_eq!(est.heldout.map(|h| h.indices), Some(vec![1]));
 }
+
+#[test]
+fn an_estimate_over_its_memory_limit_is_refused_with_what_it_needs() {
+    use estimator::memory::{pattern_space_peak_bytes, peak_bytes, FitShape};
+    let (e, i) = stacks();
+    let free = run(&e, &i, None, roi(), &cfg(2)).expect("no limit");
+    let shape = FitShape::of(&cfg(2), roi(), free.fit_rect, e.len(), free.pattern_rank);
+    let (space, peak) = (pattern_space_peak_bytes(&shape), peak_bytes(&shape));
+    assert!(space < peak, "{space} vs {peak}");
+    let limited = |limit| EstimatorConfig {
+        memory_limit_bytes: Some(limit),
+        ..cfg(2)
+    };
+    // Less than finding the pattern directions takes: refused before.
+    let err = run(&e, &i, None, roi(), &limited(space - 1)).expect_err("over the limit");
+    let want = EstimateError::Memory {
+        fit: roi(),
+        patterns: 8,
+        directions: None,
+        needed_bytes: space,
+        limit_bytes: space - 1,
+    };
+    assert_eq!(err, want);
+    // Enough for that, not for the fit: refused naming the directions.
+    let err = run(&e, &i, None, roi(), &limited(peak - 1)).expect_err("over the limit");
+    let want = EstimateError::Memory {
+        fit: roi(),
+        patterns: 8,
+        directions: Some(free.pattern_rank),
+        needed_bytes: peak,
+        limit_bytes: peak - 1,
+    };
+    assert_eq!(err, want);
+    let msg = err.to_string();
+    for part in ["16, height: 12", "GiB", "limit", "pattern directions kept"] {
+        assert!(msg.contains(part), "{part:?} not in {msg}");
+    }
+    // What is predicted is enough, and the limit changes nothing else.
+    let fits = run(&e, &i, None, roi(), &limited(peak)).expect("within the limit");
+    assert_eq!(fits.weights, free.weights);
+}
