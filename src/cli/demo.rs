@@ -241,8 +241,9 @@ async fn separated_estimate(
     }
     .resolve(service.config())?;
     let (reference, material) = (reference.clone(), material.clone());
+    let limit = service.estimate_memory_limit();
     tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
-        let mut out = process::estimate(&reference, &material, &separated, &mut |_| ())?;
+        let mut out = process::estimate(&reference, &material, &separated, limit, &mut |_| ())?;
         let model = out.estimates.remove(0).model();
         Ok((out, model))
     })

@@ -34,6 +34,8 @@
 // holds one across its awaits on purpose, on its own thread and runtime.
 #![allow(clippy::await_holding_lock)]
 
+#[path = "../engine_support/mod.rs"]
+mod engine_support;
 #[path = "../service_support/mod.rs"]
 mod service_support;
 #[path = "../skip_support/mod.rs"]
@@ -49,6 +51,7 @@ mod http_contract;
 mod http_fuzz;
 mod journald;
 mod lab_setup;
+mod memory_limit;
 mod notify;
 mod scan_cli;
 mod service_control;

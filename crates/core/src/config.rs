@@ -307,6 +307,12 @@ pub struct EstimatorConfig {
     /// Stop once an outer iteration lowers the objective by less than this
     /// fraction.
     pub min_progress: f64,
+    /// The most memory one estimate may use, MiB: a scan, re-estimate or
+    /// resume whose estimate is predicted to need more is refused before it
+    /// captures or claims anything. Unset: 80 % of the machine's physical
+    /// memory (`MemTotal` in `/proc/meminfo`; no limit where that cannot
+    /// be read).
+    pub memory_limit_mib: Option<u64>,
 }
 
 /// The defaults are the estimator library's own
@@ -325,6 +331,7 @@ impl Default for EstimatorConfig {
             max_outer_iterations: lib.max_outer_iterations,
             target_rel_residual: lib.target_rel_residual,
             min_progress: lib.min_progress,
+            memory_limit_mib: None,
         }
     }
 }
@@ -554,6 +561,13 @@ impl Config {
             e.target_rel_residual,
             e.min_progress,
         )?;
+        if e.memory_limit_mib == Some(0) {
+            return Err(invalid(
+                "estimator.memory_limit_mib",
+                0,
+                "must be at least 1 (MiB); leave it out for 80 % of the machine's memory",
+            ));
+        }
         if !(self.camera.gain.is_finite() && self.camera.gain > 0.0) {
             return Err(invalid(
                 "camera.gain",
@@ -875,6 +889,16 @@ mod tests {
         }
         // (3.0 / 0.16)^(1/4), worked by hand.
         assert!((r0 - 2.080_894).abs() < 1e-5);
+    }
+
+    #[test]
+    fn the_estimate_memory_limit_is_read_in_mib_and_must_be_positive() {
+        let c = Config::from_toml("[estimator]\nmemory_limit_mib = 512\n", Path::new("x")).unwrap();
+        assert_eq!(c.estimator.memory_limit_mib, Some(512));
+        assert_eq!(Config::default().estimator.memory_limit_mib, None);
+        let e =
+            Config::from_toml("[estimator]\nmemory_limit_mib = 0\n", Path::new("x")).unwrap_err();
+        assert!(e.to_string().contains("estimator.memory_limit_mib"), "{e}");
     }
 
     #[test]

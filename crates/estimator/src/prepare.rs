@@ -53,14 +53,12 @@ fn noise_floor(lambda: &[f64]) -> f64 {
     tail[tail.len() / 2].max(0.0)
 }
 
-/// Crops the fit region of plane `p` into f64, every `stride`-th pixel of
-/// every `stride`-th row (1: all of them).
-fn crop64(p: &Plane<f32>, rect: Rect, stride: usize) -> Vec<f64> {
-    let stride = stride.max(1);
-    let mut out = Vec::with_capacity(rect.width.div_ceil(stride) * rect.height.div_ceil(stride));
-    for y in (rect.y..rect.y + rect.height).step_by(stride) {
+/// Crops the fit region of plane `p` into f64.
+fn crop64(p: &Plane<f32>, rect: Rect) -> Vec<f64> {
+    let mut out = Vec::with_capacity(rect.width * rect.height);
+    for y in rect.y..rect.y + rect.height {
         let row = &p.data[y * p.width + rect.x..y * p.width + rect.x + rect.width];
-        out.extend(row.iter().step_by(stride).map(|&v| f64::from(v)));
+        out.extend(row.iter().map(|&v| f64::from(v)));
     }
     out
 }
@@ -99,14 +97,13 @@ fn pattern_space(
 
 /// How many pattern directions an estimate with `cfg` would keep for the
 /// irradiance planes `irradiance` on `rect` (frame coordinates): the same
-/// compression [`prepare`] applies, on every `stride`-th pixel of every
-/// `stride`-th row. The spectrum's shape, not its scale, decides the rank,
-/// so a stride that still samples the patterns' finest period a few times
-/// gives the full region's rank at `1/stride²` of the cost.
+/// compression [`prepare`] applies. The spectrum's shape, not its scale,
+/// decides the rank, so planes subsampled on a grid that does not alias
+/// the patterns (a caller's cheap view of large frames) give the full
+/// region's rank.
 pub fn pattern_rank(
     irradiance: &[Plane<f32>],
     rect: Rect,
-    stride: usize,
     cfg: &EstimatorConfig,
 ) -> Result<usize, EstimateError> {
     if let Some(p) = irradiance
@@ -122,10 +119,7 @@ pub fn pattern_rank(
     if irradiance.is_empty() || rect.width == 0 || rect.height == 0 {
         return Ok(0);
     }
-    let e: Vec<Vec<f64>> = irradiance
-        .par_iter()
-        .map(|p| crop64(p, rect, stride))
-        .collect();
+    let e: Vec<Vec<f64>> = irradiance.par_iter().map(|p| crop64(p, rect)).collect();
     let n = e[0].len();
     Ok(pattern_space(&e, n, cfg.rank_tolerance, cfg.noise_floor_factor).rank)
 }
@@ -270,13 +264,13 @@ pub fn prepare<T: Real>(
     let nl = use_patterns.len();
     let e: Vec<Vec<f64>> = use_patterns
         .par_iter()
-        .map(|&l| crop64(&data.irradiance[l], rect, 1))
+        .map(|&l| crop64(&data.irradiance[l], rect))
         .collect();
     let mask = mask_of(data, rect);
     let obs: Vec<Vec<f64>> = use_patterns
         .par_iter()
         .map(|&l| {
-            let mut v = crop64(&data.observed[l], rect, 1);
+            let mut v = crop64(&data.observed[l], rect);
             for (x, &m) in v.iter_mut().zip(&mask) {
                 // Invalid pixels may hold anything, NaN included.
                 if m == 0.0 {
@@ -361,7 +355,7 @@ mod tests {
                 noise_floor_factor: factor,
                 ..EstimatorConfig::default()
             };
-            assert_eq!(rank, pattern_rank(&irradiance, rect, 1, &cfg));
+            assert_eq!(rank, pattern_rank(&irradiance, rect, &cfg));
             rank.unwrap_or(0)
         };
         let above = |factor: f32| amplitudes.iter().filter(|&&a| a > factor).count();

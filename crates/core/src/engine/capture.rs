@@ -79,6 +79,8 @@ pub struct CaptureContext {
     pub queue_depth: usize,
     /// Extra attempts at a failed frame (`capture.frame_retries`).
     pub frame_retries: u32,
+    /// The most memory an estimate may use (`engine::memory::limit_bytes`).
+    pub estimate_memory_limit: Option<u64>,
 }
 
 impl CaptureContext {
@@ -277,8 +279,7 @@ async fn capture_and_estimate(
     } else {
         plan.steps()
     };
-    let (ready, first_fit) =
-        overlap::begin(ctx.state_dir.clone(), job, &spec, writer.session()).unzip();
+    let (ready, first_fit) = overlap::begin(ctx, job, &spec, writer.session()).unzip();
     let captured = execute(ctx, rig, job, plan, steps, writer, ready).await?;
     let (status, state) = capture_ending(&captured.result);
     let mut writer = captured.writer;
@@ -331,16 +332,25 @@ async fn estimate_after_capture(
     let metrics = ctx.metrics.clone();
     let progress = job.clone();
     let (params, reference_id) = (after.params, after.reference_id);
+    let limit = ctx.estimate_memory_limit;
     let began_at_frame = begun.as_ref().map(|b| b.at_frame);
     let mut summary = blocking(move || {
         let reference = Session::open_in(&root, &reference_id)?;
         let mut observe = |p| progress.estimation_progress(p);
         let first = match begun {
             Some(begun) => begun.fit?,
-            None => process::fit_held_out(&reference, writer.session(), &params, &mut observe)?,
+            None => {
+                process::fit_held_out(&reference, writer.session(), &params, limit, &mut observe)?
+            }
         };
-        let out =
-            process::estimate_from(first, &reference, writer.session(), &params, &mut observe)?;
+        let out = process::estimate_from(
+            first,
+            &reference,
+            writer.session(),
+            &params,
+            limit,
+            &mut observe,
+        )?;
         metrics.estimator_finished(out.seconds);
         process::store_output(&writer, &out).map_err(EngineError::from)
     })

@@ -26,6 +26,7 @@ pub mod capture;
 mod fixtures;
 pub mod job;
 pub mod live;
+pub mod memory;
 mod meter;
 mod overlap;
 pub mod plan;
@@ -68,6 +69,24 @@ pub enum ServiceError {
     Incompatible { reference: String, why: String },
     #[error(transparent)]
     Invalid(#[from] ConfigError),
+    /// An estimate would need more memory than it may use: refused before
+    /// anything is captured or claimed.
+    #[error(
+        "an estimate of ROI {roi:?} ({patterns} {input:?} patterns, about {directions} pattern \
+         directions kept, {channels} colour channel(s)) would need about {needed_gib:.1} GiB of \
+         memory; estimates may use {limit_gib:.1} GiB (estimator.memory_limit_mib, by default \
+         80 % of the machine's memory): {advice}"
+    )]
+    TooLarge {
+        roi: crate::image::Rect,
+        input: EstimatorInput,
+        patterns: usize,
+        directions: usize,
+        channels: usize,
+        needed_gib: f64,
+        limit_gib: f64,
+        advice: String,
+    },
     /// The camera is held by another live request (not by a capture).
     #[error("the camera is busy: {0}")]
     CameraBusy(String),
@@ -121,6 +140,8 @@ pub struct Service {
     watchdog: Watchdog,
     shutting_down: AtomicBool,
     estimate_seq: AtomicU64,
+    /// The most memory an estimate may use ([`memory::limit_bytes`]).
+    estimate_memory_limit: Option<u64>,
     /// The console's latest live frame.
     live: Mutex<Option<Arc<live::LiveFrame>>>,
     live_seq: AtomicU64,
@@ -181,6 +202,7 @@ impl Service {
             tracing::warn!(error = %e, "watchdog disabled");
             Watchdog::disabled()
         });
+        let estimate_memory_limit = memory::limit_bytes(&config);
         let service = Arc::new(Service {
             config,
             state_dir,
@@ -197,6 +219,7 @@ impl Service {
             watchdog,
             shutting_down: AtomicBool::new(false),
             estimate_seq: AtomicU64::new(0),
+            estimate_memory_limit,
             live: Mutex::new(None),
             live_seq: AtomicU64::new(0),
         });
@@ -365,6 +388,7 @@ impl Service {
             notifier: self.notifier.clone(),
             queue_depth: self.config.capture.queue_depth,
             frame_retries: self.config.capture.frame_retries,
+            estimate_memory_limit: self.estimate_memory_limit,
         }
     }
 
@@ -474,6 +498,10 @@ impl Service {
             let (bracket, bracketing) =
                 s.material_bracket(&reference, mode, req.exposures_s.as_deref());
             request::check_bracket_fits(&bracket, s.exposure_range)?;
+            if let Some(params) = &estimate {
+                let plate = s.open_session(&reference.id)?;
+                s.check_estimate_memory(&plate, &s.template, params, memory::SCAN_INSTEAD)?;
+            }
             let id = session::new_session_id(SessionKind::Material, Utc::now());
             s.claim_rig(&id)?;
             Ok(s.launch_capture(capture::CaptureSpec {
@@ -572,10 +600,34 @@ impl Service {
                     }
                     resume::Refusal::Invalid(e) => ServiceError::Invalid(e),
                 })?;
+            if let (Some(params), Some(plate)) = (&spec.estimate, &reference) {
+                s.check_estimate_memory(plate, &m.rig, params, memory::RESUME_INSTEAD)?;
+            }
             s.claim_rig(&id)?;
             Ok(s.launch_capture(spec))
         })
         .await
+    }
+
+    /// The most memory an estimate may use, bytes ([`memory::limit_bytes`]).
+    pub fn estimate_memory_limit(&self) -> Option<u64> {
+        self.estimate_memory_limit
+    }
+
+    /// Refuses an estimate with `params` of a material on `rig` against
+    /// `reference` that would need more memory than estimates may use
+    /// ([`memory::check`]).
+    fn check_estimate_memory(
+        &self,
+        reference: &Session,
+        rig: &session::Rig,
+        params: &request::EstimatorParams,
+        instead: &str,
+    ) -> Result<(), ServiceError> {
+        match self.estimate_memory_limit {
+            Some(limit) => memory::check(reference, rig, params, limit, instead),
+            None => Ok(()),
+        }
     }
 
     /// The reference a scan uses: the one named (checked), else the newest
@@ -647,9 +699,15 @@ impl Service {
             validate_id("reference", r)?;
         }
         let session_id = session_id.to_string();
-        let input = params.input;
+        let checked = params.clone();
         let (reference, material) = self
-            .on_storage(move |s| s.estimate_pair(&session_id, req.reference, input))
+            .on_storage(move |s| {
+                let (reference, material) =
+                    s.estimate_pair(&session_id, req.reference, checked.input)?;
+                let rig = material.rig();
+                s.check_estimate_memory(&reference, rig, &checked, memory::ESTIMATE_INSTEAD)?;
+                Ok((reference, material))
+            })
             .await?;
         let material_id = material.id().to_string();
         {
@@ -729,14 +787,16 @@ impl Service {
         // as the scan's own estimate.
         let span = tracing::info_span!("scan", scan = %material_id, kind = ?JobKind::Estimate);
         let progress = job.clone();
+        let limit = self.estimate_memory_limit;
         let outcome = span
             .in_scope(|| {
                 capture::spawn_blocking_in_span(move || {
                     let writer = session::SessionWriter::reopen(material.dir())?;
                     let started = std::time::Instant::now();
-                    let out = process::estimate_into(&reference, &writer, &params, &mut |p| {
-                        progress.estimation_progress(p)
-                    });
+                    let out =
+                        process::estimate_into(&reference, &writer, &params, limit, &mut |p| {
+                            progress.estimation_progress(p)
+                        });
                     metrics.estimator_finished(started.elapsed().as_secs_f64());
                     out
                 })

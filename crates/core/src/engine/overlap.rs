@@ -18,13 +18,12 @@
 //! be stopped halfway (the estimator has no cancellation point) and is
 //! discarded when it ends.
 
-use super::capture::{spawn_blocking_in_span, CaptureSpec};
+use super::capture::{spawn_blocking_in_span, CaptureContext, CaptureSpec};
 use super::job::JobHandle;
 use super::process::{self, HeldOutStage, ProcessError, STORED_HDR, STORED_SEPARATED};
 use crate::patterns::PatternId;
 use crate::session::{Session, SessionKind};
 use std::collections::HashSet;
-use std::path::PathBuf;
 use std::sync::Arc;
 use tokio::sync::oneshot;
 
@@ -82,7 +81,7 @@ pub type PendingFit = tokio::task::JoinHandle<Option<BegunFit>>;
 /// hold every image it needs already: it starts at once). `None` where
 /// nothing is to be estimated or there is no held-out check.
 pub fn begin(
-    state_dir: PathBuf,
+    ctx: &CaptureContext,
     job: &Arc<JobHandle>,
     spec: &CaptureSpec,
     material: &Session,
@@ -105,6 +104,7 @@ pub fn begin(
             _ => true,
         })
         .collect();
+    let (state_dir, limit) = (ctx.state_dir.clone(), ctx.estimate_memory_limit);
     let (go, started) = oneshot::channel();
     let material_dir = material.dir().to_path_buf();
     let progress = job.clone();
@@ -118,7 +118,7 @@ pub fn begin(
         let fit = || {
             let reference = Session::open_in(&state_dir, &reference_id)?;
             let material = Session::open(&material_dir)?;
-            process::fit_held_out(&reference, &material, &params, &mut |p| {
+            process::fit_held_out(&reference, &material, &params, limit, &mut |p| {
                 progress.estimation_progress(p)
             })
         };

@@ -846,10 +846,11 @@ pub fn estimate(
     reference: &Session,
     material: &Session,
     params: &EstimatorParams,
+    memory_limit: Option<u64>,
     observe: &mut dyn FnMut(EstimationProgress),
 ) -> Result<EstimationOutput, ProcessError> {
-    let first = fit_held_out(reference, material, params, observe)?;
-    estimate_from(first, reference, material, params, observe)
+    let first = fit_held_out(reference, material, params, memory_limit, observe)?;
+    estimate_from(first, reference, material, params, memory_limit, observe)
 }
 
 /// The first half of an estimate with a held-out check: the fit without
@@ -903,11 +904,13 @@ pub fn held_out_fit_needs(params: &EstimatorParams) -> Vec<(String, &'static str
 
 /// The fit without the held-out patterns, from the material's images of
 /// every other fitted pattern (the held-out ones need not exist yet);
-/// `None` where `params` ask for no held-out check.
+/// `None` where `params` ask for no held-out check. `memory_limit`: the
+/// estimator's [`memory_limit_bytes`](estimator::EstimatorConfig::memory_limit_bytes).
 pub fn fit_held_out(
     reference: &Session,
     material: &Session,
     params: &EstimatorParams,
+    memory_limit: Option<u64>,
     observe: &mut dyn FnMut(EstimationProgress),
 ) -> Result<Option<HeldOutStage>, ProcessError> {
     check_pair(reference, material, params.input).map_err(|why| input_error(material, why))?;
@@ -918,7 +921,7 @@ pub fn fit_held_out(
     let all = fitted_patterns(params.input).len();
     let used = needs.into_iter().map(|(name, _)| name).collect();
     let input = load_patterns(reference, material, params.input, used)?;
-    let (roi, cfg) = fit_settings(material, params, &input)?;
+    let (roi, cfg) = fit_settings(material, params, &input, memory_limit)?;
     let started = std::time::Instant::now();
     let fits = estimator::fit_held_out_channels(
         &input.channel_data(),
@@ -942,6 +945,7 @@ pub fn estimate_from(
     reference: &Session,
     material: &Session,
     params: &EstimatorParams,
+    memory_limit: Option<u64>,
     observe: &mut dyn FnMut(EstimationProgress),
 ) -> Result<EstimationOutput, ProcessError> {
     check_pair(reference, material, params.input).map_err(|why| input_error(material, why))?;
@@ -958,7 +962,7 @@ pub fn estimate_from(
         }
         None => (load_input(reference, material, params.input)?, None),
     };
-    let (roi, cfg) = fit_settings(material, params, &input)?;
+    let (roi, cfg) = fit_settings(material, params, &input, memory_limit)?;
     let data = input.channel_data();
     let mut observe = progress(&input.channels, &cfg, observe);
     let (estimates, earlier_s) = match first {
@@ -1009,6 +1013,7 @@ fn fit_settings(
     material: &Session,
     params: &EstimatorParams,
     input: &EstimationInput,
+    memory_limit_bytes: Option<u64>,
 ) -> Result<(Rect, estimator::EstimatorConfig), ProcessError> {
     let rig = material.rig();
     let (w, h) = (input.valid.width, input.valid.height);
@@ -1016,6 +1021,7 @@ fn fit_settings(
         reported_in_image(rig, w, h).map_err(|why| input_error(material, why))?;
     let cfg = estimator::EstimatorConfig {
         margin_px,
+        memory_limit_bytes,
         ..estimator_config(params, separation_period_px(rig))
     };
     Ok((roi, cfg))
@@ -1206,9 +1212,10 @@ pub fn estimate_into(
     reference: &Session,
     material: &SessionWriter,
     params: &EstimatorParams,
+    memory_limit: Option<u64>,
     observe: &mut dyn FnMut(EstimationProgress),
 ) -> Result<Value, ProcessError> {
-    let out = estimate(reference, material.session(), params, observe)?;
+    let out = estimate(reference, material.session(), params, memory_limit, observe)?;
     store_output(material, &out)
 }
 

@@ -672,7 +672,9 @@ impl Replay {
             .map_err(ReplayError::Failed)?;
         compare_images(reference, &replayed_ref, &mut report).map_err(ReplayError::Compare)?;
         let (material, out) = replay_session(&self.src, &self.out_root, Some(params), |writer| {
-            let out = process::estimate(&replayed_ref, writer.session(), params, &mut |_| ())?;
+            // A replay reproduces an estimate that was made: no limit.
+            let out =
+                process::estimate(&replayed_ref, writer.session(), params, None, &mut |_| ())?;
             process::store_estimate(&writer.images(), &out)?;
             Ok(out)
         })

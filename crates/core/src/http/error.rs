@@ -90,8 +90,48 @@ impl From<crate::engine::ServiceError> for ApiError {
                 message,
             ),
             E::Invalid(_) => ApiError::invalid_field(message),
+            // 422, not 507: the request is well formed and the client can
+            // change it to one that fits (a smaller ROI, no estimate, the
+            // separated input); 507 is about storing a representation.
+            E::TooLarge { .. } => ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "estimate_too_large",
+                message,
+            ),
             E::NotFound { .. } => ApiError::not_found(message),
             E::Internal(_) => ApiError::internal(message),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::EstimatorInput;
+    use crate::engine::ServiceError;
+    use crate::image::Rect;
+
+    #[test]
+    fn an_estimate_too_large_for_memory_is_a_422_naming_the_need() {
+        let e = ServiceError::TooLarge {
+            roi: Rect::new(0, 0, 2048, 2048),
+            input: EstimatorInput::Total,
+            patterns: 128,
+            directions: 56,
+            channels: 1,
+            needed_gib: 40.0,
+            limit_gib: 12.8,
+            advice: "capture a smaller ROI".into(),
+        };
+        let api = ApiError::from(e);
+        assert_eq!(api.status, StatusCode::UNPROCESSABLE_ENTITY);
+        assert_eq!(api.code, "estimate_too_large");
+        for part in ["2048", "40.0 GiB", "12.8 GiB", "capture a smaller ROI"] {
+            assert!(
+                api.message.contains(part),
+                "{part:?} not in {}",
+                api.message
+            );
         }
     }
 }
