@@ -215,7 +215,10 @@ fn sample_stride(fit: Rect) -> usize {
     }
     // Odd: an even stride would halve the phases of an even period.
     s = s.max(3);
-    while !(2..s).take_while(|d| d * d <= s).all(|d| s % d != 0) {
+    while !(2..s)
+        .take_while(|d| d * d <= s)
+        .all(|d| !s.is_multiple_of(d))
+    {
         s += 1;
     }
     s

@@ -254,8 +254,9 @@ impl IntoResponses for BodyErrors {
             (
                 422,
                 "A field has the wrong type or is out of range, the message names it (code \
-                 `invalid_field`), or the reference does not fit (code \
-                 `incompatible_reference`).",
+                 `invalid_field`), the reference does not fit (code \
+                 `incompatible_reference`), or the estimate asked for would need more \
+                 memory than `estimator.memory_limit_mib` allows (code `estimate_too_large`).",
             ),
         ])
     }
