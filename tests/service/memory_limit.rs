@@ -1,18 +1,20 @@
 //! An estimate predicted to need more memory than estimates may use
 //! (`estimator.memory_limit_mib`) is refused when it is asked for, before
-//! the scan captures or claims anything, and a re-estimate is refused the
-//! same way; with a limit that suffices the same scan and estimate run.
+//! the scan (or the resume) captures or claims anything, and a re-estimate
+//! is refused the same way; with a limit that suffices the same scan and
+//! estimate run.
 //! In-process, on the simulated rig: a 1 MiB limit makes a small ROI too
 //! large, so no large memory is needed to see the refusal.
 
 use crate::engine_support;
 use scatterscan::config::{BracketMode, Config};
-use scatterscan::engine::job::JobState;
-use scatterscan::engine::request::{EstimateRequest, ReferenceRequest, ScanRequest};
+use scatterscan::engine::job::{JobEvent, JobState};
+use scatterscan::engine::request::{EstimateRequest, ReferenceRequest, ResumeRequest, ScanRequest};
 use scatterscan::engine::{Service, ServiceError};
 use scatterscan::image::Rect;
 use scatterscan::session::Session;
 use std::sync::Arc;
+use tokio::sync::broadcast::error::RecvError;
 
 fn config(memory_limit_mib: Option<u64>) -> Config {
     let mut config = Config::default();
@@ -61,11 +63,35 @@ fn refusal(err: ServiceError, expected_roi: Rect) -> String {
     message
 }
 
+/// A material scan with its estimate, cancelled once its first frame is
+/// recorded: a session to resume. Its id.
+async fn cancelled_scan(service: &Arc<Service>) -> String {
+    let scan = service
+        .start_scan(ScanRequest::default())
+        .await
+        .expect("a scan within the limit");
+    let job = service.job(&scan.id).await.unwrap();
+    let (mut events, _) = job.follow();
+    loop {
+        match events.recv().await {
+            Ok(JobEvent::Frame { .. }) => break,
+            Ok(_) | Err(RecvError::Lagged(_)) => {}
+            Err(RecvError::Closed) => panic!("the scan ended before its first frame"),
+        }
+    }
+    service.cancel(&scan.id).await.expect("cancel");
+    let status = job.wait().await;
+    assert_eq!(status.state, JobState::Cancelled, "{:?}", status.error);
+    status.session
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_estimate_over_the_memory_limit_is_refused_before_anything_is_captured() {
     let _running = crate::beside_others();
     let dir = tempfile::tempdir().unwrap();
-    let service = engine_support::start(config(Some(1)), dir.path()).await;
+    // The machine's default limit suffices: a scan with its estimate starts.
+    let service = engine_support::start(config(None), dir.path()).await;
+    assert!(service.estimate_memory_limit().is_some_and(|l| l > 1 << 20));
     let reference = service
         .start_reference(ReferenceRequest::default())
         .expect("start the reference");
@@ -74,27 +100,33 @@ async fn an_estimate_over_the_memory_limit_is_refused_before_anything_is_capture
         .unwrap()
         .rig()
         .reported();
-    let sessions = service.list_sessions().await.unwrap().len();
+    let cancelled = cancelled_scan(&service).await;
+    service.shutdown().await;
+    drop(service);
 
+    let service = engine_support::start(config(Some(1)), dir.path()).await;
+    let sessions = service.list_sessions().await.unwrap().len();
     let err = service
         .start_scan(ScanRequest::default())
         .await
         .expect_err("over the limit");
     let message = refusal(err, roi);
     assert!(message.contains("\"estimate\": false"), "{message}");
-    // Nothing was captured or claimed: no session, no capture, and a scan
-    // without an estimate starts and completes.
+    let err = service
+        .resume(&cancelled, ResumeRequest::default())
+        .await
+        .expect_err("over the limit");
+    let message = refusal(err, roi);
+    assert!(message.contains("resume with"), "{message}");
+    // Nothing was captured or claimed: no session, no capture, and the
+    // resume without an estimate runs to the end.
     assert_eq!(service.running_capture(), None);
     assert_eq!(service.list_sessions().await.unwrap().len(), sessions);
-    let scan = ScanRequest {
+    let without = ResumeRequest {
         estimate: Some(false),
-        ..ScanRequest::default()
     };
-    let scan = service
-        .start_scan(scan)
-        .await
-        .expect("a scan without estimate");
-    let material = completed(&service, &scan.id, "scan without estimate").await;
+    let resumed = service.resume(&cancelled, without).await.expect("resume");
+    let material = completed(&service, &resumed.id, "resume without estimate").await;
 
     let err = service
         .start_estimate(&material, EstimateRequest::default())
@@ -106,13 +138,17 @@ async fn an_estimate_over_the_memory_limit_is_refused_before_anything_is_capture
     service.shutdown().await;
     drop(service);
 
-    // The machine's default limit suffices: the scan with its estimate runs.
+    // With the default limit again the scan and the estimate run.
     let service = engine_support::start(config(None), dir.path()).await;
-    assert!(service.estimate_memory_limit().is_some_and(|l| l > 1 << 20));
     let scan = service
         .start_scan(ScanRequest::default())
         .await
         .expect("within the limit");
     completed(&service, &scan.id, "scan with estimate").await;
+    let estimate = service
+        .start_estimate(&material, EstimateRequest::default())
+        .await
+        .expect("within the limit");
+    completed(&service, &estimate.id, "re-estimate").await;
     service.shutdown().await;
 }
