@@ -1,14 +1,16 @@
 //! An estimate predicted to need more memory than estimates may use
 //! (`estimator.memory_limit_mib`) is refused when it is asked for, before
 //! the scan (or the resume) captures or claims anything, and a re-estimate
-//! is refused the same way; with a limit that suffices the same scan and
-//! estimate run.
+//! is refused the same way; a limit under what a direction per pattern
+//! would need, but over what the reference's rank needs, lets the scan
+//! start; with a limit that suffices the same scan and estimate run.
 //! In-process, on the simulated rig: a 1 MiB limit makes a small ROI too
 //! large, so no large memory is needed to see the refusal.
 
 use crate::engine_support;
 use scatterscan::config::{BracketMode, Config};
 use scatterscan::engine::job::{JobEvent, JobState};
+use scatterscan::engine::memory::{self, Directions};
 use scatterscan::engine::request::{EstimateRequest, ReferenceRequest, ResumeRequest, ScanRequest};
 use scatterscan::engine::{Service, ServiceError};
 use scatterscan::image::Rect;
@@ -135,6 +137,25 @@ async fn an_estimate_over_the_memory_limit_is_refused_before_anything_is_capture
     let message = refusal(err, roi);
     assert!(message.contains("ROI is fixed"), "{message}");
     assert_eq!(service.running_capture(), None);
+
+    // The pattern count only bounds the directions an estimate keeps: a
+    // limit under that bound's need but above the need with the rank the
+    // reference gives lets the scan start.
+    let plate = Session::open_in(service.state_dir(), &reference).unwrap();
+    let params = ScanRequest::default()
+        .estimator
+        .resolve(&config(None))
+        .unwrap();
+    let mib = |d| memory::need(&plate, plate.rig(), &params, d).unwrap().bytes >> 20;
+    let (ranked, bound) = (mib(Directions::Measured), mib(Directions::AtMost));
+    assert!(
+        ranked + 1 < bound,
+        "{ranked} MiB with the rank, {bound} MiB at most"
+    );
+    service.shutdown().await;
+    drop(service);
+    let service = engine_support::start(config(Some(ranked + 1)), dir.path()).await;
+    let _ = cancelled_scan(&service).await;
     service.shutdown().await;
     drop(service);
 

@@ -69,21 +69,37 @@ pub struct Need {
     pub bytes: u64,
 }
 
+/// How [`need`] counts the pattern directions an estimate keeps.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Directions {
+    /// As many as patterns: an upper bound that reads one image only.
+    AtMost,
+    /// The rank the reference's irradiance gives: reads every fitted
+    /// pattern's image.
+    Measured,
+}
+
 /// The peak memory of an estimate with `params` of a material captured on
 /// `rig` against `reference`: one channel's fit at a time, the other
 /// channels' held-out fits waiting, and every channel's irradiance and
 /// observed images. Reads the reference's HDR images of the fitted
-/// patterns, each subsampled as it is read.
+/// patterns (the first only for [`Directions::AtMost`]), each subsampled
+/// as it is read.
 pub fn need(
     reference: &Session,
     rig: &session::Rig,
     params: &EstimatorParams,
+    directions: Directions,
 ) -> Result<Need, String> {
     let names = process::fitted_patterns(params.input);
     let mut frame = None;
     let mut channels = 1;
     let mut sampled = Vec::with_capacity(names.len());
-    for name in &names {
+    let read = match directions {
+        Directions::AtMost => 1,
+        Directions::Measured => names.len(),
+    };
+    for name in &names[..read] {
         let hdr = reference
             .read_hdr(name)
             .map_err(|e| format!("reading the reference's HDR image of {name}: {e}"))?;
@@ -110,9 +126,14 @@ pub fn need(
         margin_px: margin,
         ..process::estimator_config(params, process::separation_period_px(rig))
     };
-    let (w, h) = (sampled[0].width, sampled[0].height);
-    let directions = estimator::pattern_rank(&sampled, Rect::new(0, 0, w, h), &cfg)
-        .map_err(|e| e.to_string())?;
+    let directions = match directions {
+        Directions::AtMost => names.len(),
+        Directions::Measured => {
+            let (w, h) = (sampled[0].width, sampled[0].height);
+            estimator::pattern_rank(&sampled, Rect::new(0, 0, w, h), &cfg)
+                .map_err(|e| e.to_string())?
+        }
+    };
     let shape = FitShape::of(&cfg, roi, fit, names.len(), directions);
     let waiting = match cfg.heldout {
         HeldOut::None => 0,
@@ -147,7 +168,9 @@ pub const RESUME_INSTEAD: &str =
 /// instead (`instead`, and the separated input where that would fit). An
 /// estimate whose need cannot be predicted (an unreadable reference image)
 /// is let through with a warning: its own failure will name the image, and
-/// the estimator's limit still holds.
+/// the estimator's limit still holds. Most estimates fit even if they kept
+/// a direction per pattern: only those that would not read the whole
+/// reference for their rank.
 pub fn check(
     reference: &Session,
     rig: &session::Rig,
@@ -155,7 +178,11 @@ pub fn check(
     limit: u64,
     instead: &str,
 ) -> Result<(), ServiceError> {
-    let predicted = match need(reference, rig, params) {
+    let bounded = need(reference, rig, params, Directions::AtMost).map(|n| n.bytes <= limit);
+    if bounded == Ok(true) {
+        return Ok(());
+    }
+    let predicted = match need(reference, rig, params, Directions::Measured) {
         Ok(n) => n,
         Err(why) => {
             tracing::warn!(%why, "the estimate's memory cannot be predicted: not checked");
@@ -177,7 +204,7 @@ pub fn check(
             input: EstimatorInput::Separated,
             ..params.clone()
         };
-        if let Ok(s) = need(reference, rig, &separated) {
+        if let Ok(s) = need(reference, rig, &separated, Directions::Measured) {
             if s.bytes <= limit {
                 advice += &format!(
                     "; or fit the separated input (\"estimator\": {{\"input\": \"separated\"}}), \
