@@ -59,7 +59,7 @@ fn refusal(err: ServiceError, expected_roi: Rect) -> String {
     assert_eq!((roi.width, roi.height), (32, 32), "{message}");
     assert_eq!(limit_gib, 1.0 / 1024.0, "{message}");
     assert!(needed_gib > limit_gib, "{message}");
-    for part in ["ROI", "GiB", "estimator.memory_limit_mib"] {
+    for part in ["the 32x32 ROI at", "GiB", "estimator.memory_limit_mib"] {
         assert!(message.contains(part), "{part:?} not in {message}");
     }
     message

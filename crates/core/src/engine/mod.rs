@@ -72,10 +72,11 @@ pub enum ServiceError {
     /// An estimate would need more memory than it may use: refused before
     /// anything is captured or claimed.
     #[error(
-        "an estimate of ROI {roi:?} ({patterns} {input:?} patterns, about {directions} pattern \
-         directions kept, {channels} colour channel(s)) would need about {needed_gib:.1} GiB of \
-         memory; estimates may use {limit_gib:.1} GiB (estimator.memory_limit_mib, by default \
-         80 % of the machine's memory): {advice}"
+        "an estimate of the {}x{} ROI at ({}, {}) ({patterns} patterns of the {input} input, about \
+         {directions} pattern directions kept, {channels} colour channel(s)) would need about \
+         {needed_gib:.1} GiB of memory; estimates may use {limit_gib:.1} GiB \
+         (estimator.memory_limit_mib, by default 80 % of the machine's memory): {advice}",
+        .roi.width, .roi.height, .roi.x, .roi.y
     )]
     TooLarge {
         roi: crate::image::Rect,

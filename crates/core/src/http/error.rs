@@ -126,7 +126,13 @@ mod tests {
         let api = ApiError::from(e);
         assert_eq!(api.status, StatusCode::UNPROCESSABLE_ENTITY);
         assert_eq!(api.code, "estimate_too_large");
-        for part in ["2048", "40.0 GiB", "12.8 GiB", "capture a smaller ROI"] {
+        for part in [
+            "the 2048x2048 ROI at (0, 0)",
+            "128 patterns of the total input",
+            "40.0 GiB",
+            "12.8 GiB",
+            "capture a smaller ROI",
+        ] {
             assert!(
                 api.message.contains(part),
                 "{part:?} not in {}",
