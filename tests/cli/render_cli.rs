@@ -2,7 +2,7 @@
 //! on hand-built sessions whose estimate (weights and widths) is chosen
 //! here. Every expected value is computed in this file from the model's
 //! definition (eq. 8 with unit-sum sampled Gaussians, `docs/estimator.md`),
-//! by a direct sum over the lit pixels, never by the code under test.
+//! by direct sums over the ROI, never by the code under test.
 
 use crate::service_support;
 
@@ -32,30 +32,46 @@ struct Chan {
     rho: Option<Plane<f32>>,
 }
 
-/// Eq. 8 summed directly: `L(p) = Σ_h Σ_q ½ G_h(p - q) E(q) (W_h(q) + W_h(p))`.
+/// Eq. 8 summed directly: `L(p) = Σ_h Σ_q ½ G_h(p - q) E(q) (W_h(q) + W_h(p))`,
+/// as `½ Σ_h (G_h ∗ (E W_h) + W_h (G_h ∗ E))`, each sum over `q` taken
+/// along the rows and then the columns (the sampled Gaussian is a product
+/// of two one-dimensional ones).
 fn expected(c: &Chan, light: &Plane<f32>) -> Vec<f64> {
-    let lit: Vec<(usize, usize, f64)> = (0..H)
-        .flat_map(|y| (0..W).map(move |x| (x, y)))
-        .filter(|&(x, y)| light.get(x, y) != 0.0)
-        .map(|(x, y)| (x, y, f64::from(light.get(x, y))))
-        .collect();
-    let tables: Vec<Vec<f64>> = c
-        .sigmas
-        .iter()
-        .map(|&s| (0..W.max(H) as i64).map(|k| g1(s, k)).collect())
-        .collect();
+    let e: Vec<f64> = light.data.iter().map(|&v| f64::from(v)).collect();
     let mut out = vec![0.0; W * H];
-    for py in 0..H {
-        for px in 0..W {
+    for (&sigma, weights) in c.sigmas.iter().zip(&c.weights) {
+        let t: Vec<f64> = (0..W.max(H) as i64).map(|k| g1(sigma, k)).collect();
+        let w: Vec<f64> = weights.data.iter().map(|&v| f64::from(v)).collect();
+        let ew: Vec<f64> = e.iter().zip(&w).map(|(e, w)| e * w).collect();
+        let (of_ew, of_e) = (gaussian_sum(&ew, &t), gaussian_sum(&e, &t));
+        for i in 0..W * H {
+            out[i] += 0.5 * (of_ew[i] + w[i] * of_e[i]);
+        }
+    }
+    out
+}
+
+/// `Σ_q G(p - q) f(q)` over the image for every `p`, with `t[k]` the
+/// one-dimensional Gaussian at distance `k`.
+fn gaussian_sum(f: &[f64], t: &[f64]) -> Vec<f64> {
+    let mut rows = vec![0.0; W * H];
+    for y in 0..H {
+        for x in 0..W {
             let mut sum = 0.0;
-            for (h, t) in tables.iter().enumerate() {
-                let wp = f64::from(c.weights[h].get(px, py));
-                for &(qx, qy, e) in &lit {
-                    let g = t[px.abs_diff(qx)] * t[py.abs_diff(qy)];
-                    sum += 0.5 * g * e * (f64::from(c.weights[h].get(qx, qy)) + wp);
-                }
+            for q in 0..W {
+                sum += t[x.abs_diff(q)] * f[y * W + q];
             }
-            out[py * W + px] = sum;
+            rows[y * W + x] = sum;
+        }
+    }
+    let mut out = vec![0.0; W * H];
+    for y in 0..H {
+        for x in 0..W {
+            let mut sum = 0.0;
+            for q in 0..H {
+                sum += t[y.abs_diff(q)] * rows[q * W + x];
+            }
+            out[y * W + x] = sum;
         }
     }
     out

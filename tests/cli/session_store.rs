@@ -985,15 +985,26 @@ fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
     }
 }
 
+/// Bytes of the block a version's body repeats.
+const VERSION_BLOCK: usize = 4096;
+
 /// A version of the big file: header (version, body length), a body that is
-/// a function of the version, trailer (version).
+/// a function of the version, trailer (version). The body repeats one block
+/// that holds the version in every 8 bytes, so any two versions differ in
+/// every word, and it is built by whole-block copies: built byte by byte,
+/// its cost grew with the test crate's opt-level until, unoptimised, the
+/// child spent its time building versions instead of writing them and no
+/// kill landed mid-write.
 fn versioned(v: u64, len: usize) -> Vec<u8> {
+    let block: Vec<u8> = (0..VERSION_BLOCK as u64 / 8)
+        .flat_map(|i| (v ^ i.wrapping_mul(0x9e37_79b9_7f4a_7c15)).to_le_bytes())
+        .collect();
     let mut b = Vec::with_capacity(len + 24);
     b.extend_from_slice(&v.to_le_bytes());
     b.extend_from_slice(&(len as u64).to_le_bytes());
-    b.extend(
-        (0..len as u64).map(|i| (i.wrapping_mul(2_654_435_761) ^ v.wrapping_mul(0x9e37)) as u8),
-    );
+    for start in (0..len).step_by(VERSION_BLOCK) {
+        b.extend_from_slice(&block[..VERSION_BLOCK.min(len - start)]);
+    }
     b.extend_from_slice(&v.to_le_bytes());
     b
 }
