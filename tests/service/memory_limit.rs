@@ -3,7 +3,8 @@
 //! the scan (or the resume) captures or claims anything, and a re-estimate
 //! is refused the same way; a limit under what a direction per pattern
 //! would need, but over what the reference's rank needs, lets the scan
-//! start; with a limit that suffices the same scan and estimate run.
+//! start; with a limit that suffices the same scan and estimate run; a
+//! reference whose images cannot be read is refused before the capture.
 //! In-process, on the simulated rig: a 1 MiB limit makes a small ROI too
 //! large, so no large memory is needed to see the refusal.
 
@@ -171,5 +172,30 @@ async fn an_estimate_over_the_memory_limit_is_refused_before_anything_is_capture
         .await
         .expect("within the limit");
     completed(&service, &estimate.id, "re-estimate").await;
+
+    // A reference whose images cannot be read is refused before the
+    // capture, naming the image, instead of failing the estimate after it.
+    for file in std::fs::read_dir(plate.dir().join("hdr")).unwrap() {
+        std::fs::write(file.unwrap().path(), b"not an EXR").unwrap();
+    }
+    let sessions = service.list_sessions().await.unwrap().len();
+    let err = service
+        .start_scan(ScanRequest::default())
+        .await
+        .expect_err("a damaged reference");
+    let message = err.to_string();
+    let ServiceError::Incompatible {
+        reference: refused,
+        why,
+    } = err
+    else {
+        panic!("not a refusal of the reference: {message}");
+    };
+    assert_eq!(refused, reference, "{message}");
+    for part in ["HDR image of est-", "capture a new reference"] {
+        assert!(why.contains(part), "{part:?} in {message}");
+    }
+    assert_eq!(service.running_capture(), None);
+    assert_eq!(service.list_sessions().await.unwrap().len(), sessions);
     service.shutdown().await;
 }

@@ -94,7 +94,8 @@ pub fn need(
     let names = process::fitted_patterns(params.input);
     let mut frame = None;
     let mut channels = 1;
-    let mut sampled = Vec::with_capacity(names.len());
+    // Per colour channel, its subsampled plane of every pattern read.
+    let mut sampled: Vec<Vec<Plane<f32>>> = Vec::new();
     let read = match directions {
         Directions::AtMost => 1,
         Directions::Measured => names.len(),
@@ -104,11 +105,19 @@ pub fn need(
             .read_hdr(name)
             .map_err(|e| format!("reading the reference's HDR image of {name}: {e}"))?;
         channels = if hdr.get("R").is_some() { 3 } else { 1 };
-        let plane = hdr
-            .get("Y")
-            .or_else(|| hdr.get("G"))
-            .ok_or_else(|| format!("the reference's hdr/{name}.exr has neither Y nor G"))?;
-        let (w, h) = (plane.width, plane.height);
+        let colours = if channels == 3 {
+            &["R", "G", "B"][..]
+        } else {
+            &["Y"]
+        };
+        let planes = colours
+            .iter()
+            .map(|&c| {
+                hdr.get(c)
+                    .ok_or_else(|| format!("the reference's hdr/{name}.exr has no channel {c}"))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let (w, h) = (planes[0].width, planes[0].height);
         if frame.is_none() {
             let (roi, margin) = process::reported_in_image(rig, w, h)?;
             frame = Some((roi, margin, estimator::fit_rect(roi, margin, w, h)));
@@ -119,7 +128,10 @@ pub fn need(
                 "the reference's hdr/{name}.exr is {w}x{h}, unlike the others"
             ));
         }
-        sampled.push(subsample(plane, fit, sample_stride(fit)));
+        sampled.resize_with(planes.len(), Vec::new);
+        for (plane, of_colour) in planes.iter().zip(&mut sampled) {
+            of_colour.push(subsample(plane, fit, sample_stride(fit)));
+        }
     }
     let (roi, margin, fit) = frame.ok_or("no fitted pattern")?;
     let cfg = estimator::EstimatorConfig {
@@ -128,11 +140,7 @@ pub fn need(
     };
     let directions = match directions {
         Directions::AtMost => names.len(),
-        Directions::Measured => {
-            let (w, h) = (sampled[0].width, sampled[0].height);
-            estimator::pattern_rank(&sampled, Rect::new(0, 0, w, h), &cfg)
-                .map_err(|e| e.to_string())?
-        }
+        Directions::Measured => most_directions(&sampled, &cfg)?,
     };
     let shape = FitShape::of(&cfg, roi, fit, names.len(), directions);
     let waiting = match cfg.heldout {
@@ -153,6 +161,21 @@ pub fn need(
     })
 }
 
+/// The most pattern directions any colour channel keeps, of the planes
+/// `sampled[c]` of channel `c`: each channel is fitted in its own pattern
+/// space, and the largest sets the peak.
+fn most_directions(
+    sampled: &[Vec<Plane<f32>>],
+    cfg: &estimator::EstimatorConfig,
+) -> Result<usize, String> {
+    sampled.iter().try_fold(0, |most, planes| {
+        let (w, h) = (planes[0].width, planes[0].height);
+        estimator::pattern_rank(planes, Rect::new(0, 0, w, h), cfg)
+            .map(|rank| rank.max(most))
+            .map_err(|e| e.to_string())
+    })
+}
+
 /// What a refused scan can do instead.
 pub const SCAN_INSTEAD: &str =
     "capture a smaller ROI (capture.roi or capture.default_roi_size), or scan with \"estimate\": false";
@@ -165,12 +188,12 @@ pub const RESUME_INSTEAD: &str =
 
 /// Refuses an estimate with `params` of a material on `rig` against
 /// `reference` that would need more than `limit` bytes, naming what to do
-/// instead (`instead`, and the separated input where that would fit). An
-/// estimate whose need cannot be predicted (an unreadable reference image)
-/// is let through with a warning: its own failure will name the image, and
-/// the estimator's limit still holds. Most estimates fit even if they kept
-/// a direction per pattern: only those that would not read the whole
-/// reference for their rank.
+/// instead (`instead`, and the separated input where that would fit). A
+/// reference whose images the prediction cannot use (unreadable, or of
+/// another size than the rig's) is refused as incompatible: the estimate
+/// would fail on it after the whole capture. Most estimates fit even if
+/// they kept a direction per pattern: only those that would not read the
+/// whole reference for their rank.
 pub fn check(
     reference: &Session,
     rig: &session::Rig,
@@ -182,13 +205,11 @@ pub fn check(
     if bounded == Ok(true) {
         return Ok(());
     }
-    let predicted = match need(reference, rig, params, Directions::Measured) {
-        Ok(n) => n,
-        Err(why) => {
-            tracing::warn!(%why, "the estimate's memory cannot be predicted: not checked");
-            return Ok(());
-        }
+    let unusable = |why: String| ServiceError::Incompatible {
+        reference: reference.manifest().id.clone(),
+        why: format!("{why}; capture a new reference (POST /v1/references)"),
     };
+    let predicted = need(reference, rig, params, Directions::Measured).map_err(unusable)?;
     tracing::info!(
         bytes = predicted.bytes,
         limit,
@@ -267,6 +288,32 @@ mod tests {
         assert_eq!(mem_total_bytes(text), Some(16318480 * 1024));
         assert_eq!(mem_total_bytes("MemFree: 100 kB\n"), None);
         assert_eq!(mem_total_bytes("MemTotal: lots\n"), None);
+    }
+
+    #[test]
+    fn the_channel_with_the_most_directions_sets_them() {
+        let wave = |k: usize| {
+            move |x: usize, y: usize| {
+                let t = std::f32::consts::TAU * (x + 3 * y) as f32 / 16.0;
+                1.0 + 0.5 * [t.cos(), t.sin(), (2.0 * t).cos(), (2.0 * t).sin()][k]
+            }
+        };
+        // Sixteen patterns: four independent ones four times in one
+        // channel, one in all of the other. (With repeats the smallest
+        // eigenvalues are zeros, so the noise floor cannot take a signal
+        // direction for noise.)
+        let rich: Vec<Plane<f32>> = (0..16)
+            .map(|k| Plane::from_fn(32, 32, wave(k % 4)))
+            .collect();
+        let flat: Vec<Plane<f32>> = (0..16).map(|_| Plane::from_fn(32, 32, wave(0))).collect();
+        let cfg = estimator::EstimatorConfig {
+            margin_px: 0,
+            ..Default::default()
+        };
+        assert_eq!(most_directions(std::slice::from_ref(&flat), &cfg), Ok(1));
+        assert_eq!(most_directions(std::slice::from_ref(&rich), &cfg), Ok(4));
+        assert_eq!(most_directions(&[flat.clone(), rich.clone()], &cfg), Ok(4));
+        assert_eq!(most_directions(&[rich, flat], &cfg), Ok(4));
     }
 
     #[test]
