@@ -113,22 +113,25 @@ pub fn choose(
     };
     let n = candidates_s.len();
     let info = information(sensor, gain, candidates_s, &rates);
-    // Each subset's inverse variances, built from the subset without its
-    // lowest exposure: one addition per quantile and subset.
     let q = rates.len();
-    let mut weight = vec![0.0f64; (1usize << n) * q];
-    for subset in 1usize..1 << n {
-        let low = subset.trailing_zeros() as usize;
-        let rest = subset & (subset - 1);
-        for i in 0..q {
-            weight[subset * q + i] = weight[rest * q + i] + info[low][i];
-        }
-    }
     let allowed = ((target.saturated_fraction * q as f64).floor() as usize).min(q);
-    let reaches = |subset: usize| {
-        let w = &weight[subset * q..(subset + 1) * q];
-        let dead = w.iter().filter(|&&w| w <= 0.0).count();
-        let (signal, noise) = signal_and_noise(&rates, w);
+    // A subset's inverse variances are summed only when the search reaches
+    // it, cheapest first, so a plan found early costs a few subsets, not
+    // the 2^16 x 65 table of every one (tens of MB at 16 candidates).
+    let mut weight = vec![0.0f64; q];
+    let mut reaches = |subset: usize| {
+        weight.fill(0.0);
+        // Highest exposure first: the order each sum has always been taken in.
+        let mut rest = subset;
+        while rest != 0 {
+            let j = (usize::BITS - 1 - rest.leading_zeros()) as usize;
+            rest &= !(1 << j);
+            for (w, e) in weight.iter_mut().zip(&info[j]) {
+                *w += e;
+            }
+        }
+        let dead = weight.iter().filter(|&&w| w <= 0.0).count();
+        let (signal, noise) = signal_and_noise(&rates, &weight);
         dead <= allowed && signal >= snr * snr * noise
     };
     let mut subsets: Vec<(f64, u32, usize)> = (1usize..1 << n)
@@ -137,7 +140,8 @@ pub fn choose(
             (time, s.count_ones(), s)
         })
         .collect();
-    subsets.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+    // Every key is distinct (the subset is in it): unstable is exact.
+    subsets.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
     let found = subsets.iter().find(|(_, _, s)| reaches(*s));
     Ok(match found {
         Some(&(_, _, s)) => Choice {
@@ -275,7 +279,8 @@ fn quantiles(radiance: &[f32]) -> Vec<f64> {
             }
         })
         .collect();
-    sorted.sort_by(f64::total_cmp);
+    // Values equal in the total order are the same bits: unstable is exact.
+    sorted.sort_unstable_by(f64::total_cmp);
     if sorted.len() <= QUANTILES {
         return sorted;
     }
