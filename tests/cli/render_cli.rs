@@ -52,29 +52,26 @@ fn expected(c: &Chan, light: &Plane<f32>) -> Vec<f64> {
 }
 
 /// `Σ_q G(p - q) f(q)` over the image for every `p`, with `t[k]` the
-/// one-dimensional Gaussian at distance `k`.
+/// one-dimensional Gaussian at distance `k`: along the rows, then along
+/// the columns.
 fn gaussian_sum(f: &[f64], t: &[f64]) -> Vec<f64> {
-    let mut rows = vec![0.0; W * H];
-    for y in 0..H {
-        for x in 0..W {
+    along_lines(&along_lines(f, t, 1, W), t, W, H)
+}
+
+/// `Σ_q t[|c - q|] f(line, q)` for every pixel, where a line holds `len`
+/// pixels `step` apart and `c` is the pixel's place on its line.
+fn along_lines(f: &[f64], t: &[f64], step: usize, len: usize) -> Vec<f64> {
+    (0..W * H)
+        .map(|i| {
+            let c = (i / step) % len;
+            let start = i - c * step;
             let mut sum = 0.0;
-            for q in 0..W {
-                sum += t[x.abs_diff(q)] * f[y * W + q];
+            for q in 0..len {
+                sum += t[c.abs_diff(q)] * f[start + q * step];
             }
-            rows[y * W + x] = sum;
-        }
-    }
-    let mut out = vec![0.0; W * H];
-    for y in 0..H {
-        for x in 0..W {
-            let mut sum = 0.0;
-            for q in 0..H {
-                sum += t[y.abs_diff(q)] * rows[q * W + x];
-            }
-            out[y * W + x] = sum;
-        }
-    }
-    out
+            sum
+        })
+        .collect()
 }
 
 /// Writes a material session `root/id` by hand (`docs/session-format.md`):
