@@ -137,7 +137,15 @@ pub struct CaptureConfig {
     /// (`docs/configuration.md`, "Adaptive exposures").
     pub bracket: BracketMode,
     pub adaptive: AdaptiveConfig,
+    /// How raw frames are compressed in the session: `auto` (ZIP below
+    /// 640x640 pixels, PIZ from there), `zip`, `piz` or `none`. All are
+    /// lossless and any EXR reader opens them; `none` takes about twice the
+    /// disk and almost no CPU, where encoding would not keep up with the
+    /// frames (`docs/session-format.md`, the encoding costs).
+    pub raw_compression: RawCompression,
 }
+
+pub use crate::session::RawCompression;
 
 /// Recorded in every captured session (`capture.bracket` of its manifest).
 pub use crate::session::BracketMode;
@@ -287,6 +295,7 @@ impl Default for CaptureConfig {
             margin_mm: DEFAULT_MARGIN_MM,
             bracket: BracketMode::Adaptive,
             adaptive: AdaptiveConfig::default(),
+            raw_compression: RawCompression::Auto,
         }
     }
 }
@@ -889,6 +898,36 @@ mod tests {
         }
         // (3.0 / 0.16)^(1/4), worked by hand.
         assert!((r0 - 2.080_894).abs() < 1e-5);
+    }
+
+    #[test]
+    fn raw_compression_is_named_and_a_bad_one_names_the_field() {
+        assert_eq!(
+            Config::default().capture.raw_compression,
+            RawCompression::Auto
+        );
+        for (name, want) in [
+            ("auto", RawCompression::Auto),
+            ("zip", RawCompression::Zip),
+            ("piz", RawCompression::Piz),
+            ("none", RawCompression::None),
+        ] {
+            let text = format!("[capture]\nraw_compression = \"{name}\"\n");
+            let c = Config::from_toml(&text, Path::new("x")).unwrap();
+            assert_eq!(c.capture.raw_compression, want, "{name}");
+        }
+        let e = Config::from_toml("[capture]\nraw_compression = \"lzma\"\n", Path::new("x"))
+            .unwrap_err()
+            .to_string();
+        // The parser's own message: the file, the line with the field, the
+        // values allowed.
+        for part in [
+            "config file x",
+            "raw_compression = \"lzma\"",
+            "`auto`, `zip`, `piz`, `none`",
+        ] {
+            assert!(e.contains(part), "{part:?} in {e}");
+        }
     }
 
     #[test]

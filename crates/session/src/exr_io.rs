@@ -47,7 +47,8 @@ const PARALLEL_FROM_PIXELS: usize = 1 << 20;
 
 /// How raw frames are compressed. All are lossless and standard; a reader
 /// needs no setting. See `docs/session-format.md` for measured costs.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum RawCompression {
     /// ZIP below [`PIZ_FROM_PIXELS`], PIZ from there: whichever encoded
     /// faster at that size on noisy 12-bit data.

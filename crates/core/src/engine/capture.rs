@@ -31,8 +31,8 @@ use crate::notify::{Notifier, Watchdog};
 use crate::patterns::PatternId;
 use crate::rig::Rig;
 use crate::session::{
-    self, CaptureRecord, ReplayFrom, Session, SessionError, SessionKind, SessionStart,
-    SessionWriter, Status,
+    self, CaptureRecord, RawCompression, ReplayFrom, Session, SessionError, SessionKind,
+    SessionStart, SessionWriter, Status,
 };
 use chrono::Utc;
 use std::collections::HashMap;
@@ -79,6 +79,8 @@ pub struct CaptureContext {
     pub queue_depth: usize,
     /// Extra attempts at a failed frame (`capture.frame_retries`).
     pub frame_retries: u32,
+    /// How raw frames are stored (`capture.raw_compression`).
+    pub raw_compression: RawCompression,
     /// The most memory an estimate may use (`engine::memory::limit_bytes`).
     pub estimate_memory_limit: Option<u64>,
 }
@@ -226,17 +228,20 @@ async fn open_run(
     template: &session::Rig,
 ) -> Result<SessionWriter, EngineError> {
     let root = ctx.state_dir.clone();
-    if spec.resume {
+    let mut writer = if spec.resume {
         let dir = root.join(&spec.session_id);
-        return Ok(blocking(move || {
+        blocking(move || {
             let mut w = SessionWriter::reopen(&dir)?;
             w.start_run(Utc::now())?;
             Ok::<_, SessionError>(w)
         })
-        .await??);
-    }
-    let start = session_start(spec, plan, metering_s, template);
-    Ok(blocking(move || SessionWriter::create(&root, start)).await??)
+        .await??
+    } else {
+        let start = session_start(spec, plan, metering_s, template);
+        blocking(move || SessionWriter::create(&root, start)).await??
+    };
+    writer.set_raw_compression(ctx.raw_compression);
+    Ok(writer)
 }
 
 /// How the capture stage's result is recorded in the session and reported.

@@ -389,6 +389,7 @@ impl Service {
             notifier: self.notifier.clone(),
             queue_depth: self.config.capture.queue_depth,
             frame_retries: self.config.capture.frame_retries,
+            raw_compression: self.config.capture.raw_compression,
             estimate_memory_limit: self.estimate_memory_limit,
         }
     }
