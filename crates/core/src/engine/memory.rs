@@ -128,9 +128,12 @@ pub fn need(
                 "the reference's hdr/{name}.exr is {w}x{h}, unlike the others"
             ));
         }
-        sampled.resize_with(planes.len(), Vec::new);
-        for (plane, of_colour) in planes.iter().zip(&mut sampled) {
-            of_colour.push(subsample(plane, fit, sample_stride(fit)));
+        // The bound needs the image's size only, not its samples.
+        if directions == Directions::Measured {
+            sampled.resize_with(planes.len(), Vec::new);
+            for (plane, of_colour) in planes.iter().zip(&mut sampled) {
+                of_colour.push(subsample(plane, fit, sample_stride(fit)));
+            }
         }
     }
     let (roi, margin, fit) = frame.ok_or("no fitted pattern")?;
