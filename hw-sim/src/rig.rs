@@ -506,14 +506,16 @@ impl Rig {
         Ok(())
     }
 
-    /// Electron rate map for a raster, from the cache or computed.
+    /// Electron rate map for a raster, from the cache or computed, and the
+    /// raster's content hash. A raster found in the cache takes its entry's
+    /// hash: the same content has the same hash, and a bracket shows each
+    /// image for several frames, so most frames compare instead of hashing.
     fn rate(
         &self,
         geometry: &Arc<Geometry>,
         target: Target,
         raster: &GreyRaster,
-        hash: u128,
-    ) -> Arc<Vec<f32>> {
+    ) -> (Arc<Vec<f32>>, u128) {
         {
             let mut st = self.state();
             let still_current = st
@@ -524,15 +526,16 @@ impl Rig {
                 if let Some(pos) = st
                     .cache
                     .iter()
-                    .position(|e| e.target == target && e.hash == hash && e.raster == *raster)
+                    .position(|e| e.target == target && e.raster == *raster)
                 {
                     let e = st.cache.remove(pos);
-                    let rate = e.rate.clone();
+                    let found = (e.rate.clone(), e.hash);
                     st.cache.insert(0, e);
-                    return rate;
+                    return found;
                 }
             }
         }
+        let hash = content_hash(raster.width, raster.height, &raster.data);
         let truth = geometry.truth(&self.shared.config, target, raster);
         let rate = Arc::new(geometry.rate(&truth));
         let mut st = self.state();
@@ -552,7 +555,7 @@ impl Rig {
             );
             st.cache.truncate(CACHE_ENTRIES);
         }
-        rate
+        (rate, hash)
     }
 
     /// Trigger one exposure of `exposure_s` and wait for its buffer, at most
@@ -601,8 +604,7 @@ impl Rig {
         let timestamp_ns = u64::try_from(clock.now().as_nanos()).unwrap_or(u64::MAX);
         let raster = view.projector_image().map_err(RigError::Projector)?;
         self.check_raster(&raster)?;
-        let hash = content_hash(raster.width, raster.height, &raster.data);
-        let rate = self.rate(&geometry, target, &raster, hash);
+        let (rate, hash) = self.rate(&geometry, target, &raster);
         let arrival = exposure + cfg.sensor.readout_s + fate.extra_delay_s;
         if fate.missing || arrival > timeout_s {
             clock.sleep_s(timeout_s);

@@ -87,72 +87,92 @@ pub fn ladder(
     out
 }
 
-/// The exposures (indices into `candidates_s`, increasing) with the least
-/// total time whose merge of pixels of light rates `radiance` (DN/s at
-/// unit gain, the HDR images' unit) reaches `target.snr` over the region,
-/// with at most `target.saturated_fraction` of the pixels left without a
-/// usable sample; frames at gain `gain`, a dark frame subtracted from
-/// each. A sample predicted near saturation counts for nothing, as in the
-/// merge. Ties in time go to fewer frames, then to the earlier subset.
-pub fn choose(
-    sensor: &SensorModel,
-    gain: f64,
-    candidates_s: &[f64],
-    radiance: &[f32],
-    target: &SnrTarget,
-) -> Result<Choice, ExposurePlanError> {
-    check(candidates_s, radiance, target)?;
-    let rates = quantiles(radiance);
-    let snr = if target.no_noisier_than_s.is_empty() {
-        target.snr
-    } else {
-        check_exposures(&target.no_noisier_than_s)?;
-        target
-            .snr
-            .max(snr_at(sensor, gain, &target.no_noisier_than_s, &rates))
-    };
-    let n = candidates_s.len();
-    let info = information(sensor, gain, candidates_s, &rates);
-    let q = rates.len();
-    let allowed = ((target.saturated_fraction * q as f64).floor() as usize).min(q);
-    // A subset's inverse variances are summed only when the search reaches
-    // it, cheapest first, so a plan found early costs a few subsets, not
-    // the 2^16 x 65 table of every one (tens of MB at 16 candidates).
-    let mut weight = vec![0.0f64; q];
-    let mut reaches = |subset: usize| {
-        weight.fill(0.0);
-        // Highest exposure first: the order each sum has always been taken in.
-        let mut rest = subset;
-        while rest != 0 {
-            let j = (usize::BITS - 1 - rest.leading_zeros()) as usize;
-            rest &= !(1 << j);
-            for (w, e) in weight.iter_mut().zip(&info[j]) {
-                *w += e;
-            }
-        }
-        let dead = weight.iter().filter(|&&w| w <= 0.0).count();
-        let (signal, noise) = signal_and_noise(&rates, &weight);
-        dead <= allowed && signal >= snr * snr * noise
-    };
-    let mut subsets: Vec<(f64, u32, usize)> = (1usize..1 << n)
-        .map(|s| {
-            let time: f64 = bits(s as u32).map(|j| candidates_s[j]).sum();
-            (time, s.count_ones(), s)
+/// A ladder of candidate exposures with its subsets in the order the
+/// search tries them: least total time first, then fewer frames, then the
+/// earlier subset. The order depends on the ladder alone, so a capture
+/// sorts it once, not once per pattern (2^16 subsets at 16 candidates).
+pub struct Candidates {
+    exposures_s: Vec<f64>,
+    cheapest_first: Vec<u32>,
+}
+
+impl Candidates {
+    pub fn new(exposures_s: &[f64]) -> Result<Candidates, ExposurePlanError> {
+        check_exposures(exposures_s)?;
+        let n = exposures_s.len();
+        let mut subsets: Vec<(f64, u32, u32)> = (1u32..1 << n)
+            .map(|s| {
+                let time: f64 = bits(s).map(|j| exposures_s[j]).sum();
+                (time, s.count_ones(), s)
+            })
+            .collect();
+        // Every key is distinct (the subset is in it): unstable is exact.
+        subsets
+            .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+        Ok(Candidates {
+            exposures_s: exposures_s.to_vec(),
+            cheapest_first: subsets.into_iter().map(|(_, _, s)| s).collect(),
         })
-        .collect();
-    // Every key is distinct (the subset is in it): unstable is exact.
-    subsets.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
-    let found = subsets.iter().find(|(_, _, s)| reaches(*s));
-    Ok(match found {
-        Some(&(_, _, s)) => Choice {
-            exposures: bits(s as u32).collect(),
-            reached: true,
-        },
-        None => Choice {
-            exposures: (0..n).collect(),
-            reached: false,
-        },
-    })
+    }
+
+    /// The exposures (indices into the candidates, increasing) with the
+    /// least total time whose merge of pixels of light rates `radiance`
+    /// (DN/s at unit gain, the HDR images' unit) reaches `target.snr` over
+    /// the region, with at most `target.saturated_fraction` of the pixels
+    /// left without a usable sample; frames at gain `gain`, a dark frame
+    /// subtracted from each. A sample predicted near saturation counts for
+    /// nothing, as in the merge. Ties in time go to fewer frames, then to
+    /// the earlier subset.
+    pub fn choose(
+        &self,
+        sensor: &SensorModel,
+        gain: f64,
+        radiance: &[f32],
+        target: &SnrTarget,
+    ) -> Result<Choice, ExposurePlanError> {
+        check(radiance, target)?;
+        let rates = quantiles(radiance);
+        let snr = if target.no_noisier_than_s.is_empty() {
+            target.snr
+        } else {
+            check_exposures(&target.no_noisier_than_s)?;
+            target
+                .snr
+                .max(snr_at(sensor, gain, &target.no_noisier_than_s, &rates))
+        };
+        let info = information(sensor, gain, &self.exposures_s, &rates);
+        let q = rates.len();
+        let allowed = ((target.saturated_fraction * q as f64).floor() as usize).min(q);
+        // A subset's inverse variances are summed only when the search
+        // reaches it, cheapest first, so a plan found early costs a few
+        // subsets, not the 2^16 x 65 table of every one.
+        let mut weight = vec![0.0f64; q];
+        let mut reaches = |subset: u32| {
+            weight.fill(0.0);
+            // Highest exposure first: the order each sum has always been taken in.
+            let mut rest = subset;
+            while rest != 0 {
+                let j = (u32::BITS - 1 - rest.leading_zeros()) as usize;
+                rest &= !(1 << j);
+                for (w, e) in weight.iter_mut().zip(&info[j]) {
+                    *w += e;
+                }
+            }
+            let dead = weight.iter().filter(|&&w| w <= 0.0).count();
+            let (signal, noise) = signal_and_noise(&rates, &weight);
+            dead <= allowed && signal >= snr * snr * noise
+        };
+        Ok(match self.cheapest_first.iter().find(|&&s| reaches(s)) {
+            Some(&s) => Choice {
+                exposures: bits(s).collect(),
+                reached: true,
+            },
+            None => Choice {
+                exposures: (0..self.exposures_s.len()).collect(),
+                reached: false,
+            },
+        })
+    }
 }
 
 /// The SNR over the region (`sqrt(Σ R² / Σ Var R)`, pixels with no usable
@@ -221,12 +241,7 @@ fn signal_and_noise(rates: &[f64], weight: &[f64]) -> (f64, f64) {
         .fold((0.0, 0.0), |(s, v), (&r, &w)| (s + r * r, v + 1.0 / w))
 }
 
-fn check(
-    candidates_s: &[f64],
-    radiance: &[f32],
-    target: &SnrTarget,
-) -> Result<(), ExposurePlanError> {
-    check_exposures(candidates_s)?;
+fn check(radiance: &[f32], target: &SnrTarget) -> Result<(), ExposurePlanError> {
     if !(target.snr > 0.0
         && target.snr.is_finite()
         && (0.0..1.0).contains(&target.saturated_fraction))
@@ -303,6 +318,17 @@ pub fn metered_rate(sensor: &SensorModel, raw: u16, t: f64, g: f64) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// One pattern's plan over a ladder of its own.
+    fn choose(
+        sensor: &SensorModel,
+        gain: f64,
+        candidates_s: &[f64],
+        radiance: &[f32],
+        target: &SnrTarget,
+    ) -> Result<Choice, ExposurePlanError> {
+        Candidates::new(candidates_s)?.choose(sensor, gain, radiance, target)
+    }
 
     /// Shot noise only (no read noise, no quantisation to speak of): the
     /// SNR² of a pixel is the electrons it collected in its usable frames,

@@ -152,10 +152,11 @@ pub fn white_point(images: &[Plane<f32>]) -> f32 {
     if v.is_empty() {
         return 1.0;
     }
-    v.sort_by(f32::total_cmp);
     let rank = ((0.995 * v.len() as f64).ceil() as usize).clamp(1, v.len());
-    let max = v[v.len() - 1];
-    [v[rank - 1], max, 1.0]
+    // One order statistic and the maximum: a selection, not a sort.
+    let (_, &mut at_rank, above) = v.select_nth_unstable_by(rank - 1, f32::total_cmp);
+    let max = above.iter().copied().fold(at_rank, f32::max);
+    [at_rank, max, 1.0]
         .into_iter()
         .find(|w| *w > 0.0)
         .unwrap_or(1.0)

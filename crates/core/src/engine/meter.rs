@@ -16,6 +16,14 @@ use std::path::Path;
 use std::sync::Arc;
 use tracing::Instrument;
 
+/// What every pattern's plan is chosen with: the ladder, its subsets
+/// sorted once for the whole capture, the sensor's noise model, the target.
+struct Planning<'a> {
+    candidates: exposure_plan::Candidates,
+    sensor: SensorModel,
+    target: &'a SnrTarget,
+}
+
 /// An adaptive plan and what metering it cost.
 pub struct Metered {
     pub plan: Plan,
@@ -38,6 +46,12 @@ pub async fn adaptive_plan(
     let sensor: SensorModel = template
         .sensor_model_as(Path::new("rig.sensor_model"))
         .map_err(EngineError::Session)?;
+    let planning = Planning {
+        candidates: exposure_plan::Candidates::new(&plan.exposures_s)
+            .map_err(|e| EngineError::Internal(format!("the exposure ladder: {e}")))?,
+        sensor,
+        target,
+    };
     let meter_s = plan.exposures_s[0];
     let total = plan.patterns.len();
     metered(job, 0, total, None);
@@ -47,7 +61,7 @@ pub async fn adaptive_plan(
         if job.stop_requested().is_some() {
             return Ok(None);
         }
-        let choice = meter_pattern(ctx, rig, job, &plan, i, &sensor, target).await?;
+        let choice = meter_pattern(ctx, rig, job, &plan, i, &planning).await?;
         let event = JobEvent::Metering {
             pattern: pattern.to_string(),
             pattern_index: i + 1,
@@ -87,8 +101,7 @@ async fn meter_pattern(
     job: &Arc<JobHandle>,
     plan: &Plan,
     i: usize,
-    sensor: &SensorModel,
-    target: &SnrTarget,
+    planning: &Planning<'_>,
 ) -> Result<exposure_plan::Choice, EngineError> {
     let pattern = plan.patterns[i];
     let meter_s = plan.exposures_s[0];
@@ -117,13 +130,15 @@ async fn meter_pattern(
     let rates: Vec<f32> = frame
         .pixels
         .iter()
-        .map(|&raw| exposure_plan::metered_rate(sensor, raw, t, g))
+        .map(|&raw| exposure_plan::metered_rate(&planning.sensor, raw, t, g))
         .collect();
     let gain = rig.template().gain;
-    let choice = exposure_plan::choose(sensor, gain, &plan.exposures_s, &rates, target)
+    let choice = planning
+        .candidates
+        .choose(&planning.sensor, gain, &rates, planning.target)
         .map_err(|e| EngineError::Internal(format!("planning {pattern}'s exposures: {e}")))?;
     if !choice.reached {
-        tracing::warn!(%pattern, snr = target.snr, "no exposures reach the SNR target; taking every candidate");
+        tracing::warn!(%pattern, snr = planning.target.snr, "no exposures reach the SNR target; taking every candidate");
     }
     Ok(choice)
 }
