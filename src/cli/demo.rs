@@ -23,7 +23,7 @@ use scatterscan::engine::process;
 use scatterscan::engine::request::{EstimatorSettings, ReferenceRequest, ScanRequest};
 use scatterscan::engine::Service;
 use scatterscan::estimator::ScatteringModel;
-use scatterscan::session::Session;
+use scatterscan::session::{RawCompression, Session};
 use scatterscan::truth::{self, RelitErrors};
 use serde_json::{json, Value};
 use std::path::PathBuf;
@@ -54,6 +54,12 @@ pub struct Args {
     /// every pattern).
     #[arg(long, value_enum, default_value_t = Bracket::Adaptive)]
     pub bracket: Bracket,
+    /// How raw frames are stored (`capture.raw_compression`: `auto`, `zip`,
+    /// `piz` or `none`; default: the config's). All are lossless, so the
+    /// figures do not depend on it; `none` saves the encoding's CPU time
+    /// for about twice the disk.
+    #[arg(long)]
+    pub raw_compression: Option<RawCompression>,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -84,6 +90,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     config.capture.default_roi_size = args.roi;
     if let Some(m) = args.margin_mm {
         config.capture.margin_mm = m;
+    }
+    if let Some(c) = args.raw_compression {
+        config.capture.raw_compression = c;
     }
     config.estimator.gaussians = args.gaussians;
     config.capture.bracket = match args.bracket {

@@ -19,10 +19,14 @@
 use serde_json::Value;
 use std::process::Command;
 
+/// The demo's last line. Its raw frames are stored uncompressed (all the
+/// compressions are lossless, so its figures are the default's; the
+/// encoding was a third of the demo's CPU time), which is checked on the
+/// material's first frame.
 fn demo() -> Value {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = Command::new(env!("CARGO_BIN_EXE_scatterscan"))
-        .args(["demo", "--roi", "128", "--out"])
+        .args(["demo", "--roi", "128", "--raw-compression", "none", "--out"])
         .arg(dir.path().join("sessions"))
         .env("RUST_LOG", "warn")
         .output()
@@ -35,7 +39,17 @@ fn demo() -> Value {
     );
     let last = stdout.lines().last().expect("demo printed nothing");
     println!("{stdout}");
-    serde_json::from_str(last).expect("the demo's last line is JSON")
+    let v: Value = serde_json::from_str(last).expect("the demo's last line is JSON");
+    let session = std::path::Path::new(v["session"].as_str().expect("the session's directory"));
+    let material = scatterscan::session::Session::open(session).expect("the material session");
+    let first = &material.journal()[0].file;
+    let meta = exr::meta::MetaData::read_from_file(session.join(first), false).unwrap();
+    assert_eq!(
+        meta.headers[0].compression,
+        exr::compression::Compression::Uncompressed,
+        "{first}: demo --raw-compression none"
+    );
+    v
 }
 
 fn get(v: &Value, key: &str) -> f64 {

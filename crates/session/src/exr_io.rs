@@ -69,6 +69,17 @@ pub enum RawCompression {
 /// measured crossover lies between 512x512 and 768x768).
 pub const PIZ_FROM_PIXELS: usize = 640 * 640;
 
+/// The names the config file takes (`"auto"`, `"zip"`, `"piz"`,
+/// `"none"`), for command lines.
+impl std::str::FromStr for RawCompression {
+    type Err = String;
+    fn from_str(name: &str) -> std::result::Result<Self, String> {
+        use serde::de::{value, Deserialize, IntoDeserializer};
+        let name: value::StrDeserializer<value::Error> = name.into_deserializer();
+        RawCompression::deserialize(name).map_err(|e| e.to_string())
+    }
+}
+
 impl RawCompression {
     fn exr(self, pixels: usize) -> Compression {
         match self {
@@ -523,6 +534,20 @@ mod tests {
                 "{c:?}"
             );
         }
+    }
+
+    #[test]
+    fn raw_compressions_parse_by_their_config_names() {
+        for (name, want) in [
+            ("auto", RawCompression::Auto),
+            ("zip", RawCompression::Zip),
+            ("piz", RawCompression::Piz),
+            ("none", RawCompression::None),
+        ] {
+            assert_eq!(name.parse::<RawCompression>(), Ok(want), "{name}");
+        }
+        let e = "ZIP16".parse::<RawCompression>().unwrap_err();
+        assert!(e.contains("ZIP16") && e.contains("`piz`"), "{e}");
     }
 
     #[test]
