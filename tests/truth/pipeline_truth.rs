@@ -21,7 +21,7 @@ use std::process::Command;
 
 /// The demo's last line. Its raw frames are stored uncompressed (all the
 /// compressions are lossless, so its figures are the default's; the
-/// encoding was a third of the demo's CPU time), which is checked on the
+/// encoding is a fifth of the demo's CPU time), which is checked on the
 /// material's first frame.
 fn demo() -> Value {
     let dir = tempfile::tempdir().expect("tempdir");
