@@ -17,3 +17,17 @@ mod exposure_truth;
 mod margin_capture;
 mod pipeline_truth;
 mod separation_truth;
+
+/// Asserts that `session`'s first raw frame is stored uncompressed: the
+/// physics tests store raw frames as they are (`capture.raw_compression =
+/// "none"`), and this shows the setting reached the writer. `how` names
+/// how the setting was given.
+fn assert_raw_frames_uncompressed(session: &scatterscan::session::Session, how: &str) {
+    let first = &session.journal()[0].file;
+    let meta = exr::meta::MetaData::read_from_file(session.dir().join(first), false).unwrap();
+    assert_eq!(
+        meta.headers[0].compression,
+        exr::compression::Compression::Uncompressed,
+        "{first}: {how}"
+    );
+}

@@ -42,13 +42,7 @@ fn demo() -> Value {
     let v: Value = serde_json::from_str(last).expect("the demo's last line is JSON");
     let session = std::path::Path::new(v["session"].as_str().expect("the session's directory"));
     let material = scatterscan::session::Session::open(session).expect("the material session");
-    let first = &material.journal()[0].file;
-    let meta = exr::meta::MetaData::read_from_file(session.join(first), false).unwrap();
-    assert_eq!(
-        meta.headers[0].compression,
-        exr::compression::Compression::Uncompressed,
-        "{first}: demo --raw-compression none"
-    );
+    crate::assert_raw_frames_uncompressed(&material, "demo --raw-compression none");
     v
 }
 

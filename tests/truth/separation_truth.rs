@@ -117,13 +117,7 @@ async fn separation_bias_against_hw_sim_truth() {
     .await;
     let capture_s = t0.elapsed().as_secs_f64();
 
-    let first = &material.journal()[0].file;
-    let meta = exr::meta::MetaData::read_from_file(material.dir().join(first), false).unwrap();
-    assert_eq!(
-        meta.headers[0].compression,
-        exr::compression::Compression::Uncompressed,
-        "{first}: capture.raw_compression"
-    );
+    crate::assert_raw_frames_uncompressed(&material, "capture.raw_compression");
 
     let rig = material.rig().clone();
     assert_eq!((rig.roi.width, rig.roi.height), (ROI, ROI));
