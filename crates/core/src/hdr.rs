@@ -246,9 +246,14 @@ impl SensorModel {
     /// [`SATURATION_MARGIN_SIGMAS`] of saturation: the merge gives it no
     /// weight, and an exposure plan must not count on it.
     pub fn near_saturation(&self, rate: f64, t: f64, g: f64) -> bool {
+        self.near_saturation_at(rate, t, g, self.sample_variance(rate, t, g))
+    }
+
+    /// [`Self::near_saturation`] for a sample whose variance `variance`
+    /// ([`Self::sample_variance`] of the same arguments) is known.
+    fn near_saturation_at(&self, rate: f64, t: f64, g: f64, variance: f64) -> bool {
         let mean = self.black_level_dn + rate * t * g;
-        mean + SATURATION_MARGIN_SIGMAS * self.sample_variance(rate, t, g).sqrt()
-            >= self.saturation_dn
+        mean + SATURATION_MARGIN_SIGMAS * variance.sqrt() >= self.saturation_dn
     }
 }
 
@@ -502,6 +507,7 @@ fn merge_site(
         .flat_map_iter(|y| {
             let mut samples = vec![0u16; shots.len()];
             let mut dark_samples = vec![0u16; shots.len()];
+            let mut scratch = PixelScratch::default();
             (0..site.width)
                 .map(|x| {
                     let at = (y * site.step + site.dy) * raw_width + x * site.step + site.dx;
@@ -513,14 +519,16 @@ fn merge_site(
                             for (s, f) in dark_samples.iter_mut().zip(darks) {
                                 *s = f[at];
                             }
-                            let dark = merge_pixel(&dark_samples, None, shots, sensor);
+                            let dark =
+                                merge_pixel(&dark_samples, None, shots, sensor, &mut scratch);
                             // The dark's own noise enters the variance; its
                             // light rate is at least 0 and, where it is not
                             // measurable, its lower bound is enough.
                             let dark_rate = dark.radiance.max(0.0);
-                            merge_pixel(&samples, Some((&dark_samples, dark_rate)), shots, sensor)
+                            let dark = Some((&dark_samples[..], dark_rate));
+                            merge_pixel(&samples, dark, shots, sensor, &mut scratch)
                         }
-                        None => merge_pixel(&samples, None, shots, sensor),
+                        None => merge_pixel(&samples, None, shots, sensor, &mut scratch),
                     }
                 })
                 .collect::<Vec<_>>()
@@ -533,6 +541,18 @@ fn merge_site(
     }
 }
 
+/// What one worker reuses from pixel to pixel: a pixel merges only a few
+/// samples, so allocating these per pixel cost about as much as the
+/// arithmetic.
+#[derive(Default)]
+struct PixelScratch {
+    /// Samples neither clipped nor zero, in bracket order.
+    candidates: Vec<usize>,
+    /// Of those, the ones a pass weighs, with their variance (DN²) at the
+    /// pass's radiance.
+    usable: Vec<(usize, f64)>,
+}
+
 /// Merges one pixel's samples (shortest exposure first). With a dark, its
 /// samples replace the black level and `dark_rate` (DN/s) is the dark's
 /// light for the noise model. See docs/hdr-and-separation.md.
@@ -541,6 +561,7 @@ fn merge_pixel(
     dark: Option<(&[u16], f64)>,
     shots: &[Shot],
     sensor: &SensorModel,
+    scratch: &mut PixelScratch,
 ) -> PixelOut {
     let sat = sensor.saturation_dn;
     let clipped = |raw: u16| f64::from(raw) >= sat || raw == 0;
@@ -557,9 +578,12 @@ fn merge_pixel(
             state: PixelState::Saturated,
         };
     }
-    let candidates: Vec<usize> = (0..samples.len())
-        .filter(|&j| !clipped(samples[j]) && !dark.is_some_and(|(d, _)| clipped(d[j])))
-        .collect();
+    let PixelScratch { candidates, usable } = scratch;
+    candidates.clear();
+    candidates.extend(
+        (0..samples.len())
+            .filter(|&j| !clipped(samples[j]) && !dark.is_some_and(|(d, _)| clipped(d[j]))),
+    );
     if candidates.is_empty() {
         return PixelOut {
             radiance: 0.0,
@@ -581,30 +605,34 @@ fn merge_pixel(
             .sum::<f64>();
     let dark_rate = dark.map_or(0.0, |(_, r)| r);
     let mut variance = f64::INFINITY;
-    let mut usable = Vec::with_capacity(candidates.len());
     for _ in 0..ITERATIONS {
         let gross = radiance.max(0.0) + dark_rate;
         usable.clear();
-        usable.extend(candidates.iter().copied().filter(|&j| {
+        usable.extend(candidates.iter().filter_map(|&j| {
             let Shot { t, g } = shots[j];
-            !sensor.near_saturation(gross, t, g)
+            let var = sensor.sample_variance(gross, t, g);
+            (!sensor.near_saturation_at(gross, t, g, var)).then_some((j, var))
         }));
         if usable.is_empty() {
             // Even the shortest unclipped exposure is near saturation: it is
             // still the best information there is.
-            usable.push(candidates[0]);
+            let j = candidates[0];
+            let Shot { t, g } = shots[j];
+            usable.push((j, sensor.sample_variance(gross, t, g)));
         }
         // Near-black: below the read noise an exposure adds next to nothing
         // and is the most exposed to black-level error (which 1/t amplifies),
         // so it goes whenever a brighter exposure is usable.
         let signal_e = |j: usize| radiance * shots[j].t * sensor.conversion_gain_e_per_dn;
-        if usable.iter().any(|&j| signal_e(j) >= sensor.read_noise_e) {
-            usable.retain(|&j| signal_e(j) >= sensor.read_noise_e);
+        if usable
+            .iter()
+            .any(|&(j, _)| signal_e(j) >= sensor.read_noise_e)
+        {
+            usable.retain(|&(j, _)| signal_e(j) >= sensor.read_noise_e);
         }
         let (mut sum_w, mut sum_wr) = (0.0, 0.0);
-        for &j in &usable {
+        for &(j, mut var_dn) in usable.iter() {
             let Shot { t, g } = shots[j];
-            let mut var_dn = sensor.sample_variance(gross, t, g);
             if dark.is_some() {
                 var_dn += sensor.sample_variance(dark_rate, t, g);
             }
