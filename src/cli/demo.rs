@@ -23,7 +23,7 @@ use scatterscan::engine::process;
 use scatterscan::engine::request::{EstimatorSettings, ReferenceRequest, ScanRequest};
 use scatterscan::engine::Service;
 use scatterscan::estimator::ScatteringModel;
-use scatterscan::session::{RawCompression, Session};
+use scatterscan::session::{PlaneCompression, RawCompression, Session};
 use scatterscan::truth::{self, RelitErrors};
 use serde_json::{json, Value};
 use std::path::PathBuf;
@@ -60,6 +60,10 @@ pub struct Args {
     /// for about twice the disk.
     #[arg(long)]
     pub raw_compression: Option<RawCompression>,
+    /// How HDR and separated planes are stored (`capture.plane_compression`:
+    /// `zip` or `none`; default: the config's). Lossless either way.
+    #[arg(long)]
+    pub plane_compression: Option<PlaneCompression>,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -93,6 +97,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if let Some(c) = args.raw_compression {
         config.capture.raw_compression = c;
+    }
+    if let Some(c) = args.plane_compression {
+        config.capture.plane_compression = c;
     }
     config.estimator.gaussians = args.gaussians;
     config.capture.bracket = match args.bracket {

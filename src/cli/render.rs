@@ -58,7 +58,7 @@ use scatterscan::image::Plane;
 use scatterscan::light::{self, Light};
 use scatterscan::preview;
 use scatterscan::session::atomic::write_atomic;
-use scatterscan::session::exr_io::encode_planes;
+use scatterscan::session::exr_io::{encode_planes, PlaneCompression};
 use scatterscan::session::{read_planes_file, Session};
 use serde_json::json;
 use std::fs::File;
@@ -268,7 +268,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .map(String::as_str)
         .zip(&images)
         .collect();
-    let exr = encode_planes(&args.out, &named)?;
+    let exr = encode_planes(&args.out, &named, PlaneCompression::default())?;
     let white = preview::white_point(&images);
     let png = preview::png(&images, white)
         .with_context(|| format!("encoding the preview {}", preview.display()))?;

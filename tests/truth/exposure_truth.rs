@@ -44,8 +44,9 @@ async fn scan(bracket: BracketMode) -> (Figures, Figures) {
     config.capture.default_roi_size = 64;
     config.capture.margin_mm = 0.0;
     config.capture.bracket = bracket;
-    // This test is about the light, not how frames are stored.
+    // This test is about the light, not how images are stored.
     config.capture.raw_compression = scatterscan::config::RawCompression::None;
+    config.capture.plane_compression = scatterscan::config::PlaneCompression::None;
     let service = engine_support::start(config, dir.path()).await;
     let (plate, material) = engine_support::reference_and_scan(
         &service,

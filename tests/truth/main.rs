@@ -18,16 +18,25 @@ mod margin_capture;
 mod pipeline_truth;
 mod separation_truth;
 
-/// Asserts that `session`'s first raw frame is stored uncompressed: the
-/// physics tests store raw frames as they are (`capture.raw_compression =
-/// "none"`), and this shows the setting reached the writer. `how` names
-/// how the setting was given.
-fn assert_raw_frames_uncompressed(session: &scatterscan::session::Session, how: &str) {
-    let first = &session.journal()[0].file;
-    let meta = exr::meta::MetaData::read_from_file(session.dir().join(first), false).unwrap();
-    assert_eq!(
-        meta.headers[0].compression,
-        exr::compression::Compression::Uncompressed,
-        "{first}: {how}"
-    );
+/// Asserts that `session`'s first raw frame and its HDR image are stored
+/// uncompressed: the physics tests store images as they are
+/// (`capture.raw_compression` and `capture.plane_compression` = "none"),
+/// and this shows the settings reached the writers. `how` names how the
+/// settings were given.
+fn assert_stored_uncompressed(session: &scatterscan::session::Session, how: &str) {
+    let raw = session.dir().join(&session.journal()[0].file);
+    let hdr = std::fs::read_dir(session.dir().join("hdr"))
+        .unwrap()
+        .map(|entry| entry.unwrap().path())
+        .min()
+        .expect("an HDR image");
+    for file in [raw, hdr] {
+        let meta = exr::meta::MetaData::read_from_file(&file, false).unwrap();
+        assert_eq!(
+            meta.headers[0].compression,
+            exr::compression::Compression::Uncompressed,
+            "{}: {how}",
+            file.display()
+        );
+    }
 }

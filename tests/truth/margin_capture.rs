@@ -165,8 +165,9 @@ async fn margin_is_captured_fitted_and_not_reported_and_removes_the_border_bias(
     config.capture.default_roi_size = ROI;
     config.capture.margin_mm = MARGIN_MM;
     config.capture.exposures_s = vec![0.16, 0.69, 3.0];
-    // This test is about the light, not how frames are stored.
+    // This test is about the light, not how images are stored.
     config.capture.raw_compression = scatterscan::config::RawCompression::None;
+    config.capture.plane_compression = scatterscan::config::PlaneCompression::None;
     // The margin is tested, at three fixed exposures a pattern (the
     // adaptive default is exposure_truth's).
     config.capture.bracket = scatterscan::config::BracketMode::Fixed;

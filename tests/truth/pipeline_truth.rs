@@ -26,7 +26,9 @@ use std::process::Command;
 fn demo() -> Value {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = Command::new(env!("CARGO_BIN_EXE_scatterscan"))
-        .args(["demo", "--roi", "128", "--raw-compression", "none", "--out"])
+        .args(["demo", "--roi", "128"])
+        .args(["--raw-compression", "none", "--plane-compression", "none"])
+        .arg("--out")
         .arg(dir.path().join("sessions"))
         .env("RUST_LOG", "warn")
         .output()
@@ -42,7 +44,7 @@ fn demo() -> Value {
     let v: Value = serde_json::from_str(last).expect("the demo's last line is JSON");
     let session = std::path::Path::new(v["session"].as_str().expect("the session's directory"));
     let material = scatterscan::session::Session::open(session).expect("the material session");
-    crate::assert_raw_frames_uncompressed(&material, "demo --raw-compression none");
+    crate::assert_stored_uncompressed(&material, "demo --raw-compression/--plane-compression");
     v
 }
 

@@ -33,7 +33,7 @@
 
 use crate::engine_support;
 
-use scatterscan::config::{Config, RawCompression};
+use scatterscan::config::{Config, PlaneCompression, RawCompression};
 use scatterscan::engine::request::ScanRequest;
 use scatterscan::hdr::SensorModel;
 use scatterscan::patterns::{self, estimation_patterns, separation_group, Axis, PatternId};
@@ -103,9 +103,10 @@ async fn separation_bias_against_hw_sim_truth() {
     // No margin: the captured region is the 256 px ROI, so the stripes
     // fall at 4 camera pixels a period (a margin widens them).
     config.capture.margin_mm = 0.0;
-    // Raw frames stored as they are: this test is about the light, not
-    // how frames are stored (and the encoding is CPU it does not need).
+    // Images stored as they are: this test is about the light, not how
+    // images are stored (and the encoding is CPU it does not need).
     config.capture.raw_compression = RawCompression::None;
+    config.capture.plane_compression = PlaneCompression::None;
     let service = engine_support::start(config, dir.path()).await;
     let (plate, material) = engine_support::reference_and_scan(
         &service,
@@ -117,7 +118,7 @@ async fn separation_bias_against_hw_sim_truth() {
     .await;
     let capture_s = t0.elapsed().as_secs_f64();
 
-    crate::assert_raw_frames_uncompressed(&material, "capture.raw_compression");
+    crate::assert_stored_uncompressed(&material, "capture.raw/plane_compression");
 
     let rig = material.rig().clone();
     assert_eq!((rig.roi.width, rig.roi.height), (ROI, ROI));

@@ -143,9 +143,15 @@ pub struct CaptureConfig {
     /// disk and almost no CPU, where encoding would not keep up with the
     /// frames (`docs/session-format.md`, the encoding costs).
     pub raw_compression: RawCompression,
+    /// How the processed f32 planes (HDR radiance, separated images) are
+    /// compressed: `zip` (about half the bytes, ~33 ms a 336x336 image) or
+    /// `none` (twice the disk, almost no CPU: for large frames whose
+    /// encoding would hold up the processing). Lossless either way
+    /// (`docs/session-format.md`).
+    pub plane_compression: PlaneCompression,
 }
 
-pub use crate::session::RawCompression;
+pub use crate::session::{PlaneCompression, RawCompression};
 
 /// Recorded in every captured session (`capture.bracket` of its manifest).
 pub use crate::session::BracketMode;
@@ -296,6 +302,7 @@ impl Default for CaptureConfig {
             bracket: BracketMode::Adaptive,
             adaptive: AdaptiveConfig::default(),
             raw_compression: RawCompression::Auto,
+            plane_compression: PlaneCompression::Zip,
         }
     }
 }
@@ -925,6 +932,32 @@ mod tests {
             "config file x",
             "raw_compression = \"lzma\"",
             "`auto`, `zip`, `piz`, `none`",
+        ] {
+            assert!(e.contains(part), "{part:?} in {e}");
+        }
+    }
+
+    #[test]
+    fn plane_compression_is_named_and_a_bad_one_names_the_field() {
+        assert_eq!(
+            Config::default().capture.plane_compression,
+            PlaneCompression::Zip
+        );
+        for (name, want) in [
+            ("zip", PlaneCompression::Zip),
+            ("none", PlaneCompression::None),
+        ] {
+            let text = format!("[capture]\nplane_compression = \"{name}\"\n");
+            let c = Config::from_toml(&text, Path::new("x")).unwrap();
+            assert_eq!(c.capture.plane_compression, want, "{name}");
+        }
+        let e = Config::from_toml("[capture]\nplane_compression = \"piz\"\n", Path::new("x"))
+            .unwrap_err()
+            .to_string();
+        for part in [
+            "config file x",
+            "plane_compression = \"piz\"",
+            "expected `zip` or `none`",
         ] {
             assert!(e.contains(part), "{part:?} in {e}");
         }

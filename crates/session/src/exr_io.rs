@@ -37,9 +37,6 @@ const MAX_SIDE: usize = 1 << 15;
 /// some older readers do not support.
 const MAX_CHANNEL_NAME: usize = 31;
 
-/// Lossless for f32 (PXR24 would round to 24 bits, B44 is f16 only).
-const PLANE_COMPRESSION: Compression = Compression::ZIP16;
-
 /// Images at least this many pixels are compressed on several threads: the
 /// exr crate builds a thread pool per file, which costs a few ms and only
 /// pays off on large images (measured by `examples/session_write_bench`).
@@ -87,6 +84,40 @@ impl RawCompression {
             RawCompression::Auto | RawCompression::Zip => Compression::ZIP16,
             RawCompression::Piz => Compression::PIZ,
             RawCompression::None => Compression::Uncompressed,
+        }
+    }
+}
+
+/// How f32 planes (HDR radiance, separated images, results) are
+/// compressed. Both are lossless (PXR24 would round to 24 bits, B44 is f16
+/// only) and any EXR reader opens them.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PlaneCompression {
+    /// ZIP in blocks of 16 rows: about half the bytes of noisy radiance,
+    /// for ~33 ms a 336x336 image on one core (docs/performance.md).
+    #[default]
+    Zip,
+    /// Stored as is: twice the bytes, ~2 ms; where encoding would hold up
+    /// the processing of large frames, or the disk is no constraint.
+    None,
+}
+
+/// The names the config file takes (`"zip"`, `"none"`), for command lines.
+impl std::str::FromStr for PlaneCompression {
+    type Err = String;
+    fn from_str(name: &str) -> std::result::Result<Self, String> {
+        use serde::de::{value, Deserialize, IntoDeserializer};
+        let name: value::StrDeserializer<value::Error> = name.into_deserializer();
+        PlaneCompression::deserialize(name).map_err(|e| e.to_string())
+    }
+}
+
+impl PlaneCompression {
+    fn exr(self) -> Compression {
+        match self {
+            PlaneCompression::Zip => Compression::ZIP16,
+            PlaneCompression::None => Compression::Uncompressed,
         }
     }
 }
@@ -216,7 +247,11 @@ pub fn validate_channel_name(name: &str) -> Result<()> {
 }
 
 /// Encodes named f32 planes as EXR bytes. All planes must have the same size.
-pub fn encode_planes(path: &Path, planes: &[(&str, &Plane<f32>)]) -> Result<Vec<u8>> {
+pub fn encode_planes(
+    path: &Path,
+    planes: &[(&str, &Plane<f32>)],
+    compression: PlaneCompression,
+) -> Result<Vec<u8>> {
     let Some((_, first)) = planes.first() else {
         return Err(SessionError::Invalid {
             session: path.display().to_string(),
@@ -247,13 +282,13 @@ pub fn encode_planes(path: &Path, planes: &[(&str, &Plane<f32>)]) -> Result<Vec<
         check_size_field(path, w, h, plane.data.len())?;
         channels.push(AnyChannel::new(*name, FlatSamples::F32(plane.data.clone())));
     }
-    encode(channels, w, h, PLANE_COMPRESSION).map_err(|e| exr_error(path, e))
+    encode(channels, w, h, compression.exr()).map_err(|e| exr_error(path, e))
 }
 
 /// Writes named f32 planes atomically to `path` (a standalone file; inside a
 /// session use `SessionWriter::write_planes`).
 pub fn write_planes_file(path: &Path, planes: &[(&str, &Plane<f32>)]) -> Result<()> {
-    let bytes = encode_planes(path, planes)?;
+    let bytes = encode_planes(path, planes, PlaneCompression::default())?;
     write_atomic_with(path, |f| f.write_all(&bytes))
 }
 
@@ -592,22 +627,38 @@ mod tests {
         ];
         let a = Plane::from_fn(5, 4, |x, y| specials[(x + 5 * y) % specials.len()]);
         let b = Plane::from_fn(5, 4, |x, y| (x as f32 + 0.1) * (y as f32 - 1.7));
-        let bytes = encode_planes(p(), &[("w1.Y", &a), ("w0.Y", &b)]).unwrap();
-        let planes = decode_planes(p(), &bytes, Some((5, 4, "test"))).unwrap();
-        assert_eq!(planes.names().collect::<Vec<_>>(), ["w0.Y", "w1.Y"]);
-        let bits = |pl: &Plane<f32>| pl.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-        assert_eq!(bits(planes.get("w1.Y").unwrap()), bits(&a));
-        assert_eq!(bits(planes.get("w0.Y").unwrap()), bits(&b));
+        for (compression, stored) in [
+            (PlaneCompression::Zip, Compression::ZIP16),
+            (PlaneCompression::None, Compression::Uncompressed),
+        ] {
+            let bytes = encode_planes(p(), &[("w1.Y", &a), ("w0.Y", &b)], compression).unwrap();
+            let meta = exr::meta::MetaData::read_from_buffered(&bytes[..], false).unwrap();
+            assert_eq!(meta.headers[0].compression, stored, "{compression:?}");
+            let planes = decode_planes(p(), &bytes, Some((5, 4, "test"))).unwrap();
+            assert_eq!(planes.names().collect::<Vec<_>>(), ["w0.Y", "w1.Y"]);
+            let bits = |pl: &Plane<f32>| pl.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(planes.get("w1.Y").unwrap()), bits(&a));
+            assert_eq!(bits(planes.get("w0.Y").unwrap()), bits(&b));
+        }
+    }
+
+    #[test]
+    fn plane_compressions_are_named_as_in_the_config() {
+        assert_eq!("zip".parse(), Ok(PlaneCompression::Zip));
+        assert_eq!("none".parse(), Ok(PlaneCompression::None));
+        let e = "piz".parse::<PlaneCompression>().unwrap_err();
+        assert!(e.contains("zip") && e.contains("none"), "{e}");
     }
 
     #[test]
     fn bad_planes_are_refused_before_writing() {
         let a = Plane::filled(2, 2, 0.0f32);
         let b = Plane::filled(3, 2, 0.0f32);
-        assert!(encode_planes(p(), &[("a", &a), ("b", &b)]).is_err());
-        assert!(encode_planes(p(), &[("a", &a), ("a", &a)]).is_err());
-        assert!(encode_planes(p(), &[("../a", &a)]).is_err());
-        assert!(encode_planes(p(), &[]).is_err());
+        let zip = PlaneCompression::Zip;
+        assert!(encode_planes(p(), &[("a", &a), ("b", &b)], zip).is_err());
+        assert!(encode_planes(p(), &[("a", &a), ("a", &a)], zip).is_err());
+        assert!(encode_planes(p(), &[("../a", &a)], zip).is_err());
+        assert!(encode_planes(p(), &[], zip).is_err());
     }
 
     #[test]
@@ -620,7 +671,7 @@ mod tests {
     #[test]
     fn garbage_and_truncation_are_errors_not_panics() {
         let a = Plane::from_fn(64, 64, |x, y| (x * y) as f32);
-        let bytes = encode_planes(p(), &[("Y", &a)]).unwrap();
+        let bytes = encode_planes(p(), &[("Y", &a)], PlaneCompression::Zip).unwrap();
         assert!(decode_planes(p(), b"not an exr", None).is_err());
         for cut in [3, 4, 20, 100, bytes.len() / 2, bytes.len() - 1] {
             let err = decode_planes(p(), &bytes[..cut], None).unwrap_err();

@@ -27,7 +27,9 @@ pub mod names;
 pub mod store;
 
 pub use error::SessionError;
-pub use exr_io::{read_planes_file, write_planes_file, Planes, RawCompression, EXR_MAGIC};
+pub use exr_io::{
+    read_planes_file, write_planes_file, PlaneCompression, Planes, RawCompression, EXR_MAGIC,
+};
 pub use journal::{FrameRecord, TornTail, JOURNAL_FILE};
 pub use manifest::{
     BracketMode, CameraRecord, CaptureRecord, Manifest, ProjectorRecord, ReplayFrom, Rig, Run,

@@ -13,7 +13,8 @@ use super::atomic::{
 use super::channels::{check_hdr, check_separated};
 use super::error::{Result, SessionError};
 use super::exr_io::{
-    decode_planes, encode_planes, encode_raw, read_raw_file, Planes, RawCompression,
+    decode_planes, encode_planes, encode_raw, read_raw_file, PlaneCompression, Planes,
+    RawCompression,
 };
 use super::journal::{
     check_record, parse_journal, FrameRecord, JournalWriter, ParsedJournal, TornTail, JOURNAL_FILE,
@@ -607,6 +608,7 @@ pub struct ImageWriter {
     dir: PathBuf,
     rig: Rig,
     sync: bool,
+    compression: PlaneCompression,
 }
 
 impl ImageWriter {
@@ -634,7 +636,7 @@ impl ImageWriter {
                 check_processed_size(&path, &self.rig, p.width, p.height)?;
             }
         }
-        let bytes = encode_planes(&path, planes)?;
+        let bytes = encode_planes(&path, planes, self.compression)?;
         self.ensure_parent(&path)?;
         self.write_bytes(&path, &bytes)?;
         Ok(path)
@@ -803,6 +805,7 @@ impl SessionWriter {
                 dir: final_dir,
                 rig: session.manifest.rig.clone(),
                 sync: true,
+                compression: PlaneCompression::default(),
             },
             session,
             journal,
@@ -838,6 +841,7 @@ impl SessionWriter {
                 dir: dir.to_path_buf(),
                 rig: session.manifest.rig.clone(),
                 sync: true,
+                compression: PlaneCompression::default(),
             },
             session,
             journal,
@@ -863,6 +867,13 @@ impl SessionWriter {
     /// [`RawCompression::Auto`]).
     pub fn set_raw_compression(&mut self, compression: RawCompression) {
         self.raw_compression = compression;
+    }
+
+    /// How the f32 planes written from now on (HDR, separated, results)
+    /// are compressed, by this writer and the handles [`Self::images`]
+    /// gives after the call (default [`PlaneCompression::Zip`]).
+    pub fn set_plane_compression(&mut self, compression: PlaneCompression) {
+        self.images.compression = compression;
     }
 
     /// A handle for writing HDR, separated and result images from other threads.

@@ -31,8 +31,8 @@ use crate::notify::{Notifier, Watchdog};
 use crate::patterns::PatternId;
 use crate::rig::Rig;
 use crate::session::{
-    self, CaptureRecord, RawCompression, ReplayFrom, Session, SessionError, SessionKind,
-    SessionStart, SessionWriter, Status,
+    self, CaptureRecord, PlaneCompression, RawCompression, ReplayFrom, Session, SessionError,
+    SessionKind, SessionStart, SessionWriter, Status,
 };
 use chrono::Utc;
 use std::collections::HashMap;
@@ -81,6 +81,8 @@ pub struct CaptureContext {
     pub frame_retries: u32,
     /// How raw frames are stored (`capture.raw_compression`).
     pub raw_compression: RawCompression,
+    /// How HDR and separated planes are stored (`capture.plane_compression`).
+    pub plane_compression: PlaneCompression,
     /// The most memory an estimate may use (`engine::memory::limit_bytes`).
     pub estimate_memory_limit: Option<u64>,
 }
@@ -241,6 +243,7 @@ async fn open_run(
         blocking(move || SessionWriter::create(&root, start)).await??
     };
     writer.set_raw_compression(ctx.raw_compression);
+    writer.set_plane_compression(ctx.plane_compression);
     Ok(writer)
 }
 

@@ -390,6 +390,7 @@ impl Service {
             queue_depth: self.config.capture.queue_depth,
             frame_retries: self.config.capture.frame_retries,
             raw_compression: self.config.capture.raw_compression,
+            plane_compression: self.config.capture.plane_compression,
             estimate_memory_limit: self.estimate_memory_limit,
         }
     }
