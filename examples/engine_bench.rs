@@ -13,7 +13,7 @@
 //!
 //! Prints one JSON object per part.
 
-use scatterscan::config::{ClockKind, Config};
+use scatterscan::config::{BracketMode, ClockKind, Config};
 use scatterscan::engine::job::{JobState, JobStatus};
 use scatterscan::engine::request::{ReferenceRequest, ScanRequest};
 use scatterscan::engine::Service;
@@ -30,6 +30,10 @@ async fn wait(service: &Arc<Service>, s: JobStatus) -> JobStatus {
 
 fn config(roi: usize, clock: ClockKind, dir: &std::path::Path) -> Config {
     let mut c = Config::default();
+    // The same exposures for every pattern, which the direct simulation
+    // below repeats and the real-time part's nominal time counts: the
+    // paper's fixed bracket, not the adaptive default.
+    c.capture.bracket = BracketMode::Fixed;
     c.capture.default_roi_size = roi;
     c.sim.clock = clock;
     c.server.state_dir = dir.to_path_buf();
