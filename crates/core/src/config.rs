@@ -907,60 +907,54 @@ mod tests {
         assert!((r0 - 2.080_894).abs() < 1e-5);
     }
 
-    #[test]
-    fn raw_compression_is_named_and_a_bad_one_names_the_field() {
-        assert_eq!(
-            Config::default().capture.raw_compression,
-            RawCompression::Auto
-        );
-        for (name, want) in [
-            ("auto", RawCompression::Auto),
-            ("zip", RawCompression::Zip),
-            ("piz", RawCompression::Piz),
-            ("none", RawCompression::None),
-        ] {
-            let text = format!("[capture]\nraw_compression = \"{name}\"\n");
+    /// Each name of the `[capture]` setting `field` reads as its value, and
+    /// a bad one gives the parser's own message: the file, the line with
+    /// the field, the values allowed.
+    fn check_named_setting<T: PartialEq + std::fmt::Debug>(
+        field: &str,
+        names: &[(&str, T)],
+        get: impl Fn(&Config) -> T,
+        (bad, allowed): (&str, &str),
+    ) {
+        for (name, want) in names {
+            let text = format!("[capture]\n{field} = \"{name}\"\n");
             let c = Config::from_toml(&text, Path::new("x")).unwrap();
-            assert_eq!(c.capture.raw_compression, want, "{name}");
+            assert_eq!(&get(&c), want, "{field} = {name}");
         }
-        let e = Config::from_toml("[capture]\nraw_compression = \"lzma\"\n", Path::new("x"))
+        let line = format!("{field} = \"{bad}\"");
+        let e = Config::from_toml(&format!("[capture]\n{line}\n"), Path::new("x"))
             .unwrap_err()
             .to_string();
-        // The parser's own message: the file, the line with the field, the
-        // values allowed.
-        for part in [
-            "config file x",
-            "raw_compression = \"lzma\"",
-            "`auto`, `zip`, `piz`, `none`",
-        ] {
+        for part in ["config file x", &line, allowed] {
             assert!(e.contains(part), "{part:?} in {e}");
         }
     }
 
     #[test]
-    fn plane_compression_is_named_and_a_bad_one_names_the_field() {
-        assert_eq!(
-            Config::default().capture.plane_compression,
-            PlaneCompression::Zip
+    fn compressions_are_named_and_a_bad_one_names_the_field() {
+        let default = Config::default().capture;
+        assert_eq!(default.raw_compression, RawCompression::Auto);
+        assert_eq!(default.plane_compression, PlaneCompression::Zip);
+        check_named_setting(
+            "raw_compression",
+            &[
+                ("auto", RawCompression::Auto),
+                ("zip", RawCompression::Zip),
+                ("piz", RawCompression::Piz),
+                ("none", RawCompression::None),
+            ],
+            |c| c.capture.raw_compression,
+            ("lzma", "`auto`, `zip`, `piz`, `none`"),
         );
-        for (name, want) in [
-            ("zip", PlaneCompression::Zip),
-            ("none", PlaneCompression::None),
-        ] {
-            let text = format!("[capture]\nplane_compression = \"{name}\"\n");
-            let c = Config::from_toml(&text, Path::new("x")).unwrap();
-            assert_eq!(c.capture.plane_compression, want, "{name}");
-        }
-        let e = Config::from_toml("[capture]\nplane_compression = \"piz\"\n", Path::new("x"))
-            .unwrap_err()
-            .to_string();
-        for part in [
-            "config file x",
-            "plane_compression = \"piz\"",
-            "expected `zip` or `none`",
-        ] {
-            assert!(e.contains(part), "{part:?} in {e}");
-        }
+        check_named_setting(
+            "plane_compression",
+            &[
+                ("zip", PlaneCompression::Zip),
+                ("none", PlaneCompression::None),
+            ],
+            |c| c.capture.plane_compression,
+            ("piz", "expected `zip` or `none`"),
+        );
     }
 
     #[test]

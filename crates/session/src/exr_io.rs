@@ -66,14 +66,19 @@ pub enum RawCompression {
 /// measured crossover lies between 512x512 and 768x768).
 pub const PIZ_FROM_PIXELS: usize = 640 * 640;
 
-/// The names the config file takes (`"auto"`, `"zip"`, `"piz"`,
-/// `"none"`), for command lines.
+/// A setting from the name the config file takes, for command lines: the
+/// same names, and the same message naming the allowed ones.
+fn from_config_name<T: serde::de::DeserializeOwned>(name: &str) -> std::result::Result<T, String> {
+    use serde::de::{value, IntoDeserializer};
+    let name: value::StrDeserializer<value::Error> = name.into_deserializer();
+    T::deserialize(name).map_err(|e| e.to_string())
+}
+
+/// `"auto"`, `"zip"`, `"piz"` or `"none"`, as in the config file.
 impl std::str::FromStr for RawCompression {
     type Err = String;
     fn from_str(name: &str) -> std::result::Result<Self, String> {
-        use serde::de::{value, Deserialize, IntoDeserializer};
-        let name: value::StrDeserializer<value::Error> = name.into_deserializer();
-        RawCompression::deserialize(name).map_err(|e| e.to_string())
+        from_config_name(name)
     }
 }
 
@@ -103,13 +108,11 @@ pub enum PlaneCompression {
     None,
 }
 
-/// The names the config file takes (`"zip"`, `"none"`), for command lines.
+/// `"zip"` or `"none"`, as in the config file.
 impl std::str::FromStr for PlaneCompression {
     type Err = String;
     fn from_str(name: &str) -> std::result::Result<Self, String> {
-        use serde::de::{value, Deserialize, IntoDeserializer};
-        let name: value::StrDeserializer<value::Error> = name.into_deserializer();
-        PlaneCompression::deserialize(name).map_err(|e| e.to_string())
+        from_config_name(name)
     }
 }
 
