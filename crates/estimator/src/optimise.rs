@@ -785,7 +785,14 @@ impl<'a, T: Real> Solver<'a, T> {
             it += 1;
             let before = self.objective();
             self.weight_phase(self.set.weight_steps, projected);
-            self.sigma_step(projected);
+            // A projected phase back within `min_progress` of the
+            // unconstrained phase's objective stops below whatever a width
+            // step would add (it could only lower the objective further), so
+            // that step is not taken: on the demo's data it was rejected,
+            // a tenth of the held-out fit for nothing.
+            if !(projected && recovered(self.objective(), unconstrained, self.set.min_progress)) {
+                self.sigma_step(projected);
+            }
             record(&self, it);
             let after = self.objective();
             if !projected {
@@ -808,9 +815,7 @@ impl<'a, T: Real> Solver<'a, T> {
             if after < best_f {
                 best = Some(self.snapshot());
             }
-            let recovered =
-                unconstrained.is_some_and(|u| after < (1.0 + self.set.min_progress) * u);
-            if !improved || recovered {
+            if !improved || recovered(after, unconstrained, self.set.min_progress) {
                 stop = StopReason::Stalled;
                 break;
             }
@@ -834,6 +839,13 @@ impl<'a, T: Real> Solver<'a, T> {
             precond: self.precond,
         }
     }
+}
+
+/// Whether a projected phase's objective `f` is back within `min_progress`
+/// of the unconstrained phase's last one, if there was one: then little is
+/// left to gain (see [`Solver::run`]).
+fn recovered(f: f64, unconstrained: Option<f64>, min_progress: f64) -> bool {
+    unconstrained.is_some_and(|u| f < (1.0 + min_progress) * u)
 }
 
 /// Whether the unconstrained phase should end after an outer iteration
@@ -891,6 +903,14 @@ mod tests {
         assert!(!unconstrained_stalled(0.05, Some(0.10), 0.01));
         // Gains that grow never look stalled.
         assert!(!unconstrained_stalled(0.2, Some(0.1), 0.01));
+    }
+
+    #[test]
+    fn a_projected_phase_has_recovered_within_min_progress_of_the_unconstrained_one() {
+        assert!(!recovered(1.0, None, 0.01), "no unconstrained phase");
+        assert!(recovered(1.0, Some(1.0), 0.01));
+        assert!(recovered(1.0099, Some(1.0), 0.01));
+        assert!(!recovered(1.0101, Some(1.0), 0.01));
     }
 
     #[test]
