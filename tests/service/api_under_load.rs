@@ -1,7 +1,7 @@
 //! Load: while a capture runs on the real-time simulated clock, 100 clients
 //! poll its status and 10 follow its event stream. No frame may be lost and
 //! the capture must take within 5% of the same capture unloaded. Loopback
-//! only, bounded in time (about 20 s) and in request count.
+//! only, bounded in time (about 18 s a capture) and in request count.
 
 use crate::service_support::{final_status, Server};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -20,7 +20,9 @@ const CONFIG: &str = r#"
 default_roi_size = 32
 # The ROI alone (no margin): the quickest rig, frames of 32x32.
 margin_mm = 0.0
-exposures_s = [0.05, 0.1]
+# Short exposures keep both captures brief; the per-frame software cost
+# the load adds is then a larger share, which makes the bound stricter.
+exposures_s = [0.02, 0.05]
 settle_s = 0.0
 # Frame counts below are the fixed bracket's (the adaptive default is
 # tests/service/exposures.rs's and the console's).
@@ -116,8 +118,9 @@ async fn a_hundred_pollers_and_ten_subscribers_cost_no_frame_and_under_5_percent
     assert!(polls as f64 > 0.5 * POLLERS as f64 * loaded.as_secs_f64() / POLL_EVERY.as_secs_f64());
     // The capture is real time, but its software cost (HDR merge, EXR
     // writes, the pollers' answers) shares the 2 cores with whatever else
-    // runs on the machine: 1.011x measured alone, 1.085x beside other
-    // builds, so the bound leaves room for a shared machine.
+    // runs on the machine: 1.010-1.015x measured alone (1.011x with
+    // exposures twice as long), 1.085x beside other builds, so the bound
+    // leaves room for a shared machine.
     assert!(
         ratio < 1.15,
         "the loaded capture took {ratio:.3}x the unloaded one"
