@@ -15,9 +15,9 @@ use scatterscan::camera::{FrameMeta, FrameStatus, PixelFormat, RawFrame};
 use scatterscan::image::{Plane, Rect};
 use scatterscan::session::atomic::{orphan_temps, remove_orphan_temps, write_atomic};
 use scatterscan::session::{
-    interrupt_orphaned_runs, list_sessions, CameraRecord, Durability, FrameRecord, ProjectorRecord,
-    ReplayFrom, Rig, Session, SessionError, SessionKind, SessionStart, SessionWriter, Status,
-    EXR_MAGIC, FORMAT_VERSION,
+    interrupt_orphaned_runs, list_sessions, CameraRecord, Durability, FrameRecord,
+    PlaneCompression, ProjectorRecord, ReplayFrom, Rig, Session, SessionError, SessionKind,
+    SessionStart, SessionWriter, Status, EXR_MAGIC, FORMAT_VERSION,
 };
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -266,6 +266,60 @@ fn write_then_read_round_trips_exactly() {
             .all(|f| !f.contains("/.") && !f.starts_with('.')),
         "{files:?}"
     );
+}
+
+#[test]
+fn plane_compression_covers_hdr_and_separated_images_and_results_stay_zip() {
+    use exr::compression::Compression;
+    let stored = |path: &Path| {
+        exr::meta::MetaData::read_from_file(path, false)
+            .unwrap()
+            .headers[0]
+            .compression
+    };
+    for (setting, images) in [
+        (None, Compression::ZIP16),
+        (Some(PlaneCompression::Zip), Compression::ZIP16),
+        (Some(PlaneCompression::None), Compression::Uncompressed),
+    ] {
+        let root = tempfile::tempdir().unwrap();
+        let r = rig(40, 30, 12, vec![0.16, 3.0]);
+        let p = plan(1);
+        let mut w =
+            SessionWriter::create(root.path(), start("mat-1", SessionKind::Material, &p, r))
+                .unwrap();
+        if let Some(c) = setting {
+            w.set_plane_compression(c);
+        }
+        let (y, g, weight) = (plane(40, 30, 1), plane(40, 30, 2), plane(40, 30, 3));
+        let hdr = root
+            .path()
+            .join("mat-1")
+            .join(w.write_hdr(&p[0], &[("Y", &y)]).unwrap());
+        let separated = w
+            .write_separated("est-x-c04-p000", &[("global.Y", &g)])
+            .unwrap();
+        w.images()
+            .write_planes("results/weights.exr", &[("w0.Y", &weight)])
+            .unwrap();
+        drop(w);
+        let dir = root.path().join("mat-1");
+        assert_eq!(stored(&hdr), images, "{setting:?}: HDR");
+        assert_eq!(
+            stored(&dir.join(&separated)),
+            images,
+            "{setting:?}: separated"
+        );
+        assert_eq!(
+            stored(&dir.join("results/weights.exr")),
+            Compression::ZIP16,
+            "{setting:?}: results"
+        );
+        let s = Session::open(&dir).unwrap();
+        assert_eq!(bits(s.read_hdr(&p[0]).unwrap().get("Y").unwrap()), bits(&y));
+        let sep = s.read_separated("est-x-c04-p000").unwrap();
+        assert_eq!(bits(sep.get("global.Y").unwrap()), bits(&g));
+    }
 }
 
 #[test]

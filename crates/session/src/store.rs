@@ -636,7 +636,14 @@ impl ImageWriter {
                 check_processed_size(&path, &self.rig, p.width, p.height)?;
             }
         }
-        let bytes = encode_planes(&path, planes, self.compression)?;
+        // The setting is for the images a capture makes, pattern by
+        // pattern; results are written once, ZIP as always.
+        let compression = if processed {
+            self.compression
+        } else {
+            PlaneCompression::default()
+        };
+        let bytes = encode_planes(&path, planes, compression)?;
         self.ensure_parent(&path)?;
         self.write_bytes(&path, &bytes)?;
         Ok(path)
@@ -869,9 +876,9 @@ impl SessionWriter {
         self.raw_compression = compression;
     }
 
-    /// How the f32 planes written from now on (HDR, separated, results)
-    /// are compressed, by this writer and the handles [`Self::images`]
-    /// gives after the call (default [`PlaneCompression::Zip`]).
+    /// How the HDR and separated images written from now on are
+    /// compressed, by this writer and the handles [`Self::images`] gives
+    /// after the call (default [`PlaneCompression::Zip`]; results stay ZIP).
     pub fn set_plane_compression(&mut self, compression: PlaneCompression) {
         self.images.compression = compression;
     }
