@@ -3,7 +3,7 @@
 //! line), never the copy being written, a non-zero exit and no panic. The
 //! output directory then holds nothing, or a replay marked failed with that
 //! reason, never one that looks complete; once the input is repaired, a
-//! rerun into the same `--out` succeeds. A directory in `--out` that is not
+//! rerun into the same `--out` replaces that failed replay. A directory in `--out` that is not
 //! an earlier replay is never replaced.
 
 use crate::edit_json;
@@ -149,6 +149,7 @@ async fn damaged_or_hand_edited_sessions_are_clear_errors_naming_file_and_field(
             &["manifest.json", "rig.camera.pixel_format"],
         ),
     ];
+    let mut partial_replays = 0;
     for (what, damage, mentions) in cases {
         let dir = work.path().join(what.replace(' ', "-")).join(&id);
         copy_dir(&good, &dir);
@@ -193,8 +194,13 @@ async fn damaged_or_hand_edited_sessions_are_clear_errors_naming_file_and_field(
         } else {
             let written = std::fs::read_dir(&out).map(|d| d.count()).unwrap_or(0);
             assert_eq!(written, 0, "{what}: replay wrote into {}", out.display());
+            // Nothing to replace: a replay into an empty --out is the
+            // undamaged copy's, above.
+            continue;
         }
-        // Repaired, the session replays into the same --out.
+        // Repaired, the session replays into the same --out, over the
+        // failed partial replay.
+        partial_replays += 1;
         copy_dir(&good, &dir);
         let (ok, stdout, stderr) = run_cli(
             &[
@@ -216,6 +222,11 @@ async fn damaged_or_hand_edited_sessions_are_clear_errors_naming_file_and_field(
             "{what}"
         );
     }
+
+    assert!(
+        partial_replays > 0,
+        "no damage left a partial replay to replace"
+    );
 
     // A session in --out that is not a replay is refused and left as it is,
     // and so is an --out that would hold the input itself.

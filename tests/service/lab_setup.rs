@@ -27,9 +27,15 @@ impl Drop for Service {
     }
 }
 
+/// Run `script` with the install scripts' variables set to `envs` only:
+/// one inherited from the caller's shell would move the staged files
+/// (`perf` exports `PREFIX=/usr` to what it runs, for one).
 fn sh(script: &str, args: &[&str], envs: &[(&str, &Path)]) -> Output {
     let mut cmd = Command::new("bash");
     cmd.arg(Path::new(REPO).join(script)).args(args);
+    for variable in ["DESTDIR", "PREFIX", "SYSCONFDIR", "FEATURES", "BINARY"] {
+        cmd.env_remove(variable);
+    }
     for (k, v) in envs {
         cmd.env(k, v);
     }
