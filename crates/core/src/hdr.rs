@@ -236,9 +236,15 @@ impl SensorModel {
     /// gain, exposed `t` s at gain `g`: shot + read noise, amplified by the
     /// gain, plus uniform quantisation (1/12 DN²).
     pub fn sample_variance(&self, rate: f64, t: f64, g: f64) -> f64 {
+        self.variance_at_gain_ratio(rate, t, g / self.conversion_gain_e_per_dn)
+    }
+
+    /// [`Self::sample_variance`] with the gain over the conversion gain,
+    /// `g / k`, given: the merge divides once per exposure, not per sample.
+    fn variance_at_gain_ratio(&self, rate: f64, t: f64, g_over_k: f64) -> f64 {
         let k = self.conversion_gain_e_per_dn;
         let electrons = rate.max(0.0) * t * k;
-        (electrons + self.read_noise_e * self.read_noise_e) * (g / k) * (g / k) + 1.0 / 12.0
+        (electrons + self.read_noise_e * self.read_noise_e) * g_over_k * g_over_k + 1.0 / 12.0
     }
 
     /// Whether a sample of light rate `rate` (DN/s at unit gain, dark
@@ -302,10 +308,7 @@ pub fn merge(
     });
     let shots: Vec<Shot> = order
         .iter()
-        .map(|&i| Shot {
-            t: bracket[i].meta.exposure_s,
-            g: bracket[i].meta.gain,
-        })
+        .map(|&i| Shot::new(bracket[i].meta.exposure_s, bracket[i].meta.gain, sensor))
         .collect();
     let frames: Vec<&[u16]> = order
         .iter()
@@ -401,10 +404,27 @@ fn bayer_offsets(pattern: BayerPattern) -> [(usize, usize); 4] {
     }
 }
 
+/// One exposure of the bracket, with what the merge derives from it for
+/// every sample.
 #[derive(Clone, Copy)]
 struct Shot {
     t: f64,
     g: f64,
+    /// `t·g`: a sample's light per DN/s of radiance.
+    tg: f64,
+    /// `g / k`: DN per electron.
+    g_over_k: f64,
+}
+
+impl Shot {
+    fn new(t: f64, g: f64, sensor: &SensorModel) -> Shot {
+        Shot {
+            t,
+            g,
+            tg: t * g,
+            g_over_k: g / sensor.conversion_gain_e_per_dn,
+        }
+    }
 }
 
 /// Which raw samples make up one output plane: output (x, y) reads raw
@@ -502,38 +522,48 @@ fn merge_site(
     raw_width: usize,
     site: Site,
 ) -> Merged {
-    let pixels = (0..site.height)
-        .into_par_iter()
-        .flat_map_iter(|y| {
-            let mut samples = vec![0u16; shots.len()];
-            let mut dark_samples = vec![0u16; shots.len()];
-            let mut scratch = PixelScratch::default();
-            (0..site.width)
-                .map(|x| {
-                    let at = (y * site.step + site.dy) * raw_width + x * site.step + site.dx;
-                    for (s, f) in samples.iter_mut().zip(frames) {
-                        *s = f[at];
-                    }
-                    match darks {
-                        Some(darks) => {
-                            for (s, f) in dark_samples.iter_mut().zip(darks) {
-                                *s = f[at];
-                            }
-                            let dark =
-                                merge_pixel(&dark_samples, None, shots, sensor, &mut scratch);
-                            // The dark's own noise enters the variance; its
-                            // light rate is at least 0 and, where it is not
-                            // measurable, its lower bound is enough.
-                            let dark_rate = dark.radiance.max(0.0);
-                            let dark = Some((&dark_samples[..], dark_rate));
-                            merge_pixel(&samples, dark, shots, sensor, &mut scratch)
+    // Rows in parallel, each written in place; a worker keeps its buffers
+    // from row to row.
+    let unset = PixelOut {
+        radiance: 0.0,
+        variance: f64::INFINITY,
+        usable: 0,
+        state: PixelState::NoSignal,
+    };
+    let mut pixels = vec![unset; site.width * site.height];
+    let buffers = || {
+        (
+            vec![0u16; shots.len()],
+            vec![0u16; shots.len()],
+            PixelScratch::default(),
+        )
+    };
+    pixels
+        .par_chunks_mut(site.width.max(1))
+        .enumerate()
+        .for_each_init(buffers, |(samples, dark_samples, scratch), (y, row)| {
+            for (x, out) in row.iter_mut().enumerate() {
+                let at = (y * site.step + site.dy) * raw_width + x * site.step + site.dx;
+                for (s, f) in samples.iter_mut().zip(frames) {
+                    *s = f[at];
+                }
+                *out = match darks {
+                    Some(darks) => {
+                        for (s, f) in dark_samples.iter_mut().zip(darks) {
+                            *s = f[at];
                         }
-                        None => merge_pixel(&samples, None, shots, sensor, &mut scratch),
+                        let dark = merge_pixel(dark_samples, None, shots, sensor, scratch);
+                        // The dark's own noise enters the variance; its
+                        // light rate is at least 0 and, where it is not
+                        // measurable, its lower bound is enough.
+                        let dark_rate = dark.radiance.max(0.0);
+                        let dark = Some((&dark_samples[..], dark_rate));
+                        merge_pixel(samples, dark, shots, sensor, scratch)
                     }
-                })
-                .collect::<Vec<_>>()
-        })
-        .collect();
+                    None => merge_pixel(samples, None, shots, sensor, scratch),
+                };
+            }
+        });
     Merged {
         width: site.width,
         height: site.height,
@@ -551,6 +581,12 @@ struct PixelScratch {
     /// Of those, the ones a pass weighs, with their variance (DN²) at the
     /// pass's radiance.
     usable: Vec<(usize, f64)>,
+    /// With a dark, each sample's dark variance (DN²), by bracket index:
+    /// the dark's light rate is the pixel's, the same in every pass.
+    dark_variance: Vec<f64>,
+    /// Each sample's own radiance estimate `(s - b) / t·g`, by bracket
+    /// index: the passes change a candidate's weight, not its value.
+    estimates: Vec<f64>,
 }
 
 /// Merges one pixel's samples (shortest exposure first). With a dark, its
@@ -566,19 +602,23 @@ fn merge_pixel(
     let sat = sensor.saturation_dn;
     let clipped = |raw: u16| f64::from(raw) >= sat || raw == 0;
     let offset = |j: usize| dark.map_or(sensor.black_level_dn, |(d, _)| f64::from(d[j]));
-    let estimate = |j: usize| (f64::from(samples[j]) - offset(j)) / (shots[j].t * shots[j].g);
 
     let shortest_saturated =
         f64::from(samples[0]) >= sat || dark.is_some_and(|(d, _)| f64::from(d[0]) >= sat);
     if shortest_saturated {
         return PixelOut {
-            radiance: (sat - offset(0)) / (shots[0].t * shots[0].g),
+            radiance: (sat - offset(0)) / shots[0].tg,
             variance: f64::INFINITY,
             usable: 0,
             state: PixelState::Saturated,
         };
     }
-    let PixelScratch { candidates, usable } = scratch;
+    let PixelScratch {
+        candidates,
+        usable,
+        dark_variance,
+        estimates,
+    } = scratch;
     candidates.clear();
     candidates.extend(
         (0..samples.len())
@@ -599,26 +639,33 @@ fn merge_pixel(
         .iter()
         .map(|&j| f64::from(samples[j]) - offset(j))
         .sum::<f64>()
-        / candidates
-            .iter()
-            .map(|&j| shots[j].t * shots[j].g)
-            .sum::<f64>();
+        / candidates.iter().map(|&j| shots[j].tg).sum::<f64>();
+    estimates.clear();
+    estimates.extend((0..samples.len()).map(|j| (f64::from(samples[j]) - offset(j)) / shots[j].tg));
     let dark_rate = dark.map_or(0.0, |(_, r)| r);
+    if dark.is_some() {
+        dark_variance.clear();
+        dark_variance.extend(
+            shots
+                .iter()
+                .map(|shot| sensor.variance_at_gain_ratio(dark_rate, shot.t, shot.g_over_k)),
+        );
+    }
     let mut variance = f64::INFINITY;
     for _ in 0..ITERATIONS {
         let gross = radiance.max(0.0) + dark_rate;
         usable.clear();
         usable.extend(candidates.iter().filter_map(|&j| {
-            let Shot { t, g } = shots[j];
-            let var = sensor.sample_variance(gross, t, g);
+            let Shot { t, g, g_over_k, .. } = shots[j];
+            let var = sensor.variance_at_gain_ratio(gross, t, g_over_k);
             (!sensor.near_saturation_at(gross, t, g, var)).then_some((j, var))
         }));
         if usable.is_empty() {
             // Even the shortest unclipped exposure is near saturation: it is
             // still the best information there is.
             let j = candidates[0];
-            let Shot { t, g } = shots[j];
-            usable.push((j, sensor.sample_variance(gross, t, g)));
+            let Shot { t, g_over_k, .. } = shots[j];
+            usable.push((j, sensor.variance_at_gain_ratio(gross, t, g_over_k)));
         }
         // Near-black: below the read noise an exposure adds next to nothing
         // and is the most exposed to black-level error (which 1/t amplifies),
@@ -632,13 +679,12 @@ fn merge_pixel(
         }
         let (mut sum_w, mut sum_wr) = (0.0, 0.0);
         for &(j, mut var_dn) in usable.iter() {
-            let Shot { t, g } = shots[j];
             if dark.is_some() {
-                var_dn += sensor.sample_variance(dark_rate, t, g);
+                var_dn += dark_variance[j];
             }
-            let w = (t * g) * (t * g) / var_dn;
+            let w = shots[j].tg * shots[j].tg / var_dn;
             sum_w += w;
-            sum_wr += w * estimate(j);
+            sum_wr += w * estimates[j];
         }
         radiance = sum_wr / sum_w;
         variance = 1.0 / sum_w;
