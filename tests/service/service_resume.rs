@@ -366,10 +366,21 @@ async fn killed_again_and_again_the_scan_resumes_to_the_uninterrupted_result() {
     let mut kills = 0;
     let mut frames_seen = Vec::new();
     loop {
-        // Kill at a random moment: while capturing, merging, separating or
-        // estimating, wherever the scan happens to be.
-        let delay = 30 + next(&mut rng) % 400;
-        tokio::time::sleep(Duration::from_millis(delay)).await;
+        // Kill at a random point: a random number of frames on while
+        // capturing (the processing stage merging and separating beside
+        // it), or a random moment after the last frame, while estimating.
+        // Counted in frames, not time: the virtual clock captures the
+        // whole scan in a few hundred milliseconds on a fast machine, and
+        // a kill after a fixed delay then found the scan finished.
+        let on_disk = frames_seen.last().copied().unwrap_or(0) as u64;
+        let target = (on_disk + 1 + next(&mut rng) % 80).min(SCAN_FRAMES);
+        server
+            .follow(&b, |e, v| {
+                !(e == "frame" && v["frames_done"].as_u64() >= Some(target))
+            })
+            .await;
+        let after_ms = if target == SCAN_FRAMES { 400 } else { 20 };
+        tokio::time::sleep(Duration::from_millis(next(&mut rng) % after_ms)).await;
         server.signal(libc::SIGKILL);
         assert!(server.wait_exit(Duration::from_secs(5)).is_some());
         kills += 1;
