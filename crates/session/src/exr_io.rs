@@ -93,9 +93,10 @@ impl RawCompression {
     }
 }
 
-/// How f32 planes (HDR radiance, separated images, results) are
-/// compressed. Both are lossless (PXR24 would round to 24 bits, B44 is f16
-/// only) and any EXR reader opens them.
+/// How f32 planes are compressed: a capture's HDR radiance and separated
+/// images take the setting, results and standalone files the default.
+/// Both are lossless (PXR24 would round to 24 bits, B44 is f16 only) and
+/// any EXR reader opens them.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum PlaneCompression {
