@@ -151,12 +151,9 @@ fn gram(planes: &[Vec<f64>], n: usize) -> Vec<f64> {
         .into_par_iter()
         .map(|b| {
             let r = b * BLOCK..((b + 1) * BLOCK).min(n);
+            let src: Vec<&[f64]> = planes.iter().map(|p| &p[r.clone()]).collect();
             let mut g = vec![0.0; nl * nl];
-            for i in 0..nl {
-                for j in 0..=i {
-                    g[i * nl + j] = dot(&planes[i][r.clone()], &planes[j][r.clone()]);
-                }
-            }
+            gram_block(&src, &mut g);
             g
         })
         .collect();
@@ -174,21 +171,82 @@ fn gram(planes: &[Vec<f64>], n: usize) -> Vec<f64> {
     gram
 }
 
+/// `g[i·nl + j] = dot(src[i], src[j])` for every `j ≤ i` (`nl` planes of
+/// one block).
+fn gram_block(src: &[&[f64]], g: &mut [f64]) {
+    let nl = src.len();
+    #[cfg(target_arch = "x86_64")]
+    let vector = std::arch::is_x86_feature_detected!("avx512f");
+    #[cfg(not(target_arch = "x86_64"))]
+    let vector = false;
+    #[cfg(target_arch = "x86_64")]
+    if vector {
+        // SAFETY: the CPU supports AVX-512F, checked just above.
+        unsafe { gram_fours_avx512(src, g) };
+    }
+    for i in 0..nl {
+        let from = if vector { fours(i) } else { 0 };
+        for j in from..=i {
+            g[i * nl + j] = dot(src[i], src[j]);
+        }
+    }
+}
+
+/// Where row `i`'s pairs `j ≤ i` stop filling whole groups of four.
+fn fours(i: usize) -> usize {
+    (i + 1) / 4 * 4
+}
+
+/// The pairs `j < fours(i)` of every row `i` of [`gram_block`], four at a
+/// time: plane `i` is loaded once for four sums, each sum's eight lanes
+/// those of [`dot`] in one register, so every sum is [`dot`]'s to the bit.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gram_fours_avx512(src: &[&[f64]], g: &mut [f64]) {
+    use std::arch::x86_64::*;
+    let nl = src.len();
+    let len = src.first().map_or(0, |s| s.len());
+    let whole = len - len % LANES;
+    for (i, a) in src.iter().enumerate() {
+        for j in (0..fours(i)).step_by(4) {
+            let mut acc = [_mm512_setzero_pd(); 4];
+            for c in (0..whole).step_by(LANES) {
+                // SAFETY: every plane holds `len ≥ c + 8` values.
+                let av = unsafe { _mm512_loadu_pd(a[c..c + LANES].as_ptr()) };
+                for (q, acc) in acc.iter_mut().enumerate() {
+                    let bv = unsafe { _mm512_loadu_pd(src[j + q][c..c + LANES].as_ptr()) };
+                    *acc = _mm512_add_pd(*acc, _mm512_mul_pd(av, bv));
+                }
+            }
+            for (q, acc) in acc.into_iter().enumerate() {
+                let mut lanes = [0.0f64; LANES];
+                // SAFETY: `lanes` holds 8 f64.
+                unsafe { _mm512_storeu_pd(lanes.as_mut_ptr(), acc) };
+                g[i * nl + j + q] = dot_sum(&lanes, &a[whole..], &src[j + q][whole..]);
+            }
+        }
+    }
+}
+
+/// Independent sums of [`dot`].
+const LANES: usize = 8;
+
 /// `Σ a·b` with eight independent sums (vectorisable, not latency-bound).
 fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let mut acc = [0.0f64; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f64 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
+    let mut acc = [0.0f64; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ta, tb) = (ca.remainder(), cb.remainder());
     for (x, y) in ca.zip(cb) {
-        for k in 0..8 {
+        for k in 0..LANES {
             acc[k] += x[k] * y[k];
         }
     }
+    dot_sum(&acc, ta, tb)
+}
+
+/// [`dot`]'s lanes and the pixels no whole lane group covers, summed.
+fn dot_sum(acc: &[f64; LANES], ta: &[f64], tb: &[f64]) -> f64 {
+    let tail: f64 = ta.iter().zip(tb).map(|(x, y)| x * y).sum();
     acc.iter().sum::<f64>() + tail
 }
 
@@ -225,25 +283,170 @@ impl Blocked {
 /// (`vecs`: the eigenvectors as columns).
 fn combine(stack: &[Vec<f64>], vecs: &[f64], rank: usize, scale: f64, n: usize) -> Blocked {
     let nl = stack.len();
+    // coef[l·rank + k]: pattern l's share of direction k.
+    let coef: Vec<f64> = (0..nl)
+        .flat_map(|l| (0..rank).map(move |k| vecs[l * nl + k] / scale))
+        .collect();
     let blocks = (0..n.div_ceil(BLOCK))
         .into_par_iter()
         .map(|b| {
             let r = b * BLOCK..((b + 1) * BLOCK).min(n);
-            let len = r.len();
-            let mut out = vec![0.0; rank * len];
-            for (l, plane) in stack.iter().enumerate() {
-                let src = &plane[r.clone()];
-                for (k, dst) in out.chunks_mut(len).enumerate() {
-                    let c = vecs[l * nl + k] / scale;
-                    for (o, &v) in dst.iter_mut().zip(src) {
-                        *o += c * v;
-                    }
-                }
-            }
+            let src: Vec<&[f64]> = stack.iter().map(|p| &p[r.clone()]).collect();
+            let mut out = vec![0.0; rank * r.len()];
+            combine_block(&src, &coef, &mut out);
             out
         })
         .collect();
     Blocked { blocks }
+}
+
+/// One block of [`combine`]: `out[k·len + x] = Σ_l coef[l·rank + k] ·
+/// src[l][x]` (`src`: every pattern's `len` pixels of the block), each sum
+/// taken over `l` in order from zero, so the result is the same whichever
+/// path below computed it.
+fn combine_block(src: &[&[f64]], coef: &[f64], out: &mut [f64]) {
+    let tiles = Tiles::of(src, coef, out);
+    // The sums are independent across directions and pixels: a tile of
+    // them is held in registers over all patterns, so each pattern's
+    // pixels are loaded once per tile instead of every partial sum being
+    // loaded and stored once per pattern. Products and sums are separate
+    // IEEE operations on every path (no FMA), so every path rounds alike.
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F, checked just above.
+            unsafe { combine_avx512(&tiles, src, coef, out) };
+            return tiles.rest(src, coef, out, Tiles::AVX512);
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            unsafe { combine_avx2(&tiles, src, coef, out) };
+            return tiles.rest(src, coef, out, Tiles::AVX2);
+        }
+    }
+    tiles.rest(src, coef, out, (usize::MAX, usize::MAX));
+}
+
+/// The shape of one [`combine_block`].
+struct Tiles {
+    rank: usize,
+    len: usize,
+}
+
+impl Tiles {
+    /// Directions by pixels of a tile: 16 or 8 accumulators of 8 or 4 f64.
+    #[cfg(target_arch = "x86_64")]
+    const AVX512: (usize, usize) = (8, 16);
+    #[cfg(target_arch = "x86_64")]
+    const AVX2: (usize, usize) = (4, 8);
+
+    fn of(src: &[&[f64]], coef: &[f64], out: &[f64]) -> Tiles {
+        let rank = coef.len() / src.len().max(1);
+        Tiles {
+            rank,
+            len: out.len() / rank.max(1),
+        }
+    }
+
+    /// The directions and pixels that whole `(kt, xt)` tiles cover.
+    fn whole(&self, (kt, xt): (usize, usize)) -> (usize, usize) {
+        let cover = |n: usize, t: usize| if t > n { 0 } else { n - n % t };
+        (cover(self.rank, kt), cover(self.len, xt))
+    }
+
+    /// The sums whole `tile`s leave, one at a time.
+    fn rest(&self, src: &[&[f64]], coef: &[f64], out: &mut [f64], tile: (usize, usize)) {
+        let (rank, len) = (self.rank, self.len);
+        let (kw, xw) = self.whole(tile);
+        for k in 0..rank {
+            let pixels = if k < kw { xw..len } else { 0..len };
+            for x in pixels {
+                let mut a = 0.0;
+                for (l, s) in src.iter().enumerate() {
+                    a += coef[l * rank + k] * s[x];
+                }
+                out[k * len + x] = a;
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn combine_avx512(tiles: &Tiles, src: &[&[f64]], coef: &[f64], out: &mut [f64]) {
+    use std::arch::x86_64::*;
+    const KT: usize = Tiles::AVX512.0;
+    let (rank, len) = (tiles.rank, tiles.len);
+    let (kw, xw) = tiles.whole(Tiles::AVX512);
+    for k0 in (0..kw).step_by(KT) {
+        for x0 in (0..xw).step_by(16) {
+            let mut lo = [_mm512_setzero_pd(); KT];
+            let mut hi = [_mm512_setzero_pd(); KT];
+            for (l, s) in src.iter().enumerate() {
+                let v = &s[x0..x0 + 16];
+                let c = &coef[l * rank + k0..l * rank + k0 + KT];
+                // SAFETY: `v` holds 16 f64.
+                let (v0, v1) = unsafe {
+                    (
+                        _mm512_loadu_pd(v.as_ptr()),
+                        _mm512_loadu_pd(v.as_ptr().add(8)),
+                    )
+                };
+                for t in 0..KT {
+                    let ct = _mm512_set1_pd(c[t]);
+                    lo[t] = _mm512_add_pd(lo[t], _mm512_mul_pd(ct, v0));
+                    hi[t] = _mm512_add_pd(hi[t], _mm512_mul_pd(ct, v1));
+                }
+            }
+            for t in 0..KT {
+                let o = &mut out[(k0 + t) * len + x0..(k0 + t) * len + x0 + 16];
+                // SAFETY: `o` holds 16 f64.
+                unsafe {
+                    _mm512_storeu_pd(o.as_mut_ptr(), lo[t]);
+                    _mm512_storeu_pd(o.as_mut_ptr().add(8), hi[t]);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn combine_avx2(tiles: &Tiles, src: &[&[f64]], coef: &[f64], out: &mut [f64]) {
+    use std::arch::x86_64::*;
+    const KT: usize = Tiles::AVX2.0;
+    let (rank, len) = (tiles.rank, tiles.len);
+    let (kw, xw) = tiles.whole(Tiles::AVX2);
+    for k0 in (0..kw).step_by(KT) {
+        for x0 in (0..xw).step_by(8) {
+            let mut lo = [_mm256_setzero_pd(); KT];
+            let mut hi = [_mm256_setzero_pd(); KT];
+            for (l, s) in src.iter().enumerate() {
+                let v = &s[x0..x0 + 8];
+                let c = &coef[l * rank + k0..l * rank + k0 + KT];
+                // SAFETY: `v` holds 8 f64.
+                let (v0, v1) = unsafe {
+                    (
+                        _mm256_loadu_pd(v.as_ptr()),
+                        _mm256_loadu_pd(v.as_ptr().add(4)),
+                    )
+                };
+                for t in 0..KT {
+                    let ct = _mm256_set1_pd(c[t]);
+                    lo[t] = _mm256_add_pd(lo[t], _mm256_mul_pd(ct, v0));
+                    hi[t] = _mm256_add_pd(hi[t], _mm256_mul_pd(ct, v1));
+                }
+            }
+            for t in 0..KT {
+                let o = &mut out[(k0 + t) * len + x0..(k0 + t) * len + x0 + 8];
+                // SAFETY: `o` holds 8 f64.
+                unsafe {
+                    _mm256_storeu_pd(o.as_mut_ptr(), lo[t]);
+                    _mm256_storeu_pd(o.as_mut_ptr().add(4), hi[t]);
+                }
+            }
+        }
+    }
 }
 
 /// Builds the problem for the patterns `use_patterns` of `data` on `rect`,
@@ -324,6 +527,65 @@ pub fn prepare<T: Real>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Planes of `len` pixels with values of mixed sign and scale.
+    fn planes(count: usize, len: usize) -> Vec<Vec<f64>> {
+        (0..count)
+            .map(|l| {
+                (0..len)
+                    .map(|x| {
+                        (((l * 131 + x * 7919) % 1009) as f64 / 97.0 - 5.0)
+                            * 1.5f64.powi((l % 7) as i32)
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_gram_and_the_virtual_patterns_are_the_plain_sums_to_the_bit() {
+        // Counts and lengths around the tiles (4 and 8 directions, 8 and
+        // 16 pixels) and the lane groups of `dot`.
+        for (count, len, rank) in [
+            (13, 512, 13),
+            (9, 37, 5),
+            (4, 16, 4),
+            (1, 3, 1),
+            (20, 256, 11),
+        ] {
+            let stack = planes(count, len);
+            let src: Vec<&[f64]> = stack.iter().map(|p| &p[..]).collect();
+            let mut g = vec![f64::NAN; count * count];
+            gram_block(&src, &mut g);
+            for i in 0..count {
+                for j in 0..=i {
+                    assert_eq!(
+                        g[i * count + j].to_bits(),
+                        dot(&stack[i], &stack[j]).to_bits(),
+                        "gram ({i}, {j}) of {count}x{len}"
+                    );
+                }
+            }
+            let coef: Vec<f64> = (0..count * rank)
+                .map(|i| ((i * 37 % 17) as f64 - 8.0) / 3.0)
+                .collect();
+            let mut out = vec![f64::NAN; rank * len];
+            combine_block(&src, &coef, &mut out);
+            for k in 0..rank {
+                for x in 0..len {
+                    let mut want = 0.0;
+                    for (l, p) in stack.iter().enumerate() {
+                        want += coef[l * rank + k] * p[x];
+                    }
+                    assert_eq!(
+                        out[k * len + x].to_bits(),
+                        want.to_bits(),
+                        "direction {k}, pixel {x} of {count}x{len}"
+                    );
+                }
+            }
+        }
+    }
 
     #[test]
     fn directions_within_the_factor_of_the_noise_floor_are_dropped() {
