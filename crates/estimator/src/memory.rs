@@ -283,15 +283,15 @@ fn solver_bytes(d: &Dims) -> u64 {
 /// The evaluation after the final fit: the mask, the solution's weights
 /// (solver units and camera units) and preconditioner, the irradiance
 /// crops of every pattern and their predictions, and one batch of
-/// `relight::predict`'s problem: its planes, spectra, gathered irradiance,
-/// model and scratch pool; the per-pixel residual (`Option<f64>`) and an
+/// `relight::predict`'s problem: its planes, irradiance spectra, gathered
+/// irradiance, model and scratch pool; the per-pixel residual (`Option<f64>`) and an
 /// observation crop.
 fn evaluation_bytes(d: &Dims) -> u64 {
     let (n, k) = (d.n, d.kernels);
     let b = PREDICT_BATCH.min(d.patterns);
     let batch = 3 * F32 * b * n
         + F32 * n
-        + 2 * C32 * b * d.spec
+        + C32 * b * d.spec
         + F32 * k * b * n
         + F32 * b * n
         + d.threads * d.scratch()

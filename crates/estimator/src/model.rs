@@ -275,79 +275,91 @@ impl<T: Real> Problem<T> {
         per.iter().sum::<f64>() / (ng * n) as f64
     }
 
-    /// `out = M ⊙ A(w)` (the masked model, linear in `w`) and its spectra.
+    /// `out = M ⊙ A(w)` (the masked model, linear in `w`) and, where
+    /// `out_hat` is given, its spectra (a prediction needs only the
+    /// images).
     pub fn apply(
         &self,
         k: &Kernels<T>,
         c: &[T],
         w: &[T],
         out: &mut [T],
-        out_hat: &mut [Complex<T>],
+        out_hat: Option<&mut [Complex<T>]>,
     ) {
         let (n, r, ng) = (self.n, self.r, self.ng);
         let spec = self.spec_len();
         let half = T::of(0.5);
-        out.par_chunks_mut(n)
-            .zip(out_hat.par_chunks_mut(spec))
-            .enumerate()
-            .for_each_init(
-                || self.ws(),
-                |s, (l, (o, oh))| {
-                    let el = plane(&self.e, l, n);
-                    let Scratch { ws, a, x, y, t } = &mut **s;
-                    // The spectral kernels' sum is zero beyond their widest
-                    // band (the narrowest of them): neither cleared nor
-                    // transformed there.
-                    let cols = spectral_cols(k);
-                    a[..cols * self.conv.py].fill(Complex::default());
-                    let spectral = |hh: usize| !k.is_impulse(hh) && k.direct[hh].is_none();
-                    // x = W_h ⊙ Ê_l
-                    let weighted = |x: &mut [T], hh: usize| {
-                        for ((xv, &p), &q) in x.iter_mut().zip(plane(w, hh, n)).zip(el) {
-                            *xv = p * q;
-                        }
-                    };
-                    for hh in (0..ng).filter(|&hh| spectral(hh)) {
-                        weighted(x, hh);
-                        self.conv
-                            .forward_mul_add(x, a, &k.gx[hh], &k.gy[hh], &k.band[hh], ws);
-                    }
-                    if cols > 0 {
-                        self.conv.inverse(a, cols, o, ws);
-                    } else {
-                        o.fill(T::zero());
-                    }
-                    for hh in 0..ng {
-                        let Some(g) = &k.direct[hh] else { continue };
-                        weighted(x, hh);
-                        direct::convolve(x, y, self.w, self.h, g, t);
-                        for (v, &c) in o.iter_mut().zip(y.iter()) {
-                            *v += c;
-                        }
-                    }
-                    for v in o.iter_mut() {
-                        *v *= half;
-                    }
-                    // The impulse's `G ∗ (W ⊙ Ê)` is `W ⊙ Ê`: no transform.
-                    for hh in (0..ng).filter(|&hh| k.is_impulse(hh)) {
-                        let wh = plane(w, hh, n);
-                        for ((v, &a), &b) in o.iter_mut().zip(wh).zip(el) {
-                            *v += half * a * b;
-                        }
-                    }
-                    for hh in 0..ng {
-                        let wh = plane(w, hh, n);
-                        let ch = plane(c, hh * r + l, n);
-                        for ((v, &a), &b) in o.iter_mut().zip(wh).zip(ch) {
-                            *v += half * a * b;
-                        }
-                    }
-                    for (v, &m) in o.iter_mut().zip(&self.mask) {
-                        *v *= m;
-                    }
-                    self.conv.forward(o, oh, &mut s.ws);
-                },
-            );
+        let model = |s: &mut Pooled<'_, T>, l: usize, o: &mut [T]| {
+            let el = plane(&self.e, l, n);
+            let Scratch { ws, a, x, y, t } = &mut **s;
+            // The spectral kernels' sum is zero beyond their widest
+            // band (the narrowest of them): neither cleared nor
+            // transformed there.
+            let cols = spectral_cols(k);
+            a[..cols * self.conv.py].fill(Complex::default());
+            let spectral = |hh: usize| !k.is_impulse(hh) && k.direct[hh].is_none();
+            // x = W_h ⊙ Ê_l
+            let weighted = |x: &mut [T], hh: usize| {
+                for ((xv, &p), &q) in x.iter_mut().zip(plane(w, hh, n)).zip(el) {
+                    *xv = p * q;
+                }
+            };
+            for hh in (0..ng).filter(|&hh| spectral(hh)) {
+                weighted(x, hh);
+                self.conv
+                    .forward_mul_add(x, a, &k.gx[hh], &k.gy[hh], &k.band[hh], ws);
+            }
+            if cols > 0 {
+                self.conv.inverse(a, cols, o, ws);
+            } else {
+                o.fill(T::zero());
+            }
+            for hh in 0..ng {
+                let Some(g) = &k.direct[hh] else { continue };
+                weighted(x, hh);
+                direct::convolve(x, y, self.w, self.h, g, t);
+                for (v, &c) in o.iter_mut().zip(y.iter()) {
+                    *v += c;
+                }
+            }
+            for v in o.iter_mut() {
+                *v *= half;
+            }
+            // The impulse's `G ∗ (W ⊙ Ê)` is `W ⊙ Ê`: no transform.
+            for hh in (0..ng).filter(|&hh| k.is_impulse(hh)) {
+                let wh = plane(w, hh, n);
+                for ((v, &a), &b) in o.iter_mut().zip(wh).zip(el) {
+                    *v += half * a * b;
+                }
+            }
+            for hh in 0..ng {
+                let wh = plane(w, hh, n);
+                let ch = plane(c, hh * r + l, n);
+                for ((v, &a), &b) in o.iter_mut().zip(wh).zip(ch) {
+                    *v += half * a * b;
+                }
+            }
+            for (v, &m) in o.iter_mut().zip(&self.mask) {
+                *v *= m;
+            }
+        };
+        match out_hat {
+            Some(out_hat) => out
+                .par_chunks_mut(n)
+                .zip(out_hat.par_chunks_mut(spec))
+                .enumerate()
+                .for_each_init(
+                    || self.ws(),
+                    |s, (l, (o, oh))| {
+                        model(s, l, o);
+                        self.conv.forward(o, oh, &mut s.ws);
+                    },
+                ),
+            None => out
+                .par_chunks_mut(n)
+                .enumerate()
+                .for_each_init(|| self.ws(), |s, (l, o)| model(s, l, o)),
+        }
     }
 
     /// `grad = Aᵀ d` for a masked data-space stack `d` with spectra `d_hat`.
@@ -569,7 +581,7 @@ mod tests {
             let c = p.gathered(&k);
             let mut out = vec![0.0; w * h];
             let mut out_hat = vec![Complex::default(); p.spec_len()];
-            p.apply(&k, &c, &ones, &mut out, &mut out_hat);
+            p.apply(&k, &c, &ones, &mut out, Some(&mut out_hat));
             (out, p.conv.px)
         };
         let ((a, grid_a), (b, grid_b)) = (predict(padded), predict(exact));

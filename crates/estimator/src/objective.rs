@@ -100,7 +100,7 @@ impl<T: Real> Objective<T> {
         let c = p.gathered(&k);
         let mut out = vec![T::zero(); p.r * p.n];
         let mut out_hat = vec![Complex::default(); p.r * p.spec_len()];
-        p.apply(&k, &c, w, &mut out, &mut out_hat);
+        p.apply(&k, &c, w, &mut out, Some(&mut out_hat));
         out
     }
 
@@ -120,7 +120,7 @@ impl<T: Real> Objective<T> {
         let c = p.gathered(&k);
         let mut aw = vec![T::zero(); p.r * p.n];
         let mut aw_hat = vec![Complex::default(); p.r * p.spec_len()];
-        p.apply(&k, &c, w, &mut aw, &mut aw_hat);
+        p.apply(&k, &c, w, &mut aw, Some(&mut aw_hat));
         let mut d = vec![T::zero(); p.r * p.n];
         let mut d_hat = vec![Complex::default(); p.r * p.spec_len()];
         p.residual_from(&aw, &aw_hat, &mut d, &mut d_hat, &p.target_spectra());

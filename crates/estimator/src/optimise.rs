@@ -449,7 +449,7 @@ impl<'a, T: Real> Solver<'a, T> {
         let (mut aw, mut aw_hat) = std::mem::take(&mut self.step_model);
         aw.resize(r * n, T::zero());
         aw_hat.resize(r * spec, Complex::default());
-        self.p.apply(&kern, &c, &self.w, &mut aw, &mut aw_hat);
+        self.p.apply(&kern, &c, &self.w, &mut aw, Some(&mut aw_hat));
         let mut d = std::mem::take(&mut self.spare.d);
         let mut d_hat = std::mem::take(&mut self.spare.d_hat);
         d.resize(r * n, T::zero());
@@ -584,7 +584,8 @@ impl<'a, T: Real> Solver<'a, T> {
         };
         // `apply` overwrites both.
         let (mut q, mut q_hat) = std::mem::take(&mut self.step_model);
-        self.p.apply(&self.kern, &self.c, &p, &mut q, &mut q_hat);
+        self.p
+            .apply(&self.kern, &self.c, &p, &mut q, Some(&mut q_hat));
         let gp = -dot(&res, &p);
         let curv = dot(&q, &q) + self.prior.quad(&p, ng, self.p.w, self.p.h);
         let descends = !(gp.is_nan() || curv.is_nan() || gp >= 0.0 || curv <= 0.0);

@@ -133,7 +133,7 @@ pub(crate) fn predict<T: Real>(
     let bound = WidthBound::full(smax, width, height);
     let mut out = Vec::with_capacity(lights.len());
     // Reused from batch to batch: every plane is written whole.
-    let (mut c, mut l, mut l_hat) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut c, mut l) = (Vec::new(), Vec::new());
     for batch in lights.chunks(BATCH) {
         let e: Vec<T> = batch.iter().flat_map(|v| v.iter().copied()).collect();
         let zeros = vec![T::zero(); e.len()];
@@ -142,8 +142,7 @@ pub(crate) fn predict<T: Real>(
         let k = p.kernels(sigmas);
         p.gathered_into(&k, &mut c);
         l.resize(p.r * n, T::zero());
-        l_hat.resize(p.r * p.spec_len(), Default::default());
-        p.apply(&k, &c, w, &mut l, &mut l_hat);
+        p.apply(&k, &c, w, &mut l, None);
         out.extend(l.chunks(n).map(|c| c.to_vec()));
     }
     out
