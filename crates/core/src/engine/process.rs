@@ -862,6 +862,13 @@ pub struct HeldOutStage {
     seconds: f64,
 }
 
+impl HeldOutStage {
+    /// The fit's wall time (its images' reading not counted).
+    pub fn seconds(&self) -> f64 {
+        self.seconds
+    }
+}
+
 /// The held-out patterns of an estimate with `params`: positions in
 /// [`fitted_patterns`].
 fn held_out_positions(params: &EstimatorParams) -> Vec<usize> {
