@@ -373,25 +373,29 @@ impl<T: Real> Problem<T> {
                 g.fill(T::zero());
                 let Scratch { ws, x, t, .. } = &mut **s;
                 for l in 0..r {
-                    if k.is_impulse(hh) {
-                        x.copy_from_slice(plane(d, l, n));
-                    } else if let Some(g) = &k.direct[hh] {
-                        direct::convolve(plane(d, l, n), x, self.w, self.h, g, t);
-                    } else {
-                        self.conv.inverse_mul(
-                            plane(d_hat, l, spec),
-                            &k.gx[hh],
-                            &k.gy[hh],
-                            &k.band[hh],
-                            x,
-                            ws,
-                        );
-                    }
-                    let el = plane(&self.e, l, n);
                     let dl = plane(d, l, n);
+                    // The impulse's `G ∗ D` is `D` itself.
+                    let blurred: &[T] = if k.is_impulse(hh) {
+                        dl
+                    } else {
+                        if let Some(g) = &k.direct[hh] {
+                            direct::convolve(dl, x, self.w, self.h, g, t);
+                        } else {
+                            self.conv.inverse_mul(
+                                plane(d_hat, l, spec),
+                                &k.gx[hh],
+                                &k.gy[hh],
+                                &k.band[hh],
+                                x,
+                                ws,
+                            );
+                        }
+                        x
+                    };
+                    let el = plane(&self.e, l, n);
                     let ch = plane(c, hh * r + l, n);
                     for ((((gv, &ev), &xv), &dv), &cv) in
-                        g.iter_mut().zip(el).zip(x.iter()).zip(dl).zip(ch)
+                        g.iter_mut().zip(el).zip(blurred).zip(dl).zip(ch)
                     {
                         *gv += half * (ev * xv + dv * cv);
                     }
