@@ -301,9 +301,9 @@ fn combine(stack: &[Vec<f64>], vecs: &[f64], rank: usize, scale: f64, n: usize) 
 }
 
 /// One block of [`combine`]: `out[k·len + x] = Σ_l coef[l·rank + k] ·
-/// src[l][x]` (`src`: every pattern's `len` pixels of the block), each sum
-/// taken over `l` in order from zero, so the result is the same whichever
-/// path below computed it.
+/// src[l][x]` (`src`: every pattern's `len` pixels of the block; `out`
+/// zeros), each sum taken over `l` in order from zero, so the result is the
+/// same whichever path below computed it.
 fn combine_block(src: &[&[f64]], coef: &[f64], out: &mut [f64]) {
     let tiles = Tiles::of(src, coef, out);
     // The sums are independent across directions and pixels: a tile of
@@ -318,11 +318,6 @@ fn combine_block(src: &[&[f64]], coef: &[f64], out: &mut [f64]) {
             unsafe { combine_avx512(&tiles, src, coef, out) };
             return tiles.rest(src, coef, out, Tiles::AVX512);
         }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2, checked just above.
-            unsafe { combine_avx2(&tiles, src, coef, out) };
-            return tiles.rest(src, coef, out, Tiles::AVX2);
-        }
     }
     tiles.rest(src, coef, out, (usize::MAX, usize::MAX));
 }
@@ -334,11 +329,9 @@ struct Tiles {
 }
 
 impl Tiles {
-    /// Directions by pixels of a tile: 16 or 8 accumulators of 8 or 4 f64.
+    /// Directions by pixels of a tile: 16 accumulators of 8 f64.
     #[cfg(target_arch = "x86_64")]
     const AVX512: (usize, usize) = (8, 16);
-    #[cfg(target_arch = "x86_64")]
-    const AVX2: (usize, usize) = (4, 8);
 
     fn of(src: &[&[f64]], coef: &[f64], out: &[f64]) -> Tiles {
         let rank = coef.len() / src.len().max(1);
@@ -354,18 +347,19 @@ impl Tiles {
         (cover(self.rank, kt), cover(self.len, xt))
     }
 
-    /// The sums whole `tile`s leave, one at a time.
+    /// The sums whole `tile`s leave (all of them where there are none),
+    /// pattern by pattern into `out`'s zeros, each pattern's share added
+    /// to every one of those sums before the next pattern's.
     fn rest(&self, src: &[&[f64]], coef: &[f64], out: &mut [f64], tile: (usize, usize)) {
         let (rank, len) = (self.rank, self.len);
         let (kw, xw) = self.whole(tile);
-        for k in 0..rank {
-            let pixels = if k < kw { xw..len } else { 0..len };
-            for x in pixels {
-                let mut a = 0.0;
-                for (l, s) in src.iter().enumerate() {
-                    a += coef[l * rank + k] * s[x];
+        for (l, s) in src.iter().enumerate() {
+            for (k, dst) in out.chunks_mut(len).enumerate() {
+                let pixels = if k < kw { xw..len } else { 0..len };
+                let c = coef[l * rank + k];
+                for (o, &v) in dst[pixels.clone()].iter_mut().zip(&s[pixels]) {
+                    *o += c * v;
                 }
-                out[k * len + x] = a;
             }
         }
     }
@@ -404,45 +398,6 @@ unsafe fn combine_avx512(tiles: &Tiles, src: &[&[f64]], coef: &[f64], out: &mut 
                 unsafe {
                     _mm512_storeu_pd(o.as_mut_ptr(), lo[t]);
                     _mm512_storeu_pd(o.as_mut_ptr().add(8), hi[t]);
-                }
-            }
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn combine_avx2(tiles: &Tiles, src: &[&[f64]], coef: &[f64], out: &mut [f64]) {
-    use std::arch::x86_64::*;
-    const KT: usize = Tiles::AVX2.0;
-    let (rank, len) = (tiles.rank, tiles.len);
-    let (kw, xw) = tiles.whole(Tiles::AVX2);
-    for k0 in (0..kw).step_by(KT) {
-        for x0 in (0..xw).step_by(8) {
-            let mut lo = [_mm256_setzero_pd(); KT];
-            let mut hi = [_mm256_setzero_pd(); KT];
-            for (l, s) in src.iter().enumerate() {
-                let v = &s[x0..x0 + 8];
-                let c = &coef[l * rank + k0..l * rank + k0 + KT];
-                // SAFETY: `v` holds 8 f64.
-                let (v0, v1) = unsafe {
-                    (
-                        _mm256_loadu_pd(v.as_ptr()),
-                        _mm256_loadu_pd(v.as_ptr().add(4)),
-                    )
-                };
-                for t in 0..KT {
-                    let ct = _mm256_set1_pd(c[t]);
-                    lo[t] = _mm256_add_pd(lo[t], _mm256_mul_pd(ct, v0));
-                    hi[t] = _mm256_add_pd(hi[t], _mm256_mul_pd(ct, v1));
-                }
-            }
-            for t in 0..KT {
-                let o = &mut out[(k0 + t) * len + x0..(k0 + t) * len + x0 + 8];
-                // SAFETY: `o` holds 8 f64.
-                unsafe {
-                    _mm256_storeu_pd(o.as_mut_ptr(), lo[t]);
-                    _mm256_storeu_pd(o.as_mut_ptr().add(4), hi[t]);
                 }
             }
         }
@@ -544,8 +499,8 @@ mod tests {
 
     #[test]
     fn the_gram_and_the_virtual_patterns_are_the_plain_sums_to_the_bit() {
-        // Counts and lengths around the tiles (4 and 8 directions, 8 and
-        // 16 pixels) and the lane groups of `dot`.
+        // Counts and lengths around the tiles (8 directions by 16 pixels,
+        // four pairs) and the lane groups of `dot`.
         for (count, len, rank) in [
             (13, 512, 13),
             (9, 37, 5),
@@ -569,8 +524,20 @@ mod tests {
             let coef: Vec<f64> = (0..count * rank)
                 .map(|i| ((i * 37 % 17) as f64 - 8.0) / 3.0)
                 .collect();
-            let mut out = vec![f64::NAN; rank * len];
+            let mut out = vec![0.0; rank * len];
             combine_block(&src, &coef, &mut out);
+            // And the path of a CPU without AVX-512F.
+            let mut portable = vec![0.0; rank * len];
+            Tiles::of(&src, &coef, &portable).rest(
+                &src,
+                &coef,
+                &mut portable,
+                (usize::MAX, usize::MAX),
+            );
+            assert!(out
+                .iter()
+                .zip(&portable)
+                .all(|(a, b)| a.to_bits() == b.to_bits()));
             for k in 0..rank {
                 for x in 0..len {
                     let mut want = 0.0;
