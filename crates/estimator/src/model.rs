@@ -286,63 +286,7 @@ impl<T: Real> Problem<T> {
         out: &mut [T],
         out_hat: Option<&mut [Complex<T>]>,
     ) {
-        let (n, r, ng) = (self.n, self.r, self.ng);
-        let spec = self.spec_len();
-        let half = T::of(0.5);
-        let model = |s: &mut Pooled<'_, T>, l: usize, o: &mut [T]| {
-            let el = plane(&self.e, l, n);
-            let Scratch { ws, a, x, y, t } = &mut **s;
-            // The spectral kernels' sum is zero beyond their widest
-            // band (the narrowest of them): neither cleared nor
-            // transformed there.
-            let cols = spectral_cols(k);
-            a[..cols * self.conv.py].fill(Complex::default());
-            let spectral = |hh: usize| !k.is_impulse(hh) && k.direct[hh].is_none();
-            // x = W_h ⊙ Ê_l
-            let weighted = |x: &mut [T], hh: usize| {
-                for ((xv, &p), &q) in x.iter_mut().zip(plane(w, hh, n)).zip(el) {
-                    *xv = p * q;
-                }
-            };
-            for hh in (0..ng).filter(|&hh| spectral(hh)) {
-                weighted(x, hh);
-                self.conv
-                    .forward_mul_add(x, a, &k.gx[hh], &k.gy[hh], &k.band[hh], ws);
-            }
-            if cols > 0 {
-                self.conv.inverse(a, cols, o, ws);
-            } else {
-                o.fill(T::zero());
-            }
-            for hh in 0..ng {
-                let Some(g) = &k.direct[hh] else { continue };
-                weighted(x, hh);
-                direct::convolve(x, y, self.w, self.h, g, t);
-                for (v, &c) in o.iter_mut().zip(y.iter()) {
-                    *v += c;
-                }
-            }
-            for v in o.iter_mut() {
-                *v *= half;
-            }
-            // The impulse's `G ∗ (W ⊙ Ê)` is `W ⊙ Ê`: no transform.
-            for hh in (0..ng).filter(|&hh| k.is_impulse(hh)) {
-                let wh = plane(w, hh, n);
-                for ((v, &a), &b) in o.iter_mut().zip(wh).zip(el) {
-                    *v += half * a * b;
-                }
-            }
-            for hh in 0..ng {
-                let wh = plane(w, hh, n);
-                let ch = plane(c, hh * r + l, n);
-                for ((v, &a), &b) in o.iter_mut().zip(wh).zip(ch) {
-                    *v += half * a * b;
-                }
-            }
-            for (v, &m) in o.iter_mut().zip(&self.mask) {
-                *v *= m;
-            }
-        };
+        let (n, spec) = (self.n, self.spec_len());
         match out_hat {
             Some(out_hat) => out
                 .par_chunks_mut(n)
@@ -351,14 +295,79 @@ impl<T: Real> Problem<T> {
                 .for_each_init(
                     || self.ws(),
                     |s, (l, (o, oh))| {
-                        model(s, l, o);
+                        self.model_of(k, c, w, l, s, o);
                         self.conv.forward(o, oh, &mut s.ws);
                     },
                 ),
             None => out
                 .par_chunks_mut(n)
                 .enumerate()
-                .for_each_init(|| self.ws(), |s, (l, o)| model(s, l, o)),
+                .for_each_init(|| self.ws(), |s, (l, o)| self.model_of(k, c, w, l, s, o)),
+        }
+    }
+
+    /// Pattern `l`'s plane of [`Self::apply`] into `o`, on scratch `s`.
+    fn model_of(
+        &self,
+        k: &Kernels<T>,
+        c: &[T],
+        w: &[T],
+        l: usize,
+        s: &mut Scratch<T>,
+        o: &mut [T],
+    ) {
+        let (n, r, ng) = (self.n, self.r, self.ng);
+        let half = T::of(0.5);
+        let el = plane(&self.e, l, n);
+        let Scratch { ws, a, x, y, t } = s;
+        // The spectral kernels' sum is zero beyond their widest band (the
+        // narrowest of them): neither cleared nor transformed there.
+        let cols = spectral_cols(k);
+        a[..cols * self.conv.py].fill(Complex::default());
+        let spectral = |hh: usize| !k.is_impulse(hh) && k.direct[hh].is_none();
+        // x = W_h ⊙ Ê_l
+        let weighted = |x: &mut [T], hh: usize| {
+            for ((xv, &p), &q) in x.iter_mut().zip(plane(w, hh, n)).zip(el) {
+                *xv = p * q;
+            }
+        };
+        for hh in (0..ng).filter(|&hh| spectral(hh)) {
+            weighted(x, hh);
+            self.conv
+                .forward_mul_add(x, a, &k.gx[hh], &k.gy[hh], &k.band[hh], ws);
+        }
+        if cols > 0 {
+            self.conv.inverse(a, cols, o, ws);
+        } else {
+            o.fill(T::zero());
+        }
+        for hh in 0..ng {
+            let Some(g) = &k.direct[hh] else { continue };
+            weighted(x, hh);
+            direct::convolve(x, y, self.w, self.h, g, t);
+            for (v, &c) in o.iter_mut().zip(y.iter()) {
+                *v += c;
+            }
+        }
+        for v in o.iter_mut() {
+            *v *= half;
+        }
+        // The impulse's `G ∗ (W ⊙ Ê)` is `W ⊙ Ê`: no transform.
+        for hh in (0..ng).filter(|&hh| k.is_impulse(hh)) {
+            let wh = plane(w, hh, n);
+            for ((v, &a), &b) in o.iter_mut().zip(wh).zip(el) {
+                *v += half * a * b;
+            }
+        }
+        for hh in 0..ng {
+            let wh = plane(w, hh, n);
+            let ch = plane(c, hh * r + l, n);
+            for ((v, &a), &b) in o.iter_mut().zip(wh).zip(ch) {
+                *v += half * a * b;
+            }
+        }
+        for (v, &m) in o.iter_mut().zip(&self.mask) {
+            *v *= m;
         }
     }
 
