@@ -32,13 +32,11 @@ fn main() -> Result<()> {
         Session::open(dir).with_context(|| format!("opening session {}", dir.display()))
     };
     let (reference, material) = (open(reference)?, open(material)?);
-    let stored = material.dir().join(process::SUMMARY_FILE);
-    let summary: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(&stored).with_context(|| format!("reading {}", stored.display()))?,
-    )
-    .with_context(|| format!("parsing {}", stored.display()))?;
+    let summary: serde_json::Value = material
+        .read_json(process::SUMMARY_FILE)
+        .context("the material session's stored estimate")?;
     let params: EstimatorParams = serde_json::from_value(summary["settings"].clone())
-        .with_context(|| format!("the settings in {}", stored.display()))?;
+        .with_context(|| format!("the settings in {}", process::SUMMARY_FILE))?;
     let started = Instant::now();
     let first = process::fit_held_out(&reference, &material, &params, None, &mut |_| ())?;
     let held_out_seconds = first.as_ref().map(|f| f.seconds());

@@ -21,13 +21,11 @@ pub fn convolve<T: Real>(x: &[T], out: &mut [T], w: usize, h: usize, g: &[T], t:
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
-            if let (Some(x), Some(g)) = (as_f32(x), as_f32(g)) {
-                let (out, t) = (as_f32_mut(out), as_f32_mut(t));
-                if let (Some(out), Some(t)) = (out, t) {
-                    // SAFETY: the CPU supports AVX-512F, checked just above.
-                    unsafe { avx512::convolve(x, out, w, h, g, t) };
-                    return;
-                }
+            let f32s = (as_f32(x), as_f32(g), as_f32_mut(out), as_f32_mut(t));
+            if let (Some(x), Some(g), Some(out), Some(t)) = f32s {
+                // SAFETY: the CPU supports AVX-512F, checked just above.
+                unsafe { avx512::convolve(x, out, w, h, g, t) };
+                return;
             }
         }
         if std::arch::is_x86_feature_detected!("avx2") {

@@ -284,8 +284,8 @@ fn solver_bytes(d: &Dims) -> u64 {
 /// (solver units and camera units) and preconditioner, the irradiance
 /// crops of every pattern and their predictions, and one batch of
 /// `relight::predict`'s problem: its planes, irradiance spectra, gathered
-/// irradiance, model and scratch pool; the per-pixel residual (`Option<f64>`) and an
-/// observation crop.
+/// irradiance, model and scratch pool; the per-pixel residual
+/// (`Option<f64>`) and an observation crop.
 fn evaluation_bytes(d: &Dims) -> u64 {
     let (n, k) = (d.n, d.kernels);
     let b = PREDICT_BATCH.min(d.patterns);
