@@ -76,6 +76,10 @@ pub struct EstimatorArgs {
     /// Cap on outer iterations of each fit.
     #[arg(long, default_value_t = EstimatorConfig::default().max_outer_iterations)]
     pub max_outer: usize,
+    /// Fit again on every pattern after the held-out check (the estimator's
+    /// `refit_with_held_out`; off by default, as in a scan).
+    #[arg(long)]
+    pub refit_with_held_out: bool,
     /// Print the convergence trace.
     #[arg(long)]
     pub trace: bool,
@@ -246,6 +250,7 @@ fn estimator_config(a: &EstimatorArgs) -> EstimatorConfig {
         },
         target_rel_residual: a.target,
         max_outer_iterations: a.max_outer,
+        refit_with_held_out: a.refit_with_held_out,
         priors: Priors {
             ridge: a.ridge,
             spatial: a.spatial_prior,
@@ -297,29 +302,34 @@ fn print_trace(estimates: &[estimator::Estimate]) {
     }
 }
 
-/// Seconds of the held-out fits, and until every final fit reached a
-/// relative residual of 1e-3 (held-out fits included), if all did.
+/// Seconds of the held-out fits, and until every delivered fit (the refit
+/// where there is one, after its held-out fit) reached a relative residual
+/// of 1e-3, if all did.
 fn stage_seconds(estimates: &[estimator::Estimate]) -> (f64, Option<f64>) {
-    let heldout_time: f64 = estimates
-        .iter()
-        .map(|e| {
-            e.trace
-                .iter()
-                .filter(|t| t.stage == estimator::Stage::HeldOut)
-                .map(|t| t.seconds)
-                .fold(0.0, f64::max)
-        })
-        .sum();
+    let held_out = |e: &estimator::Estimate| {
+        e.trace
+            .iter()
+            .filter(|t| t.stage == estimator::Stage::HeldOut)
+            .map(|t| t.seconds)
+            .fold(0.0, f64::max)
+    };
+    let heldout_time: f64 = estimates.iter().map(held_out).sum();
     let to_target = estimates
         .iter()
         .map(|e| {
+            let last = e.trace.last()?.stage;
+            let before = if last == estimator::Stage::Final {
+                held_out(e)
+            } else {
+                0.0
+            };
             e.trace
                 .iter()
-                .find(|t| t.stage == estimator::Stage::Final && t.rel_residual <= 1e-3)
-                .map(|t| t.seconds)
+                .find(|t| t.stage == last && t.rel_residual <= 1e-3)
+                .map(|t| before + t.seconds)
         })
         .collect::<Option<Vec<f64>>>()
-        .map(|v| v.iter().sum::<f64>() + heldout_time);
+        .map(|v| v.iter().sum::<f64>());
     (heldout_time, to_target)
 }
 

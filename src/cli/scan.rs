@@ -334,7 +334,7 @@ fn metering_message(p: &Value) -> String {
 fn estimation_message(p: &Value) -> String {
     let stage = match p["stage"].as_str() {
         Some("held_out") => "held-out fit",
-        Some("final") => "final fit",
+        Some("final") => "refit",
         _ => "fit",
     };
     format!(

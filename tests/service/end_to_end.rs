@@ -221,7 +221,12 @@ async fn reference_and_scan_over_http_match_the_simulation_and_replay_identicall
         .filter(|(e, _)| e == "estimation")
         .map(|(_, v)| v["stage"].as_str().unwrap())
         .collect();
-    assert!(stages.first() == Some(&"held_out") && stages.last() == Some(&"final"));
+    // The held-out fit is the estimate (no refit by default): every
+    // iteration reported is its own.
+    assert!(
+        !stages.is_empty() && stages.iter().all(|s| *s == "held_out"),
+        "{stages:?}"
+    );
     let after = end["result"]["seconds_after_last_frame"].as_f64().unwrap();
     assert!(after > 0.0 && after.is_finite(), "{after}");
 

@@ -130,7 +130,7 @@ async fn the_estimators_last_iteration_is_left_on_the_terminal() {
     assert!(ok, "{stdout}\n{stderr}");
     assert!(
         stderr.contains(
-            "estimation: iteration 3 of at most 40, channel Y (1/1), final fit: \
+            "estimation: iteration 3 of at most 40, channel Y (1/1), refit: \
              objective 1.2500e2, residual 1.25 %"
         ),
         "{stderr}"

@@ -323,6 +323,10 @@ pub struct EstimatorConfig {
     /// Stop once an outer iteration lowers the objective by less than this
     /// fraction.
     pub min_progress: f64,
+    /// After the held-out check, fit again on every pattern (the paper's
+    /// use of all of them); off, the estimate is the held-out fit, which
+    /// the check then measures.
+    pub refit_with_held_out: bool,
     /// The most memory one estimate may use, MiB: a scan, re-estimate or
     /// resume whose estimate is predicted to need more is refused before it
     /// captures or claims anything. Unset: 80 % of the machine's physical
@@ -347,6 +351,7 @@ impl Default for EstimatorConfig {
             max_outer_iterations: lib.max_outer_iterations,
             target_rel_residual: lib.target_rel_residual,
             min_progress: lib.min_progress,
+            refit_with_held_out: lib.refit_with_held_out,
             memory_limit_mib: None,
         }
     }

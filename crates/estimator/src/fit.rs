@@ -1,9 +1,9 @@
 //! The whole estimation of one channel: validation, held-out fit and check,
-//! final fit on all patterns (warm-started), evaluation on the ROI.
+//! where asked a refit on all patterns (warm-started), evaluation on the ROI.
 
 use super::gaussian::WidthBound;
 use super::memory::{pattern_space_peak_bytes, peak_bytes, FitShape};
-use super::optimise::{Settings, Solution, Solver};
+use super::optimise::{Settings, Solution, Solver, StopReason};
 use super::precond::Precond;
 use super::prepare::{mask_of, prepare};
 use super::relight::predict;
@@ -53,10 +53,11 @@ pub fn estimate_observed(
     final_fit(data, roi, cfg, first.transpose()?, observe)
 }
 
-/// The first of an estimate's two fits, the one without the held-out
-/// patterns ([`EstimatorConfig::heldout`]), made before those patterns
-/// exist: a scan that captures them last fits the rest while it captures
-/// them, and [`finish_estimate`] then does what is left once they arrive.
+/// The fit without the held-out patterns ([`EstimatorConfig::heldout`]),
+/// made before those patterns exist: the estimate itself, or the start of
+/// a refit ([`EstimatorConfig::refit_with_held_out`]). A scan that captures
+/// them last fits the rest while it captures them, and [`finish_estimate`]
+/// then does what is left once they arrive.
 /// `fit_held_out` and then `finish_estimate` give what [`estimate_observed`]
 /// gives on the same data, bit for bit.
 pub struct HeldOutFit {
@@ -65,11 +66,37 @@ pub struct HeldOutFit {
     roi: Rect,
     cfg: EstimatorConfig,
     bound: WidthBound,
-    end: Start,
+    /// Weights in camera units (fit region), widths and preconditioner
+    /// where the fit ended: the estimate, or the refit's start.
+    w: Vec<f32>,
+    sigmas: Vec<f64>,
+    precond: Precond<f32>,
+    done: Done,
     trace: Vec<TracePoint>,
-    /// [`HeldOutCheck::fit_rel_residual`], computed with the patterns it
-    /// is of (after the last frame only the held-out ones are predicted).
-    fit_rel_residual: f64,
+    /// [`HeldOutCheck::fit_rel_residual`] where a refit follows, computed
+    /// with the patterns it is of. Without a refit the evaluation of every
+    /// pattern after the last frame gives it.
+    fit_rel_residual: Option<f64>,
+}
+
+/// How a fit ended, as the estimate reports it.
+#[derive(Clone, Copy, Debug)]
+struct Done {
+    iterations: usize,
+    weight_steps: usize,
+    stop: StopReason,
+    rank: usize,
+}
+
+impl Done {
+    fn of(sol: &Solution<f32>, rank: usize) -> Done {
+        Done {
+            iterations: sol.iterations,
+            weight_steps: sol.weight_steps,
+            stop: sol.stop,
+            rank,
+        }
+    }
 }
 
 /// The fit without the held-out patterns, from `used`: the patterns of a
@@ -115,8 +142,8 @@ pub fn fit_held_out(
     held_out_fit(used, &all, patterns, roi, cfg, observe)
 }
 
-/// The rest of the estimate `first` began: the held-out check and the
-/// final fit on all of `data`'s patterns, which must be the list `first`
+/// The rest of the estimate `first` began: the held-out check, any refit
+/// and the evaluation on all of `data`'s patterns, which must be the list `first`
 /// was made for (the held-out patterns now included), with the same `roi`
 /// and settings.
 pub fn finish_estimate(
@@ -155,7 +182,7 @@ impl std::fmt::Debug for HeldOutFit {
         f.debug_struct("HeldOutFit")
             .field("patterns", &self.patterns)
             .field("roi", &self.roi)
-            .field("sigmas", &self.end.sigmas)
+            .field("sigmas", &self.sigmas)
             .field("trace_points", &self.trace.len())
             .finish_non_exhaustive()
     }
@@ -199,7 +226,7 @@ fn held_out_fit(
     let mut bound = first_bound(cfg, roi, fit);
     let mut trace = Vec::new();
     let _s = tracing::info_span!("heldout_fit", patterns = used.len()).entered();
-    let (w, sol, _) = run_fit_bounded(
+    let (w, sol, rank) = run_fit_bounded(
         data,
         (used, patterns),
         fit,
@@ -213,28 +240,29 @@ fn held_out_fit(
         Stage::HeldOut,
         (&mut trace, observe),
     )?;
-    let mask = mask_of(data, fit);
-    let roi_in_fit = Rect::new(roi.x - fit.x, roi.y - fit.y, roi.width, roi.height);
-    let fitted = evaluate(data, used, fit, roi_in_fit, &mask, &w, &sol.sigmas);
+    let fit_rel_residual = cfg.refit_with_held_out.then(|| {
+        let mask = mask_of(data, fit);
+        let roi_in_fit = Rect::new(roi.x - fit.x, roi.y - fit.y, roi.width, roi.height);
+        pooled(&evaluate(data, used, fit, roi_in_fit, &mask, &w, &sol.sigmas).energies)
+    });
     Ok(HeldOutFit {
         patterns,
         roi,
         cfg: cfg.clone(),
-        fit_rel_residual: pooled(&fitted.energies),
+        fit_rel_residual,
         bound,
-        // The final fit starts where this one ended, with its
-        // preconditioner.
-        end: Start {
-            sigmas: sol.sigmas,
-            w: Some(w),
-            precond: Some(sol.precond),
-        },
+        w,
+        done: Done::of(&sol, rank),
+        sigmas: sol.sigmas,
+        precond: sol.precond,
         trace,
     })
 }
 
-/// The held-out check of `first` (if any) and the final fit on all of
-/// `data` (validated), from where `first` ended.
+/// The estimate from `first`, the held-out fit (if any), on all of `data`
+/// (validated): its held-out check, then the held-out fit itself or, where
+/// [`EstimatorConfig::refit_with_held_out`] asks, a refit on every pattern
+/// from where it ended. Without `first`, one fit on every pattern.
 fn final_fit(
     data: &ChannelData,
     roi: Rect,
@@ -249,20 +277,28 @@ fn final_fit(
     let mask = mask_of(data, fit);
     let roi_in_fit = Rect::new(roi.x - fit.x, roi.y - fit.y, roi.width, roi.height);
     let all: Vec<usize> = (0..nl).collect();
+    let evaluate_all =
+        |w: &[f32], sigmas: &[f64]| evaluate(data, &all, fit, roi_in_fit, &mask, w, sigmas);
     let (mut bound, start, mut trace, heldout) = match first {
+        Some(first) if !cfg.refit_with_held_out => {
+            let evaluation = evaluate_all(&first.w, &first.sigmas);
+            let held = cfg.heldout.indices(nl);
+            return Ok(as_estimate(first, evaluation, held).estimate(roi, fit, roi_in_fit, cfg));
+        }
         Some(first) => {
             let held = cfg.heldout.indices(nl);
-            let w = first.end.w.as_deref().unwrap_or(&[]);
-            let sigmas = &first.end.sigmas;
-            let per = evaluate(data, &held, fit, roi_in_fit, &mask, w, sigmas).energies;
-            let check = HeldOutCheck {
-                indices: held,
-                rel_rmse: pooled(&per),
-                per_pattern: per.iter().map(|p| p.rel()).collect(),
-                fit_rel_residual: first.fit_rel_residual,
+            let per =
+                evaluate(data, &held, fit, roi_in_fit, &mask, &first.w, &first.sigmas).energies;
+            // Made with these settings (`finish_estimate` checks), so with
+            // its own residual.
+            let fitted = first.fit_rel_residual.unwrap_or(f64::NAN);
+            let check = held_out_check(held, &per, fitted);
+            let from = Start {
+                sigmas: first.sigmas,
+                w: Some(first.w),
+                precond: Some(first.precond),
             };
-            tracing::info!(rel_rmse = check.rel_rmse, "held-out check");
-            (first.bound, first.end, first.trace, Some(check))
+            (first.bound, from, first.trace, Some(check))
         }
         None => {
             let sigmas = initial_widths(cfg, roi);
@@ -286,33 +322,87 @@ fn final_fit(
         Stage::Final,
         (&mut trace, observe),
     )?;
-    let final_fit = evaluate(data, &all, fit, roi_in_fit, &mask, &w, &sol.sigmas);
-    let per = &final_fit.energies;
-    let n = fit.width * fit.height;
-    let report = |h: usize| {
-        let plane = &w[h * n..(h + 1) * n];
-        Plane::from_fn(roi.width, roi.height, |x, y| {
-            plane[(y + roi_in_fit.y) * fit.width + x + roi_in_fit.x]
-        })
-    };
-    let weights = (0..cfg.gaussians).map(report).collect();
-    let surface = cfg.surface_reflection.then(|| report(cfg.gaussians));
-    Ok(Estimate {
-        roi,
-        fit_rect: fit,
-        sigmas_px: sol.sigmas[..cfg.gaussians].to_vec(),
-        weights,
-        surface,
-        rel_residual: pooled(per),
-        per_pattern_rel_residual: per.iter().map(|p| p.rel()).collect(),
-        residual: final_fit.residual_map(),
+    let delivered = Delivered {
+        evaluation: evaluate_all(&w, &sol.sigmas),
+        done: Done::of(&sol, rank),
+        w,
+        sigmas: sol.sigmas,
         heldout,
         trace,
-        iterations: sol.iterations,
-        weight_steps: sol.weight_steps,
-        stop: sol.stop,
-        pattern_rank: rank,
-    })
+    };
+    Ok(delivered.estimate(roi, fit, roi_in_fit, cfg))
+}
+
+/// The held-out fit delivered as the estimate: its evaluation on every
+/// pattern gives the estimate's residual, the held-out check (the patterns
+/// `held`) and the fit's own residual (the others).
+fn as_estimate(first: HeldOutFit, evaluation: Evaluation, held: Vec<usize>) -> Delivered {
+    let energies = |keep: bool| -> Vec<Energy> {
+        let e = &evaluation.energies;
+        (0..e.len())
+            .filter(|i| held.contains(i) == keep)
+            .map(|i| e[i])
+            .collect()
+    };
+    let (unseen, fitted) = (energies(true), energies(false));
+    Delivered {
+        heldout: Some(held_out_check(held, &unseen, pooled(&fitted))),
+        w: first.w,
+        sigmas: first.sigmas,
+        evaluation,
+        trace: first.trace,
+        done: first.done,
+    }
+}
+
+fn held_out_check(indices: Vec<usize>, per: &[Energy], fit_rel_residual: f64) -> HeldOutCheck {
+    let check = HeldOutCheck {
+        indices,
+        rel_rmse: pooled(per),
+        per_pattern: per.iter().map(|p| p.rel()).collect(),
+        fit_rel_residual,
+    };
+    tracing::info!(rel_rmse = check.rel_rmse, "held-out check");
+    check
+}
+
+/// The fit an estimate reports, with its evaluation on every pattern.
+struct Delivered {
+    w: Vec<f32>,
+    sigmas: Vec<f64>,
+    evaluation: Evaluation,
+    heldout: Option<HeldOutCheck>,
+    trace: Vec<TracePoint>,
+    done: Done,
+}
+
+impl Delivered {
+    fn estimate(self, roi: Rect, fit: Rect, roi_in_fit: Rect, cfg: &EstimatorConfig) -> Estimate {
+        let per = &self.evaluation.energies;
+        let n = fit.width * fit.height;
+        let report = |h: usize| {
+            let plane = &self.w[h * n..(h + 1) * n];
+            Plane::from_fn(roi.width, roi.height, |x, y| {
+                plane[(y + roi_in_fit.y) * fit.width + x + roi_in_fit.x]
+            })
+        };
+        Estimate {
+            roi,
+            fit_rect: fit,
+            sigmas_px: self.sigmas[..cfg.gaussians].to_vec(),
+            weights: (0..cfg.gaussians).map(report).collect(),
+            surface: cfg.surface_reflection.then(|| report(cfg.gaussians)),
+            rel_residual: pooled(per),
+            per_pattern_rel_residual: per.iter().map(|p| p.rel()).collect(),
+            residual: self.evaluation.residual_map(),
+            heldout: self.heldout,
+            trace: self.trace,
+            iterations: self.done.iterations,
+            weight_steps: self.done.weight_steps,
+            stop: self.done.stop,
+            pattern_rank: self.done.rank,
+        }
+    }
 }
 
 /// Estimates every channel independently (its own weights and widths),

@@ -140,6 +140,15 @@ pub struct EstimatorConfig {
     /// outside the ROI.
     pub margin_px: usize,
     pub heldout: HeldOut,
+    /// After the held-out check, fit again on every pattern, the held-out
+    /// ones included, from where the held-out fit ended (the paper fits
+    /// every pattern). Off, the estimate is the held-out fit itself: the
+    /// held-out check then measures the delivered estimate on patterns it
+    /// never saw, and the estimate takes about a third less time. On the
+    /// simulated rig the refit moved the relit errors by up to 3 % either
+    /// way, and not better on average (`docs/estimator.md`, "Held-out
+    /// check").
+    pub refit_with_held_out: bool,
     /// Stop when the relative residual of the fit falls to this.
     pub target_rel_residual: f64,
     /// Stop when one outer iteration lowers the data misfit `½ Σ D²` by
@@ -186,6 +195,7 @@ impl Default for EstimatorConfig {
             sigma_init_px: None,
             margin_px: 0,
             heldout: HeldOut::Spread(4),
+            refit_with_held_out: false,
             target_rel_residual: 2e-4,
             min_progress: 1e-2,
             max_outer_iterations: 60,
@@ -204,7 +214,7 @@ impl Default for EstimatorConfig {
 pub enum Stage {
     /// The fit without the held-out patterns.
     HeldOut,
-    /// The final fit on all patterns.
+    /// The refit on all patterns ([`EstimatorConfig::refit_with_held_out`]).
     Final,
 }
 
@@ -234,8 +244,9 @@ pub struct HeldOutCheck {
     pub rel_rmse: f64,
     /// The same per held-out pattern.
     pub per_pattern: Vec<f64>,
-    /// The fit's own relative residual on the patterns it used (over its
-    /// own validity mask where it was made without the held-out images).
+    /// The held-out fit's own relative residual on the patterns it used:
+    /// over the estimate's validity mask where that fit is the estimate,
+    /// over its own (made without the held-out images) before a refit.
     pub fit_rel_residual: f64,
 }
 
@@ -253,22 +264,23 @@ pub struct Estimate {
     /// The surface reflectance `ρ`, ROI-sized, when it was fitted
     /// ([`EstimatorConfig::surface_reflection`]).
     pub surface: Option<Plane<f32>>,
-    /// `sqrt(Σ D² / Σ I²)` of the final fit, all patterns, ROI valid pixels.
+    /// `sqrt(Σ D² / Σ I²)` of the estimate, all patterns, ROI valid pixels.
     pub rel_residual: f64,
     /// The same per input pattern (index as given).
     pub per_pattern_rel_residual: Vec<f64>,
-    /// Where the final fit misses, ROI-sized: per pixel, the RMS over all
+    /// Where the estimate misses, ROI-sized: per pixel, the RMS over all
     /// patterns of the residual `D`, relative to the RMS observation over
     /// all patterns and the ROI's valid pixels, so the map's RMS over those
     /// pixels is `rel_residual`. NaN where a pixel is invalid.
     pub residual: Plane<f32>,
     pub heldout: Option<HeldOutCheck>,
     pub trace: Vec<TracePoint>,
-    /// Outer iterations and weight steps of the final fit.
+    /// Outer iterations and weight steps of the fit delivered (the refit
+    /// where there is one, else the held-out fit or the only fit).
     pub iterations: usize,
     pub weight_steps: usize,
     pub stop: StopReason,
-    /// Dimension of the pattern space the final fit worked in.
+    /// Dimension of the pattern space the delivered fit worked in.
     pub pattern_rank: usize,
 }
 

@@ -50,4 +50,13 @@ pub struct EstimatorParams {
     pub max_outer_iterations: usize,
     pub target_rel_residual: f64,
     pub min_progress: f64,
+    /// Whether the estimate is refitted on every pattern after the held-out
+    /// check (`[estimator] refit_with_held_out`). Absent from settings
+    /// recorded before the choice existed: those estimates were refitted.
+    #[serde(default = "refitted_before_the_choice")]
+    pub refit_with_held_out: bool,
+}
+
+fn refitted_before_the_choice() -> bool {
+    true
 }

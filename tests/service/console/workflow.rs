@@ -350,7 +350,8 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
     assert_eq!((code, body.len()), (204, 0));
     let (_, job) = server.get(&format!("/v1/scans/{material}")).await;
     let last = &job["progress"]["estimation"];
-    assert_eq!(last["stage"], "final", "{job}");
+    // The held-out fit is the estimate (no refit by default).
+    assert_eq!(last["stage"], "held_out", "{job}");
     assert_eq!(last["max_iterations"].to_string(), ITERATIONS, "{job}");
     browser.scroll_to("scan-title").await;
     browser.save_screenshot("scan-estimation.png").await;

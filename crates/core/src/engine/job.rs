@@ -154,7 +154,8 @@ pub struct MeteringProgress {
 pub enum FitStage {
     /// The fit without the held-out patterns (its check comes from them).
     HeldOut,
-    /// The final fit on all patterns, started where the first ended.
+    /// The refit on all patterns, started where the first ended
+    /// (`[estimator] refit_with_held_out`).
     Final,
 }
 

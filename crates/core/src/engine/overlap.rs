@@ -1,14 +1,14 @@
 //! A material scan's estimate, begun while the scan still captures.
 //!
-//! An estimate with a held-out check is two fits: one without the held-out
-//! patterns, then the check and the final fit on all of them, warm-started
-//! from the first (`docs/estimator.md`). A scan that estimates captures
+//! An estimate with a held-out check is a fit without the held-out
+//! patterns, then the check on them (and, where configured, a refit on all
+//! of them, warm-started from the first; `docs/estimator.md`). A scan that estimates captures
 //! the held-out check's separation groups last ([`captured_last`],
 //! `Plan::taking_last`), the processing stage tells a [`Readiness`] each
 //! image it stores, and once every image the first fit needs is stored
 //! that fit runs on the blocking pool while the held-out patterns are
 //! still being captured. After the last frame only the held-out images'
-//! reading, the check and the final fit remain.
+//! reading, the evaluation of every pattern and any refit remain.
 //!
 //! The estimate is the one a re-estimate of the same session computes, bit
 //! for bit: `process::estimate` goes through the same two halves.

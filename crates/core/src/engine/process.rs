@@ -504,6 +504,7 @@ pub fn estimator_config(params: &EstimatorParams, period_px: f64) -> estimator::
         target_rel_residual: params.target_rel_residual,
         min_progress: params.min_progress,
         max_outer_iterations: params.max_outer_iterations,
+        refit_with_held_out: params.refit_with_held_out,
         surface_reflection: total,
         sigma_min_px: if total {
             lib.sigma_min_px
@@ -945,8 +946,8 @@ pub fn fit_held_out(
 }
 
 /// The estimate `first` began (or, without a held-out check, the whole
-/// of it): the held-out images read, the check and the final fit on every
-/// fitted pattern.
+/// of it): the held-out images read, the check on them, and the evaluation
+/// (after a refit, where configured) on every fitted pattern.
 pub fn estimate_from(
     first: Option<HeldOutStage>,
     reference: &Session,

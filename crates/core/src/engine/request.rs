@@ -247,6 +247,7 @@ impl EstimatorSettings {
             max_outer_iterations: self.max_outer_iterations.unwrap_or(d.max_outer_iterations),
             target_rel_residual: self.target_rel_residual.unwrap_or(d.target_rel_residual),
             min_progress: d.min_progress,
+            refit_with_held_out: d.refit_with_held_out,
         };
         config::validate_estimator(
             p.gaussians,

@@ -78,26 +78,44 @@ fn one_and_two_threads_give_bit_identical_estimates() {
     assert_eq!(objectives(&a), objectives(&b));
 }
 
+/// The settings of [`config`] with and without the refit on every pattern.
+fn both_ways() -> [EstimatorConfig; 2] {
+    [false, true].map(|refit_with_held_out| EstimatorConfig {
+        refit_with_held_out,
+        ..config()
+    })
+}
+
 /// An observer sees every trace point as the fit reaches it, in order, and
 /// watching changes nothing of the estimate.
 #[test]
 fn an_observer_sees_the_trace_as_it_forms_and_changes_nothing() {
+    for cfg in both_ways() {
+        observed_and_unobserved_agree(&cfg);
+    }
+}
+
+fn observed_and_unobserved_agree(cfg: &EstimatorConfig) {
     let (e, i, valid) = scene();
     let data = ChannelData {
         irradiance: &e,
         observed: &i,
         valid: Some(&valid),
     };
-    let cfg = config();
     let roi = Rect::new(0, 0, 64, 48);
     let mut seen = Vec::new();
-    let watched = estimator::estimate_observed(&data, roi, &cfg, &mut |p| seen.push(p.clone()))
+    let watched = estimator::estimate_observed(&data, roi, cfg, &mut |p| seen.push(p.clone()))
         .expect("valid input");
-    let unwatched = estimator::estimate(&data, roi, &cfg).expect("valid input");
-    // Both fits (held-out, then final) report, the first point of each the
-    // starting guess.
-    assert!(seen.iter().any(|p| p.stage == estimator::Stage::HeldOut));
-    assert_eq!(seen.last().map(|p| p.stage), Some(estimator::Stage::Final));
+    let unwatched = estimator::estimate(&data, roi, cfg).expect("valid input");
+    // Every fit reports (the held-out one, then the refit where asked), the
+    // first point of each the starting guess.
+    assert_eq!(seen[0].stage, estimator::Stage::HeldOut);
+    let last = if cfg.refit_with_held_out {
+        estimator::Stage::Final
+    } else {
+        estimator::Stage::HeldOut
+    };
+    assert_eq!(seen.last().map(|p| p.stage), Some(last));
     assert_eq!(seen[0].iteration, 0);
     let deterministic = |t: &[estimator::TracePoint]| -> Vec<(u64, usize)> {
         t.iter()
@@ -149,18 +167,24 @@ fn fingerprint(e: &Estimate) -> Vec<u64> {
 
 /// The estimate in two halves (the held-out fit from the patterns it
 /// uses alone, as a scan has them before it captures the held-out ones,
-/// then the rest once they are there) is the whole estimate, bit for bit.
+/// then the rest once they are there) is the whole estimate, bit for bit,
+/// and without a refit nothing is fitted after the held-out patterns came.
 #[test]
 fn a_held_out_fit_finished_later_is_the_whole_estimate() {
+    for cfg in both_ways() {
+        finished_later_is_whole(&cfg);
+    }
+}
+
+fn finished_later_is_whole(cfg: &EstimatorConfig) {
     let (e, i, valid) = scene();
-    let cfg = config();
     let roi = Rect::new(0, 0, 64, 48);
     let data = ChannelData {
         irradiance: &e,
         observed: &i,
         valid: Some(&valid),
     };
-    let whole = estimator::estimate(&data, roi, &cfg).expect("valid input");
+    let whole = estimator::estimate(&data, roi, cfg).expect("valid input");
 
     let held = cfg.heldout.indices(e.len());
     assert_eq!(held.len(), 2);
@@ -177,7 +201,7 @@ fn a_held_out_fit_finished_later_is_the_whole_estimate() {
         valid: Some(&valid),
     };
     let mut first_points = Vec::new();
-    let first = estimator::fit_held_out(&used, e.len(), roi, &cfg, &mut |p| {
+    let first = estimator::fit_held_out(&used, e.len(), roi, cfg, &mut |p| {
         first_points.push(p.stage)
     })
     .expect("valid input");
@@ -185,12 +209,70 @@ fn a_held_out_fit_finished_later_is_the_whole_estimate() {
     assert!(first_points.iter().all(|s| *s == estimator::Stage::HeldOut));
     let mut rest_points = Vec::new();
     let split =
-        estimator::finish_estimate(first, &data, roi, &cfg, &mut |p| rest_points.push(p.stage))
+        estimator::finish_estimate(first, &data, roi, cfg, &mut |p| rest_points.push(p.stage))
             .expect("valid input");
-    assert!(rest_points.iter().all(|s| *s == estimator::Stage::Final));
+    if cfg.refit_with_held_out {
+        assert!(!rest_points.is_empty());
+        assert!(rest_points.iter().all(|s| *s == estimator::Stage::Final));
+    } else {
+        assert_eq!(rest_points, []);
+    }
     assert!(
         fingerprint(&split) == fingerprint(&whole),
         "the estimate in two halves differs from the whole one"
     );
     assert_eq!(split.heldout, whole.heldout);
+}
+
+/// Without a refit the estimate is the held-out fit, so its held-out check
+/// is the delivered estimate's own error on the patterns it never saw: the
+/// estimate's residual on each held-out pattern, to the bit. The refit
+/// fits those patterns too, so it predicts them better than its check
+/// says, and it moves the weights.
+#[test]
+fn without_a_refit_the_held_out_check_measures_the_estimate_itself() {
+    let (e, i, valid) = scene();
+    let data = ChannelData {
+        irradiance: &e,
+        observed: &i,
+        valid: Some(&valid),
+    };
+    let [held_out_fit, refit] = both_ways().map(|cfg| estimate_with(2, &data, &cfg));
+    let own_error = |est: &Estimate| -> (Vec<u64>, Vec<u64>) {
+        let check = est.heldout.as_ref().expect("a held-out check");
+        let own = check
+            .indices
+            .iter()
+            .map(|&k| est.per_pattern_rel_residual[k]);
+        (
+            check.per_pattern.iter().map(|v| v.to_bits()).collect(),
+            own.map(f64::to_bits).collect(),
+        )
+    };
+    let (check, own) = own_error(&held_out_fit);
+    assert_eq!(check, own);
+    assert!(held_out_fit
+        .trace
+        .iter()
+        .all(|t| t.stage == estimator::Stage::HeldOut));
+
+    let check = refit.heldout.as_ref().expect("a held-out check");
+    let own: Vec<f64> = check
+        .indices
+        .iter()
+        .map(|&k| refit.per_pattern_rel_residual[k])
+        .collect();
+    for (seen, unseen) in own.iter().zip(&check.per_pattern) {
+        assert!(seen < unseen, "refitted {seen} against held out {unseen}");
+    }
+    assert!(refit
+        .trace
+        .iter()
+        .any(|t| t.stage == estimator::Stage::Final));
+    // The same held-out fit's residual on its own patterns, whether the
+    // held-out fit evaluated it or the estimate's evaluation of every
+    // pattern did (one validity mask for all images here).
+    let fitted = |est: &Estimate| est.heldout.as_ref().map(|h| h.fit_rel_residual.to_bits());
+    assert_eq!(fitted(&held_out_fit), fitted(&refit));
+    assert_ne!(held_out_fit.weights, refit.weights);
 }

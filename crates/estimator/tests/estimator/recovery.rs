@@ -12,7 +12,7 @@
 
 use hw_sim::synthetic::{self, DatasetConfig, Field, Light, Region, Renderer};
 use scatterscan_estimator as estimator;
-use scatterscan_estimator::{ChannelData, Estimate, EstimatorConfig, HeldOut};
+use scatterscan_estimator::{ChannelData, Estimate, EstimatorConfig, HeldOut, StopReason};
 use scatterscan_types::image::{Plane, Rect};
 
 fn plane(f: &Field) -> Plane<f32> {
@@ -147,6 +147,35 @@ fn in_family_truth_is_recovered() {
             .all(|(a, b)| (a / b).ln().abs() > 0.15),
         "the fit must not start at the truth: {start:?}"
     );
+    let out = fit_whole(&ds, &cfg);
+    // The fit reaches its target on the patterns it fits; the estimate's
+    // residual over all of them includes the held-out ones' prediction.
+    let fitted = out.est.heldout.as_ref().map(|h| h.fit_rel_residual);
+    assert_eq!(out.est.stop, StopReason::Target);
+    assert!(
+        fitted.is_some_and(|r| r <= 1e-3),
+        "fit_rel_residual {fitted:?}"
+    );
+    assert!(
+        out.est.rel_residual <= out.heldout,
+        "rel_residual {} above the held-out error {}",
+        out.est.rel_residual,
+        out.heldout
+    );
+    assert!(out.heldout <= 2e-3, "held-out {}", out.heldout);
+    assert!(out.uniform <= 2e-3, "uniform {}", out.uniform);
+}
+
+/// The refit on every pattern (`refit_with_held_out`) reaches the target on
+/// all of them, the held-out ones included.
+#[test]
+fn a_refit_reaches_the_target_on_every_pattern() {
+    let ds = synthetic::generate(&DatasetConfig::square(64, TRUTH.to_vec(), Renderer::Direct))
+        .expect("synthetic data");
+    let cfg = EstimatorConfig {
+        refit_with_held_out: true,
+        ..config(4)
+    };
     let out = fit_whole(&ds, &cfg);
     assert!(
         out.est.rel_residual <= 1e-3,

@@ -208,7 +208,7 @@ function refreshThumbnail() {
     });
 }
 
-const STAGE_NAMES = { held_out: "held-out fit", final: "final fit" };
+const STAGE_NAMES = { held_out: "held-out fit", final: "refit" };
 
 /**
  * Add iteration `p` to the plot: to its fit's series, or to a new one when
