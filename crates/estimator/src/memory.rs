@@ -40,7 +40,9 @@ pub struct FitShape {
     /// The fit region (ROI plus margin), in pixels.
     pub width: usize,
     pub height: usize,
-    /// Patterns of the final fit (every pattern, held-out ones included).
+    /// Every pattern, held-out ones included: the refit's, and the
+    /// evaluation's after a held-out fit, which itself fits fewer (so the
+    /// prediction bounds an estimate with or without a refit).
     pub patterns: usize,
     /// Pattern directions kept after the compression (at most `patterns`;
     /// see [`pattern_rank`](super::pattern_rank)).
