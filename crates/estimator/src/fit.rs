@@ -50,7 +50,7 @@ pub fn estimate_observed(
         let used: Vec<usize> = (0..nl).filter(|i| !held.contains(i)).collect();
         held_out_fit(data, &used, nl, roi, cfg, observe)
     });
-    final_fit(data, roi, cfg, first.transpose()?, observe)
+    deliver(data, roi, cfg, first.transpose()?, observe)
 }
 
 /// The fit without the held-out patterns ([`EstimatorConfig::heldout`]),
@@ -168,7 +168,7 @@ pub fn finish_estimate(
         return Err(EstimateError::HeldOutFitMismatch { what });
     }
     let _span = estimate_span(data, roi, cfg).entered();
-    final_fit(data, roi, cfg, Some(first), observe)
+    deliver(data, roi, cfg, Some(first), observe)
 }
 
 fn estimate_span(data: &ChannelData, roi: Rect, cfg: &EstimatorConfig) -> tracing::Span {
@@ -263,7 +263,7 @@ fn held_out_fit(
 /// (validated): its held-out check, then the held-out fit itself or, where
 /// [`EstimatorConfig::refit_with_held_out`] asks, a refit on every pattern
 /// from where it ended. Without `first`, one fit on every pattern.
-fn final_fit(
+fn deliver(
     data: &ChannelData,
     roi: Rect,
     cfg: &EstimatorConfig,

@@ -331,6 +331,40 @@ mod tests {
         assert!(record(Value::Null).unwrap().is_none());
     }
 
+    /// The refit is the config's choice: a record of the other choice is
+    /// refused naming it, and a config that asks for it replays it. A
+    /// record from before the choice existed has nothing to check.
+    #[test]
+    fn a_recorded_refit_must_be_the_configs() {
+        let c = Config::default();
+        assert!(!c.estimator.refit_with_held_out);
+        let scan = EstimatorSettings::default().resolve(&c).unwrap();
+        let mut refitted = serde_json::to_value(&scan).unwrap();
+        refitted["refit_with_held_out"] = json!(true);
+        let layer = record(refitted.clone()).unwrap().unwrap();
+        let e = resolve_layers(std::slice::from_ref(&layer), &c)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("extra.estimate.refit_with_held_out"), "{e}");
+        let mut refitting = Config::default();
+        refitting.estimator.refit_with_held_out = true;
+        assert!(
+            resolve_layers(&[layer], &refitting)
+                .unwrap()
+                .refit_with_held_out
+        );
+
+        let mut before = refitted;
+        before
+            .as_object_mut()
+            .unwrap()
+            .remove("refit_with_held_out");
+        let params: EstimatorParams = serde_json::from_value(before.clone()).unwrap();
+        assert!(params.refit_with_held_out, "an older record was refitted");
+        let layer = record(before).unwrap().unwrap();
+        assert!(!resolve_layers(&[layer], &c).unwrap().refit_with_held_out);
+    }
+
     #[test]
     fn unknown_mistyped_and_out_of_range_settings_name_their_field() {
         let c = Config::default();

@@ -238,37 +238,29 @@ fn without_a_refit_the_held_out_check_measures_the_estimate_itself() {
         valid: Some(&valid),
     };
     let [held_out_fit, refit] = both_ways().map(|cfg| estimate_with(2, &data, &cfg));
-    let own_error = |est: &Estimate| -> (Vec<u64>, Vec<u64>) {
+    // Each estimate's residual on the patterns its check held out.
+    let own = |est: &Estimate| -> Vec<f64> {
         let check = est.heldout.as_ref().expect("a held-out check");
-        let own = check
-            .indices
-            .iter()
-            .map(|&k| est.per_pattern_rel_residual[k]);
-        (
-            check.per_pattern.iter().map(|v| v.to_bits()).collect(),
-            own.map(f64::to_bits).collect(),
-        )
+        let residual = |&k: &usize| est.per_pattern_rel_residual[k];
+        check.indices.iter().map(residual).collect()
     };
-    let (check, own) = own_error(&held_out_fit);
-    assert_eq!(check, own);
-    assert!(held_out_fit
-        .trace
-        .iter()
-        .all(|t| t.stage == estimator::Stage::HeldOut));
+    let check = |est: &Estimate| {
+        est.heldout
+            .as_ref()
+            .expect("a held-out check")
+            .per_pattern
+            .clone()
+    };
+    let bits = |v: Vec<f64>| -> Vec<u64> { v.into_iter().map(f64::to_bits).collect() };
+    assert_eq!(bits(own(&held_out_fit)), bits(check(&held_out_fit)));
+    let stages =
+        |est: &Estimate| -> Vec<estimator::Stage> { est.trace.iter().map(|t| t.stage).collect() };
+    assert!(!stages(&held_out_fit).contains(&estimator::Stage::Final));
 
-    let check = refit.heldout.as_ref().expect("a held-out check");
-    let own: Vec<f64> = check
-        .indices
-        .iter()
-        .map(|&k| refit.per_pattern_rel_residual[k])
-        .collect();
-    for (seen, unseen) in own.iter().zip(&check.per_pattern) {
+    assert!(stages(&refit).contains(&estimator::Stage::Final));
+    for (seen, unseen) in own(&refit).iter().zip(&check(&refit)) {
         assert!(seen < unseen, "refitted {seen} against held out {unseen}");
     }
-    assert!(refit
-        .trace
-        .iter()
-        .any(|t| t.stage == estimator::Stage::Final));
     // The same held-out fit's residual on its own patterns, whether the
     // held-out fit evaluated it or the estimate's evaluation of every
     // pattern did (one validity mask for all images here).
