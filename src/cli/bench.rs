@@ -179,7 +179,7 @@ pub fn peak_rss_mib() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
-/// Outer iterations (or weight steps) of the held-out and final fits
+/// Outer iterations (or weight steps) of the held-out fit and any refit
 /// together: the last trace point of each stage.
 fn stage_total(e: &estimator::Estimate, f: fn(&estimator::TracePoint) -> usize) -> usize {
     [estimator::Stage::HeldOut, estimator::Stage::Final]

@@ -8,8 +8,8 @@
 //! `relit_rel_rmse` (uniform light over the ROI), `exposure_seconds_total`
 //! (the material scan's exposures, metering included), `hdr_rel_rmse` (its
 //! HDR images against hw-sim's radiance, median over patterns), `session`
-//! (the material session's directory), `estimator_seconds` (both fits of
-//! the estimate), `estimate_seconds_after_last_frame` (the material's last
+//! (the material session's directory), `estimator_seconds` (the fits of
+//! the estimate and its evaluation), `estimate_seconds_after_last_frame` (the material's last
 //! frame to its stored estimate: the fit without the held-out patterns
 //! runs while they are captured), and the other figures printed above it,
 //! among them `reference_exposure_seconds_total` and

@@ -174,7 +174,7 @@ impl Dims {
             + self.threads * 2 * 2 * F64 * self.grid
     }
 
-    /// Buffers `fit` keeps across the final fit: the validity mask (f64),
+    /// Buffers `fit` keeps across a refit: the validity mask (f64),
     /// the held-out fit's weights and preconditioner it starts from, and
     /// the copy of those weights `run_fit_bounded` keeps to start again
     /// under the full bound.
@@ -185,8 +185,9 @@ impl Dims {
 
 /// The most bytes one channel's estimate of `shape` has allocated at any
 /// moment (beyond its input), an upper bound within a small factor: the
-/// largest of its phases. A held-out fit works on fewer patterns than the
-/// final one and starts from nothing, so the final fit's phases bound it.
+/// largest of its phases. A held-out fit works on fewer patterns than a
+/// refit on all of them and starts from nothing, so a refit's phases bound
+/// it, whether or not the estimate refits.
 pub fn peak_bytes(shape: &FitShape) -> u64 {
     let d = Dims::of(shape);
     [
@@ -207,10 +208,10 @@ pub fn pattern_space_peak_bytes(shape: &FitShape) -> u64 {
     pattern_space_bytes(&Dims::of(shape))
 }
 
-/// What a finished held-out fit keeps until its final fit runs
+/// What a finished held-out fit keeps until the rest of its estimate runs
 /// ([`HeldOutFit`](super::HeldOutFit)): its weights and preconditioner. A
-/// caller holding one per colour channel while the channels' final fits
-/// run one after the other holds the others' on top of [`peak_bytes`].
+/// caller holding one per colour channel while the channels' estimates
+/// finish one after the other holds the others' on top of [`peak_bytes`].
 pub fn held_out_fit_bytes(shape: &FitShape) -> u64 {
     let d = Dims::of(shape);
     F32 * d.kernels * d.n + d.precond()
@@ -282,7 +283,7 @@ fn solver_bytes(d: &Dims) -> u64 {
     kept + problem + solver + saved + cg.max(rebuild)
 }
 
-/// The evaluation after the final fit: the mask, the solution's weights
+/// The evaluation of every pattern: the mask, the solution's weights
 /// (solver units and camera units) and preconditioner, the irradiance
 /// crops of every pattern and their predictions, and one batch of
 /// `relight::predict`'s problem: its planes, irradiance spectra, gathered

@@ -413,7 +413,7 @@ mod tests {
     use super::*;
 
     /// A later fit of the same region reuses the preconditioner (the
-    /// final fit after the held-out one); one on another grid must not.
+    /// refit after the held-out fit); one on another grid must not.
     #[test]
     fn a_preconditioner_fits_its_own_grid_and_no_other() {
         let (w, h, ng) = (24, 20, 2);

@@ -326,7 +326,7 @@ async fn a_scan_from_the_console_runs_cancels_resumes_and_plots_its_estimation()
     assert!(browser.text("results-status").await.contains(&material));
 
     // The plot holds a point for each of the estimator's trace points (its
-    // iterations of both fits, starting guesses included), as recorded in
+    // iterations of its fits, starting guesses included), as recorded in
     // the session; its iterations were limited as asked.
     let (code, timing) = server
         .get(&format!(
