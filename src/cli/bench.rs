@@ -77,8 +77,9 @@ pub struct EstimatorArgs {
     #[arg(long, default_value_t = EstimatorConfig::default().max_outer_iterations)]
     pub max_outer: usize,
     /// Fit again on every pattern after the held-out check (the estimator's
-    /// `refit_with_held_out`; off by default, as in a scan).
-    #[arg(long)]
+    /// `refit_with_held_out`, on by default for these 32 patterns; a scan's
+    /// joint fit of 128 products runs without it).
+    #[arg(long, default_value_t = EstimatorConfig::default().refit_with_held_out, action = clap::ArgAction::Set)]
     pub refit_with_held_out: bool,
     /// Print the convergence trace.
     #[arg(long)]

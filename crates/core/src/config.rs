@@ -325,14 +325,25 @@ pub struct EstimatorConfig {
     pub min_progress: f64,
     /// After the held-out check, fit again on every pattern (the paper's
     /// use of all of them); off, the estimate is the held-out fit, which
-    /// the check then measures.
-    pub refit_with_held_out: bool,
+    /// the check then measures. Unset: by the input
+    /// ([`refit_by_default`]).
+    pub refit_with_held_out: Option<bool>,
     /// The most memory one estimate may use, MiB: a scan, re-estimate or
     /// resume whose estimate is predicted to need more is refused before it
     /// captures or claims anything. Unset: 80 % of the machine's physical
     /// memory (`MemTotal` in `/proc/meminfo`; no limit where that cannot
     /// be read).
     pub memory_limit_mib: Option<u64>,
+}
+
+/// Whether an estimate of `input` refits on every pattern after its
+/// held-out check when the config does not say: the separated images' 32
+/// patterns, yes (the library's default; the benchmark's relit errors are
+/// 1-2 % lower with it); the 128 products of the joint fit, no (its relit
+/// errors were no better with it, for a third of the time:
+/// `docs/estimator.md`, "Held-out check").
+pub fn refit_by_default(input: EstimatorInput) -> bool {
+    input == EstimatorInput::Separated
 }
 
 /// The defaults are the estimator library's own
@@ -351,7 +362,7 @@ impl Default for EstimatorConfig {
             max_outer_iterations: lib.max_outer_iterations,
             target_rel_residual: lib.target_rel_residual,
             min_progress: lib.min_progress,
-            refit_with_held_out: lib.refit_with_held_out,
+            refit_with_held_out: None,
             memory_limit_mib: None,
         }
     }

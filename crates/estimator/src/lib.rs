@@ -144,10 +144,11 @@ pub struct EstimatorConfig {
     /// ones included, from where the held-out fit ended (the paper fits
     /// every pattern). Off, the estimate is the held-out fit itself: the
     /// held-out check then measures the delivered estimate on patterns it
-    /// never saw, and the estimate takes about a third less time. On the
-    /// simulated rig the refit moved the relit errors by up to 3 % either
-    /// way, and not better on average (`docs/estimator.md`, "Held-out
-    /// check").
+    /// never saw, and the estimate takes about a third less time. The
+    /// refit helps a fit of few patterns (the benchmark's 32: relit errors
+    /// 1-2 % lower on average) and not the joint fit of a scan's 128
+    /// products (disc 3 % higher with it), which the engine therefore runs
+    /// without it (`docs/estimator.md`, "Held-out check").
     pub refit_with_held_out: bool,
     /// Stop when the relative residual of the fit falls to this.
     pub target_rel_residual: f64,
@@ -195,7 +196,7 @@ impl Default for EstimatorConfig {
             sigma_init_px: None,
             margin_px: 0,
             heldout: HeldOut::Spread(4),
-            refit_with_held_out: false,
+            refit_with_held_out: true,
             target_rel_residual: 2e-4,
             min_progress: 1e-2,
             max_outer_iterations: 60,

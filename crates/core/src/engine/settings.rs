@@ -331,14 +331,21 @@ mod tests {
         assert!(record(Value::Null).unwrap().is_none());
     }
 
-    /// The refit is the config's choice: a record of the other choice is
-    /// refused naming it, and a config that asks for it replays it. A
-    /// record from before the choice existed has nothing to check.
+    /// The refit is the config's choice, by default the input's: a record
+    /// of the other choice is refused naming it, and a config that asks
+    /// for it replays it. A record from before the choice existed has
+    /// nothing to check.
     #[test]
     fn a_recorded_refit_must_be_the_configs() {
         let c = Config::default();
-        assert!(!c.estimator.refit_with_held_out);
         let scan = EstimatorSettings::default().resolve(&c).unwrap();
+        assert!(!scan.refit_with_held_out, "a joint fit is not refitted");
+        let separated = EstimatorSettings {
+            input: Some(crate::config::EstimatorInput::Separated),
+            ..Default::default()
+        };
+        let separated = separated.resolve(&c).unwrap();
+        assert!(separated.refit_with_held_out, "a fit of 32 patterns is");
         let mut refitted = serde_json::to_value(&scan).unwrap();
         refitted["refit_with_held_out"] = json!(true);
         let layer = record(refitted.clone()).unwrap().unwrap();
@@ -347,7 +354,7 @@ mod tests {
             .to_string();
         assert!(e.contains("extra.estimate.refit_with_held_out"), "{e}");
         let mut refitting = Config::default();
-        refitting.estimator.refit_with_held_out = true;
+        refitting.estimator.refit_with_held_out = Some(true);
         assert!(
             resolve_layers(&[layer], &refitting)
                 .unwrap()

@@ -138,7 +138,11 @@ const TRUTH: [f64; 4] = [12.0, 4.0, 1.4, 0.5];
 fn in_family_truth_is_recovered() {
     let ds = synthetic::generate(&DatasetConfig::square(64, TRUTH.to_vec(), Renderer::Direct))
         .expect("synthetic data");
-    let cfg = config(4);
+    // The held-out fit as the estimate (a scan's joint fit runs so).
+    let cfg = EstimatorConfig {
+        refit_with_held_out: false,
+        ..config(4)
+    };
     let start = estimator::default_sigma_init(&cfg, Rect::new(0, 0, 64, 64));
     assert!(
         start
