@@ -51,12 +51,13 @@ pub struct EstimatorParams {
     pub target_rel_residual: f64,
     pub min_progress: f64,
     /// Whether the estimate is refitted on every pattern after the held-out
-    /// check (`[estimator] refit_with_held_out`). Absent from settings
-    /// recorded before the choice existed: those estimates were refitted.
+    /// check (`[estimator] refit_with_held_out`); `None` (`null`): as the
+    /// input's default has it. Absent from settings recorded before the
+    /// choice existed: those estimates were refitted.
     #[serde(default = "refitted_before_the_choice")]
-    pub refit_with_held_out: bool,
+    pub refit_with_held_out: Option<bool>,
 }
 
-fn refitted_before_the_choice() -> bool {
-    true
+fn refitted_before_the_choice() -> Option<bool> {
+    Some(true)
 }

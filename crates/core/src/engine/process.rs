@@ -504,7 +504,9 @@ pub fn estimator_config(params: &EstimatorParams, period_px: f64) -> estimator::
         target_rel_residual: params.target_rel_residual,
         min_progress: params.min_progress,
         max_outer_iterations: params.max_outer_iterations,
-        refit_with_held_out: params.refit_with_held_out,
+        refit_with_held_out: params
+            .refit_with_held_out
+            .unwrap_or_else(|| crate::config::refit_by_default(params.input)),
         surface_reflection: total,
         sigma_min_px: if total {
             lib.sigma_min_px

@@ -240,17 +240,14 @@ pub fn check_label(label: &Option<String>) -> Result<(), ConfigError> {
 impl EstimatorSettings {
     pub fn resolve(&self, config: &Config) -> Result<EstimatorParams, ConfigError> {
         let d = &config.estimator;
-        let input = self.input.unwrap_or(d.input);
         let p = EstimatorParams {
-            input,
+            input: self.input.unwrap_or(d.input),
             gaussians: self.gaussians.unwrap_or(d.gaussians),
             heldout: self.heldout.unwrap_or(d.heldout),
             max_outer_iterations: self.max_outer_iterations.unwrap_or(d.max_outer_iterations),
             target_rel_residual: self.target_rel_residual.unwrap_or(d.target_rel_residual),
             min_progress: d.min_progress,
-            refit_with_held_out: d
-                .refit_with_held_out
-                .unwrap_or_else(|| config::refit_by_default(input)),
+            refit_with_held_out: d.refit_with_held_out,
         };
         config::validate_estimator(
             p.gaussians,

@@ -331,21 +331,31 @@ mod tests {
         assert!(record(Value::Null).unwrap().is_none());
     }
 
-    /// The refit is the config's choice, by default the input's: a record
-    /// of the other choice is refused naming it, and a config that asks
-    /// for it replays it. A record from before the choice existed has
-    /// nothing to check.
+    /// The refit is the config's choice, unset the input's: a record of
+    /// another choice is refused naming it, and a config that makes it
+    /// replays it. A record from before the choice existed has nothing to
+    /// check, and reads as refitted.
     #[test]
     fn a_recorded_refit_must_be_the_configs() {
         let c = Config::default();
         let scan = EstimatorSettings::default().resolve(&c).unwrap();
-        assert!(!scan.refit_with_held_out, "a joint fit is not refitted");
-        let separated = EstimatorSettings {
-            input: Some(crate::config::EstimatorInput::Separated),
-            ..Default::default()
+        // Unset, and so recorded: by the input, whichever input a replay
+        // then estimates.
+        assert_eq!(scan.refit_with_held_out, None);
+        let refits = |p: &EstimatorParams| {
+            super::super::process::estimator_config(p, 4.0).refit_with_held_out
         };
-        let separated = separated.resolve(&c).unwrap();
-        assert!(separated.refit_with_held_out, "a fit of 32 patterns is");
+        assert!(!refits(&scan), "a joint fit is not refitted");
+        let separated = EstimatorParams {
+            input: crate::config::EstimatorInput::Separated,
+            ..scan.clone()
+        };
+        assert!(refits(&separated), "a fit of 32 patterns is");
+        let layer = record(serde_json::to_value(&separated).unwrap())
+            .unwrap()
+            .unwrap();
+        assert_eq!(resolve_layers(&[layer], &c).unwrap(), separated);
+
         let mut refitted = serde_json::to_value(&scan).unwrap();
         refitted["refit_with_held_out"] = json!(true);
         let layer = record(refitted.clone()).unwrap().unwrap();
@@ -355,11 +365,8 @@ mod tests {
         assert!(e.contains("extra.estimate.refit_with_held_out"), "{e}");
         let mut refitting = Config::default();
         refitting.estimator.refit_with_held_out = Some(true);
-        assert!(
-            resolve_layers(&[layer], &refitting)
-                .unwrap()
-                .refit_with_held_out
-        );
+        let p = resolve_layers(&[layer], &refitting).unwrap();
+        assert!(refits(&p));
 
         let mut before = refitted;
         before
@@ -367,9 +374,16 @@ mod tests {
             .unwrap()
             .remove("refit_with_held_out");
         let params: EstimatorParams = serde_json::from_value(before.clone()).unwrap();
-        assert!(params.refit_with_held_out, "an older record was refitted");
+        assert_eq!(
+            params.refit_with_held_out,
+            Some(true),
+            "an older record was refitted"
+        );
         let layer = record(before).unwrap().unwrap();
-        assert!(!resolve_layers(&[layer], &c).unwrap().refit_with_held_out);
+        assert_eq!(
+            resolve_layers(&[layer], &c).unwrap().refit_with_held_out,
+            None
+        );
     }
 
     #[test]
