@@ -477,6 +477,46 @@ fn a_failed_estimate_marks_the_replay_failed_and_a_rerun_works() {
     assert_eq!(left, want);
 }
 
+/// The estimate reads its images several at a time (`process::load_input`,
+/// as a scan's estimate and a re-estimate do; a replay's copy of the
+/// session reads them before it, one by one); of two damaged images the
+/// error names the first the estimator takes, whichever fails first.
+#[test]
+fn of_two_damaged_images_the_first_in_the_estimators_order_is_named() {
+    use scatterscan::config::EstimatorInput;
+    use scatterscan::engine::process::load_input;
+    use scatterscan::session::Session;
+    let work = tempfile::tempdir().unwrap();
+    let built = build(work.path(), &["Y"]);
+    let order: Vec<String> = scatterscan::patterns::estimation_sequence()
+        .iter()
+        .map(|p| p.to_string())
+        .collect();
+    let sep = |p: &str| built.material.join("separated").join(format!("{p}.exr"));
+    let open = |d: &Path| Session::open(d).unwrap();
+    let (reference, material) = (open(&built.reference), open(&built.material));
+    load_input(&reference, &material, EstimatorInput::Separated).expect("undamaged");
+    // The later one is damaged worse (nothing to decode), so it fails
+    // first; the pairs are in one batch of reads and across two.
+    for (first, later) in [(5, 6), (5, 7), (0, 31), (2, 9)] {
+        let (first, later) = (&order[first], &order[later]);
+        let kept = [
+            std::fs::read(sep(first)).unwrap(),
+            std::fs::read(sep(later)).unwrap(),
+        ];
+        std::fs::write(sep(first), &kept[0][..kept[0].len() - 64]).unwrap();
+        std::fs::write(sep(later), b"").unwrap();
+        let Err(err) = load_input(&reference, &material, EstimatorInput::Separated) else {
+            panic!("damaged images were read");
+        };
+        let err = err.to_string();
+        assert!(err.contains(&format!("separated/{first}.exr")), "{err}");
+        assert!(!err.contains(&format!("separated/{later}.exr")), "{err}");
+        std::fs::write(sep(first), &kept[0]).unwrap();
+        std::fs::write(sep(later), &kept[1]).unwrap();
+    }
+}
+
 /// A replay compares a recorded estimate only when it estimates with the
 /// settings that estimate was made with: another `--gaussians` is a new
 /// estimate, not a difference (exit 0, the results skipped); the same

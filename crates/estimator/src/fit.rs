@@ -11,6 +11,7 @@ use super::{
     default_sigma_init, fit_rect, validate, ChannelData, Estimate, EstimateError, EstimatorConfig,
     HeldOutCheck, Stage, TracePoint,
 };
+use rayon::prelude::*;
 use scatterscan_types::image::{Plane, Rect};
 use std::time::Instant;
 
@@ -705,35 +706,46 @@ fn evaluate(
         }
         out
     };
-    let lights: Vec<Vec<f32>> = which.iter().map(|&l| crop(&data.irradiance[l])).collect();
-    let pred = predict(w, fit.width, fit.height, sigmas, &lights);
-    let mut pixel_residual: Vec<Option<f64>> = (roi.y..roi.y + roi.height)
-        .flat_map(|y| (roi.x..roi.x + roi.width).map(move |x| (x, y)))
-        .map(|(x, y)| (mask[y * fit.width + x] > 0.0).then_some(0.0))
+    let lights: Vec<Vec<f32>> = which
+        .par_iter()
+        .map(|&l| crop(&data.irradiance[l]))
         .collect();
-    let energies = which
-        .iter()
-        .zip(&pred)
-        .map(|(&l, p)| {
-            let obs = crop(&data.observed[l]);
+    let pred = predict(w, fit.width, fit.height, sigmas, &lights);
+    drop(lights);
+    // Region pixel `i` of pattern `which[k]`: its observation and the
+    // squared residual there.
+    let observed = |k: usize, i: usize| {
+        let o = &data.observed[which[k]];
+        let (x, y) = (fit.x + i % fit.width, fit.y + i / fit.width);
+        f64::from(o.data[y * o.width + x])
+    };
+    let squared = |k: usize, i: usize| (f64::from(pred[k][i]) - observed(k, i)).powi(2);
+    let roi_pixels = move |i: usize| (roi.y + i / roi.width) * fit.width + roi.x + i % roi.width;
+    // Each sum adds its terms in the order of one pass over patterns and
+    // pixels (patterns outer, pixels row by row): the same bits whatever
+    // the threads.
+    let energies = (0..which.len())
+        .into_par_iter()
+        .map(|k| {
             let mut e = Energy {
                 residual: 0.0,
                 target: 0.0,
             };
-            for y in roi.y..roi.y + roi.height {
-                for x in roi.x..roi.x + roi.width {
-                    let i = y * fit.width + x;
-                    let at = &mut pixel_residual[(y - roi.y) * roi.width + x - roi.x];
-                    if let Some(r) = at {
-                        let o = f64::from(obs[i]);
-                        let d2 = (f64::from(p[i]) - o).powi(2);
-                        *r += d2;
-                        e.residual += d2;
-                        e.target += o * o;
-                    }
+            for i in (0..roi.width * roi.height).map(roi_pixels) {
+                if mask[i] > 0.0 {
+                    let o = observed(k, i);
+                    e.residual += squared(k, i);
+                    e.target += o * o;
                 }
             }
             e
+        })
+        .collect();
+    let pixel_residual = (0..roi.width * roi.height)
+        .into_par_iter()
+        .map(|j| {
+            let i = roi_pixels(j);
+            (mask[i] > 0.0).then(|| (0..which.len()).fold(0.0, |r, k| r + squared(k, i)))
         })
         .collect();
     Evaluation {

@@ -43,6 +43,7 @@ pub use optimise::StopReason;
 pub use prepare::pattern_rank;
 pub use relight::{relight, relight_as, relight_planes, Appearance, ScatteringModel};
 
+use rayon::prelude::*;
 use scatterscan_types::image::{Plane, Rect};
 use serde::{Deserialize, Serialize};
 
@@ -460,39 +461,46 @@ pub(crate) fn validate(
             heldout: held,
         });
     }
-    let fit = fit_rect(roi, cfg.margin_px, fw, fh);
+    check_samples(data, fit_rect(roi, cfg.margin_px, fw, fh))
+}
+
+/// Every sample the fit of region `fit` reads is finite, every irradiance
+/// image has light there, and some pixel there is valid.
+fn check_samples(data: &ChannelData, fit: Rect) -> Result<(), EstimateError> {
     let valid = |x: usize, y: usize| data.valid.is_none_or(|m| m.get(x, y));
+    let pixels =
+        (fit.y..fit.y + fit.height).flat_map(|y| (fit.x..fit.x + fit.width).map(move |x| (x, y)));
+    // Planes are checked in parallel (a serial pass over the 128 planes was
+    // a twentieth of what is left after the last frame); the error is the
+    // first in plane order, as a serial pass would report.
     for (what, stack) in [("irradiance", data.irradiance), ("observed", data.observed)] {
-        for (index, p) in stack.iter().enumerate() {
-            for y in fit.y..fit.y + fit.height {
-                for x in fit.x..fit.x + fit.width {
-                    let v = p.get(x, y);
-                    // Irradiance enters the model at every pixel (light
-                    // spreads from masked pixels too); observations only
-                    // where valid.
-                    if !v.is_finite() && (what == "irradiance" || valid(x, y)) {
-                        return Err(EstimateError::NonFinite {
-                            what,
-                            index,
-                            x,
-                            y,
-                            value: v,
-                        });
-                    }
-                }
-            }
+        let bad = stack.par_iter().enumerate().find_map_first(|(index, p)| {
+            // Irradiance enters the model at every pixel (light spreads from
+            // masked pixels too); observations only where valid.
+            pixels
+                .clone()
+                .map(|(x, y)| (x, y, p.get(x, y)))
+                .find(|&(x, y, v)| !v.is_finite() && (what == "irradiance" || valid(x, y)))
+                .map(|(x, y, value)| EstimateError::NonFinite {
+                    what,
+                    index,
+                    x,
+                    y,
+                    value,
+                })
+        });
+        if let Some(e) = bad {
+            return Err(e);
         }
     }
-    for (index, p) in data.irradiance.iter().enumerate() {
-        let lit = (fit.y..fit.y + fit.height)
-            .any(|y| (fit.x..fit.x + fit.width).any(|x| p.get(x, y) != 0.0));
-        if !lit {
-            return Err(EstimateError::ZeroIrradiance { index, rect: fit });
-        }
+    let dark = data
+        .irradiance
+        .par_iter()
+        .position_first(|p| !pixels.clone().any(|(x, y)| p.get(x, y) != 0.0));
+    if let Some(index) = dark {
+        return Err(EstimateError::ZeroIrradiance { index, rect: fit });
     }
-    let any_valid =
-        (fit.y..fit.y + fit.height).any(|y| (fit.x..fit.x + fit.width).any(|x| valid(x, y)));
-    if !any_valid {
+    if !pixels.clone().any(|(x, y)| valid(x, y)) {
         return Err(EstimateError::NoValidPixels { rect: fit });
     }
     Ok(())

@@ -5,6 +5,7 @@
 use super::gaussian::WidthBound;
 use super::model::Problem;
 use super::real::Real;
+use rayon::prelude::*;
 use scatterscan_types::image::Plane;
 use serde::{Deserialize, Serialize};
 
@@ -135,7 +136,10 @@ pub(crate) fn predict<T: Real>(
     // Reused from batch to batch: every plane is written whole.
     let (mut c, mut l) = (Vec::new(), Vec::new());
     for batch in lights.chunks(BATCH) {
-        let e: Vec<T> = batch.iter().flat_map(|v| v.iter().copied()).collect();
+        let mut e = vec![T::zero(); batch.len() * n];
+        e.par_chunks_mut(n)
+            .zip(batch)
+            .for_each(|(o, v)| o.copy_from_slice(v));
         let zeros = vec![T::zero(); e.len()];
         let ones = vec![T::one(); n];
         let p = Problem::new(width, height, ng, bound, e, zeros, ones);
@@ -143,7 +147,7 @@ pub(crate) fn predict<T: Real>(
         p.gathered_into(&k, &mut c);
         l.resize(p.r * n, T::zero());
         p.apply(&k, &c, w, &mut l, None);
-        out.extend(l.chunks(n).map(|c| c.to_vec()));
+        out.par_extend(l.par_chunks(n).map(|c| c.to_vec()));
     }
     out
 }

@@ -21,6 +21,7 @@ use crate::patterns::{self, PatternId};
 use crate::preview::{self, PreviewError};
 use crate::separation::{self, Separated, SeparationError};
 use crate::session::{self, ImageWriter, Planes, Session, SessionError, SessionWriter};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use std::collections::HashMap;
@@ -654,27 +655,59 @@ fn load_patterns(
     patterns: Vec<String>,
 ) -> Result<EstimationInput, ProcessError> {
     let albedo = reference.rig().plate_albedo as f32;
-    let mut channels: Option<Vec<String>> = None;
-    let mut irradiance: Vec<Vec<Plane<f32>>> = Vec::new();
-    let mut observed: Vec<Vec<Plane<f32>>> = Vec::new();
-    let mut valid: Option<Plane<bool>> = None;
-    for p in &patterns {
-        let hdr = reference.read_hdr(p)?;
-        let seen = Observed::read(material, p, input)?;
+    let mut loaded = EstimationInput {
+        patterns: Vec::with_capacity(patterns.len()),
+        channels: Vec::new(),
+        irradiance: Vec::new(),
+        observed: Vec::new(),
+        valid: Plane::filled(0, 0, false),
+    };
+    // Files are decoded in parallel, a few per thread at a time, so the
+    // planes read but not yet gathered stay a small multiple of the
+    // threads' (decoding is most of a load, and one image at a time kept a
+    // second core idle). The first failure in pattern order is reported.
+    let per_chunk = 2 * rayon::current_num_threads();
+    for chunk in patterns.chunks(per_chunk) {
+        let read: Vec<Result<(Planes, Observed), ProcessError>> = chunk
+            .par_iter()
+            .map(|p| Ok((reference.read_hdr(p)?, Observed::read(material, p, input)?)))
+            .collect();
+        for (p, files) in chunk.iter().zip(read) {
+            let (hdr, seen) = files?;
+            loaded.push_pattern((reference, material), p, (&hdr, &seen), albedo)?;
+        }
+    }
+    Ok(loaded)
+}
+
+impl EstimationInput {
+    /// Appends pattern `p`: its light from the reference's image `hdr`, and
+    /// the material's image `seen`; the channels must be the earlier
+    /// patterns'.
+    fn push_pattern(
+        &mut self,
+        (reference, material): (&Session, &Session),
+        p: &str,
+        (hdr, seen): (&Planes, &Observed),
+        albedo: f32,
+    ) -> Result<(), ProcessError> {
         let names: Vec<String> = if hdr.get("R").is_some() {
             vec!["R".into(), "G".into(), "B".into()]
         } else {
             vec!["Y".into()]
         };
-        let chans = channels.get_or_insert_with(|| {
-            irradiance = vec![Vec::new(); names.len()];
-            observed = vec![Vec::new(); names.len()];
-            names.clone()
-        });
-        if *chans != names {
+        if self.patterns.is_empty() {
+            self.irradiance = vec![Vec::new(); names.len()];
+            self.observed = vec![Vec::new(); names.len()];
+            self.channels = names.clone();
+            self.valid = Plane::filled(hdr_width(hdr), hdr_height(hdr), true);
+        } else if self.channels != names {
             return Err(input_error(
                 reference,
-                format!("hdr/{p}.exr has channels {names:?}, earlier images {chans:?}"),
+                format!(
+                    "hdr/{p}.exr has channels {names:?}, earlier images {:?}",
+                    self.channels
+                ),
             ));
         }
         for (ci, c) in names.iter().enumerate() {
@@ -682,21 +715,15 @@ fn load_patterns(
                 .get(c)
                 .ok_or_else(|| input_error(reference, format!("hdr/{p}.exr lacks channel {c}")))?;
             let g = seen.channel(material, c, (e.width, e.height), p)?;
-            irradiance[ci].push(e.map(|v| v / albedo));
-            observed[ci].push(g.clone());
+            self.irradiance[ci].push(e.map(|v| v / albedo));
+            self.observed[ci].push(g.clone());
         }
-        let v = valid.get_or_insert_with(|| Plane::filled(hdr_width(&hdr), hdr_height(&hdr), true));
-        for planes in [&hdr, &seen.planes] {
-            and_valid(v, planes);
+        for planes in [hdr, &seen.planes] {
+            and_valid(&mut self.valid, planes);
         }
+        self.patterns.push(p.to_string());
+        Ok(())
     }
-    Ok(EstimationInput {
-        patterns,
-        channels: channels.unwrap_or_default(),
-        irradiance,
-        observed,
-        valid: valid.unwrap_or_else(|| Plane::filled(0, 0, false)),
-    })
 }
 
 fn input_error(s: &Session, why: String) -> ProcessError {

@@ -177,6 +177,38 @@ fn non_finite_samples_are_located() {
     }
 }
 
+/// Planes are checked in parallel; the error is still the first bad sample
+/// in plane order, then row order, and a dark plane the first of them.
+#[test]
+fn of_several_bad_samples_the_first_in_order_is_named() {
+    let (mut e, i) = stacks();
+    e[6].set(1, 1, f32::NAN);
+    e[3].set(9, 4, f32::NAN);
+    e[3].set(2, 5, f32::INFINITY);
+    let err = run(&e, &i, None, roi(), &cfg(2)).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            EstimateError::NonFinite {
+                what: "irradiance",
+                index: 3,
+                x: 9,
+                y: 4,
+                ..
+            }
+        ),
+        "{err:?}"
+    );
+    let (mut e, i) = stacks();
+    e[5] = Plane::filled(W, H, 0.0);
+    e[2] = Plane::filled(W, H, 0.0);
+    let err = run(&e, &i, None, roi(), &cfg(2)).unwrap_err();
+    assert!(
+        matches!(err, EstimateError::ZeroIrradiance { index: 2, .. }),
+        "{err:?}"
+    );
+}
+
 #[test]
 fn non_finite_samples_outside_the_fit_or_masked_out_do_not_matter() {
     // Outside the ROI (no margin): never read.
