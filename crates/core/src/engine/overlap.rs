@@ -2,8 +2,8 @@
 //!
 //! An estimate with a held-out check is a fit without the held-out
 //! patterns, then the check on them (and, where configured, a refit on all
-//! of them, warm-started from the first; `docs/estimator.md`). A scan that estimates captures
-//! the held-out check's separation groups last ([`captured_last`],
+//! of them, warm-started from the first; `docs/estimator.md`). A scan that
+//! estimates captures the held-out check's separation groups last ([`captured_last`],
 //! `Plan::taking_last`), the processing stage tells a [`Readiness`] each
 //! image it stores, and once every image the first fit needs is stored
 //! that fit runs on the blocking pool while the held-out patterns are

@@ -343,7 +343,7 @@ mod tests {
         // then estimates.
         assert_eq!(scan.refit_with_held_out, None);
         let refits = |p: &EstimatorParams| {
-            super::super::process::estimator_config(p, 4.0).refit_with_held_out
+            crate::engine::process::estimator_config(p, 4.0).refit_with_held_out
         };
         assert!(!refits(&scan), "a joint fit is not refitted");
         let separated = EstimatorParams {
