@@ -394,13 +394,21 @@ fn guarded<T>(path: &Path, f: impl FnOnce() -> exr::error::Result<T>) -> Result<
 
 fn decode_all(path: &Path, bytes: &[u8]) -> Result<(usize, usize, Vec<AnyChannel<FlatSamples>>)> {
     let image = guarded(path, || {
-        exr::prelude::read()
+        let read = exr::prelude::read()
             .no_deep_data()
             .largest_resolution_level()
             .all_channels()
             .first_valid_layer()
-            .all_attributes()
-            .from_buffered(Cursor::new(bytes))
+            .all_attributes();
+        // Called from a parallel loop over files (an estimate's images),
+        // the file is decoded in this thread: the loop already keeps the
+        // cores busy, and `exr` would build a thread pool for every file
+        // (a quarter of the 128 images' load, docs/performance.md).
+        if rayon::current_thread_index().is_some() {
+            read.non_parallel().from_buffered(Cursor::new(bytes))
+        } else {
+            read.from_buffered(Cursor::new(bytes))
+        }
     })?;
     let layer = image.layer_data;
     let (w, h) = (layer.size.0, layer.size.1);
