@@ -185,20 +185,13 @@ fn of_several_bad_samples_the_first_in_order_is_named() {
     e[6].set(1, 1, f32::NAN);
     e[3].set(9, 4, f32::NAN);
     e[3].set(2, 5, f32::INFINITY);
-    let err = run(&e, &i, None, roi(), &cfg(2)).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            EstimateError::NonFinite {
-                what: "irradiance",
-                index: 3,
-                x: 9,
-                y: 4,
-                ..
-            }
-        ),
-        "{err:?}"
-    );
+    let first = match run(&e, &i, None, roi(), &cfg(2)).unwrap_err() {
+        EstimateError::NonFinite {
+            what, index, x, y, ..
+        } => (what, index, x, y),
+        other => panic!("{other:?}"),
+    };
+    assert_eq!(first, ("irradiance", 3, 9, 4));
     let (mut e, i) = stacks();
     e[5] = Plane::filled(W, H, 0.0);
     e[2] = Plane::filled(W, H, 0.0);
