@@ -403,7 +403,7 @@ fn decode_all(path: &Path, bytes: &[u8]) -> Result<(usize, usize, Vec<AnyChannel
         // Called from a parallel loop over files (an estimate's images),
         // the file is decoded in this thread: the loop already keeps the
         // cores busy, and `exr` would build a thread pool for every file
-        // (a quarter of the 128 images' load, docs/performance.md).
+        // (15 % of the demo's 112 images' load, docs/performance.md).
         if rayon::current_thread_index().is_some() {
             read.non_parallel().from_buffered(Cursor::new(bytes))
         } else {
