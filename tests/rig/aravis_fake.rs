@@ -603,7 +603,7 @@ fn cameras_command_lists_the_fake_gige_camera() {
 /// `POST /v1/scans/{id}/resume` reopens it and takes only what is missing.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn camera_killed_mid_scan_fails_it_and_resume_completes_it() {
-    use crate::service_support::{final_status, Server};
+    use crate::service_support::{assert_resumes_after, final_status, Server};
     use scatterscan::session::{Session, Status};
 
     let mut fake = FakeGv::start("svc");
@@ -672,15 +672,7 @@ bits = 8
     let events = server.follow(&id, |_, _| true).await;
     let end = final_status(&events);
     assert_eq!(end["state"], "completed", "{end}");
-    let first = events
-        .iter()
-        .find(|(e, _)| e == "frame")
-        .and_then(|(_, v)| v["frames_done"].as_u64());
-    assert_eq!(
-        first,
-        Some(taken as u64 + 1),
-        "only the missing frames are taken"
-    );
+    assert_resumes_after(&events, taken as u64, 161 * 2);
     let session = Session::open(&dir).unwrap();
     assert_eq!(session.status(), &Status::Completed);
     assert_eq!(

@@ -6,7 +6,7 @@
 
 use crate::skip_support;
 
-use crate::service_support::{final_status, Server};
+use crate::service_support::{assert_resumes_after, final_status, Server};
 use scatterscan::engine::process;
 use scatterscan::session::{Session, Status};
 use serde_json::Value;
@@ -223,24 +223,7 @@ async fn camera_lost_mid_scan_fails_clearly_and_resume_completes_it_identically(
     let events = resume(&server, &b).await;
     let end = final_status(&events);
     assert_eq!(end["state"], "completed", "{end}");
-    // The stream starts at the job's status when it is followed, which can
-    // be after the resume's first frames (the virtual clock does not wait):
-    // the frames it shows go on from there, and from frame TAKEN + 1 at
-    // the earliest.
-    let followed_at = events[0].1["progress"]["frames_done"].as_u64().unwrap_or(0);
-    let frames: Vec<u64> = events
-        .iter()
-        .filter(|(e, _)| e == "frame")
-        .map(|(_, v)| v["frames_done"].as_u64().unwrap())
-        .collect();
-    assert_eq!(events[0].0, "status");
-    assert_eq!(
-        frames.first(),
-        Some(&(followed_at.max(TAKEN) + 1)),
-        "the resume takes only what is missing"
-    );
-    assert!(frames.windows(2).all(|w| w[1] == w[0] + 1), "{frames:?}");
-    assert_eq!(frames.last(), Some(&SCAN_FRAMES));
+    assert_resumes_after(&events, TAKEN, SCAN_FRAMES);
 
     let resumed = assert_consistent(&server.state_dir().join(&b));
     assert_eq!(resumed.status(), &Status::Completed);

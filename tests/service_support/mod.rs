@@ -211,6 +211,29 @@ pub fn listening_url(child: &mut Child) -> Result<String, String> {
         })
 }
 
+/// A resumed job's events, followed once its resume was accepted, take
+/// only the frames after the `kept` ones, one by one up to `total`. The
+/// stream starts at the job's status when it is followed, which can be
+/// after the resume's first frames (a job does not wait for a follower):
+/// the frames it shows go on from there, and from `kept + 1` at the
+/// earliest.
+pub fn assert_resumes_after(events: &[(String, Value)], kept: u64, total: u64) {
+    assert_eq!(events[0].0, "status", "{:?}", events[0]);
+    let followed_at = events[0].1["progress"]["frames_done"].as_u64().unwrap_or(0);
+    let frames: Vec<u64> = events
+        .iter()
+        .filter(|(e, _)| e == "frame")
+        .map(|(_, v)| v["frames_done"].as_u64().expect("frames_done"))
+        .collect();
+    assert_eq!(
+        frames.first(),
+        Some(&(followed_at.max(kept) + 1)),
+        "only the missing frames are taken"
+    );
+    assert!(frames.windows(2).all(|w| w[1] == w[0] + 1), "{frames:?}");
+    assert_eq!(frames.last(), Some(&total));
+}
+
 /// The last `end` event's status.
 pub fn final_status(events: &[(String, Value)]) -> &Value {
     &events.last().expect("events").1
