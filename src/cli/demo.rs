@@ -9,10 +9,10 @@
 //! (the material scan's exposures, metering included), `hdr_rel_rmse` (its
 //! HDR images against hw-sim's radiance, median over patterns), `session`
 //! (the material session's directory), `estimator_seconds` (the fits of
-//! the estimate and its evaluation), `estimate_seconds_after_last_frame` (the material's last
-//! frame to its stored estimate: the fit without the held-out patterns
-//! runs while they are captured), and the other figures printed above it,
-//! among them `reference_exposure_seconds_total` and
+//! the estimate and its evaluation), `estimate_seconds_after_last_frame`
+//! (the material's last frame to its stored estimate: the fit without the
+//! held-out patterns runs while they are captured), and the other figures
+//! printed above it, among them `reference_exposure_seconds_total` and
 //! `reference_hdr_rel_rmse`, the same two figures for the reference plate.
 //! `--bracket fixed` captures both with the paper's bracket.
 
