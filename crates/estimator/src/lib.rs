@@ -395,7 +395,7 @@ pub(crate) fn validate(
     roi: Rect,
     cfg: &EstimatorConfig,
 ) -> Result<(), EstimateError> {
-    validate_config(cfg, roi)?;
+    validate_config(cfg)?;
     let nl = data.irradiance.len();
     if data.observed.len() != nl {
         return Err(EstimateError::Count {
@@ -530,7 +530,7 @@ fn config_err(
     }
 }
 
-fn validate_config(cfg: &EstimatorConfig, roi: Rect) -> Result<(), EstimateError> {
+fn validate_config(cfg: &EstimatorConfig) -> Result<(), EstimateError> {
     if cfg.gaussians == 0 {
         return Err(EstimateError::NoGaussians);
     }
@@ -541,6 +541,39 @@ fn validate_config(cfg: &EstimatorConfig, roi: Rect) -> Result<(), EstimateError
             "at most 32 Gaussians are supported",
         ));
     }
+    validate_widths(cfg)?;
+    for (field, v) in [
+        ("target_rel_residual", cfg.target_rel_residual),
+        ("min_progress", cfg.min_progress),
+        ("rank_tolerance", cfg.rank_tolerance),
+        ("noise_floor_factor", cfg.noise_floor_factor),
+        ("priors.ridge", cfg.priors.ridge),
+        ("priors.spatial", cfg.priors.spatial),
+        ("priors.across_scales", cfg.priors.across_scales),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(config_err(field, v, "must be finite and >= 0"));
+        }
+    }
+    if cfg.surface_reflection && cfg.priors.across_scales != 0.0 {
+        return Err(config_err(
+            "priors.across_scales",
+            cfg.priors.across_scales,
+            "links neighbouring Gaussians only; it cannot be combined with surface_reflection",
+        ));
+    }
+    if cfg.rank_tolerance >= 1.0 {
+        return Err(config_err(
+            "rank_tolerance",
+            cfg.rank_tolerance,
+            "must be < 1",
+        ));
+    }
+    Ok(())
+}
+
+/// The bounds, spacing and starting values of the Gaussians' widths.
+fn validate_widths(cfg: &EstimatorConfig) -> Result<(), EstimateError> {
     if !(cfg.sigma_min_px.is_finite() && cfg.sigma_min_px > 0.0) {
         return Err(config_err(
             "sigma_min_px",
@@ -592,34 +625,6 @@ fn validate_config(cfg: &EstimatorConfig, roi: Rect) -> Result<(), EstimateError
             ));
         }
     }
-    for (field, v) in [
-        ("target_rel_residual", cfg.target_rel_residual),
-        ("min_progress", cfg.min_progress),
-        ("rank_tolerance", cfg.rank_tolerance),
-        ("noise_floor_factor", cfg.noise_floor_factor),
-        ("priors.ridge", cfg.priors.ridge),
-        ("priors.spatial", cfg.priors.spatial),
-        ("priors.across_scales", cfg.priors.across_scales),
-    ] {
-        if !(v.is_finite() && v >= 0.0) {
-            return Err(config_err(field, v, "must be finite and >= 0"));
-        }
-    }
-    if cfg.surface_reflection && cfg.priors.across_scales != 0.0 {
-        return Err(config_err(
-            "priors.across_scales",
-            cfg.priors.across_scales,
-            "links neighbouring Gaussians only; it cannot be combined with surface_reflection",
-        ));
-    }
-    if cfg.rank_tolerance >= 1.0 {
-        return Err(config_err(
-            "rank_tolerance",
-            cfg.rank_tolerance,
-            "must be < 1",
-        ));
-    }
-    let _ = roi;
     Ok(())
 }
 
