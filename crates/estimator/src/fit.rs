@@ -600,6 +600,7 @@ fn run_fit(
         target_rel_residual: cfg.target_rel_residual,
         min_progress: cfg.min_progress,
         max_outer: cfg.max_outer_iterations,
+        foresee_stall: cfg.foresee_stall,
         weight_steps: WEIGHT_STEPS,
         precond_ridge: PRECOND_RIDGE,
         prior: super::prior::Prior {

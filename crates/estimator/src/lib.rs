@@ -159,6 +159,15 @@ pub struct EstimatorConfig {
     pub min_progress: f64,
     /// Cap on outer iterations (each: a few weight steps and a width step).
     pub max_outer_iterations: usize,
+    /// End the unconstrained phase one outer iteration early when the gain
+    /// that iteration would bring, extrapolated from the last two
+    /// (`gain² / last`), is under `min_progress`. It saves a sixth of the
+    /// joint fit of a scan's 128 products, whose relit errors it moves
+    /// both ways, which the engine therefore runs with it; on the
+    /// benchmark's 32 patterns the iteration it skips makes the relit
+    /// errors 1-5 % lower on two seeds of three (`docs/estimator.md`,
+    /// "Optimiser").
+    pub foresee_stall: bool,
     /// Pattern-space directions whose irradiance singular value is below
     /// this fraction of the largest are dropped (they carry no light; see
     /// `docs/estimator.md`, compression).
@@ -201,6 +210,7 @@ impl Default for EstimatorConfig {
             target_rel_residual: 2e-4,
             min_progress: 1e-2,
             max_outer_iterations: 60,
+            foresee_stall: false,
             rank_tolerance: 1e-5,
             noise_floor_factor: 12.0,
             priors: Priors::default(),

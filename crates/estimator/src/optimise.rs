@@ -60,6 +60,8 @@ pub struct Settings {
     pub target_rel_residual: f64,
     pub min_progress: f64,
     pub max_outer: usize,
+    /// [`crate::EstimatorConfig::foresee_stall`].
+    pub foresee_stall: bool,
     /// Weight steps per outer iteration.
     pub weight_steps: usize,
     /// Ridge of the preconditioner, relative to its mean diagonal.
@@ -798,7 +800,8 @@ impl<'a, T: Real> Solver<'a, T> {
             let after = self.objective();
             if !projected {
                 let gain = (before - after) / before;
-                let stalled = unconstrained_stalled(gain, last_gain, self.set.min_progress);
+                let foreseen = last_gain.filter(|_| self.set.foresee_stall);
+                let stalled = unconstrained_stalled(gain, foreseen, self.set.min_progress);
                 last_gain = Some(gain);
                 if stalled
                     || self.rel_residual() <= self.set.target_rel_residual
@@ -851,8 +854,9 @@ fn recovered(f: f64, unconstrained: Option<f64>, min_progress: f64) -> bool {
 
 /// Whether the unconstrained phase should end after an outer iteration
 /// that lowered the objective by the fraction `gain` (the one before it by
-/// `last`): when it gained under `min_progress`, or when the next one would,
-/// extrapolating the gains geometrically (`gain² / last`). The gains of
+/// `last`, given where the stall is foreseen): when it gained under
+/// `min_progress`, or when the next one would, extrapolating the gains
+/// geometrically (`gain² / last`). The gains of
 /// these phases fall by a roughly constant factor (on the demo's data 38 %,
 /// 2.0 %, 0.33 %), so waiting for the small gain to happen costs a whole
 /// outer iteration that fits little but noise: a sixth of the demo's fit.

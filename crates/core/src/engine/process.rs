@@ -509,6 +509,7 @@ pub fn estimator_config(params: &EstimatorParams, period_px: f64) -> estimator::
             .refit_with_held_out
             .unwrap_or_else(|| crate::config::refit_by_default(params.input)),
         surface_reflection: total,
+        foresee_stall: total,
         sigma_min_px: if total {
             lib.sigma_min_px
                 .max(SIGMA_MIN_PER_SEPARATION_PERIOD * period_px)
@@ -1298,6 +1299,25 @@ mod tests {
             v["reported_roi"] = json!(r);
         }
         serde_json::from_value(v).unwrap()
+    }
+
+    /// The joint fit of the 128 products ends its unconstrained phase at a
+    /// foreseen stall; a fit of the 32 separated images runs the outer
+    /// iteration that confirms it (`docs/estimator.md`, "Optimiser").
+    #[test]
+    fn only_the_joint_fit_foresees_the_stall() {
+        let joint = EstimatorParams {
+            input: EstimatorInput::Total,
+            ..crate::engine::request::EstimatorSettings::default()
+                .resolve(&crate::config::Config::default())
+                .unwrap()
+        };
+        let separated = EstimatorParams {
+            input: EstimatorInput::Separated,
+            ..joint.clone()
+        };
+        assert!(estimator_config(&joint, 4.0).foresee_stall);
+        assert!(!estimator_config(&separated, 4.0).foresee_stall);
     }
 
     #[test]

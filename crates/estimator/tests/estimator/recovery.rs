@@ -207,13 +207,16 @@ fn out_of_family_truth_is_approximated() {
     assert!(out.uniform <= 5e-3, "uniform {}", out.uniform);
 }
 
-#[test]
-fn noisy_data_fit_to_the_noise_level() {
+fn noisy_dataset() -> synthetic::Dataset {
     let mut dc = DatasetConfig::square(64, TRUTH.to_vec(), Renderer::Direct);
     dc.irradiance_noise = 0.01;
     dc.observed_noise = 0.01;
-    let ds = synthetic::generate(&dc).expect("synthetic data");
-    let out = fit_whole(&ds, &config(4));
+    synthetic::generate(&dc).expect("synthetic data")
+}
+
+#[test]
+fn noisy_data_fit_to_the_noise_level() {
+    let out = fit_whole(&noisy_dataset(), &config(4));
     // 1% noise on each observation: the residual can go a little below
     // (the fit follows part of the noise) and must not stay far above.
     assert!(
@@ -223,6 +226,41 @@ fn noisy_data_fit_to_the_noise_level() {
     );
     assert!(out.heldout <= 2e-2, "held-out {}", out.heldout);
     assert!(out.uniform <= 5e-3, "uniform {}", out.uniform);
+}
+
+/// With `foresee_stall` the unconstrained phase ends when the gain of its
+/// next outer iteration, extrapolated, would be under `min_progress`;
+/// without it that iteration runs. On noisy data, whose gains fall
+/// geometrically, the foreseen stall saves outer iterations and both fits
+/// still reach the noise. (Without a refit, so that the iterations counted
+/// are those of the one fit.)
+#[test]
+fn a_foreseen_stall_saves_the_iteration_that_confirms_it() {
+    let ds = noisy_dataset();
+    let [without, with] = [false, true].map(|foresee_stall| {
+        fit_whole(
+            &ds,
+            &EstimatorConfig {
+                foresee_stall,
+                refit_with_held_out: false,
+                ..config(4)
+            },
+        )
+    });
+    assert!(
+        with.est.iterations < without.est.iterations,
+        "outer iterations with the foreseen stall {}, without {}",
+        with.est.iterations,
+        without.est.iterations
+    );
+    for out in [&with, &without] {
+        assert!(
+            out.est.rel_residual <= 1.2e-2,
+            "rel_residual {}",
+            out.est.rel_residual
+        );
+        assert!(out.heldout <= 2e-2, "held-out {}", out.heldout);
+    }
 }
 
 /// Mean absolute error of the total albedo `Σ_h W_h` against the truth's,
