@@ -160,12 +160,12 @@ pub struct EstimatorConfig {
     /// Cap on outer iterations (each: a few weight steps and a width step).
     pub max_outer_iterations: usize,
     /// End the unconstrained phase one outer iteration early when the gain
-    /// that iteration would bring, extrapolated from the last two
-    /// (`gain² / last`), is under `min_progress`. It saves a sixth of the
-    /// joint fit of a scan's 128 products, whose relit errors it moves
-    /// both ways, which the engine therefore runs with it; on the
-    /// benchmark's 32 patterns the iteration it skips makes the relit
-    /// errors 1-5 % lower on two seeds of three (`docs/estimator.md`,
+    /// of that iteration, extrapolated from the last two (`gain² / last`),
+    /// would be under `min_progress`. On the joint fit of a scan's 128
+    /// products it saves a sixth of the fit and moves the relit errors both
+    /// ways, so the engine turns it on there. On the benchmark's 32
+    /// patterns the iteration it skips lowers the relit errors by 1-5 % on
+    /// two seeds of three, so it is off by default (`docs/estimator.md`,
     /// "Optimiser").
     pub foresee_stall: bool,
     /// Pattern-space directions whose irradiance singular value is below

@@ -853,10 +853,10 @@ fn recovered(f: f64, unconstrained: Option<f64>, min_progress: f64) -> bool {
 }
 
 /// Whether the unconstrained phase should end after an outer iteration
-/// that lowered the objective by the fraction `gain` (the one before it by
-/// `last`, given where the stall is foreseen): when it gained under
-/// `min_progress`, or when the next one would, extrapolating the gains
-/// geometrically (`gain² / last`). The gains of
+/// that lowered the objective by the fraction `gain`: when it gained under
+/// `min_progress`, or, given the gain `last` of the iteration before it
+/// (`None` where the stall is not foreseen), when the next one would,
+/// extrapolating the gains geometrically (`gain² / last`). The gains of
 /// these phases fall by a roughly constant factor (on the demo's data 38 %,
 /// 2.0 %, 0.33 %), so waiting for the small gain to happen costs a whole
 /// outer iteration that fits little but noise: a sixth of the demo's fit.
